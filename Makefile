@@ -1,0 +1,33 @@
+# The two commands of the README. Both create (and then reuse) .venv in the
+# repository, installing the CPU build of torch first when torch is missing,
+# so pip never pulls a multi-GB CUDA build by accident.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+# On machines without a local torch wheel, point pip at PyTorch's CPU wheel
+# index, e.g. make TORCH_PIP_ARGS="--index-url <PyTorch CPU index URL>" demo
+TORCH_SPEC ?= torch==2.13.0
+TORCH_PIP_ARGS ?=
+
+.PHONY: demo test bench setup clean
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install --quiet $(TORCH_PIP_ARGS) "$(TORCH_SPEC)"
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $@
+
+setup: $(VENV)/.installed
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/ucap expert --level all --agent all --episodes 200
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+bench: $(VENV)/.installed
+	$(PY) benchmarks/bench_env_expert.py
+
+clean:
+	rm -rf $(VENV) build src/*.egg-info .pytest_cache

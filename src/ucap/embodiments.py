@@ -1,0 +1,239 @@
+"""Primitive actions, agent embodiments (action spaces) and their registry.
+
+Every agent in ucap lives in the same grid world and sees the same
+observation; agents differ only in *which* of the 19 primitive actions they
+may use. This module is the one place that knows what an agent can do: the
+environment dynamics, the expert, the action-space vector used to condition
+the planner, and (later) IVD and policy heads all ask it.
+
+Directions follow minigrid: 0 = east (+x), 1 = south (+y), 2 = west (-x),
+3 = north (-y). A move is described relative to the agent's facing, as
+``forward * fwd + right * right_vec``; ``left`` is ``right == -1``.
+
+Define your own embodiment in one line::
+
+    from ucap.embodiments import register_embodiment
+    knight = register_embodiment("knightish", ["diagonal_left", "diagonal_right", "right", "toggle"])
+
+and it works with the levels, the expert and the action-space vector.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+
+from ucap.errors import UcapError
+
+#: Direction vectors indexed by minigrid direction.
+DIR_VECTORS: tuple[tuple[int, int], ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
+
+
+@dataclass(frozen=True)
+class Primitive:
+    """One primitive action.
+
+    ``face`` (absolute direction) is applied first, then ``turn`` (relative),
+    then the move ``(forward, right)`` relative to the resulting direction.
+    ``interaction`` is one of minigrid's ``pickup``/``drop``/``toggle``.
+    """
+
+    id: int
+    name: str
+    description: str
+    turn: int = 0
+    face: int | None = None
+    move: tuple[int, int] | None = None
+    interaction: str | None = None
+
+    @property
+    def is_navigation(self) -> bool:
+        """Moves and turns: what example trajectories demonstrate."""
+        return self.move is not None or self.turn != 0 or self.face is not None
+
+
+PRIMITIVES: tuple[Primitive, ...] = (
+    Primitive(0, "left", "turn left", turn=-1),
+    Primitive(1, "right", "turn right", turn=1),
+    Primitive(2, "forward", "move to the front cell", move=(1, 0)),
+    Primitive(3, "pickup", "minigrid pickup of the front cell", interaction="pickup"),
+    Primitive(4, "drop", "minigrid drop onto the front cell", interaction="drop"),
+    Primitive(5, "toggle", "minigrid toggle of the front cell (opens doors)", interaction="toggle"),
+    Primitive(6, "done", "nothing"),
+    Primitive(7, "diagonal_left", "move to front-left, keep direction", move=(1, -1)),
+    Primitive(8, "diagonal_right", "move to front-right, keep direction", move=(1, 1)),
+    Primitive(9, "right_move", "face east, then try forward", face=0, move=(1, 0)),
+    Primitive(10, "down_move", "face south, then try forward", face=1, move=(1, 0)),
+    Primitive(11, "left_move", "face west, then try forward", face=2, move=(1, 0)),
+    Primitive(12, "up_move", "face north, then try forward", face=3, move=(1, 0)),
+    Primitive(13, "turn_around", "turn by 180 degrees", turn=2),
+    Primitive(14, "diagonal_backwards_left", "move to back-left, keep direction", move=(-1, -1)),
+    Primitive(15, "diagonal_backwards_right", "move to back-right, keep direction", move=(-1, 1)),
+    Primitive(16, "left_move_no_turn", "move to the left cell, keep direction", move=(0, -1)),
+    Primitive(17, "right_move_no_turn", "move to the right cell, keep direction", move=(0, 1)),
+    Primitive(18, "backward", "move to the back cell, keep direction", move=(-1, 0)),
+)
+NUM_PRIMITIVES = len(PRIMITIVES)
+PRIMITIVE_BY_NAME = {p.name: p for p in PRIMITIVES}
+
+
+def primitive(action: int | str) -> Primitive:
+    """Look a primitive action up by id or name."""
+    if isinstance(action, str) and not action.isdigit():
+        if action not in PRIMITIVE_BY_NAME:
+            raise UcapError(f"unknown primitive action {action!r}; known: {', '.join(PRIMITIVE_BY_NAME)}")
+        return PRIMITIVE_BY_NAME[action]
+    index = int(action)
+    if not 0 <= index < NUM_PRIMITIVES:
+        raise UcapError(f"unknown primitive action id {index}; ids are 0..{NUM_PRIMITIVES - 1}")
+    return PRIMITIVES[index]
+
+
+def move_offset(prim: Primitive, direction: int) -> tuple[int, int, int]:
+    """(dx, dy, new_direction) of ``prim`` for an agent facing ``direction``.
+
+    ``dx = dy = 0`` for actions that do not move.
+    """
+    d = prim.face if prim.face is not None else direction
+    d = (d + prim.turn) % 4
+    if prim.move is None:
+        return 0, 0, d
+    forward, right = prim.move
+    fx, fy = DIR_VECTORS[d]
+    rx, ry = DIR_VECTORS[(d + 1) % 4]
+    return forward * fx + right * rx, forward * fy + right * ry, d
+
+
+@dataclass(frozen=True)
+class Embodiment:
+    """An agent type: a name and the primitive actions it may use (in order).
+
+    The order of ``actions`` is the order of the agent's local action indices
+    (used by per-agent model heads) and the expert's tie-breaking order.
+    """
+
+    id: int
+    name: str
+    actions: tuple[int, ...]
+
+    @property
+    def action_set(self) -> frozenset[int]:
+        return frozenset(self.actions)
+
+    def action_vector(self) -> np.ndarray:
+        """Binary vector over the 19 primitives (1 = legal): the planner's conditioning."""
+        vec = np.zeros(NUM_PRIMITIVES, dtype=np.float32)
+        vec[list(self.actions)] = 1.0
+        return vec
+
+    @property
+    def navigation_actions(self) -> tuple[int, ...]:
+        """Legal moves and turns (no pickup/drop/toggle/done), in the agent's order."""
+        return tuple(a for a in self.actions if PRIMITIVES[a].is_navigation)
+
+    def local_index(self, action: int) -> int:
+        """Index of a global primitive id in this agent's action list."""
+        return self.actions.index(action)
+
+    def to_dict(self) -> dict:
+        return {"id": self.id, "name": self.name, "actions": list(self.actions),
+                "action_names": [PRIMITIVES[a].name for a in self.actions]}
+
+
+_REGISTRY: dict[int, Embodiment] = {}
+_ALIASES: dict[str, int] = {}
+
+#: ids of the paper's eight agents (0-5 train, 6-7 held out).
+PAPER_AGENTS = tuple(range(8))
+IN_DISTRIBUTION = tuple(range(6))
+OUT_OF_DISTRIBUTION = (6, 7)
+
+
+def register_embodiment(name: str, actions: Iterable[int | str], id: int | None = None,
+                        aliases: Iterable[str] = ()) -> Embodiment:
+    """Register a new embodiment from a name and its primitive actions (ids or names).
+
+    Returns the :class:`Embodiment`; its id is the next free one unless given.
+    Re-registering an identical embodiment is a no-op, so modules that define
+    embodiments can be imported twice (e.g. by worker processes).
+    """
+    if not name or name.strip() != name or name.isdigit() or "," in name:
+        raise UcapError(f"invalid embodiment name {name!r}")
+    ids = tuple(primitive(a).id for a in actions)
+    if not ids:
+        raise UcapError(f"embodiment {name!r} needs at least one action")
+    if len(set(ids)) != len(ids):
+        raise UcapError(f"embodiment {name!r} lists an action twice: {list(ids)}")
+    if name in _ALIASES:
+        existing = _REGISTRY[_ALIASES[name]]
+        if existing.actions == ids and (id is None or id == existing.id):
+            return existing
+        raise UcapError(f"an embodiment named {name!r} is already registered (id {existing.id})")
+    if id is None:
+        id = max(_REGISTRY, default=-1) + 1
+    if id in _REGISTRY:
+        raise UcapError(f"embodiment id {id} is taken by {_REGISTRY[id].name!r}")
+    emb = Embodiment(id=id, name=name, actions=ids)
+    _REGISTRY[id] = emb
+    for alias in (name, *aliases):
+        _ALIASES[alias] = id
+    return emb
+
+
+def get_embodiment(agent: int | str | Embodiment) -> Embodiment:
+    """Accept an agent by :class:`Embodiment`, id (int or digit string) or name."""
+    if isinstance(agent, Embodiment):
+        return agent
+    if isinstance(agent, (int, np.integer)) or (isinstance(agent, str) and agent.strip().isdigit()):
+        index = int(agent)
+        if index not in _REGISTRY:
+            raise UcapError(f"unknown agent id {index}; known ids: {sorted(_REGISTRY)}")
+        return _REGISTRY[index]
+    if isinstance(agent, str) and agent in _ALIASES:
+        return _REGISTRY[_ALIASES[agent]]
+    known = ", ".join(f"{e.id}={e.name}" for e in all_embodiments())
+    raise UcapError(f"unknown agent {agent!r}; known agents: {known}")
+
+
+def all_embodiments() -> list[Embodiment]:
+    return [_REGISTRY[i] for i in sorted(_REGISTRY)]
+
+
+def parse_agents(spec: str | int | Iterable[int | str]) -> list[Embodiment]:
+    """Agents named on a command line: ``all`` (the paper's 8 agents), or a comma list of names/ids.
+
+    On the command line ``all`` means *every paper agent* (ids 0-7); the union
+    embodiment (id 8, also named ``all`` in the registry) is chosen there by
+    its id ``8`` or its alias ``union``.
+    """
+    if isinstance(spec, str):
+        if spec.strip() == "all":
+            return [get_embodiment(i) for i in PAPER_AGENTS]
+        items = [s.strip() for s in spec.split(",") if s.strip()]
+    elif isinstance(spec, (int, np.integer)):
+        items = [spec]
+    else:
+        items = list(spec)
+    if not items:
+        raise UcapError("no agent given")
+    return [get_embodiment(s) for s in items]
+
+
+def embodiment_table() -> str:
+    """The registry as JSON (stored in dataset and checkpoint metadata)."""
+    return json.dumps([e.to_dict() for e in all_embodiments()])
+
+
+# The paper's agents, in the reference's action order (REFERENCE.md section 3).
+STANDARD = register_embodiment("standard", [0, 1, 2, 3, 4, 5, 6], id=0)
+NO_LEFT = register_embodiment("no_left", [1, 2, 3, 4, 5, 6], id=1)
+NO_RIGHT = register_embodiment("no_right", [0, 2, 3, 4, 5, 6], id=2)
+DIAGONAL = register_embodiment("diagonal", [0, 1, 2, 3, 4, 5, 6, 7, 8], id=3)
+WSAD = register_embodiment("wsad", [9, 10, 11, 12, 3, 4, 5, 6], id=4)
+DIR8 = register_embodiment("dir8", [17, 18, 16, 2, 14, 15, 8, 7, 1, 3, 4, 5, 6], id=5)
+LEFT_RIGHT = register_embodiment("left_right", [16, 17, 1, 3, 4, 5, 6], id=6)
+ALL_DIAGONAL = register_embodiment("all_diagonal", [1, 17, 14, 15, 8, 7, 3, 4, 5, 6], id=7)
+UNION = register_embodiment("all", range(NUM_PRIMITIVES), id=8, aliases=("union",))
