@@ -104,6 +104,154 @@ def cmd_expert(args) -> None:
                   f"{r['skipped_short']:>7}")
 
 
+def _command_line() -> str:
+    return "ucap " + " ".join(sys.argv[1:])
+
+
+class _Progress:
+    """A tqdm bar that can be re-targeted for each dataset of a preset."""
+
+    def __init__(self, quiet: bool, desc: str):
+        self.bar = tqdm(total=0, desc=desc, unit="ep", disable=quiet, file=sys.stderr, dynamic_ncols=True,
+                        mininterval=0.5)
+
+    def start(self, label: str, total: int) -> None:
+        self.bar.reset(total=total)
+        self.bar.set_description(label)
+
+    def __call__(self, n: int) -> None:
+        self.bar.update(n)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def cmd_data_generate(args) -> None:
+    from ucap.data.generate import GenerationConfig, generate
+    from ucap.data.presets import build_preset
+
+    if args.preset:
+        if args.shard or args.episodes or args.split != "train" or args.agent:
+            raise UcapError("--preset builds every agent's datasets: drop --agent/--episodes/--split/--shard")
+        progress = _Progress(args.quiet, "generate")
+        try:
+            paths = build_preset(args.preset, args.level, args.out, workers=args.workers, seed=args.seed,
+                                 min_length=args.min_length, command=_command_line(),
+                                 on_start=progress.start, progress=progress)
+        finally:
+            progress.close()
+        for stem, path in paths.items():
+            print(f"{stem:<22} {path}")
+        return
+    if not args.agent or not args.episodes:
+        raise UcapError("give --agent and --episodes (or --preset)")
+    config = GenerationConfig(level=args.level, agent=args.agent, episodes=args.episodes, split=args.split,
+                              seed=args.seed, min_length=args.min_length, block_size=args.block_size)
+    total = sum(config.generated(b) for b in range(config.num_blocks))
+    progress = _Progress(args.quiet, f"{config.level}/{config.agent}/{config.split}")
+    progress.start(f"{config.level}/{config.agent}/{config.split}", total)
+    try:
+        path = generate(config, args.out, workers=args.workers, shard=args.shard, command=_command_line(),
+                        progress=progress)
+    finally:
+        progress.close()
+    print(path)
+
+
+def cmd_data_merge(args) -> None:
+    from ucap.data.generate import merge
+
+    print(merge(args.shards, args.out, command=_command_line()))
+
+
+def cmd_data_mix(args) -> None:
+    from ucap.data.store import write_mix
+
+    print(write_mix(args.datasets, args.out, command=_command_line()))
+
+
+def cmd_data_examples(args) -> None:
+    from ucap.data.examples import generate_examples
+
+    path = generate_examples(args.level, parse_agents(args.agent), args.out, per_agent=args.per_agent,
+                             seed=args.seed, command=_command_line())
+    print(path)
+
+
+def cmd_data_info(args) -> None:
+    from ucap.data.store import open_dataset
+
+    info = open_dataset(args.path).summary(verify=not args.no_verify)
+    if args.json:
+        print(json.dumps(info, indent=2))
+    else:
+        for key, value in info.items():
+            if value is not None:
+                print(f"{key:<20} {value}")
+    if isinstance(info["checksums"], list):
+        raise UcapError(f"{args.path} is corrupted: {'; '.join(info['checksums'])}")
+
+
+def _add_data_commands(sub) -> None:
+    data = sub.add_parser("data", help="expert datasets: generate, merge, mix, examples, info",
+                          description="Expert demonstration datasets (zarr).")
+    dsub = data.add_subparsers(dest="data_command", required=True, parser_class=_Parser)
+
+    p = dsub.add_parser("generate", help="generate an expert dataset (parallel, resumable, deterministic)",
+                        description=(
+                            "Generate expert episodes for one agent, or with --preset every dataset of a "
+                            "preset for one level. The same arguments always give the same episodes, "
+                            "whatever --workers. If killed, run the same command again to finish the job."))
+    p.add_argument("--level", required=True, help="goto, goto-distractor or goto-distractor-large")
+    p.add_argument("--agent", help="agent name or id")
+    p.add_argument("--episodes", type=_positive, help="number of episodes")
+    p.add_argument("--split", default="train", choices=["train", "val", "test"],
+                   help="the split whose layouts to use (splits are disjoint by layout content)")
+    p.add_argument("--out", required=True, help="dataset path (NAME.zarr), or a directory with --preset")
+    p.add_argument("--workers", type=_positive, default=None, help="processes (default: all cores)")
+    p.add_argument("--min-length", type=_non_negative, default=4,
+                   help="skip layouts whose expert plan has fewer actions (default: 4)")
+    p.add_argument("--seed", type=_non_negative, default=0, help="root seed of the layout stream (default: 0)")
+    p.add_argument("--shard", help="i/n: make only shard i of n (join them with `ucap data merge`)")
+    p.add_argument("--block-size", type=_non_negative, default=0,
+                   help="episodes per block (part of the dataset's definition; default: per level)")
+    p.add_argument("--preset", choices=["demo", "quick", "paper"],
+                   help="build every agent's train/val/large datasets, the pooled mixes and examples")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_data_generate)
+
+    p = dsub.add_parser("merge", help="join the shards of one generation",
+                        description="Join shards made with --shard i/n into the dataset one machine would make.")
+    p.add_argument("shards", nargs="+", help="shard directories")
+    p.add_argument("--out", required=True, help="dataset path")
+    p.set_defaults(func=cmd_data_merge)
+
+    p = dsub.add_parser("mix", help="pool datasets of one level (no frames copied)",
+                        description="A pooled dataset over several datasets of the same level; frames are "
+                                    "referenced, not copied, and the agent of each episode is kept.")
+    p.add_argument("datasets", nargs="+", help="dataset paths")
+    p.add_argument("--out", required=True, help="path of the mix")
+    p.set_defaults(func=cmd_data_mix)
+
+    p = dsub.add_parser("examples", help="example trajectories for example conditioning",
+                        description="For each agent, trajectories from real train layouts that execute each of "
+                                    "its legal moves and turns once.")
+    p.add_argument("--level", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--agent", default="all", help="agents (default: the 8 paper agents)")
+    p.add_argument("--per-agent", type=_positive, default=1, help="examples per agent (default: 1)")
+    p.add_argument("--seed", type=_non_negative, default=0)
+    p.set_defaults(func=cmd_data_examples)
+
+    p = dsub.add_parser("info", help="describe and verify a dataset",
+                        description="Episodes, frames, agents, lengths, unique start states, split, seed range "
+                                    "and checksum status of a dataset or mix.")
+    p.add_argument("path")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--no-verify", action="store_true", help="skip recomputing checksums")
+    p.set_defaults(func=cmd_data_info)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ucap", description=(
         "Universal cross-agent policies on BabyAI GoTo levels: embodiments, levels, "
@@ -139,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object (a list for several levels)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_expert)
+
+    _add_data_commands(sub)
     return parser
 
 

@@ -1,0 +1,413 @@
+"""Expert dataset generation: parallel, resumable, deterministic, shardable.
+
+A dataset of ``N`` episodes is cut into blocks of ``block_size`` episodes.
+Block ``j`` walks its own candidate seed stream (:mod:`ucap.data.seeds`) and
+keeps, in order, every layout that belongs to the split, is new within the
+block, and whose expert plan has at least ``min_length`` actions. A block
+depends only on the config and on ``j``, so::
+
+    the same arguments -> the same blocks -> the same dataset,
+
+whatever the number of workers, machines or interruptions. Blocks are
+written as soon as they are done (atomically: temporary file, then rename)
+into ``PATH.parts/``; a re-run reuses finished blocks and redoes the rest, so
+``kill -9`` at any moment loses at most the blocks in flight. Assembly then
+walks the blocks in order, drops layouts already seen in an earlier block
+(so no layout repeats within a dataset), and writes ``PATH`` atomically.
+
+``--shard i/n`` computes only the blocks ``j`` with ``j % n == i`` into a
+shard directory; ``ucap data merge`` assembles the shards into the dataset a
+single machine would have made.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import multiprocessing as mp
+import os
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ucap.data.seeds import candidate_seed, check_split, layout_hash, split_of
+from ucap.data.store import DatasetWriter
+from ucap.embodiments import get_embodiment
+from ucap.envs import get_level, make_env
+from ucap.errors import UcapError
+from ucap.expert import expert_plan
+
+#: Bump when anything that changes generated episodes changes (env, expert, seeds).
+GENERATOR_VERSION = 1
+#: Extra episodes per block, to replace layouts that repeat an earlier block.
+SPARE_FRACTION = 0.02
+
+
+def default_block_size(level: str) -> int:
+    return 250 if get_level(level).name == "goto-distractor-large" else 1000
+
+
+@dataclass(frozen=True)
+class GenerationConfig:
+    """Everything that determines a dataset's content."""
+
+    level: str
+    agent: str
+    episodes: int
+    split: str = "train"
+    seed: int = 0
+    min_length: int = 4
+    block_size: int = 0  # 0: the level's default
+
+    def __post_init__(self):
+        object.__setattr__(self, "level", get_level(self.level).name)
+        object.__setattr__(self, "agent", get_embodiment(self.agent).name)
+        check_split(self.split)
+        if self.episodes < 1:
+            raise UcapError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.seed < 0 or self.min_length < 0 or self.block_size < 0:
+            raise UcapError("--seed, --min-length and --block-size must be >= 0")
+        if self.block_size == 0:
+            object.__setattr__(self, "block_size", default_block_size(self.level))
+
+    @property
+    def num_blocks(self) -> int:
+        return math.ceil(self.episodes / self.block_size)
+
+    def quota(self, block: int) -> int:
+        """Episodes block ``block`` contributes to the dataset."""
+        return min(self.block_size, self.episodes - block * self.block_size)
+
+    def generated(self, block: int) -> int:
+        """Episodes generated for a block: its quota plus spares."""
+        q = self.quota(block)
+        return q + max(2, math.ceil(SPARE_FRACTION * q))
+
+    @property
+    def stream(self) -> str:
+        return f"{self.level}/{self.agent}"
+
+    def block_fingerprint(self) -> str:
+        """What a block's content depends on (not ``episodes``: blocks are prefix-stable)."""
+        emb = get_embodiment(self.agent)
+        key = {"v": GENERATOR_VERSION, "level": self.level, "agent": emb.name, "actions": emb.actions,
+               "split": self.split, "seed": self.seed, "min_length": self.min_length,
+               "block_size": self.block_size}
+        return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Block:
+    """The episodes of one block, as flat arrays."""
+
+    frames: np.ndarray       # (F, W, H, 3)
+    directions: np.ndarray   # (F,)
+    actions: np.ndarray      # (A,)
+    rewards: np.ndarray      # (A,)
+    lengths: np.ndarray      # (E,)
+    seeds: np.ndarray        # (E,)
+    hashes: np.ndarray       # (E,)
+    missions: list[str] = field(default_factory=list)
+    candidates: int = 0      # seeds tried
+
+    def save(self, path: Path, fingerprint: str) -> None:
+        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, frames=self.frames, directions=self.directions, actions=self.actions,
+                     rewards=self.rewards, lengths=self.lengths, seeds=self.seeds, hashes=self.hashes,
+                     missions=np.array(self.missions, dtype=str), candidates=np.array(self.candidates),
+                     fingerprint=np.array(fingerprint))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path, fingerprint: str) -> "Block | None":
+        """A finished block, or None when missing, damaged or made by another config."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["fingerprint"]) != fingerprint:
+                    return None
+                return cls(z["frames"], z["directions"], z["actions"], z["rewards"], z["lengths"],
+                           z["seeds"], z["hashes"], [str(m) for m in z["missions"]], int(z["candidates"]))
+        except (OSError, ValueError, KeyError, EOFError):
+            return None
+
+    def episode_slices(self):
+        """(frame slice, action slice) of each episode."""
+        f = a = 0
+        for length in self.lengths.tolist():
+            yield slice(f, f + length + 1), slice(a, a + length)
+            f += length + 1
+            a += length
+
+
+def generate_block(config: GenerationConfig, block: int, count: int | None = None,
+                   progress: Callable[[int], None] | None = None) -> Block:
+    """The first ``count`` accepted episodes of block ``block`` (default: quota + spares)."""
+    count = config.generated(block) if count is None else count
+    env = make_env(config.level, config.agent)
+    frames, directions, actions, rewards = [], [], [], []
+    lengths, seeds, hashes, missions, seen = [], [], [], [], set()
+    index = 0
+    while len(lengths) < count:
+        seed = candidate_seed(config.seed, config.stream, block, index)
+        index += 1
+        obs, _ = env.reset(seed=seed)
+        h = layout_hash(obs["image"], obs["mission"])
+        if split_of(h) != config.split or h in seen:
+            continue
+        plan = expert_plan(env)
+        if plan is None or len(plan) < config.min_length:
+            continue
+        ep_frames, ep_dirs, ep_rewards = [obs["image"]], [obs["direction"]], []
+        for a in plan:
+            obs, reward, terminated, truncated, info = env.step(a)
+            ep_frames.append(obs["image"])
+            ep_dirs.append(obs["direction"])
+            ep_rewards.append(reward)
+        if not info["success"]:
+            raise AssertionError(f"expert plan failed on {config.level} seed {seed} for {config.agent}")
+        seen.add(h)
+        frames.append(np.stack(ep_frames))
+        directions.append(np.array(ep_dirs, dtype=np.uint8))
+        actions.append(np.array(plan, dtype=np.uint8))
+        rewards.append(np.array(ep_rewards, dtype=np.float32))
+        lengths.append(len(plan))
+        seeds.append(seed)
+        hashes.append(h)
+        missions.append(obs["mission"])
+        if progress is not None:
+            progress(1)
+    return Block(np.concatenate(frames), np.concatenate(directions), np.concatenate(actions),
+                 np.concatenate(rewards), np.array(lengths, dtype=np.int32), np.array(seeds, dtype=np.int64),
+                 np.array(hashes, dtype=np.int64), missions, index)
+
+
+# --- running blocks in parallel ------------------------------------------------
+
+_counter = None
+
+
+def _init_worker(counter) -> None:
+    global _counter
+    _counter = counter
+
+
+def _progress_in_worker(n: int) -> None:
+    with _counter.get_lock():
+        _counter.value += n
+
+
+def _block_job(args) -> int:
+    config, block, path, fingerprint = args
+    generate_block(config, block, progress=_progress_in_worker).save(Path(path), fingerprint)
+    return block
+
+
+def block_path(parts: Path, block: int) -> Path:
+    return parts / f"block-{block:06d}.npz"
+
+
+def run_blocks(config: GenerationConfig, parts: Path, blocks: list[int], workers: int,
+               progress: Callable[[int], None] | None = None) -> None:
+    """Compute every block in ``blocks`` that ``parts`` does not already hold."""
+    parts.mkdir(parents=True, exist_ok=True)
+    for stale in parts.glob("*.tmp"):
+        stale.unlink()
+    fingerprint = config.block_fingerprint()
+    todo = []
+    for b in blocks:
+        if Block.load(block_path(parts, b), fingerprint) is None:
+            todo.append(b)
+        elif progress is not None:
+            progress(config.generated(b))
+    if not todo:
+        return
+    jobs = [(config, b, str(block_path(parts, b)), fingerprint) for b in todo]
+    if workers <= 1 or len(todo) == 1:
+        for config_, b, path, fp in jobs:
+            generate_block(config_, b, progress=progress).save(Path(path), fp)
+        return
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+    counter = ctx.Value("q", 0)
+    with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(counter,)) as pool:
+        result = pool.map_async(_block_job, jobs, chunksize=1)
+        reported = 0
+        while not result.ready():
+            result.wait(0.2)
+            if progress is not None and counter.value > reported:
+                progress(counter.value - reported)
+                reported = counter.value
+        result.get()  # re-raise a worker's error
+        if progress is not None and counter.value > reported:
+            progress(counter.value - reported)
+
+
+# --- assembly ------------------------------------------------------------------
+
+def _block_hashes(path: Path, fingerprint: str) -> np.ndarray | None:
+    """A finished block's layout hashes (reads only that member of the file)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return z["hashes"] if str(z["fingerprint"]) == fingerprint else None
+    except (OSError, ValueError, KeyError, EOFError):
+        return None
+
+
+def _select(config: GenerationConfig, paths: dict[int, Path]) -> list[tuple[int, list[int]]]:
+    """Which episodes of each block the dataset keeps: first occurrences, up to the block's quota."""
+    fingerprint = config.block_fingerprint()
+    seen: set[int] = set()
+    chosen = []
+    for b in range(config.num_blocks):
+        hashes = _block_hashes(paths[b], fingerprint)
+        keep, i = [], 0
+        while len(keep) < config.quota(b):
+            if i == len(hashes):  # rare: more repeats than spares; extend the block (prefix-stable)
+                generate_block(config, b, count=2 * len(hashes)).save(paths[b], fingerprint)
+                hashes = _block_hashes(paths[b], fingerprint)
+            h = int(hashes[i])
+            if h not in seen:
+                keep.append(i)
+                seen.add(h)
+            i += 1
+        chosen.append((b, keep))
+    return chosen
+
+
+def assemble(config: GenerationConfig, parts_dirs: list[Path], out: Path, attrs: dict) -> Path:
+    """Write the dataset from finished blocks found in ``parts_dirs``, one block in memory at a time."""
+    fingerprint = config.block_fingerprint()
+    paths = {}
+    for b in range(config.num_blocks):
+        found = [block_path(d, b) for d in parts_dirs if _block_hashes(block_path(d, b), fingerprint) is not None]
+        if not found:
+            raise UcapError(f"block {b} of {config.num_blocks} is missing from {', '.join(map(str, parts_dirs))}"
+                            " (a shard is missing or unfinished)")
+        paths[b] = found[0]
+    chosen = _select(config, paths)
+    lengths, missions = [], set()
+    for b, keep in chosen:
+        with np.load(paths[b], allow_pickle=False) as z:
+            lengths.append(z["lengths"][keep])
+            missions.update(str(m) for m in z["missions"][keep])
+    env = make_env(config.level)
+    grid = (env.width, env.height)
+    lengths = np.concatenate(lengths).astype(np.int32)
+    missions = sorted(missions)
+    mission_id = {m: k for k, m in enumerate(missions)}
+    num_frames = int(lengths.sum()) + config.episodes
+    agent = get_embodiment(config.agent)
+    writer = DatasetWriter(out, num_episodes=config.episodes, num_frames=num_frames, grid=grid, attrs={
+        **attrs, "level": config.level, "grid": list(grid), "split": config.split,
+        "num_episodes": config.episodes, "num_frames": num_frames, "missions": missions,
+        "levels": [config.level], "agent_counts": {str(agent.id): config.episodes},
+        "config": config.to_dict(), "generator_version": GENERATOR_VERSION,
+    })
+    try:
+        for b, keep in chosen:
+            block = Block.load(paths[b], fingerprint)
+            slices = list(block.episode_slices())
+            frame_idx = np.concatenate([np.arange(slices[i][0].start, slices[i][0].stop) for i in keep])
+            action_idx = np.concatenate([np.arange(slices[i][1].start, slices[i][1].stop) for i in keep])
+            writer.append("frames", block.frames[frame_idx])
+            writer.append("directions", block.directions[frame_idx])
+            writer.append("actions", block.actions[action_idx])
+            writer.append("rewards", block.rewards[action_idx])
+            writer.append("episode_length", block.lengths[keep])
+            writer.append("episode_seed", block.seeds[keep])
+            writer.append("episode_start_hash", block.hashes[keep])
+            writer.append("episode_mission", np.array([mission_id[block.missions[i]] for i in keep]))
+        starts = np.concatenate([[0], np.cumsum(lengths + 1)[:-1]]).astype(np.int64)
+        writer.append("episode_frame_start", starts)
+        writer.append("episode_agent", np.full(config.episodes, agent.id))
+        writer.append("episode_level", np.zeros(config.episodes))
+        return writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+
+
+# --- the commands ----------------------------------------------------------------
+
+def parse_shard(text: str | None) -> tuple[int, int]:
+    if text is None:
+        return 0, 1
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise UcapError(f"--shard expects i/n (e.g. 0/4), got {text!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise UcapError(f"--shard {text}: need n >= 1 and 0 <= i < n")
+    return i, n
+
+
+def _existing_config(out: Path) -> dict | None:
+    from ucap.data.store import open_dataset
+    try:
+        return open_dataset(out).attrs.get("config")
+    except UcapError:
+        return None
+
+
+def generate(config: GenerationConfig, out: str | Path, workers: int | None = None,
+             shard: str | None = None, command: str = "",
+             progress: Callable[[int], None] | None = None) -> Path:
+    """Generate (or finish generating) a dataset, or one shard of it."""
+    out = Path(out)
+    workers = workers or os.cpu_count() or 1
+    i, n = parse_shard(shard)
+    if n > 1:  # a shard: its blocks plus a manifest, written last
+        blocks = [b for b in range(config.num_blocks) if b % n == i]
+        run_blocks(config, out, blocks, workers, progress)
+        manifest = {"kind": "ucap-shard", "shard": [i, n], "config": config.to_dict(), "blocks": blocks,
+                    "fingerprint": config.block_fingerprint(), "command": command}
+        tmp = out / "shard.json.tmp"
+        tmp.write_text(json.dumps(manifest, indent=2))
+        os.replace(tmp, out / "shard.json")
+        return out
+    parts = out.with_name(out.name + ".parts")
+    if out.exists():
+        existing = _existing_config(out)
+        if existing == config.to_dict():
+            shutil.rmtree(parts, ignore_errors=True)  # left over if killed right after assembly
+            if progress is not None:
+                progress(sum(config.generated(b) for b in range(config.num_blocks)))
+            return out  # already complete
+        raise UcapError(f"{out} already exists and was made with different settings; remove it or choose "
+                        "another --out")
+    run_blocks(config, parts, list(range(config.num_blocks)), workers, progress)
+    path = assemble(config, [parts], out, {"command": command})
+    shutil.rmtree(parts)
+    return path
+
+
+def merge(shard_dirs: list[str | Path], out: str | Path, command: str = "") -> Path:
+    """Join the shards of one generation into the dataset a single run would make."""
+    manifests = []
+    for d in map(Path, shard_dirs):
+        try:
+            manifests.append(json.loads((d / "shard.json").read_text()))
+        except (OSError, ValueError):
+            raise UcapError(f"{d} is not a finished shard (no shard.json); re-run its generation") from None
+    configs = {json.dumps(m["config"], sort_keys=True) for m in manifests}
+    if len(configs) != 1:
+        raise UcapError("the shards were generated with different settings")
+    config = GenerationConfig(**manifests[0]["config"])
+    n = {m["shard"][1] for m in manifests}
+    present = {m["shard"][0] for m in manifests}
+    if len(n) != 1 or present != set(range(n.pop())):
+        raise UcapError(f"shards {sorted(present)} do not form a complete set of {manifests[0]['shard'][1]}")
+    out = Path(out)
+    if out.exists():
+        raise UcapError(f"{out} already exists; remove it or choose another --out")
+    command = command or manifests[0].get("command", "")
+    return assemble(config, [Path(d) for d in shard_dirs], out, {"command": command})

@@ -1,0 +1,105 @@
+"""Dataset presets: the paper's sizes, and smaller ones sized for 2 CPU cores.
+
+Each preset gives, per level, the train episodes per agent (``small``), the
+size of the single-agent ``large`` datasets (the size of the pooled set, as
+in the paper), validation episodes per agent, and example trajectories per
+agent. ``build_preset`` makes, under ``OUT/<level>/``::
+
+    <agent>-train.zarr  <agent>-val.zarr  <agent>-large.zarr   for all 8 agents
+    pooled-train.zarr   pooled-val.zarr   mixes of agents 0-5 (no frames copied)
+    examples.zarr                          example trajectories of all 8 agents
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from ucap.data.examples import generate_examples
+from ucap.data.generate import GenerationConfig, generate
+from ucap.data.store import open_dataset, write_mix
+from ucap.embodiments import IN_DISTRIBUTION, PAPER_AGENTS, get_embodiment
+from ucap.envs import get_level
+from ucap.errors import UcapError
+
+
+@dataclass(frozen=True)
+class LevelSizes:
+    small: int
+    large: int
+    val: int
+    examples: int = 16
+
+
+PRESETS: dict[str, dict[str, LevelSizes]] = {
+    # REFERENCE.md section 5: per agent / pooled (agents 0-5) = large.
+    "paper": {"goto": LevelSizes(1_494, 8_964, 500), "goto-distractor": LevelSizes(90_000, 540_000, 5_000),
+              "goto-distractor-large": LevelSizes(25_000, 150_000, 2_500)},
+    # About 1/18 of the paper on goto-distractor (the prototype's 5,000 episodes per agent).
+    "quick": {"goto": LevelSizes(1_494, 8_964, 300), "goto-distractor": LevelSizes(5_000, 30_000, 500),
+              "goto-distractor-large": LevelSizes(1_000, 6_000, 200)},
+    # Minutes end to end, for the demo pipeline and smoke tests.
+    "demo": {"goto": LevelSizes(300, 1_800, 100, 4), "goto-distractor": LevelSizes(1_000, 6_000, 200, 4),
+             "goto-distractor-large": LevelSizes(200, 1_200, 100, 4)},
+}
+
+
+def preset_sizes(preset: str, level: str) -> LevelSizes:
+    if preset not in PRESETS:
+        raise UcapError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    return PRESETS[preset][get_level(level).name]
+
+
+def preset_jobs(preset: str, level: str, seed: int = 0, min_length: int = 4) -> dict[str, GenerationConfig]:
+    """Every dataset of a preset, by file stem."""
+    level = get_level(level).name
+    sizes = preset_sizes(preset, level)
+    jobs = {}
+    for agent in PAPER_AGENTS:
+        name = get_embodiment(agent).name
+        for stem, n, split in ((f"{name}-train", sizes.small, "train"), (f"{name}-val", sizes.val, "val"),
+                               (f"{name}-large", sizes.large, "train")):
+            jobs[stem] = GenerationConfig(level, name, n, split=split, seed=seed, min_length=min_length)
+    return jobs
+
+
+def build_preset(preset: str, level: str, out: str | Path, workers: int | None = None, seed: int = 0,
+                 min_length: int = 4, command: str = "",
+                 on_start: Callable[[str, int], None] | None = None,
+                 progress: Callable[[int], None] | None = None) -> dict[str, Path]:
+    """Generate (or finish) every dataset of a preset for one level, then the mixes and examples."""
+    level = get_level(level).name
+    root = Path(out) / level
+    root.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for stem, config in preset_jobs(preset, level, seed, min_length).items():
+        if on_start is not None:
+            on_start(stem, sum(config.generated(b) for b in range(config.num_blocks)))
+        paths[stem] = generate(config, root / f"{stem}.zarr", workers=workers, command=command,
+                               progress=progress)
+    for split in ("train", "val"):
+        sources = [paths[f"{get_embodiment(a).name}-{split}"] for a in IN_DISTRIBUTION]
+        target = root / f"pooled-{split}.zarr"
+        if not _mix_is_current(target, sources):
+            write_mix(sources, target, command=command)
+        paths[f"pooled-{split}"] = target
+    examples = root / "examples.zarr"
+    sizes = preset_sizes(preset, level)
+    if examples.exists():
+        made_with = open_dataset(examples).attrs.get("config", {})
+        if (made_with.get("per_agent"), made_with.get("seed")) != (sizes.examples, seed):
+            raise UcapError(f"{examples} was made with other settings; remove it or choose another --out")
+    else:
+        generate_examples(level, PAPER_AGENTS, examples, per_agent=sizes.examples,
+                          seed=seed, command=command)
+    paths["examples"] = examples
+    return paths
+
+
+def _mix_is_current(target: Path, sources: list[Path]) -> bool:
+    try:
+        mix = open_dataset(target)
+    except UcapError:
+        return False
+    return [s.path.resolve() for s in mix.sources] == [p.resolve() for p in sources]

@@ -1,0 +1,383 @@
+"""The on-disk episode format: zarr v3 groups of flat, chunked, compressed arrays.
+
+Why zarr: chunks are independent files, so a reader touches only the chunks
+it needs (a 19x19 maze dataset never has to fit in RAM), any number of
+processes can read concurrently with no file locks (data-loader workers, a
+cluster), the same layout works on object stores through fsspec, and it is a
+maintained pure-Python stack (zarr, numcodecs) with Blosc/zstd compression,
+which shrinks the mostly static grids more than 20x.
+
+Layout of a dataset ``NAME.zarr`` (``E`` episodes, ``F`` frames, ``A = F - E`` actions)::
+
+    frames               (F, W, H, 3) uint8   full symbolic grids, episodes back to back
+    directions           (F,)         uint8   agent direction of each frame
+    actions              (A,)         uint8   primitive action ids (global, 0..18)
+    rewards              (A,)         float32 reward of each step
+    episode_frame_start  (E,)         int64   first frame of each episode
+    episode_length       (E,)         int32   actions per episode (frames = length + 1)
+    episode_agent        (E,)         int16   embodiment id
+    episode_mission      (E,)         int16   index into attrs["missions"]
+    episode_level        (E,)         int16   index into attrs["levels"]
+    episode_seed         (E,)         int64   layout seed (``env.reset(seed=...)``)
+    episode_start_hash   (E,)         int64   content hash of the start state
+
+Episode ``i`` has frames ``start .. start + length`` and actions
+``start - i .. start - i + length``: action ``t`` leads from frame ``t`` to
+``t + 1``. The group's attributes hold the format version, ``complete``
+(written last, so a half-written dataset is never mistaken for a finished
+one), the generating command and config, the embodiment table, the package
+version, per-array SHA-256 checksums and a content hash.
+
+A *mix* (``ucap data mix``) is a small group with ``kind = "mix"`` that lists
+its source datasets (relative paths and content hashes) and the agent of each
+episode; frames are not copied.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from ucap import __version__
+from ucap.embodiments import embodiment_table
+from ucap.errors import UcapError
+
+FORMAT = "ucap-episodes"
+FORMAT_VERSION = 1
+STEP_ARRAYS = {"actions": np.uint8, "rewards": np.float32}
+EPISODE_ARRAYS = {
+    "episode_frame_start": np.int64,
+    "episode_length": np.int32,
+    "episode_agent": np.int16,
+    "episode_mission": np.int16,
+    "episode_level": np.int16,
+    "episode_seed": np.int64,
+    "episode_start_hash": np.int64,
+}
+ARRAY_NAMES = ("frames", "directions", *STEP_ARRAYS, *EPISODE_ARRAYS)
+_COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
+
+
+def frames_per_chunk(width: int, height: int) -> int:
+    """About 1 MB of raw frames per chunk."""
+    return max(64, (1 << 20) // (width * height * 3))
+
+
+def _atomic_replace_dir(tmp: Path, final: Path) -> None:
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+
+
+class DatasetWriter:
+    """Writes a dataset of known size sequentially into ``PATH.tmp``, then renames it to ``PATH``.
+
+    Until :meth:`close` the final path does not exist; after it, the dataset
+    is complete with its checksums. A killed writer leaves only the temporary
+    directory, which the next writer removes.
+    """
+
+    def __init__(self, path: str | Path, *, num_episodes: int, num_frames: int, grid: tuple[int, int],
+                 attrs: dict):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(self.path.name + ".tmp")
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        self.group = zarr.open_group(str(self.tmp), mode="w")
+        width, height = grid
+        num_actions = num_frames - num_episodes
+        shapes = {"frames": ((num_frames, width, height, 3), np.uint8,
+                             (frames_per_chunk(width, height), width, height, 3)),
+                  "directions": ((num_frames,), np.uint8, (1 << 18,))}
+        shapes.update({k: ((num_actions,), t, (1 << 18,)) for k, t in STEP_ARRAYS.items()})
+        shapes.update({k: ((num_episodes,), t, (1 << 16,)) for k, t in EPISODE_ARRAYS.items()})
+        self.arrays, self.offsets, self.hashers = {}, {}, {}
+        for name, (shape, dtype, chunks) in shapes.items():
+            chunks = tuple(max(1, min(c, s)) for c, s in zip(chunks, shape))
+            self.arrays[name] = self.group.create_array(
+                name, shape=shape, chunks=chunks, dtype=dtype, compressors=_COMPRESSOR,
+                config={"write_empty_chunks": True})
+            self.offsets[name] = 0
+            self.hashers[name] = hashlib.sha256()
+        self.attrs = dict(attrs)
+
+    def append(self, name: str, values: np.ndarray) -> None:
+        values = np.ascontiguousarray(values, dtype=self.arrays[name].dtype)
+        start = self.offsets[name]
+        if len(values):
+            self.arrays[name][start:start + len(values)] = values
+        self.offsets[name] = start + len(values)
+        self.hashers[name].update(values.tobytes())
+
+    def abort(self) -> None:
+        """Remove the temporary directory (on an error while writing)."""
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def close(self) -> Path:
+        for name, array in self.arrays.items():
+            if self.offsets[name] != array.shape[0]:
+                raise AssertionError(f"{name}: wrote {self.offsets[name]} of {array.shape[0]} rows")
+        checksums = {name: h.hexdigest() for name, h in self.hashers.items()}
+        content = hashlib.sha256(json.dumps(
+            [checksums, self.attrs.get("missions"), self.attrs.get("levels")], sort_keys=True).encode())
+        self.group.attrs.update({
+            **self.attrs,
+            "format": FORMAT, "format_version": FORMAT_VERSION, "kind": "episodes",
+            "ucap_version": __version__, "embodiments": json.loads(embodiment_table()),
+            "checksums": checksums, "content_hash": content.hexdigest(),
+        })
+        self.group.attrs["complete"] = True  # last: only now is the dataset finished
+        _atomic_replace_dir(self.tmp, self.path)
+        return self.path
+
+
+def _open_group(path: Path):
+    if not path.exists():
+        partial = [p for p in (path.with_name(path.name + ".tmp"), path.with_name(path.name + ".parts"))
+                   if p.exists()]
+        hint = f" (an unfinished generation is at {partial[0]}; re-run the command to finish it)" if partial else ""
+        raise UcapError(f"no dataset at {path}{hint}")
+    try:
+        group = zarr.open_group(str(path), mode="r")
+        attrs = dict(group.attrs)
+    except Exception as error:  # zarr raises many kinds of errors for a damaged store
+        raise UcapError(f"{path} is not a readable ucap dataset ({type(error).__name__}: {error})") from None
+    if attrs.get("format") != FORMAT:
+        raise UcapError(f"{path} is not a ucap dataset (format {attrs.get('format')!r})")
+    if attrs.get("format_version") != FORMAT_VERSION:
+        raise UcapError(f"{path} has format version {attrs.get('format_version')}, this ucap reads "
+                        f"version {FORMAT_VERSION}; regenerate it")
+    if attrs.get("complete") is not True:
+        raise UcapError(f"{path} is incomplete (its generation did not finish); re-run the command")
+    return group, attrs
+
+
+@dataclass
+class _Source:
+    """One stored episodes group and its episode table."""
+
+    path: Path
+    group: object
+    attrs: dict
+    tables: dict[str, np.ndarray]
+
+    @classmethod
+    def open(cls, path: Path, group, attrs) -> "_Source":
+        tables = {}
+        for name in EPISODE_ARRAYS:
+            if name not in group:
+                raise UcapError(f"{path} is truncated: array {name!r} is missing")
+            tables[name] = group[name][:]
+        source = cls(path, group, attrs, tables)
+        source.check_structure()
+        return source
+
+    def check_structure(self) -> None:
+        """Cheap consistency checks: shapes agree and every chunk file exists."""
+        g, t = self.group, self.tables
+        n_eps, n_frames = self.attrs["num_episodes"], self.attrs["num_frames"]
+        problems = []
+        for name in ARRAY_NAMES:
+            if name not in g:
+                raise UcapError(f"{self.path} is truncated: array {name!r} is missing")
+        if g["frames"].shape[0] != n_frames or len(t["episode_length"]) != n_eps:
+            problems.append("array sizes disagree with the metadata")
+        if n_eps and (t["episode_frame_start"][-1] + t["episode_length"][-1] + 1 != n_frames):
+            problems.append("the episode index does not cover the frames")
+        for name in ARRAY_NAMES:
+            array = g[name]
+            expected = int(np.prod([-(-s // c) for s, c in zip(array.shape, array.chunks)])) if array.size else 0
+            chunk_dir = self.path / name / "c"
+            found = sum(len(files) for _, _, files in os.walk(chunk_dir)) if chunk_dir.exists() else 0
+            if found != expected:
+                problems.append(f"array {name!r} has {found} of {expected} chunk files")
+        if problems:
+            raise UcapError(f"{self.path} is truncated or corrupted: {'; '.join(problems)}")
+
+    def verify_checksums(self) -> list[str]:
+        """Recompute every array's SHA-256 (reads the whole dataset once); returns the bad arrays."""
+        bad = []
+        for name, expected in self.attrs["checksums"].items():
+            array = self.group[name]
+            h = hashlib.sha256()
+            step = array.chunks[0] * 8
+            try:
+                for start in range(0, array.shape[0], step):
+                    h.update(np.ascontiguousarray(array[start:start + step]).tobytes())
+            except Exception:  # an undecodable chunk
+                bad.append(name)
+                continue
+            if h.hexdigest() != expected:
+                bad.append(name)
+        return bad
+
+
+class Dataset:
+    """A dataset on disk (plain or mix), read lazily.
+
+    Episode-level tables (a few bytes per episode) are in memory; frames,
+    directions, actions and rewards stay on disk and are read by range.
+    """
+
+    def __init__(self, path: Path, attrs: dict, sources: list[_Source]):
+        self.path, self.attrs, self.sources = path, attrs, sources
+        levels = {s.attrs["level"] for s in sources}
+        if len(levels) != 1:
+            raise UcapError(f"{path} mixes levels {sorted(levels)}")
+        self.level = levels.pop()
+        self.grid = tuple(sources[0].attrs["grid"])
+        self.missions = sorted({m for s in sources for m in s.attrs["missions"]})
+        mission_index = {m: i for i, m in enumerate(self.missions)}
+        tables = {name: [] for name in EPISODE_ARRAYS}
+        source_of, local_index = [], []
+        for k, source in enumerate(sources):
+            remap = np.array([mission_index[m] for m in source.attrs["missions"]], dtype=np.int16)
+            for name in EPISODE_ARRAYS:
+                column = source.tables[name]
+                tables[name].append(remap[column] if name == "episode_mission" else column)
+            source_of.append(np.full(len(source.tables["episode_length"]), k, dtype=np.int16))
+            local_index.append(np.arange(len(source.tables["episode_length"]), dtype=np.int64))
+        cat = {name: np.concatenate(cols) for name, cols in tables.items()}
+        self.frame_start = cat["episode_frame_start"]
+        self.lengths = cat["episode_length"]
+        self.agents = cat["episode_agent"]
+        self.mission_ids = cat["episode_mission"]
+        self.seeds = cat["episode_seed"]
+        self.start_hashes = cat["episode_start_hash"]
+        self.source_of = np.concatenate(source_of)
+        self.local_index = np.concatenate(local_index)
+
+    @property
+    def kind(self) -> str:
+        return self.attrs["kind"]
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.lengths)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.lengths.sum()) + self.num_episodes
+
+    @property
+    def content_hash(self) -> str:
+        return self.attrs["content_hash"]
+
+    def __len__(self) -> int:
+        return self.num_episodes
+
+    def episode(self, i: int) -> dict:
+        """One episode with all its fields (reads only its own frames)."""
+        source = self.sources[self.source_of[i]]
+        j = int(self.local_index[i])
+        start, length = int(source.tables["episode_frame_start"][j]), int(source.tables["episode_length"][j])
+        action_start = start - j
+        g = source.group
+        return {
+            "frames": g["frames"][start:start + length + 1],
+            "directions": g["directions"][start:start + length + 1],
+            "actions": g["actions"][action_start:action_start + length],
+            "rewards": g["rewards"][action_start:action_start + length],
+            "mission": self.missions[self.mission_ids[i]],
+            "level": self.level,
+            "agent": int(self.agents[i]),
+            "seed": int(self.seeds[i]),
+            "start_hash": int(self.start_hashes[i]),
+        }
+
+    def verify(self) -> list[str]:
+        """Full check of every source's checksums; returns problems (empty when intact)."""
+        problems = []
+        for source in self.sources:
+            bad = source.verify_checksums()
+            if bad:
+                problems.append(f"{source.path}: checksum mismatch in {', '.join(bad)}")
+        return problems
+
+    def summary(self, verify: bool = True) -> dict:
+        """What ``ucap data info`` reports."""
+        from ucap.embodiments import get_embodiment
+
+        counts: dict[str, int] = {}
+        for agent_id, n in zip(*np.unique(self.agents, return_counts=True)):
+            counts[get_embodiment(int(agent_id)).name] = int(n)
+        problems = self.verify() if verify else None
+        return {
+            "path": str(self.path), "kind": self.kind, "level": self.level, "grid": list(self.grid),
+            "split": self.attrs.get("split"), "episodes": self.num_episodes, "frames": self.num_frames,
+            "agents": counts,
+            "mean_length": float(self.lengths.mean()) if self.num_episodes else 0.0,
+            "max_length": int(self.lengths.max()) if self.num_episodes else 0,
+            "unique_start_states": int(len(np.unique(self.start_hashes))),
+            "seed_range": [int(self.seeds.min()), int(self.seeds.max())] if self.num_episodes else None,
+            "missions": len(self.missions),
+            "sources": [str(s.path) for s in self.sources] if self.kind == "mix" else None,
+            "format_version": self.attrs["format_version"], "ucap_version": self.attrs.get("ucap_version"),
+            "content_hash": self.content_hash,
+            "checksums": "not checked" if problems is None else ("ok" if not problems else problems),
+        }
+
+
+def open_dataset(path: str | Path) -> Dataset:
+    """Open a complete dataset or mix; raises :class:`UcapError` on anything wrong with it."""
+    path = Path(path)
+    group, attrs = _open_group(path)
+    if attrs.get("kind") == "mix":
+        sources = []
+        for entry in attrs["sources"]:
+            source_path = (path / entry["path"]).resolve()
+            sgroup, sattrs = _open_group(source_path)
+            if sattrs.get("kind") != "episodes":
+                raise UcapError(f"{source_path}: a mix can only reference plain datasets")
+            if sattrs["content_hash"] != entry["content_hash"]:
+                raise UcapError(f"{path}: source {source_path} changed since the mix was made "
+                                "(content hash differs); re-run `ucap data mix`")
+            sources.append(_Source.open(source_path, sgroup, sattrs))
+        return Dataset(path, attrs, sources)
+    return Dataset(path, attrs, [_Source.open(path, group, attrs)])
+
+
+def write_mix(paths: list[str | Path], out: str | Path, command: str = "") -> Path:
+    """A pooled dataset over ``paths`` (in that order) without copying frames."""
+    out = Path(out)
+    if not paths:
+        raise UcapError("give at least one dataset to mix")
+    datasets = [open_dataset(p) for p in paths]
+    levels = {d.level for d in datasets}
+    if len(levels) != 1:
+        raise UcapError(f"cannot mix datasets of different levels: {', '.join(sorted(levels))}")
+    splits = {d.attrs.get("split") for d in datasets}
+    sources = [s for d in datasets for s in d.sources]
+    resolved = [s.path.resolve() for s in sources]
+    if len(set(resolved)) != len(resolved):
+        raise UcapError("the same dataset is listed twice")
+    tmp = out.with_name(out.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    group = zarr.open_group(str(tmp), mode="w")
+    agents = np.concatenate([d.agents for d in datasets])
+    group.create_array("episode_agent", data=agents, chunks=(1 << 16,), compressors=_COMPRESSOR)
+    counts = {}
+    for a in agents.tolist():
+        counts[a] = counts.get(a, 0) + 1
+    group.attrs.update({
+        "format": FORMAT, "format_version": FORMAT_VERSION, "kind": "mix", "level": levels.pop(),
+        "split": splits.pop() if len(splits) == 1 else "mixed",
+        "sources": [{"path": os.path.relpath(s.path.resolve(), out.resolve()),
+                     "content_hash": s.attrs["content_hash"], "episodes": s.attrs["num_episodes"]}
+                    for s in sources],
+        "num_episodes": int(len(agents)), "agent_counts": {str(k): v for k, v in sorted(counts.items())},
+        "command": command, "ucap_version": __version__,
+        "content_hash": hashlib.sha256("".join(s.attrs["content_hash"] for s in sources).encode()).hexdigest(),
+    })
+    group.attrs["complete"] = True
+    _atomic_replace_dir(tmp, out)
+    return out
