@@ -252,10 +252,104 @@ def _add_data_commands(sub) -> None:
     p.set_defaults(func=cmd_data_info)
 
 
+_TRAIN_FLAGS = ("val_data", "examples", "steps", "batch_size", "lr", "warmup", "schedule", "ema", "grad_clip",
+                "precision", "encoder", "seed", "log_every", "val_every", "val_batches", "ckpt_every", "device")
+
+
+def cmd_train_planner(args) -> None:
+    from ucap.planner.train import TrainConfig, apply_preset, train_planner
+
+    explicit = {k: getattr(args, k) for k in _TRAIN_FLAGS if getattr(args, k) is not None}
+    config = apply_preset(TrainConfig(data=args.data, out=args.out, conditioning=args.conditioning,
+                                      preset=args.preset, check_replicas=args.check_replicas, **explicit),
+                          set(explicit))
+    print(train_planner(config, resume=args.resume, progress=not args.quiet))
+
+
+def cmd_sample(args) -> None:
+    from ucap.embodiments import get_embodiment
+    from ucap.envs import make_env
+    from ucap.expert import expert_plan
+    from ucap.planner.planner import Planner
+    from ucap.render import render_strip, save_png
+
+    planner = Planner.load(args.planner, examples=args.examples)
+    agent = get_embodiment(args.agent)
+    level = args.level or planner.level
+    env = make_env(level, agent)
+    obs, _ = env.reset(seed=args.seed)
+    plan = planner.plan(obs["image"][None], [obs["mission"]], [agent], sampler=args.sampler, nfe=args.nfe,
+                        seed=args.seed)[0]
+    truth = [obs["image"]]
+    for action in (expert_plan(env) or [])[:planner.config.horizon]:
+        truth.append(env.step(action)[0]["image"])
+    truth += [truth[-1]] * (planner.config.horizon + 1 - len(truth))
+    top = render_strip([obs["image"], *plan])
+    bottom = render_strip(truth)
+    import numpy as np
+    image = np.concatenate([top, np.full((6, top.shape[1], 3), 255, np.uint8), bottom], axis=0)
+    print(save_png(image, args.out))
+    print(f"{obs['mission']!r}, agent {agent.name}: top row = start + planned frames, "
+          "bottom row = start + the expert's true next frames")
+
+
+def _add_train_commands(sub) -> None:
+    train = sub.add_parser("train", help="train models (planner)", description="Train ucap models.")
+    tsub = train.add_subparsers(dest="train_command", required=True, parser_class=_Parser)
+    p = tsub.add_parser("planner", help="train the EDM diffusion planner",
+                        description=(
+                            "Train the diffusion planner on windows of 4 frames of an expert dataset (plain or "
+                            "pooled). --steps is the total length of the run: the same command with --resume "
+                            "continues it, and ends with the same weights as an uninterrupted run. Under "
+                            "torchrun it trains with DistributedDataParallel."))
+    p.add_argument("--data", required=True, help="training dataset (e.g. pooled-train.zarr)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--conditioning", default="action-space",
+                   choices=["none", "agent-id", "action-space", "example"], help="agent conditioning")
+    p.add_argument("--preset", default="default", choices=["default", "reference", "tiny"],
+                   help="network size and hyper-parameters: reference = the paper's (~6M parameters)")
+    p.add_argument("--val-data", help="validation dataset (default: every 20th training episode is held out)")
+    p.add_argument("--examples", help="example trajectories (needed by --conditioning example)")
+    p.add_argument("--steps", type=_positive, help="total optimisation steps of the run")
+    p.add_argument("--batch-size", type=_positive)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--warmup", type=_non_negative)
+    p.add_argument("--schedule", choices=["cosine", "constant"])
+    p.add_argument("--ema", type=float, help="EMA decay of the sampling weights (0 = no EMA)")
+    p.add_argument("--grad-clip", type=float, help="gradient norm clip (0 = off)")
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"],
+                   help="auto: bf16 autocast where the CPU/GPU runs it fast, else fp32")
+    p.add_argument("--encoder", help="instruction encoder: minilm (default), t5-small:/local/dir, hash")
+    p.add_argument("--seed", type=_non_negative)
+    p.add_argument("--log-every", type=_positive)
+    p.add_argument("--val-every", type=_positive)
+    p.add_argument("--val-batches", type=_positive)
+    p.add_argument("--ckpt-every", type=_positive)
+    p.add_argument("--device", help="auto (default), cpu or cuda")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--check-replicas", action="store_true",
+                   help="each process writes a digest of its final weights (checks that DDP replicas agree)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train_planner)
+
+    p = sub.add_parser("sample", help="render a real start state and the planner's imagined next frames",
+                       description="Plan from a real start state and save a PNG: the start and the planned frames "
+                                   "(top), the start and the expert's true next frames (bottom).")
+    p.add_argument("--planner", required=True, help="planner run directory or checkpoint")
+    p.add_argument("--level", help="level (default: the planner's)")
+    p.add_argument("--agent", default="standard")
+    p.add_argument("--seed", type=_non_negative, default=0, help="layout seed")
+    p.add_argument("--out", required=True, help="PNG file")
+    p.add_argument("--sampler", default="heun", help="heun, dpmpp_2m or euler")
+    p.add_argument("--nfe", type=_positive, help="network evaluations per plan (default: the sampler's)")
+    p.add_argument("--examples", help="example trajectories for an example-conditioned planner")
+    p.set_defaults(func=cmd_sample)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ucap", description=(
         "Universal cross-agent policies on BabyAI GoTo levels: embodiments, levels, "
-        "the shortest-path expert and (soon) datasets, planners and evaluation."))
+        "the shortest-path expert and expert datasets (planners and evaluation are coming)."))
     from ucap import __version__
     parser.add_argument("--version", action="version", version=f"ucap {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -289,6 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_expert)
 
     _add_data_commands(sub)
+    _add_train_commands(sub)
     return parser
 
 

@@ -382,8 +382,8 @@ def generate(config: GenerationConfig, out: str | Path, workers: int | None = No
             if progress is not None:
                 progress(sum(config.generated(b) for b in range(config.num_blocks)))
             return out  # already complete
-        raise UcapError(f"{out} already exists and was made with different settings; remove it or choose "
-                        "another --out")
+        what = "was made with different settings" if existing is not None else "is not a complete dataset"
+        raise UcapError(f"{out} already exists and {what}; remove it or choose another --out")
     run_blocks(config, parts, list(range(config.num_blocks)), workers, progress)
     path = assemble(config, [parts], out, {"command": command})
     shutil.rmtree(parts)

@@ -1,0 +1,81 @@
+"""A trained planner, loaded for sampling plans.
+
+``Planner.plan`` takes current grids, instructions and agents and returns the
+next ``horizon`` grids it imagines, as integer codes (rounded and clamped to
+valid code ranges; projecting onto valid states is the UCAP agent's job).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ucap.errors import UcapError
+from ucap.planner.edm import sample
+from ucap.planner.model import PlannerConfig, agent_condition, build_denoiser, denormalize, normalize
+from ucap.planner.train import Conditioner, load_checkpoint, load_examples
+
+
+class Planner:
+    def __init__(self, denoiser, config: PlannerConfig, conditioner: Conditioner, level: str,
+                 device: torch.device = torch.device("cpu")):
+        self.denoiser, self.config, self.conditioner = denoiser.eval(), config, conditioner
+        self.level, self.device = level, device
+
+    @classmethod
+    def load(cls, path: str | Path, examples: str | None = None, device: str = "cpu") -> "Planner":
+        """From a run directory (its ``best.pt``) or a checkpoint file."""
+        path = Path(path)
+        ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path)
+        config = PlannerConfig.from_dict(json.loads(ckpt["planner_config"]))
+        denoiser = build_denoiser(config)
+        try:
+            denoiser.load_state_dict(ckpt["ema"])
+        except RuntimeError as error:
+            raise UcapError(f"{path}: the weights do not fit the planner config ({error})") from None
+        bank = {}
+        if config.conditioning == "example":
+            train = json.loads(ckpt["train_config"])
+            source = examples or train.get("examples")
+            if not source:
+                raise UcapError("this planner is example-conditioned: pass --examples PATH")
+            bank = load_examples(source, config.example_frames)
+        conditioner = Conditioner(config, list(ckpt["missions"]), ckpt["text"], bank, ckpt["encoder"])
+        device = torch.device(device)
+        return cls(denoiser.to(device), config, conditioner, ckpt["level"], device)
+
+    def _text(self, missions: list[str]) -> torch.Tensor:
+        """Instruction embeddings; instructions unseen in training are embedded (once) on the fly."""
+        unseen = [m for m in dict.fromkeys(missions) if m not in self.conditioner.row]
+        if unseen:
+            from ucap.text import EmbeddingCache, get_encoder
+
+            extra = torch.from_numpy(EmbeddingCache(get_encoder(self.conditioner.encoder)).embed(unseen))
+            self.conditioner.text_table = torch.cat([self.conditioner.text_table, extra])
+            self.conditioner.missions = self.conditioner.missions + unseen
+            self.conditioner.row.update({m: len(self.conditioner.row) + i for i, m in enumerate(unseen)})
+        rows = torch.tensor([self.conditioner.row[m] for m in missions])
+        return self.conditioner.text_table[rows]
+
+    @torch.no_grad()
+    def plan(self, frames: np.ndarray, missions: list[str], agents, sampler: str = "heun",
+             nfe: int | None = None, num_steps: int | None = None, seed: int = 0) -> np.ndarray:
+        """``frames (B, X, Y, 3)`` uint8 -> planned ``(B, horizon, X, Y, 3)`` uint8."""
+        frames = np.asarray(frames)
+        if tuple(frames.shape[1:3]) != tuple(self.config.grid):
+            raise UcapError(f"this planner is for {self.config.grid} grids, got {frames.shape[1:3]}")
+        cond = {"x0": normalize(frames[:, None])[:, :, 0].to(self.device), "text": self._text(missions).to(self.device)}
+        agent = agent_condition(self.config, agents)
+        if agent is not None:
+            cond["agent"] = agent.to(self.device)
+        if self.config.conditioning == "example":
+            cond["example"] = normalize(self.conditioner.example_frames(
+                [a if isinstance(a, int) else a.id for a in agents], None)).to(self.device)
+        shape = (len(frames), 3, self.config.horizon, *self.config.grid)
+        generator = torch.Generator(device=self.device).manual_seed(seed)
+        x = sample(self.denoiser, shape, sampler=sampler, nfe=nfe, num_steps=num_steps, generator=generator,
+                   device=self.device, **cond)
+        return denormalize(x.float().cpu()).numpy()

@@ -1,0 +1,71 @@
+"""Pictures of grids, real or imagined, with minigrid's own tile renderer.
+
+A planned frame need not be a valid grid (two agents, unknown codes...), so
+cells are decoded one by one: a code minigrid cannot decode is drawn as a
+magenta tile, so a person sees exactly where a plan went wrong.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from minigrid.core.grid import Grid
+from minigrid.core.world_object import WorldObj
+
+AGENT, EMPTY, UNSEEN = 10, 1, 0
+INVALID_COLOR = np.array([255, 0, 255], dtype=np.uint8)
+
+
+def _decode(code) -> tuple[object, bool]:
+    """(world object or None, valid) for one cell code."""
+    kind, color, state = (int(v) for v in code)
+    if kind in (EMPTY, UNSEEN):
+        return None, kind == EMPTY and color == 0 and state == 0
+    try:
+        return WorldObj.decode(kind, color, state), True
+    except Exception:  # unknown object/colour/state code
+        return None, False
+
+
+def render_grid(frame: np.ndarray, tile_size: int = 16) -> np.ndarray:
+    """``(X, Y, 3)`` symbolic grid -> ``(Y * tile, X * tile, 3)`` RGB image."""
+    width, height = frame.shape[:2]
+    image = np.zeros((height * tile_size, width * tile_size, 3), dtype=np.uint8)
+    for x in range(width):
+        for y in range(height):
+            code = frame[x, y]
+            if int(code[0]) == AGENT:
+                direction = int(code[2])
+                tile = Grid.render_tile(None, agent_dir=direction if direction < 4 else None, tile_size=tile_size)
+                if direction >= 4 or int(code[1]) != 0:
+                    tile = tile.copy()
+                    tile[: tile_size // 4, : tile_size // 4] = INVALID_COLOR
+            else:
+                obj, valid = _decode(code)
+                tile = Grid.render_tile(obj, tile_size=tile_size)
+                if not valid:
+                    tile = np.full_like(tile, INVALID_COLOR)
+            image[y * tile_size:(y + 1) * tile_size, x * tile_size:(x + 1) * tile_size] = tile
+    return image
+
+
+def render_strip(frames: list[np.ndarray], tile_size: int = 16, gap: int = 6) -> np.ndarray:
+    """Frames side by side, separated by white gaps."""
+    images = [render_grid(f, tile_size) for f in frames]
+    h = max(i.shape[0] for i in images)
+    parts = []
+    for k, im in enumerate(images):
+        parts.append(im)
+        if k < len(images) - 1:
+            parts.append(np.full((h, gap, 3), 255, dtype=np.uint8))
+    return np.concatenate(parts, axis=1)
+
+
+def save_png(image: np.ndarray, path: str | Path) -> Path:
+    from PIL import Image
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(image).save(path)
+    return path

@@ -1,0 +1,189 @@
+"""The planner: network shapes for every conditioning, training, resume, DDP, checkpoints, errors."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ucap.data import GenerationConfig, generate, write_mix
+from ucap.data.examples import generate_examples
+from ucap.embodiments import get_embodiment, register_embodiment
+from ucap.errors import UcapError
+from ucap.planner.model import UNET_PRESETS, PlannerConfig, agent_condition, build_denoiser, denormalize, normalize
+from ucap.planner.planner import Planner
+from ucap.planner.train import TrainConfig, apply_preset, load_checkpoint, train_planner
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("planner-data")
+    paths = []
+    for agent in ("standard", "wsad"):
+        paths.append(generate(GenerationConfig("goto-distractor", agent, 48, block_size=24), root / f"{agent}.zarr",
+                              workers=1))
+    pooled = write_mix(paths, root / "pooled.zarr")
+    val = generate(GenerationConfig("goto-distractor", "standard", 32, split="val", block_size=32),
+                   root / "val.zarr", workers=1)
+    examples = generate_examples("goto-distractor", [0, 4, 7], root / "examples.zarr", per_agent=2)
+    maze = generate(GenerationConfig("goto-distractor-large", "dir8", 16, block_size=16), root / "maze.zarr",
+                    workers=1)
+    return {"pooled": pooled, "val": val, "examples": examples, "maze": maze}
+
+
+def _config(datasets, out, **overrides):
+    base = dict(data=str(datasets["pooled"]), out=str(out), val_data=str(datasets["val"]), preset="tiny",
+                steps=8, batch_size=16, encoder="hash", log_every=4, val_every=4, ckpt_every=4, val_batches=2,
+                precision="fp32", lr=2e-3, warmup=0)
+    base.update(overrides)
+    return apply_preset(TrainConfig(**base), set(base))
+
+
+@pytest.mark.parametrize("conditioning", ["none", "agent-id", "action-space", "example"])
+@pytest.mark.parametrize("grid", [(8, 8), (19, 19)])
+def test_forward_backward_shapes(conditioning, grid):
+    config = PlannerConfig(grid=grid, conditioning=conditioning, unet=UNET_PRESETS["tiny"], text_dim=16)
+    denoiser = build_denoiser(config)
+    x = torch.randn(2, 3, 3, *grid)
+    cond = {"x0": torch.randn(2, 3, *grid), "text": torch.randn(2, 16)}
+    agent = agent_condition(config, [0, 7])
+    if agent is not None:
+        cond["agent"] = agent
+    if conditioning == "example":
+        cond["example"] = torch.randn(2, 3, 10, *grid)
+    out = denoiser(x, torch.tensor([0.1, 5.0]), **cond)
+    assert out.shape == x.shape and torch.isfinite(out).all()
+    out.square().mean().backward()
+    grads = [p.grad for p in denoiser.parameters() if p.requires_grad]
+    assert all(g is not None for g in grads)
+
+
+def test_unseen_agents_accepted_by_action_space_and_example():
+    crab = register_embodiment("test_planner_crab", ["left_move_no_turn", "right_move_no_turn", "right", "done"])
+    config = PlannerConfig(grid=(8, 8), conditioning="action-space", unet=UNET_PRESETS["tiny"], text_dim=8)
+    vec = agent_condition(config, [crab])
+    assert vec.shape == (1, 19) and vec.sum() == 4
+    with pytest.raises(UcapError, match="agent-id table"):
+        agent_condition(PlannerConfig(grid=(8, 8), conditioning="agent-id", num_agent_ids=4), [crab])
+
+
+def test_normalisation_round_trip():
+    frames = np.random.default_rng(0).integers(0, 11, size=(2, 4, 8, 8, 3)).astype(np.uint8)
+    x = normalize(frames)
+    assert x.shape == (2, 3, 4, 8, 8) and x.min() >= -1 and x.max() <= 1.2
+    assert np.array_equal(denormalize(x).numpy(), frames)
+
+
+def test_training_lowers_validation_loss(datasets, tmp_path):
+    out = train_planner(_config(datasets, tmp_path / "run", steps=60, val_every=30, ckpt_every=30, lr=3e-3),
+                        progress=False)
+    vals = [json.loads(line)["val_loss"] for line in (out / "log.jsonl").read_text().splitlines()
+            if "val_loss" in line]
+    assert len(vals) == 2 and vals[-1] < vals[0]
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["train"]["steps"] == 60 and saved["planner"]["conditioning"] == "action-space"
+    assert (out / "tb").is_dir() and (out / "best.pt").exists()
+
+
+def _weights(path):
+    return load_checkpoint(path)["model"]
+
+
+def test_resume_gives_the_same_weights(datasets, tmp_path):
+    full = train_planner(_config(datasets, tmp_path / "full", steps=8), progress=False)
+    # Interrupted after 3 steps (between checkpoints: the last checkpoint is at step 3, written on exit).
+    train_planner(_config(datasets, tmp_path / "part", steps=8), progress=False, stop_at=3)
+    resumed = train_planner(_config(datasets, tmp_path / "part", steps=8), resume=True, progress=False)
+    a, b = _weights(full / "last.pt"), _weights(resumed / "last.pt")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_resume_refuses_another_conditioning_and_a_fresh_run_refuses_an_existing_dir(datasets, tmp_path):
+    train_planner(_config(datasets, tmp_path / "run", steps=4), progress=False)
+    with pytest.raises(UcapError, match="conditioning"):
+        train_planner(_config(datasets, tmp_path / "run", steps=8, conditioning="none"), resume=True,
+                      progress=False)
+    with pytest.raises(UcapError, match="--resume"):
+        train_planner(_config(datasets, tmp_path / "run", steps=8), progress=False)
+
+
+def test_example_conditioning_trains_and_plans(datasets, tmp_path):
+    out = train_planner(_config(datasets, tmp_path / "ex", conditioning="example",
+                                examples=str(datasets["examples"]), steps=4), progress=False)
+    planner = Planner.load(out)
+    frames = np.stack([generate_examples_frame()])
+    plan = planner.plan(frames, ["go to the red ball"], [get_embodiment("all_diagonal")], sampler="dpmpp_2m", nfe=3)
+    assert plan.shape == (1, 3, 8, 8, 3) and plan.dtype == np.uint8
+    with pytest.raises(UcapError, match="--examples"):
+        train_planner(_config(datasets, tmp_path / "ex2", conditioning="example", steps=2), progress=False)
+
+
+def generate_examples_frame():
+    from ucap.envs import make_env
+    return make_env("goto-distractor").reset(seed=1)[0]["image"]
+
+
+def test_maze_grid_trains_and_plans(datasets, tmp_path):
+    out = train_planner(_config(datasets, tmp_path / "maze", data=str(datasets["maze"]), val_data=None,
+                                steps=2, batch_size=8), progress=False)
+    planner = Planner.load(out)
+    from ucap.envs import make_env
+    obs, _ = make_env("goto-distractor-large", "dir8").reset(seed=3)
+    plan = planner.plan(obs["image"][None], [obs["mission"]], ["dir8"], sampler="euler", nfe=2)
+    assert plan.shape == (1, 3, 19, 19, 3)
+    with pytest.raises(UcapError, match="grids"):
+        planner.plan(np.zeros((1, 8, 8, 3), np.uint8), ["go to the red ball"], ["dir8"])
+
+
+def test_damaged_and_foreign_checkpoints(datasets, tmp_path):
+    out = train_planner(_config(datasets, tmp_path / "run", steps=2), progress=False)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes((out / "best.pt").read_bytes()[:1000])
+    with pytest.raises(UcapError, match="not a readable"):
+        load_checkpoint(truncated)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(2)}, foreign)
+    with pytest.raises(UcapError, match="not a ucap planner"):
+        load_checkpoint(foreign)
+    with pytest.raises(UcapError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+    # A checkpoint that would run code when unpickled is refused, not executed.
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "ucap-planner", "payload": _Evil()}, evil)
+    with pytest.raises(UcapError):
+        load_checkpoint(evil)
+    assert not (tmp_path / "pwned").exists()
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, (f"touch {Path.cwd() / 'pwned'}",))
+
+
+def test_nan_loss_stops_without_writing_checkpoints(datasets, tmp_path):
+    with pytest.raises(UcapError, match="loss became"):
+        train_planner(_config(datasets, tmp_path / "nan", steps=4, lr=1e30, grad_clip=0.0, ckpt_every=1),
+                      progress=False)
+
+
+def test_torchrun_two_processes_agree(datasets, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "ucap.cli", "train", "planner", "--data", str(datasets["pooled"]), "--out", str(out),
+           "--preset", "tiny", "--steps", "4", "--batch-size", "8", "--encoder", "hash", "--precision", "fp32",
+           "--ckpt-every", "2", "--quiet", "--check-replicas"]
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    digests = sorted(out.glob("replica-*.sha256"))
+    assert len(digests) == 2
+    assert digests[0].read_text() == digests[1].read_text()
+    assert json.loads((out / "config.json").read_text())["world_size"] == 2
