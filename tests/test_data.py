@@ -8,8 +8,10 @@ resume, shards, bad input) are in ``test_data_cli.py``.
 
 from __future__ import annotations
 
+import importlib
 import json
 import shutil
+import zipfile
 from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
@@ -18,7 +20,6 @@ import numpy as np
 import pytest
 import zarr
 
-import ucap.data.generate as gen
 from ucap.data.examples import example_episodes, generate_examples, pad_front
 from ucap.data.generate import GenerationConfig, Block, block_path, generate, merge, run_blocks
 from ucap.data.seeds import SPLITS, layout_hash, split_of, split_seeds
@@ -27,6 +28,10 @@ from ucap.data.windows import WindowLoader, _groups
 from ucap.embodiments import PAPER_AGENTS, PRIMITIVES, get_embodiment, move_offset
 from ucap.envs import make_env
 from ucap.errors import UcapError
+
+# Not `import ucap.data.generate as gen`: the package re-exports the function `generate`,
+# which shadows the submodule as an attribute of `ucap.data`.
+gen = importlib.import_module("ucap.data.generate")
 
 LEVELS = ("goto", "goto-distractor", "goto-distractor-large")
 #: 1 + number of moves and turns of agents 0-7 (paper, REFERENCE.md section 5).
@@ -63,7 +68,8 @@ def replay(level: str, agent, episode: dict) -> None:
     env = make_env(level, emb)
     obs, _ = env.reset(seed=episode["seed"])
     frames, actions = episode["frames"], episode["actions"]
-    assert len(frames) == len(actions) + 1 == len(episode["directions"]) and len(episode["rewards"]) == len(actions)
+    assert len(frames) == len(actions) + 1 == len(episode["directions"])
+    assert len(episode["rewards"]) == len(actions)
     assert frames.dtype == np.uint8 and actions.dtype == np.uint8 and episode["rewards"].dtype == np.float32
     assert np.array_equal(frames[0], obs["image"])
     assert episode["directions"][0] == obs["direction"]
@@ -391,9 +397,6 @@ def test_generate_refuses_to_overwrite_another_dataset(tmp_path, data):
     assert not (tmp_path / "taken.zarr.parts").exists()
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: Block.load does not catch zipfile.BadZipFile, so a "
-                                       "damaged block file in OUT.parts crashes generation instead of "
-                                       "being recomputed")
 def test_damaged_block_file_is_recomputed(tmp_path, data):
     out = tmp_path / "damaged.zarr"
     parts = tmp_path / "damaged.zarr.parts"
@@ -459,8 +462,6 @@ def test_merge_rejects_incomplete_or_mismatched_shards(tmp_path, shards):
         assert not (tmp_path / f"{name}.zarr").exists() and not (tmp_path / f"{name}.zarr.tmp").exists()
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: a truncated block file in a shard raises "
-                                       "zipfile.BadZipFile from merge instead of UcapError")
 def test_merge_with_a_damaged_shard_block_is_a_clear_error(tmp_path, shards):
     root, dirs = shards
     damaged = tmp_path / "damaged"
@@ -542,8 +543,6 @@ def test_missing_path_mentions_an_unfinished_generation(tmp_path):
         open_dataset(tmp_path / "half.zarr")
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: an undecodable chunk of an episode table makes "
-                                       "open_dataset raise RuntimeError (blosc) instead of UcapError")
 def test_corrupted_episode_table_is_a_clear_error(copy_of_std):
     chunk = chunk_files(copy_of_std, "episode_length")[0]
     raw = bytearray(chunk.read_bytes())
@@ -569,7 +568,7 @@ def test_mix_pools_episodes_without_copying_frames(mix, data):
     assert mix.agents.tolist() == [ids[0]] * 200 + [ids[1]] * 100
     assert mix.summary()["agents"] == {"standard": 200, "dir8": 100}
     assert mix.summary()["checksums"] == "ok" and mix.verify() == []
-    assert mix.summary()["sources"] == [str(data.std.path), str(data.dir8.path)]
+    assert mix.summary()["sources"] == [str(data.std.path.resolve()), str(data.dir8.path.resolve())]
     assert sorted(mix.missions) == sorted(set(data.std.missions) | set(data.dir8.missions))
     for i in (0, 7, 199):
         assert episode_arrays_equal(mix.episode(i), data.std.episode(i))
@@ -601,7 +600,7 @@ def test_mix_rejects_bad_sources(tmp_path, data, mix):
     with pytest.raises(UcapError, match="listed twice"):
         write_mix([data.std.path, data.std.path], tmp_path / "twice.zarr")
     with pytest.raises(UcapError, match="listed twice"):
-        write_mix([data.std.path, data.root / "." / "std.zarr"], tmp_path / "twice2.zarr")
+        write_mix([data.std.path, data.root / ".." / data.root.name / "std.zarr"], tmp_path / "twice2.zarr")
     with pytest.raises(UcapError, match="listed twice"):  # a mix and one of its own sources
         write_mix([mix.path, data.dir8.path], tmp_path / "twice3.zarr")
     with pytest.raises(UcapError, match="no dataset at"):
@@ -614,7 +613,7 @@ def test_mix_rejects_bad_sources(tmp_path, data, mix):
 
 def test_mix_of_a_mix_flattens_its_sources(tmp_path, data, mix):
     nested = open_dataset(write_mix([mix.path, data.std_val.path], tmp_path / "nested.zarr"))
-    assert [s.path for s in nested.sources] == [data.std.path, data.dir8.path, data.std_val.path]
+    assert [s.path for s in nested.sources] == [d.path.resolve() for d in (data.std, data.dir8, data.std_val)]
     assert nested.num_episodes == 360 and nested.attrs["split"] == "mixed"
     assert episode_arrays_equal(nested.episode(300), data.std_val.episode(0))
 
@@ -634,17 +633,12 @@ def test_mix_detects_a_changed_or_missing_source(tmp_path, data):
         open_dataset(out)
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: write_mix with --out equal to one of its sources "
-                                       "deletes that source (frames included) and leaves a mix that "
-                                       "references itself")
 def test_mix_refuses_to_overwrite_a_source(tmp_path, data):
     a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
     shutil.copytree(data.std.path, a)
     shutil.copytree(data.dir8.path, b)
-    try:
+    with pytest.raises(UcapError):
         write_mix([a, b], a)
-    except UcapError:
-        pass
     assert open_dataset(a).content_hash == data.std.content_hash
 
 

@@ -151,7 +151,7 @@ def test_damaged_and_foreign_checkpoints(datasets, tmp_path):
         load_checkpoint(truncated)
     foreign = tmp_path / "foreign.pt"
     torch.save({"weights": torch.zeros(2)}, foreign)
-    with pytest.raises(UcapError, match="not a ucap planner"):
+    with pytest.raises(UcapError, match="not a ucap-planner checkpoint"):
         load_checkpoint(foreign)
     with pytest.raises(UcapError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing.pt")

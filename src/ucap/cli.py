@@ -112,18 +112,23 @@ class _Progress:
     """A tqdm bar that can be re-targeted for each dataset of a preset."""
 
     def __init__(self, quiet: bool, desc: str):
-        self.bar = tqdm(total=0, desc=desc, unit="ep", disable=quiet, file=sys.stderr, dynamic_ncols=True,
-                        mininterval=0.5)
+        self.quiet, self.label, self.total, self.bar = quiet, desc, 0, None
 
     def start(self, label: str, total: int) -> None:
-        self.bar.reset(total=total)
-        self.bar.set_description(label)
+        self.label, self.total = label, total
+        if self.bar is not None:
+            self.bar.reset(total=total)
+            self.bar.set_description(label)
 
     def __call__(self, n: int) -> None:
+        if self.bar is None:  # created on the first progress, so input errors print no bar first
+            self.bar = tqdm(total=self.total, desc=self.label, unit="ep", disable=self.quiet, file=sys.stderr,
+                            dynamic_ncols=True, mininterval=0.5)
         self.bar.update(n)
 
     def close(self) -> None:
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def cmd_data_generate(args) -> None:

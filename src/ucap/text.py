@@ -373,3 +373,17 @@ def _read_cache(path: Path, encoder: InstructionEncoder) -> tuple[list[str], np.
     if dim != encoder.dim or vectors.shape != (len(texts), dim):
         raise UcapError(f"{path}: embeddings of shape {vectors.shape}, expected (N, {encoder.dim})")
     return texts, vectors
+
+
+def embed_missions(spec: str, missions: list[str]) -> np.ndarray:
+    """Embeddings of ``missions`` through the on-disk cache of encoder ``spec``.
+
+    The encoder is loaded only when a mission has never been embedded before,
+    so repeated runs on the same levels skip the model load entirely.
+    """
+    cache = EmbeddingCache.persistent(get_encoder(spec))
+    known = len(cache)
+    vectors = cache.embed(missions)
+    if len(cache) > known:
+        cache.save()
+    return vectors

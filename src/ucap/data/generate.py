@@ -137,7 +137,7 @@ class Block:
                     return None
                 return cls(z["frames"], z["directions"], z["actions"], z["rewards"], z["lengths"],
                            z["seeds"], z["hashes"], [str(m) for m in z["missions"]], int(z["candidates"]))
-        except (OSError, ValueError, KeyError, EOFError):
+        except Exception:  # missing, truncated (BadZipFile), or damaged: recompute the block
             return None
 
     def episode_slices(self):
@@ -258,7 +258,7 @@ def _block_hashes(path: Path, fingerprint: str) -> np.ndarray | None:
     try:
         with np.load(path, allow_pickle=False) as z:
             return z["hashes"] if str(z["fingerprint"]) == fingerprint else None
-    except (OSError, ValueError, KeyError, EOFError):
+    except Exception:  # missing, truncated (BadZipFile), or damaged
         return None
 
 

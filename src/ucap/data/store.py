@@ -175,7 +175,11 @@ class _Source:
         for name in EPISODE_ARRAYS:
             if name not in group:
                 raise UcapError(f"{path} is truncated: array {name!r} is missing")
-            tables[name] = group[name][:]
+            try:
+                tables[name] = group[name][:]
+            except Exception as error:  # an undecodable chunk
+                raise UcapError(f"{path} is corrupted: array {name!r} cannot be read "
+                                f"({type(error).__name__})") from None
         source = cls(path, group, attrs, tables)
         source.check_structure()
         return source
@@ -359,6 +363,15 @@ def write_mix(paths: list[str | Path], out: str | Path, command: str = "") -> Pa
     resolved = [s.path.resolve() for s in sources]
     if len(set(resolved)) != len(resolved):
         raise UcapError("the same dataset is listed twice")
+    if out.resolve() in resolved or any(out.resolve() in p.parents for p in resolved):
+        raise UcapError(f"--out {out} would overwrite one of the datasets being mixed")
+    if out.exists():
+        try:
+            existing_kind = open_dataset(out).kind
+        except UcapError:
+            existing_kind = None
+        if existing_kind != "mix":
+            raise UcapError(f"{out} already exists and is not a mix; remove it or choose another --out")
     tmp = out.with_name(out.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)

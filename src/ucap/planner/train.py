@@ -25,8 +25,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import math
-import os
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -40,6 +38,16 @@ from ucap.data.examples import pad_front
 from ucap.data.store import Dataset, open_dataset
 from ucap.data.windows import WindowLoader
 from ucap.errors import UcapError
+from ucap.training import (
+    CHECKPOINT_VERSION,
+    Logger,
+    autocast_dtype,
+    init_distributed,
+    lr_factor,
+    resolve_device,
+    save_checkpoint,
+)
+from ucap.training import load_checkpoint as _load_checkpoint
 from ucap.planner.model import (
     UNET_PRESETS,
     PlannerConfig,
@@ -51,7 +59,6 @@ from ucap.planner.model import (
 )
 
 CHECKPOINT_FORMAT = "ucap-planner"
-CHECKPOINT_VERSION = 1
 
 
 @dataclass
@@ -104,56 +111,6 @@ def apply_preset(config: TrainConfig, explicit: set[str]) -> TrainConfig:
     return replace(config, **values)
 
 
-# --- device, precision, distributed --------------------------------------------------
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise UcapError("--device cuda was requested but no CUDA GPU is available")
-    return torch.device(name)
-
-
-def cpu_has_fast_bf16() -> bool:
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
-def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
-    """bf16 where the hardware runs it fast (AMX / AVX512-BF16 CPUs, recent GPUs), else fp32."""
-    if precision == "fp32":
-        return None
-    if precision not in ("auto", "bf16"):
-        raise UcapError(f"unknown precision {precision!r}; use auto, bf16 or fp32")
-    if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-    if precision == "bf16" or cpu_has_fast_bf16():
-        return torch.bfloat16
-    return None
-
-
-@dataclass
-class Dist:
-    rank: int = 0
-    world: int = 1
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device: torch.device) -> Dist:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return Dist()
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return Dist(dist.get_rank(), dist.get_world_size())
-
-
 # --- conditioning inputs ---------------------------------------------------------------
 
 @dataclass
@@ -202,44 +159,15 @@ def load_examples(path: str, length: int) -> dict[int, np.ndarray]:
 
 
 def text_table(encoder_spec: str, missions: list[str]) -> torch.Tensor:
-    from ucap.text import EmbeddingCache, get_encoder
+    from ucap.text import embed_missions
 
-    return torch.from_numpy(EmbeddingCache(get_encoder(encoder_spec)).embed(missions))
-
-
-# --- checkpoints -----------------------------------------------------------------------
-
-def save_checkpoint(path: Path, payload: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str | Path) -> dict:
-    """Load a checkpoint without executing code from it; one clear error when it is damaged."""
-    path = Path(path)
-    if not path.exists():
-        raise UcapError(f"no checkpoint at {path}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # truncated zip, bad pickle, disallowed global...
-        raise UcapError(f"{path} is not a readable ucap checkpoint ({type(error).__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise UcapError(f"{path} is not a ucap planner checkpoint")
-    if payload.get("version") != CHECKPOINT_VERSION:
-        raise UcapError(f"{path} has checkpoint version {payload.get('version')}, expected {CHECKPOINT_VERSION}")
-    return payload
+    return torch.from_numpy(embed_missions(encoder_spec, missions))
 
 
 # --- the training loop --------------------------------------------------------------------
 
-def _lr_factor(config: TrainConfig, step: int) -> float:
-    if config.warmup and step < config.warmup:
-        return (step + 1) / config.warmup
-    if config.schedule == "cosine":
-        progress = (step - config.warmup) / max(1, config.steps - config.warmup)
-        return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
-    return 1.0
+def load_checkpoint(path: str | Path) -> dict:
+    return _load_checkpoint(path, CHECKPOINT_FORMAT)
 
 
 def _step_seed(config: TrainConfig, rank: int, step: int) -> int:
@@ -355,7 +283,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
             "train": config.to_dict(), "planner": planner_config.to_dict(), "level": data.level,
             "parameters": count_parameters(denoiser), "world_size": ddp.world,
             "precision": str(amp).replace("torch.", "") if amp else "float32", "device": str(device)}, indent=2))
-    logger = _Logger(out, enabled=ddp.main)
+    logger = Logger(out, enabled=ddp.main)
     bar = tqdm(total=config.steps, initial=start, desc="train planner", unit="step", dynamic_ncols=True,
                disable=not (progress and ddp.main), mininterval=1.0)
 
@@ -383,7 +311,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
         rng = np.random.default_rng(_step_seed(config, ddp.rank, step))
         gen = torch.Generator(device=device).manual_seed(_step_seed(config, ddp.rank, step))
         for group in optimizer.param_groups:
-            group["lr"] = config.lr * _lr_factor(config, step)
+            group["lr"] = config.lr * lr_factor(step, config.steps, config.warmup, config.schedule)
         target = normalize(batch["frames"][:, 1:]).to(device)
         with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
             loss = loss_fn(model, target, generator=gen, **conditioner(batch, data.missions, rng, device)).mean()
@@ -425,34 +353,3 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     if ddp.world > 1:
         dist.barrier()
     return out
-
-
-class _Logger:
-    """JSONL and TensorBoard logs (rank 0 only)."""
-
-    def __init__(self, out: Path, enabled: bool):
-        self.enabled, self.jsonl, self.tb = enabled, None, None
-        if not enabled:
-            return
-        self.jsonl = open(out / "log.jsonl", "a")
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-            self.tb = SummaryWriter(str(out / "tb"))
-        except ImportError:  # tensorboard not installed: JSONL only
-            self.tb = None
-
-    def log(self, record: dict) -> None:
-        if not self.enabled:
-            return
-        self.jsonl.write(json.dumps(record) + "\n")
-        self.jsonl.flush()
-        if self.tb is not None:
-            for key, value in record.items():
-                if key != "step":
-                    self.tb.add_scalar(key, value, record["step"])
-
-    def close(self) -> None:
-        if self.jsonl:
-            self.jsonl.close()
-        if self.tb is not None:
-            self.tb.close()
