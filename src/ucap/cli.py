@@ -298,8 +298,104 @@ def cmd_sample(args) -> None:
           "bottom row = start + the expert's true next frames")
 
 
+_IVD_FLAGS = ("val_data", "steps", "batch_size", "lr", "warmup", "channels", "blocks", "precision", "seed",
+              "log_every", "val_every", "ckpt_every", "device")
+
+
+def cmd_train_ivd(args) -> None:
+    from ucap.ivd import IVDTrainConfig, train_ivds
+
+    explicit = {k: getattr(args, k) for k in _IVD_FLAGS if getattr(args, k) is not None}
+    config = IVDTrainConfig(data=args.data, out=args.out, agent=args.agent, **explicit)
+    runs = train_ivds(config, resume=args.resume, progress=not args.quiet)
+    from ucap.ivd import IVD
+    for name, path in runs.items():
+        metrics = IVD.load(path).metrics
+        acc = metrics.get("val_accuracy")
+        print(f"{name:<13} {path}  validation accuracy {acc:.4f}" if acc is not None else f"{name:<13} {path}")
+
+
+def cmd_evaluate(args) -> None:
+    from ucap import agents as controllers
+    from ucap.evaluate import evaluate, write_report
+
+    chosen = [m for m in ("planner", "expert", "oracle_planner") if getattr(args, m)]
+    if len(chosen) != 1:
+        raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, or --expert")
+    agents = parse_agents(args.agent)
+    config = {"sampler": args.sampler, "nfe": args.nfe, "snap": args.snap}
+    if args.expert:
+        method, make = "expert", controllers.ExpertController
+    else:
+        if not args.ivd:
+            raise UcapError("planning methods need --ivd DIR (see `ucap train ivd`)")
+        from ucap.ivd import load_ivds
+        ivds = load_ivds(args.ivd)
+        config["ivd"] = args.ivd
+        if args.oracle_planner:
+            method, plan_frames = "oracle-planner", controllers.oracle_frames(3)
+        else:
+            from ucap.planner.planner import Planner
+            planner = Planner.load(args.planner, examples=args.examples)
+            if planner.level != args.level:
+                raise UcapError(f"the planner was trained on {planner.level}, not {args.level}")
+            method, plan_frames = "ucap", controllers.planner_frames(planner, args.sampler, args.nfe, args.seed)
+            config.update(planner=args.planner, conditioning=planner.config.conditioning)
+
+        def make():
+            return controllers.PlanningController(method, plan_frames, ivds, snap=args.snap)
+    from ucap.envs import get_level
+    budget = args.budget or get_level(args.level).eval_steps
+    with tqdm(total=len(agents) * budget, desc=f"evaluate {method}", unit="step", disable=args.quiet,
+              file=sys.stderr, dynamic_ncols=True) as bar:
+        report = evaluate(args.level, agents, make, method, episodes=args.episodes, budget=budget, seed=args.seed,
+                          config=config, progress=bar.update)
+    if args.out:
+        write_report(report, args.out)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return
+    print(f"\n{method} on {report['level']}: {args.episodes} test episodes per agent, budget {budget} steps")
+    print(f"  {'agent':<13} {'success':>7} {'s.e.':>6} {'reward':>6} {'steps':>6}  plan valid/static/feasible/executed")
+    for name, r in report["results"].items():
+        diag = r.get("plan_diagnostics")
+        extra = (f"  {diag['valid_rate']:.2f}/{diag['static_rate']:.2f}/{diag['feasible_rate']:.2f}/"
+                 f"{diag['executed_match_rate']:.2f}") if diag else ""
+        steps = f"{r['mean_steps_to_success']:.1f}" if r["mean_steps_to_success"] is not None else "-"
+        print(f"  {name:<13} {r['success_rate']:>7.3f} {r['stderr']:>6.3f} {r['mean_reward']:>6.3f} {steps:>6}{extra}")
+    print(f"  mean over agents: {report['aggregate']['mean_success_rate']:.3f}")
+
+
+def _add_evaluate_command(sub) -> None:
+    p = sub.add_parser("evaluate", help="evaluate a method on the shared test layouts",
+                       description=(
+                           "Evaluate the expert, the oracle planner + IVDs, or UCAP (planner + IVDs) on the same "
+                           "test layouts (never in any training set) with the same step budget, and report per "
+                           "agent the success rate with its standard error, mean reward, steps to success and "
+                           "plan diagnostics."))
+    p.add_argument("--level", required=True)
+    p.add_argument("--agent", default="all", help="agent name or id, a comma list, or 'all' (the 8 paper agents)")
+    p.add_argument("--episodes", type=_positive, default=512, help="test episodes per agent (default: 512)")
+    p.add_argument("--planner", help="planner run directory (UCAP)")
+    p.add_argument("--ivd", help="IVD directory (from `ucap train ivd --agent all`)")
+    p.add_argument("--expert", action="store_true", help="evaluate the shortest-path expert")
+    p.add_argument("--oracle-planner", action="store_true",
+                   help="plan with the expert's true next 3 frames (validates the IVDs and the harness)")
+    p.add_argument("--sampler", default="heun", help="heun (default), dpmpp_2m or euler")
+    p.add_argument("--nfe", type=_positive, help="network evaluations per plan (default: the sampler's)")
+    p.add_argument("--snap", default="none", choices=["none", "project"],
+                   help="none: round planned codes; project: snap each planned frame to the nearest valid grid")
+    p.add_argument("--examples", help="example trajectories for an example-conditioned planner")
+    p.add_argument("--budget", type=_positive, help="step budget (default: 18 on 8x8 levels, 102 in the maze)")
+    p.add_argument("--seed", type=_non_negative, default=0, help="root of the test seed stream (default: 0)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--out", help="also write the JSON report to this file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_evaluate)
+
+
 def _add_train_commands(sub) -> None:
-    train = sub.add_parser("train", help="train models (planner)", description="Train ucap models.")
+    train = sub.add_parser("train", help="train models (planner, ivd)", description="Train ucap models.")
     tsub = train.add_subparsers(dest="train_command", required=True, parser_class=_Parser)
     p = tsub.add_parser("planner", help="train the EDM diffusion planner",
                         description=(
@@ -336,6 +432,30 @@ def _add_train_commands(sub) -> None:
                    help="each process writes a digest of its final weights (checks that DDP replicas agree)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train_planner)
+
+    p = tsub.add_parser("ivd", help="train inverse dynamics models (one per agent)",
+                        description=(
+                            "Train an agent's inverse dynamics model on every transition of its episodes. With "
+                            "--agent all, one IVD for every agent present in the (pooled) dataset, in OUT/<agent>/."))
+    p.add_argument("--data", required=True, help="dataset (plain or pooled)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--agent", default="all", help="agent name or id, or 'all' (every agent in the data)")
+    p.add_argument("--val-data", help="validation dataset (default: every 20th episode is held out)")
+    p.add_argument("--steps", type=_positive, help="total optimisation steps (default: 1500)")
+    p.add_argument("--batch-size", type=_positive, help="transitions per batch (default: 256)")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--warmup", type=_non_negative)
+    p.add_argument("--channels", type=_positive, help="convolution width (default: 128)")
+    p.add_argument("--blocks", type=_positive, help="residual blocks (default: 1)")
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"])
+    p.add_argument("--seed", type=_non_negative)
+    p.add_argument("--log-every", type=_positive)
+    p.add_argument("--val-every", type=_positive)
+    p.add_argument("--ckpt-every", type=_positive)
+    p.add_argument("--device")
+    p.add_argument("--resume", action="store_true", help="continue the run(s) in --out")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train_ivd)
 
     p = sub.add_parser("sample", help="render a real start state and the planner's imagined next frames",
                        description="Plan from a real start state and save a PNG: the start and the planned frames "
@@ -389,6 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_data_commands(sub)
     _add_train_commands(sub)
+    _add_evaluate_command(sub)
     return parser
 
 

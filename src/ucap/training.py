@@ -136,3 +136,155 @@ class Logger:
             self.jsonl.close()
         if self.tb is not None:
             self.tb.close()
+
+
+# --- the loop -------------------------------------------------------------------------------
+
+@dataclass
+class Run:
+    """What a model-specific trainer hands to :func:`fit`.
+
+    ``loss(model, batch, rng, generator)`` returns the scalar training loss;
+    ``batches(start_step)`` yields the batch stream from that step on (the
+    same stream whether or not the run was resumed); ``validate(model, amp)``
+    scores the sampling (EMA) weights and returns metrics, one of which,
+    ``best``, decides which weights ``best.pt`` keeps (lower is better).
+    ``meta`` is stored in every checkpoint (configs, vocabularies...).
+    """
+
+    kind: str
+    out: Path
+    model: torch.nn.Module
+    loss: object
+    batches: object
+    meta: dict
+    validate: object = None
+    best: str = "val_loss"
+    desc: str = "train"
+
+
+def step_seed(seed: int, rank: int, step: int) -> int:
+    """All randomness of one step comes from ``(seed, rank, step)``: resuming replays it exactly."""
+    return (seed * 1_000_003 + rank * 7_919 + step) % (2 ** 63)
+
+
+def fit(run: Run, config, state: dict | None = None, progress: bool = True, stop_at: int | None = None) -> Path:
+    """The shared training loop: AdamW with warm-up and schedule, autocast, clipping, EMA,
+    logging, validation, atomic checkpoints, resume, DDP and a NaN guard.
+
+    ``config`` provides steps, lr, warmup, schedule, weight_decay, ema,
+    grad_clip, precision, seed, log_every, val_every, ckpt_every, device and
+    check_replicas. ``state`` is the ``last.pt`` payload to resume from.
+    """
+    import copy
+    import hashlib
+    import time
+
+    import numpy as np
+    from tqdm import tqdm
+
+    device = resolve_device(config.device)
+    ddp = init_distributed(device)
+    model = run.model.to(device)
+    ema = copy.deepcopy(model).requires_grad_(False)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    start, best = 0, float("inf")
+    if state is not None:
+        model.load_state_dict(state["model"])
+        ema.load_state_dict(state["ema"])
+        optimizer.load_state_dict(state["optimizer"])
+        start, best = int(state["step"]), float(state["best"])
+    trained = torch.nn.parallel.DistributedDataParallel(model) if ddp.world > 1 else model
+    amp = autocast_dtype(config.precision, device)
+    out = run.out
+    if ddp.main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps({
+            **{k: v for k, v in run.meta.items() if isinstance(v, (str, int, float, dict, list))},
+            "train": config.to_dict(), "parameters": sum(p.numel() for p in model.parameters()),
+            "world_size": ddp.world, "precision": str(amp).replace("torch.", "") if amp else "float32",
+            "device": str(device)}, indent=2, default=str))
+    logger = Logger(out, enabled=ddp.main)
+    end = config.steps if stop_at is None else min(stop_at, config.steps)
+    bar = tqdm(total=config.steps, initial=start, desc=run.desc, unit="step", dynamic_ncols=True,
+               disable=not (progress and ddp.main), mininterval=1.0)
+
+    def checkpoint(step: int, metrics: dict | None) -> None:
+        nonlocal best
+        if not ddp.main:
+            return
+        meta = {"format": run.kind, "version": CHECKPOINT_VERSION, **run.meta, "step": step}
+        score = metrics.get(run.best) if metrics else None
+        improved = score is not None and score <= best
+        if improved:
+            best = score
+        save_checkpoint(out / "last.pt", {**meta, "model": model.state_dict(), "ema": ema.state_dict(),
+                                          "optimizer": optimizer.state_dict(), "best": best})
+        if improved or not (out / "best.pt").exists():
+            save_checkpoint(out / "best.pt", {**meta, "ema": ema.state_dict(), "metrics": metrics or {}})
+
+    batches = run.batches(start)
+    started, losses = time.perf_counter(), []
+    for step in range(start, end):
+        batch = next(batches)
+        seed = step_seed(config.seed, ddp.rank, step)
+        rng, gen = np.random.default_rng(seed), torch.Generator(device=device).manual_seed(seed)
+        for group in optimizer.param_groups:
+            group["lr"] = config.lr * lr_factor(step, config.steps, config.warmup, config.schedule)
+        with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
+            loss = run.loss(trained, batch, rng, gen)
+        if not torch.isfinite(loss):
+            raise UcapError(f"the training loss became {loss.item()} at step {step}; stopping without "
+                            "writing a checkpoint (lower --lr?)")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+        with torch.no_grad():
+            for p_ema, p in zip(ema.parameters(), model.parameters()):
+                p_ema.lerp_(p, 1.0 - max(config.ema, 0.0))
+        losses.append(loss.item())
+        done = step + 1
+        bar.update(1)
+        if done % config.log_every == 0 or done == config.steps:
+            record = {"step": done, "loss": float(np.mean(losses)), "lr": optimizer.param_groups[0]["lr"],
+                      "steps_per_s": (done - start) / (time.perf_counter() - started)}
+            bar.set_postfix(loss=f"{record['loss']:.4f}", refresh=False)
+            logger.log(record)
+            losses = []
+        metrics = None
+        if run.validate is not None and ddp.main and (done % config.val_every == 0 or done == config.steps):
+            metrics = run.validate(ema, amp)
+            logger.log({"step": done, **metrics})
+            bar.set_postfix(loss=f"{np.mean(losses) if losses else float('nan'):.4f}",
+                            **{k: f"{v:.4f}" for k, v in metrics.items()}, refresh=False)
+        if done % config.ckpt_every == 0 or done == end:
+            checkpoint(done, metrics)
+            if ddp.world > 1:
+                dist.barrier()
+    bar.close()
+    logger.close()
+    if config.check_replicas:
+        digest = hashlib.sha256(b"".join(t.detach().cpu().numpy().tobytes() for t in model.state_dict().values()))
+        (out / f"replica-{ddp.rank}.sha256").write_text(digest.hexdigest())
+    if ddp.world > 1:
+        dist.barrier()
+    return out
+
+
+def resumable_batches(make_loader, start_step: int):
+    """Endless batches from ``make_loader(epoch)``, starting at global batch ``start_step``.
+
+    Each epoch's order depends only on its number, so batch ``k`` of the
+    stream is the same whether or not the run was interrupted and resumed.
+    """
+    per_epoch = len(make_loader(0))
+    if per_epoch == 0:
+        raise UcapError("the dataset has fewer samples than one batch; lower --batch-size")
+    epoch, skip = divmod(start_step, per_epoch)
+    while True:
+        for k, batch in enumerate(make_loader(epoch)):
+            if k >= skip:
+                yield batch
+        epoch, skip = epoch + 1, 0

@@ -68,15 +68,17 @@ class WindowLoader:
     """
 
     def __init__(self, dataset: Dataset, batch_size: int = 64, window: int = 4, seed: int = 0,
-                 episodes: np.ndarray | None = None, buffer_groups: int = 4, drop_last: bool = True):
+                 episodes: np.ndarray | None = None, buffer_groups: int = 4, drop_last: bool = True,
+                 every_start: bool = False):
         self.dataset, self.batch_size, self.window = dataset, batch_size, window
+        self.every_start = every_start
         self.episodes = np.arange(dataset.num_episodes) if episodes is None else np.asarray(episodes)
         self.groups = _groups(dataset, self.episodes)
         self.buffer_groups, self.drop_last = buffer_groups, drop_last
         self.rng = np.random.default_rng(seed)
 
     def __len__(self) -> int:
-        n = len(self.episodes)
+        n = int(self.dataset.lengths[self.episodes].sum()) if self.every_start else len(self.episodes)
         return n // self.batch_size if self.drop_last else -(-n // self.batch_size)
 
     def _windows_of_group(self, group: _Group) -> dict:
@@ -91,7 +93,13 @@ class WindowLoader:
         actions = g["actions"][action_lo:action_hi].astype(np.int16)
         starts = source.tables["episode_frame_start"][local] - group.frame_lo
         lengths = source.tables["episode_length"][local].astype(np.int64)
-        t = (self.rng.random(len(local)) * lengths).astype(np.int64)          # uniform in 0..T-1
+        episodes = group.episodes
+        if self.every_start:  # every step of every episode: all transitions, once per epoch
+            t = np.concatenate([np.arange(n) for n in lengths])
+            repeat = lengths
+            local, starts, lengths, episodes = (np.repeat(v, repeat) for v in (local, starts, lengths, episodes))
+        else:
+            t = (self.rng.random(len(local)) * lengths).astype(np.int64)      # uniform in 0..T-1
         offsets = np.arange(self.window)
         step = np.minimum(t[:, None] + offsets, lengths[:, None])              # clip: repeat last frame
         frame_idx = starts[:, None] + step
@@ -101,8 +109,8 @@ class WindowLoader:
         return {
             "frames": frames[frame_idx], "directions": directions[frame_idx],
             "actions": np.where(valid, actions[action_idx], -1),
-            "agent": ds.agents[group.episodes], "mission": ds.mission_ids[group.episodes],
-            "episode": group.episodes, "start": t,
+            "agent": ds.agents[episodes], "mission": ds.mission_ids[episodes],
+            "episode": episodes, "start": t,
         }
 
     def __iter__(self) -> Iterator[dict]:

@@ -22,31 +22,19 @@ and only rank 0 writes checkpoints and logs.
 
 from __future__ import annotations
 
-import copy
-import hashlib
 import json
-import time
+import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.distributed as dist
-from tqdm import tqdm
 
 from ucap.data.examples import pad_front
 from ucap.data.store import Dataset, open_dataset
 from ucap.data.windows import WindowLoader
 from ucap.errors import UcapError
-from ucap.training import (
-    CHECKPOINT_VERSION,
-    Logger,
-    autocast_dtype,
-    init_distributed,
-    lr_factor,
-    resolve_device,
-    save_checkpoint,
-)
+from ucap.training import Run, fit, resumable_batches
 from ucap.training import load_checkpoint as _load_checkpoint
 from ucap.planner.model import (
     UNET_PRESETS,
@@ -54,7 +42,6 @@ from ucap.planner.model import (
     agent_condition,
     build_denoiser,
     build_loss,
-    count_parameters,
     normalize,
 )
 
@@ -170,28 +157,6 @@ def load_checkpoint(path: str | Path) -> dict:
     return _load_checkpoint(path, CHECKPOINT_FORMAT)
 
 
-def _step_seed(config: TrainConfig, rank: int, step: int) -> int:
-    return (config.seed * 1_000_003 + rank * 7_919 + step) % (2 ** 63)
-
-
-def _epoch_loader(ds: Dataset, episodes: np.ndarray, config: TrainConfig, rank: int, epoch: int) -> WindowLoader:
-    return WindowLoader(ds, batch_size=config.batch_size, window=4, episodes=episodes,
-                        seed=[config.seed, rank, epoch])
-
-
-def _batches(ds: Dataset, episodes: np.ndarray, config: TrainConfig, rank: int, start_step: int):
-    """Endless batches; batch ``k`` of the stream is the same whether or not the run was resumed."""
-    per_epoch = len(_epoch_loader(ds, episodes, config, rank, 0))
-    if per_epoch == 0:
-        raise UcapError(f"the dataset has fewer episodes ({len(episodes)}) than one batch ({config.batch_size})")
-    epoch, skip = divmod(start_step, per_epoch)
-    while True:
-        for k, batch in enumerate(_epoch_loader(ds, episodes, config, rank, epoch)):
-            if k >= skip:
-                yield batch
-        epoch, skip = epoch + 1, 0
-
-
 def validation_loss(denoiser, ds: Dataset, conditioner: Conditioner, config: TrainConfig,
                     device: torch.device, amp: torch.dtype | None, episodes: np.ndarray | None = None) -> float:
     """Mean EDM loss of the EMA weights on fixed windows with fixed noise (comparable across steps)."""
@@ -219,8 +184,6 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     ``stop_at`` ends this call early at that step, with a checkpoint, as an
     interruption would (the run is still ``config.steps`` long).
     """
-    device = resolve_device(config.device)
-    ddp = init_distributed(device)
     out = Path(config.out)
     data = open_dataset(config.data)
     val = open_dataset(config.val_data) if config.val_data else None
@@ -254,102 +217,44 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
         examples = load_examples(config.examples, planner_config.example_frames)
     conditioner = Conditioner(planner_config, missions, texts, examples, config.encoder)
 
-    torch.manual_seed(config.seed)
-    denoiser = build_denoiser(planner_config).to(device)
-    ema = copy.deepcopy(denoiser).requires_grad_(False)
-    optimizer = torch.optim.AdamW(denoiser.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    start, best_val = 0, float("inf")
-    if state is not None:
-        denoiser.load_state_dict(state["model"])
-        ema.load_state_dict(state["ema"])
-        optimizer.load_state_dict(state["optimizer"])
-        start, best_val = int(state["step"]), float(state["best_val"])
-    model = denoiser
-    if ddp.world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(denoiser)
-    amp = autocast_dtype(config.precision, device)
-    loss_fn = build_loss(planner_config)
-
     # Without --val-data, every 20th episode is held out for the validation loss.
     held_out = None
     if val is None and data.num_episodes >= 40:
         val, held_out = data, np.arange(0, data.num_episodes, 20)
     train_episodes = np.setdiff1d(np.arange(data.num_episodes), held_out) if held_out is not None \
         else np.arange(data.num_episodes)
-    episodes = train_episodes[ddp.rank::ddp.world]
-    if ddp.main:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps({
-            "train": config.to_dict(), "planner": planner_config.to_dict(), "level": data.level,
-            "parameters": count_parameters(denoiser), "world_size": ddp.world,
-            "precision": str(amp).replace("torch.", "") if amp else "float32", "device": str(device)}, indent=2))
-    logger = Logger(out, enabled=ddp.main)
-    bar = tqdm(total=config.steps, initial=start, desc="train planner", unit="step", dynamic_ncols=True,
-               disable=not (progress and ddp.main), mininterval=1.0)
+    rank, world = _rank_and_world()
+    episodes = train_episodes[rank::world]
+    if len(episodes) < config.batch_size:
+        raise UcapError(f"the dataset has fewer episodes ({len(episodes)}) than one batch ({config.batch_size})")
+    loss_fn = build_loss(planner_config)
 
-    def checkpoint(step: int, val_loss: float | None) -> None:
-        nonlocal best_val
-        if not ddp.main:
-            return
-        meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "level": data.level,
-                "grid": list(data.grid), "planner_config": json.dumps(planner_config.to_dict()),
-                "train_config": json.dumps(config.to_dict()), "missions": missions, "text": texts,
-                "encoder": config.encoder, "step": step}
-        save_checkpoint(out / "last.pt", {**meta, "model": denoiser.state_dict(), "ema": ema.state_dict(),
-                                          "optimizer": optimizer.state_dict(), "best_val": best_val})
-        if val_loss is not None and val_loss <= best_val:
-            best_val = val_loss
-            save_checkpoint(out / "best.pt", {**meta, "ema": ema.state_dict(), "val_loss": val_loss})
-        elif not (out / "best.pt").exists():
-            save_checkpoint(out / "best.pt", {**meta, "ema": ema.state_dict(), "val_loss": val_loss})
+    def loss(model, batch, rng, gen):
+        target = normalize(batch["frames"][:, 1:]).to(gen.device)
+        return loss_fn(model, target, generator=gen, **conditioner(batch, data.missions, rng, gen.device)).mean()
 
-    batches = _batches(data, episodes, config, ddp.rank, start)
-    started, window_loss = time.perf_counter(), []
-    end = config.steps if stop_at is None else min(stop_at, config.steps)
-    for step in range(start, end):
-        batch = next(batches)
-        rng = np.random.default_rng(_step_seed(config, ddp.rank, step))
-        gen = torch.Generator(device=device).manual_seed(_step_seed(config, ddp.rank, step))
-        for group in optimizer.param_groups:
-            group["lr"] = config.lr * lr_factor(step, config.steps, config.warmup, config.schedule)
-        target = normalize(batch["frames"][:, 1:]).to(device)
-        with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
-            loss = loss_fn(model, target, generator=gen, **conditioner(batch, data.missions, rng, device)).mean()
-        if not torch.isfinite(loss):
-            raise UcapError(f"the training loss became {loss.item()} at step {step}; stopping without "
-                            "writing a checkpoint (lower --lr?)")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if config.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(denoiser.parameters(), config.grad_clip)
-        optimizer.step()
-        with torch.no_grad():
-            decay = config.ema if config.ema > 0 else 0.0
-            for p_ema, p in zip(ema.parameters(), denoiser.parameters()):
-                p_ema.lerp_(p, 1.0 - decay)
-        window_loss.append(loss.item())
-        done = step + 1
-        bar.update(1)
-        if done % config.log_every == 0 or done == config.steps:
-            rate = (done - start) / (time.perf_counter() - started)
-            record = {"step": done, "loss": float(np.mean(window_loss)), "lr": optimizer.param_groups[0]["lr"],
-                      "steps_per_s": rate}
-            bar.set_postfix(loss=f"{record['loss']:.4f}", refresh=False)
-            logger.log(record)
-            window_loss = []
-        val_loss = None
-        if val is not None and (done % config.val_every == 0 or done == config.steps) and ddp.main:
-            val_loss = validation_loss(ema, val, conditioner, config, device, amp, held_out)
-            logger.log({"step": done, "val_loss": val_loss})
-        if done % config.ckpt_every == 0 or done == end:
-            checkpoint(done, val_loss)
-            if ddp.world > 1:
-                dist.barrier()
-    bar.close()
-    logger.close()
-    if config.check_replicas:
-        digest = hashlib.sha256(b"".join(t.detach().cpu().numpy().tobytes() for t in denoiser.state_dict().values()))
-        (out / f"replica-{ddp.rank}.sha256").write_text(digest.hexdigest())
-    if ddp.world > 1:
-        dist.barrier()
-    return out
+    def batches(start_step):
+        return resumable_batches(lambda epoch: WindowLoader(data, batch_size=config.batch_size, window=4,
+                                                            episodes=episodes, seed=[config.seed, rank, epoch]),
+                                 start_step)
+
+    def validate(ema, amp):
+        return {"val_loss": validation_loss(ema, val, conditioner, config, ema_device(ema), amp, held_out)}
+
+    torch.manual_seed(config.seed)
+    run = Run(kind=CHECKPOINT_FORMAT, out=out, model=build_denoiser(planner_config), loss=loss, batches=batches,
+              validate=validate if val is not None else None, desc="train planner", meta={
+                  "level": data.level, "grid": list(data.grid), "planner": planner_config.to_dict(),
+                  "planner_config": json.dumps(planner_config.to_dict()),
+                  "train_config": json.dumps(config.to_dict()), "missions": missions, "text": texts,
+                  "encoder": config.encoder})
+    return fit(run, config, state=state, progress=progress, stop_at=stop_at)
+
+
+def ema_device(module: torch.nn.Module) -> torch.device:
+    return next(module.parameters()).device
+
+
+def _rank_and_world() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return (int(os.environ.get("RANK", "0")), world) if world > 1 else (0, 1)

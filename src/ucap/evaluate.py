@@ -1,0 +1,97 @@
+"""One evaluation harness for every method: same layouts, same budget, same metrics.
+
+For each agent, ``episodes`` environments are reset with the first seeds of
+the shared test stream (:func:`ucap.data.seeds.split_seeds`: layouts whose
+content hashes into the test split, so never seen in any training set) and
+stepped together for at most ``budget`` steps (18 on the 8x8 levels, 102 in
+the maze: the reference's effective budgets). An environment that succeeds
+or times out stops stepping (the reference keeps stepping finished ones).
+
+Results per agent: success rate and its standard error, mean reward, mean
+steps to success, and for planning agents the plan diagnostics of
+:mod:`ucap.plans`; plus the mean over agents.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ucap import __version__
+from ucap.data.seeds import split_seeds
+from ucap.embodiments import get_embodiment
+from ucap.envs import get_level, make_env
+
+
+def evaluate_agent(level, agent, controller, seeds: list[int], budget: int, progress=None) -> dict:
+    """Run ``controller`` on one env per seed for ``agent``; the agent's metrics."""
+    spec, emb = get_level(level), get_embodiment(agent)
+    envs = [make_env(spec, emb) for _ in seeds]
+    obs = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
+    controller.begin(envs, obs)
+    active = np.ones(len(envs), dtype=bool)
+    success = np.zeros(len(envs), dtype=bool)
+    reward = np.zeros(len(envs))
+    steps = np.zeros(len(envs), dtype=int)
+    for _ in range(budget):
+        if not active.any():
+            break
+        actions = controller.act(envs, obs, active)
+        for i in np.flatnonzero(active):
+            obs[i], r, terminated, truncated, info = envs[i].step(int(actions[i]))
+            steps[i] += 1
+            reward[i] += r
+            if terminated or truncated:
+                active[i] = False
+                success[i] = info["success"]
+        if progress is not None:
+            progress(1)
+    n = len(seeds)
+    p = float(success.mean())
+    result = {"episodes": n, "success_rate": p, "stderr": math.sqrt(p * (1 - p) / n) if n else 0.0,
+              "mean_reward": float(reward.mean()),
+              "mean_steps_to_success": float(steps[success].mean()) if success.any() else None}
+    if hasattr(controller, "diagnostics"):
+        result["plan_diagnostics"] = controller.diagnostics.rates()
+    return result
+
+
+def evaluate(level, agents, make_controller, method: str, episodes: int = 512, budget: int | None = None,
+             seed: int = 0, config: dict | None = None, progress=None) -> dict:
+    """Evaluate a method on every agent; the JSON-ready report.
+
+    ``make_controller()`` returns a fresh controller per agent (so plan
+    diagnostics are per agent).
+    """
+    spec = get_level(level)
+    budget = budget or spec.eval_steps
+    seeds = split_seeds(spec, "test", episodes, root=seed)
+    started = time.perf_counter()
+    results = {}
+    for agent in agents:
+        emb = get_embodiment(agent)
+        results[emb.name] = evaluate_agent(spec, emb, make_controller(), seeds, budget, progress)
+    rates = [r["success_rate"] for r in results.values()]
+    return {
+        "level": spec.name, "method": method,
+        "results": results,
+        "aggregate": {"agents": len(rates), "mean_success_rate": float(np.mean(rates)),
+                      "stderr_over_agents": float(np.std(rates, ddof=1) / math.sqrt(len(rates))) if len(rates) > 1
+                      else 0.0},
+        "config": {"episodes_per_agent": episodes, "budget": budget, "test_seed_root": seed,
+                   "first_seeds": seeds[:3], "ucap_version": __version__, **(config or {})},
+        "seconds": time.perf_counter() - started,
+    }
+
+
+def write_report(report: dict, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(report, indent=2))
+    tmp.replace(path)
+    return path

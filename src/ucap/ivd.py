@@ -1,0 +1,262 @@
+"""Inverse dynamics models: which of *this agent's* actions turns grid ``s`` into grid ``s'``.
+
+One small network per agent, as in the reference (REFERENCE.md section 7):
+the two frames stacked on channels, a 3x3 convolution, residual blocks, a
+global pool and a linear layer over the agent's legal actions; unlike the
+reference it also sees the frames' difference and the agent's pose as a
+one-hot direction map, and pools by mean and max (see :class:`IVDNet`). Outputs
+are local action indices, mapped back to the 19 global primitive ids. Trained
+with cross-entropy on *every* transition of the agent's episodes (the
+reference sees one transition per episode per epoch), validated on held-out
+episodes.
+
+``ucap train ivd --agent all`` trains one IVD per agent present in a (pooled)
+dataset, in ``DIR/<agent name>/``; ``load_ivds(DIR)`` finds them again.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ucap.data.store import Dataset, open_dataset
+from ucap.data.windows import WindowLoader
+from ucap.embodiments import Embodiment, get_embodiment
+from ucap.errors import UcapError
+from ucap.planner.model import normalize
+from ucap.training import Run, fit, load_checkpoint, resumable_batches
+
+CHECKPOINT_FORMAT = "ucap-ivd"
+
+
+@dataclass(frozen=True)
+class IVDConfig:
+    agent: str
+    actions: tuple[int, ...]
+    grid: tuple[int, int]
+    channels: int = 128
+    blocks: int = 1
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "IVDConfig":
+        return cls(**{**d, "actions": tuple(d["actions"]), "grid": tuple(d["grid"])})
+
+
+class _ResBlock(nn.Module):
+    def __init__(self, channels: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+
+    def forward(self, x):
+        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+
+
+def _agent_pose(frame: torch.Tensor) -> torch.Tensor:
+    """One-hot agent direction at the agent's cell, ``(B, 4, X, Y)``, from a normalised frame.
+
+    In the raw codes a turn changes one channel by 1/5 only; as a one-hot it
+    is a whole feature map, which the IVD picks up in a fraction of the steps.
+    """
+    is_agent = (frame[:, 0] * 5 + 5).round() == 10
+    direction = (frame[:, 2] * 5 + 5).round().clamp(0, 3).long()
+    return F.one_hot(direction, 4).permute(0, 3, 1, 2).float() * is_agent[:, None]
+
+
+class IVDNet(nn.Module):
+    """``(s, s')`` as ``(B, 3, X, Y)`` normalised frames -> logits over the agent's actions.
+
+    Input channels: both frames, their difference and both agent poses
+    (one-hot direction at the agent's cell); 3x3 convolution, residual
+    blocks, global mean and max pooling, linear head.
+    """
+
+    def __init__(self, config: IVDConfig):
+        super().__init__()
+        self.config = config
+        self.inp = nn.Conv2d(17, config.channels, 3, padding=1)
+        self.blocks = nn.Sequential(*[_ResBlock(config.channels) for _ in range(config.blocks)])
+        self.head = nn.Linear(2 * config.channels, len(config.actions))
+
+    def forward(self, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([before, after, after - before, _agent_pose(before), _agent_pose(after)], dim=1)
+        h = F.relu(self.blocks(self.inp(x)))
+        return self.head(torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1))
+
+
+def _pair(frames: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """uint8 windows ``(B, 2, X, Y, 3)`` -> normalised ``(B, 3, X, Y)`` before / after."""
+    x = normalize(frames)  # (B, 3, 2, X, Y)
+    return x[:, :, 0], x[:, :, 1]
+
+
+class IVD:
+    """A trained IVD for one agent."""
+
+    def __init__(self, net: IVDNet, embodiment: Embodiment, level: str, metrics: dict | None = None):
+        self.net, self.embodiment, self.level = net.eval(), embodiment, level
+        self.metrics = metrics or {}
+        self._global = torch.tensor(net.config.actions)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "IVD":
+        path = Path(path)
+        ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path, CHECKPOINT_FORMAT)
+        config = IVDConfig.from_dict(json.loads(ckpt["ivd_config"]))
+        net = IVDNet(config)
+        try:
+            net.load_state_dict(ckpt["ema"])
+        except RuntimeError as error:
+            raise UcapError(f"{path}: the weights do not fit the IVD config ({error})") from None
+        emb = get_embodiment(config.agent)
+        if emb.actions != config.actions:
+            raise UcapError(f"{path}: agent {config.agent!r} now has actions {list(emb.actions)}, the IVD was "
+                            f"trained for {list(config.actions)}")
+        return cls(net, emb, ckpt["level"], ckpt.get("metrics"))
+
+    @torch.no_grad()
+    def predict(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
+        """Global primitive ids for transitions ``before -> after`` (uint8 ``(B, X, Y, 3)`` each)."""
+        x = normalize(np.stack([before, after], axis=1))
+        return self._global[self.net(x[:, :, 0], x[:, :, 1]).argmax(dim=1)].numpy()
+
+
+def load_ivds(path: str | Path) -> dict[int, IVD]:
+    """IVDs by agent id: ``path`` is one IVD run, or a directory of per-agent runs."""
+    path = Path(path)
+    if (path / "best.pt").exists() or path.is_file():
+        ivd = IVD.load(path)
+        return {ivd.embodiment.id: ivd}
+    runs = sorted(p for p in path.glob("*/best.pt"))
+    if not runs:
+        raise UcapError(f"no IVD under {path} (expected {path}/<agent>/best.pt from `ucap train ivd`)")
+    ivds = [IVD.load(p) for p in runs]
+    return {ivd.embodiment.id: ivd for ivd in ivds}
+
+
+# --- training --------------------------------------------------------------------------------
+
+@dataclass
+class IVDTrainConfig:
+    data: str
+    out: str
+    agent: str = "all"
+    val_data: str | None = None
+    channels: int = 128
+    blocks: int = 1
+    steps: int = 1500
+    batch_size: int = 256
+    lr: float = 2e-3
+    warmup: int = 50
+    schedule: str = "cosine"
+    weight_decay: float = 0.0
+    ema: float = 0.0
+    grad_clip: float = 1.0
+    precision: str = "auto"
+    seed: int = 0
+    log_every: int = 50
+    val_every: int = 250
+    ckpt_every: int = 250
+    device: str = "auto"
+    check_replicas: bool = False
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@torch.no_grad()
+def accuracy(net: IVDNet, ds: Dataset, episodes: np.ndarray, batch_size: int = 1024) -> tuple[float, float]:
+    """(accuracy, mean cross-entropy) of ``net`` over every transition of ``episodes``."""
+    emb_actions = {a: i for i, a in enumerate(net.config.actions)}
+    correct = total = 0
+    losses = []
+    device = next(net.parameters()).device
+    for batch in WindowLoader(ds, batch_size=batch_size, window=2, episodes=episodes, every_start=True,
+                              drop_last=False, seed=0):
+        labels = torch.tensor([emb_actions[int(a)] for a in batch["actions"][:, 0]], device=device)
+        before, after = _pair(batch["frames"])
+        logits = net(before.to(device), after.to(device)).float()
+        losses.append(float(F.cross_entropy(logits, labels, reduction="sum")))
+        correct += int((logits.argmax(1) == labels).sum())
+        total += len(labels)
+    return (correct / total if total else float("nan")), (sum(losses) / total if total else float("nan"))
+
+
+def _split(data: Dataset, val: Dataset | None, agent: Embodiment):
+    """Training episodes of ``agent`` and its validation episodes (held out when no val data)."""
+    mine = np.flatnonzero(data.agents == agent.id)
+    if not len(mine):
+        raise UcapError(f"the dataset has no episodes of agent {agent.name!r}")
+    if val is not None:
+        val_mine = np.flatnonzero(val.agents == agent.id)
+        if not len(val_mine):
+            raise UcapError(f"the validation dataset has no episodes of agent {agent.name!r}")
+        return mine, val, val_mine
+    held = mine[::20]
+    return np.setdiff1d(mine, held), data, held
+
+
+def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: bool = True,
+              stop_at: int | None = None) -> Path:
+    """Train one agent's IVD into ``config.out``."""
+    emb = get_embodiment(agent)
+    out = Path(config.out)
+    data = open_dataset(config.data)
+    val = open_dataset(config.val_data) if config.val_data else None
+    if val is not None and val.level != data.level:
+        raise UcapError(f"validation data is from {val.level}, training data from {data.level}")
+    train_eps, val_ds, val_eps = _split(data, val, emb)
+    state = None
+    if (out / "last.pt").exists():
+        if not resume:
+            raise UcapError(f"{out} already holds a run; use --resume to continue it or choose another --out")
+        state = load_checkpoint(out / "last.pt", CHECKPOINT_FORMAT)
+        saved = IVDConfig.from_dict(json.loads(state["ivd_config"]))
+        if saved.agent != emb.name or list(saved.grid) != list(data.grid):
+            raise UcapError(f"--resume: the IVD in {out} is for {saved.agent} on a {saved.grid} grid")
+    ivd_config = IVDConfig(agent=emb.name, actions=emb.actions, grid=tuple(data.grid), channels=config.channels,
+                           blocks=config.blocks)
+    local = {a: i for i, a in enumerate(emb.actions)}
+
+    def loss(model, batch, rng, gen):
+        actions = batch["actions"][:, 0].tolist()
+        if not set(actions) <= local.keys():
+            raise UcapError(f"the dataset has actions {sorted(set(actions) - local.keys())} outside agent "
+                            f"{emb.name!r}'s action space")
+        labels = torch.tensor([local[a] for a in actions], device=gen.device)
+        before, after = _pair(batch["frames"])
+        return F.cross_entropy(model(before.to(gen.device), after.to(gen.device)).float(), labels)
+
+    def batches(start_step):
+        return resumable_batches(lambda epoch: WindowLoader(data, batch_size=config.batch_size, window=2,
+                                                            episodes=train_eps, every_start=True,
+                                                            seed=[config.seed, epoch]), start_step)
+
+    def validate(model, amp):
+        acc, ce = accuracy(model, val_ds, val_eps)
+        return {"val_loss": ce, "val_accuracy": acc}
+
+    torch.manual_seed(config.seed)
+    run = Run(kind=CHECKPOINT_FORMAT, out=out, model=IVDNet(ivd_config), loss=loss, batches=batches,
+              validate=validate, desc=f"train ivd {emb.name}", meta={
+                  "level": data.level, "grid": list(data.grid), "agent": emb.name,
+                  "ivd_config": json.dumps(asdict(ivd_config)), "train_config": json.dumps(config.to_dict())})
+    return fit(run, config, state=state, progress=progress, stop_at=stop_at)
+
+
+def train_ivds(config: IVDTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Path]:
+    """``--agent all``: one IVD per agent present in the data, in ``OUT/<agent>/``; else one IVD in ``OUT``."""
+    if config.agent != "all":
+        return {get_embodiment(config.agent).name: train_ivd(config, config.agent, resume, progress)}
+    data = open_dataset(config.data)
+    runs = {}
+    for agent_id in sorted(set(data.agents.tolist())):
+        name = get_embodiment(agent_id).name
+        runs[name] = train_ivd(replace(config, out=str(Path(config.out) / name)), agent_id, resume, progress)
+    return runs

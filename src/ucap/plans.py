@@ -1,0 +1,154 @@
+"""Planned frames: validity, projection onto valid grids, and per-transition diagnostics.
+
+A diffusion planner imagines grids; nothing forces them to be grids an agent
+could be in. These functions say how far a plan is from the truth, per
+planned transition ``p_k -> p_{k+1}`` (``p_0`` is the real current grid):
+
+* **valid**: ``p_{k+1}`` decodes to a grid with known codes and exactly one agent;
+* **static**: the layout (walls, objects, doors' kind and colour) is the one of
+  the real current grid: nothing appeared, vanished or moved but the agent;
+* **feasible**: some legal action of *this* agent turns ``p_k`` into
+  ``p_{k+1}`` under the true dynamics -- what agent conditioning is for;
+* **executed**: after the IVD's action, the real grid equals ``p_{k+1}``.
+
+The dynamics here are the frame-level form of the environment's step (moves
+check only their destination, wsad turns when blocked, toggle opens or closes
+an unlocked door and opens a box); a test checks them against the real environment.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ucap.embodiments import PRIMITIVES, Embodiment, move_offset
+
+AGENT, EMPTY, FLOOR, DOOR, BOX, GOAL = 10, 1, 3, 4, 7, 8
+MAX_OBJECT, MAX_COLOR, MAX_STATE = 10, 5, 2
+TOGGLE = 5
+ENTERABLE = (EMPTY, FLOOR, GOAL)
+
+
+def agent_cells(frame: np.ndarray) -> np.ndarray:
+    """``(k, 2)`` positions of cells whose object code is the agent's."""
+    return np.argwhere(frame[..., 0] == AGENT)
+
+
+def is_valid(frame: np.ndarray) -> bool:
+    """Known object/colour/state codes everywhere and exactly one well-formed agent."""
+    obj, color, state = frame[..., 0], frame[..., 1], frame[..., 2]
+    agents = agent_cells(frame)
+    if len(agents) != 1:
+        return False
+    x, y = agents[0]
+    if color[x, y] != 0 or state[x, y] > 3:
+        return False
+    rest = obj != AGENT
+    if (obj[rest] > MAX_OBJECT).any() or (obj[rest] == 0).any() or (color[rest] > MAX_COLOR).any():
+        return False
+    plain = rest & (obj != DOOR)
+    empty = rest & (obj == EMPTY)
+    return bool((state[plain] == 0).all() and (color[empty] == 0).all() and (state[rest] <= MAX_STATE).all())
+
+
+def static_layout_kept(frame: np.ndarray, reference: np.ndarray) -> bool:
+    """Everything but the agent (and doors' open/closed state) equals ``reference``."""
+    mask = (frame[..., 0] != AGENT) & (reference[..., 0] != AGENT)
+    same = frame[..., :2] == reference[..., :2]
+    doors = reference[..., 0] == DOOR
+    same_state = (frame[..., 2] == reference[..., 2]) | doors
+    return bool((same.all(-1) & same_state)[mask].all())
+
+
+def step_frame(frame: np.ndarray, action: int) -> np.ndarray | None:
+    """The true successor of a *valid* frame under one primitive action (None if not modelled).
+
+    Models moves, turns, toggling doors and no-ops; pickup/drop change
+    carried objects, which frames do not show, so they are not modelled.
+    """
+    prim = PRIMITIVES[action]
+    (x, y), = agent_cells(frame)
+    direction = int(frame[x, y, 2])
+    out = frame.copy()
+    width, height = frame.shape[:2]
+    if prim.interaction == "toggle":
+        dx, dy, _ = move_offset(PRIMITIVES[2], direction)  # the front cell
+        fx, fy = x + dx, y + dy
+        if 0 <= fx < width and 0 <= fy < height:
+            if out[fx, fy, 0] == DOOR and out[fx, fy, 2] != 2:
+                out[fx, fy, 2] = 1 - out[fx, fy, 2]
+            elif out[fx, fy, 0] == BOX:  # minigrid's toggle opens a box, leaving its (empty) contents
+                out[fx, fy] = (EMPTY, 0, 0)
+        return out
+    if prim.interaction is not None:
+        return None
+    dx, dy, new_dir = move_offset(prim, direction)
+    out[x, y, 2] = new_dir
+    if prim.move is not None:
+        tx, ty = x + dx, y + dy
+        inside = 0 <= tx < width and 0 <= ty < height
+        if inside and (out[tx, ty, 0] in ENTERABLE or (out[tx, ty, 0] == DOOR and out[tx, ty, 2] == 0)):
+            below = _under_agent(frame, x, y)
+            out[tx, ty] = (AGENT, 0, new_dir)
+            out[x, y] = below
+    return out
+
+
+def _under_agent(frame: np.ndarray, x: int, y: int) -> np.ndarray:
+    """What the agent's cell holds when the agent leaves it. Frames hide it: an open door if the
+    cell sits in a wall line between rooms (walls on two opposite sides), else empty floor."""
+    width, height = frame.shape[:2]
+
+    def wall(i, j):
+        return not (0 <= i < width and 0 <= j < height) or frame[i, j, 0] == 2
+
+    if (wall(x - 1, y) and wall(x + 1, y)) or (wall(x, y - 1) and wall(x, y + 1)):
+        return np.array([DOOR, _door_color(frame, x, y), 0], dtype=frame.dtype)
+    return np.array([EMPTY, 0, 0], dtype=frame.dtype)
+
+
+def _door_color(frame: np.ndarray, x: int, y: int) -> int:
+    return int(frame[x, y, 1]) if frame[x, y, 0] == DOOR else 0
+
+
+def feasible(before: np.ndarray, after: np.ndarray, embodiment: Embodiment) -> bool:
+    """Is there a legal action of ``embodiment`` that turns ``before`` into ``after``?"""
+    if not (is_valid(before) and is_valid(after)):
+        return False
+    for action in embodiment.actions:
+        nxt = step_frame(before, action)
+        if nxt is not None and _same_ignoring_hidden(nxt, after):
+            return True
+    return False
+
+
+def _same_ignoring_hidden(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal, except that the colour of a door the agent just left cannot be known from frames."""
+    diff = a != b
+    if not diff.any():
+        return True
+    cells = np.argwhere(diff.any(-1))
+    return all(a[x, y, 0] == DOOR and b[x, y, 0] == DOOR and a[x, y, 2] == b[x, y, 2] for x, y in cells)
+
+
+def project(planned: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Nearest valid grid to a planned frame: the current layout, with the planned agent pose and doors.
+
+    The agent goes to the planned cell whose object code is closest to the
+    agent's (or stays put if none is close), facing the planned direction
+    clamped to 0..3; doors keep the planned open/closed state.
+    """
+    out = current.copy()
+    (cx, cy), = agent_cells(current)
+    out[cx, cy] = _under_agent(current, cx, cy)
+    doors = out[..., 0] == DOOR
+    planned_state = np.clip(planned[..., 2], 0, 1)
+    out[..., 2] = np.where(doors & (out[..., 2] != 2), planned_state, out[..., 2])
+    closeness = np.abs(planned[..., 0].astype(int) - AGENT)
+    enterable = np.isin(out[..., 0], ENTERABLE) | (doors & (out[..., 2] == 0))
+    closeness = np.where(enterable, closeness, 99)
+    x, y = np.unravel_index(np.argmin(closeness), closeness.shape)
+    if closeness[x, y] > 2:
+        x, y = cx, cy
+    direction = int(np.clip(planned[x, y, 2], 0, 3)) if planned[x, y, 0] == AGENT else int(current[cx, cy, 2])
+    out[x, y] = (AGENT, 0, direction)
+    return out

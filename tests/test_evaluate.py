@@ -1,0 +1,251 @@
+"""IVDs, plan diagnostics, the UCAP/oracle controllers and the evaluation harness."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from ucap import plans
+from ucap.agents import ExpertController, PlanningController, oracle_frames, planner_frames
+from ucap.data import GenerationConfig, generate, write_mix
+from ucap.data.seeds import layout_hash, split_of, split_seeds
+from ucap.embodiments import PAPER_AGENTS, get_embodiment
+from ucap.envs import make_env
+from ucap.errors import UcapError
+from ucap.evaluate import evaluate
+from ucap.expert import expert_plan
+from ucap.ivd import IVD, IVDTrainConfig, load_ivds, train_ivd, train_ivds
+
+torch.set_num_threads(1)
+
+
+# --- frame dynamics and diagnostics ------------------------------------------------------
+
+@pytest.mark.parametrize("level", ["goto-distractor", "goto-distractor-large"])
+def test_frame_dynamics_match_the_environment(level, paper_agent):
+    rng = np.random.default_rng(paper_agent)
+    env = make_env(level, paper_agent)
+    emb = env.embodiment
+    checked = 0
+    for seed in range(8 if level == "goto-distractor" else 5):
+        obs, _ = env.reset(seed=seed)
+        plan = expert_plan(env) or []
+        env.reset(seed=seed)
+        for t in range(40):
+            # follow the expert part of the way (through doors in the maze), else act at random
+            action = plan[t] if t < len(plan) - 1 else int(rng.choice(emb.actions))
+            before = obs["image"]
+            predicted = plans.step_frame(before, action)
+            obs, _, terminated, _, _ = env.step(action)
+            if predicted is not None:
+                assert plans._same_ignoring_hidden(predicted, obs["image"]), (seed, t, action)
+                assert plans.feasible(before, obs["image"], emb) or action in (3, 4)
+                checked += 1
+            if terminated:
+                break
+    assert checked > 40
+
+
+def _real_transition(agent="standard"):
+    env = make_env("goto-distractor", agent)
+    obs, _ = env.reset(seed=4)
+    action = expert_plan(env)[0]
+    after = env.step(action)[0]["image"]
+    return obs["image"], after, get_embodiment(agent)
+
+
+def test_diagnostics_on_hand_made_plans():
+    before, after, standard = _real_transition()
+    assert plans.is_valid(after) and plans.static_layout_kept(after, before) and plans.feasible(before, after,
+                                                                                                   standard)
+    # Infeasible: the agent jumps two cells (valid grid, layout kept, but no single action does it).
+    (x, y), = plans.agent_cells(before)
+    jump = before.copy()
+    free = [(i, j) for i in range(8) for j in range(8)
+            if before[i, j, 0] == 1 and abs(i - x) + abs(j - y) >= 3]
+    jump[x, y] = (1, 0, 0)
+    jump[free[0]] = (10, 0, before[x, y, 2])
+    assert plans.is_valid(jump) and plans.static_layout_kept(jump, before)
+    assert not plans.feasible(before, jump, standard)
+    # Sideways: feasible for dir8 (right_move_no_turn), not for the standard agent.
+    d = int(before[x, y, 2])
+    rx, ry = [(1, 0), (0, 1), (-1, 0), (0, -1)][(d + 1) % 4]
+    if before[x + rx, y + ry, 0] == 1:
+        side = before.copy()
+        side[x, y], side[x + rx, y + ry] = (1, 0, 0), (10, 0, d)
+        assert plans.feasible(before, side, get_embodiment("dir8"))
+        assert not plans.feasible(before, side, standard)
+    # Invalid: two agents, or an unknown object code; a moved object breaks the static layout.
+    two = after.copy()
+    two[free[1]] = (10, 0, 1)
+    assert not plans.is_valid(two) and not plans.feasible(before, two, standard)
+    bad = after.copy()
+    bad[free[1]] = (13, 0, 0)
+    assert not plans.is_valid(bad)
+    moved = after.copy()
+    obj = np.argwhere(np.isin(after[..., 0], (5, 6, 7)))[0]
+    moved[tuple(free[2])], moved[tuple(obj)] = after[tuple(obj)], (1, 0, 0)
+    assert plans.is_valid(moved) and not plans.static_layout_kept(moved, before)
+
+
+def test_projection_gives_a_valid_grid_with_the_current_layout():
+    before, after, _ = _real_transition()
+    noisy = after.copy()
+    noisy[0, 0] = (3, 4, 1)  # garbage on a wall cell
+    projected = plans.project(noisy, before)
+    assert plans.is_valid(projected) and plans.static_layout_kept(projected, before)
+    assert np.array_equal(projected, after)
+
+
+# --- IVDs -----------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def ivd_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ivd")
+    paths = [generate(GenerationConfig("goto-distractor", get_embodiment(a).name, 160, block_size=80),
+                      root / f"{a}.zarr", workers=1) for a in PAPER_AGENTS]
+    pooled = write_mix(paths, root / "pooled.zarr")
+    config = IVDTrainConfig(data=str(pooled), out=str(root / "ivds"), steps=250, batch_size=128, channels=32,
+                            lr=3e-3, val_every=250, ckpt_every=250, log_every=50, precision="fp32")
+    runs = train_ivds(config, progress=False)
+    return {"root": root, "pooled": pooled, "runs": runs, "ivds": root / "ivds"}
+
+
+def test_ivds_learn_the_dynamics_of_every_agent(ivd_data):
+    assert set(ivd_data["runs"]) == {get_embodiment(a).name for a in PAPER_AGENTS}
+    ivds = load_ivds(ivd_data["ivds"])
+    assert set(ivds) == set(PAPER_AGENTS)
+    for agent_id, ivd in ivds.items():
+        assert ivd.metrics["val_accuracy"] >= 0.95, (get_embodiment(agent_id).name, ivd.metrics)
+        # Predictions are global ids within the agent's action space.
+        env = make_env("goto-distractor", agent_id)
+        obs, _ = env.reset(seed=11)
+        after = env.step(expert_plan(env)[0])[0]["image"]
+        assert ivd.predict(obs["image"][None], after[None])[0] in ivd.embodiment.action_set
+
+
+def test_oracle_planner_with_ivds_nearly_always_succeeds(ivd_data):
+    ivds = load_ivds(ivd_data["ivds"])
+    report = evaluate("goto-distractor", PAPER_AGENTS,
+                      lambda: PlanningController("oracle-planner", oracle_frames(3), ivds), "oracle-planner",
+                      episodes=24)
+    for name, r in report["results"].items():
+        assert r["success_rate"] >= 0.9, (name, r)
+        assert r["plan_diagnostics"]["valid_rate"] == 1.0 and r["plan_diagnostics"]["static_rate"] == 1.0
+        assert r["plan_diagnostics"]["feasible_rate"] > 0.9
+
+
+def test_ivd_resume_and_errors(ivd_data, tmp_path):
+    config = IVDTrainConfig(data=str(ivd_data["pooled"]), out=str(tmp_path / "one"), steps=6, batch_size=32,
+                            channels=8, val_every=3, ckpt_every=3, precision="fp32")
+    full = train_ivd(IVDTrainConfig(**{**config.to_dict(), "out": str(tmp_path / "full")}), "wsad", progress=False)
+    train_ivd(config, "wsad", progress=False, stop_at=3)
+    resumed = train_ivd(config, "wsad", resume=True, progress=False)
+    a = torch.load(full / "last.pt", weights_only=True)["model"]
+    b = torch.load(resumed / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(UcapError, match="--resume"):
+        train_ivd(config, "wsad", progress=False)
+    with pytest.raises(UcapError, match="no episodes of agent"):
+        train_ivd(IVDTrainConfig(**{**config.to_dict(), "out": str(tmp_path / "x")}), "all", progress=False)
+    with pytest.raises(UcapError, match="no IVD"):
+        load_ivds(tmp_path / "nothing")
+    with pytest.raises(UcapError, match="ucap-ivd"):
+        IVD.load(_planner_like(tmp_path))
+
+
+def _planner_like(tmp_path):
+    path = tmp_path / "p.pt"
+    torch.save({"format": "ucap-planner", "version": 1}, path)
+    return path
+
+
+# --- the harness --------------------------------------------------------------------------------
+
+def test_expert_succeeds_on_the_test_layouts_and_results_repeat():
+    a = evaluate("goto-distractor", [0, 4, 6], ExpertController, "expert", episodes=40)
+    b = evaluate("goto-distractor", [0, 4, 6], ExpertController, "expert", episodes=40)
+    assert a["results"] == b["results"]
+    assert all(r["success_rate"] == 1.0 and r["stderr"] == 0.0 for r in a["results"].values())
+    # The test layouts are test-split layouts, the same for every agent and method.
+    env = make_env("goto-distractor")
+    for s in split_seeds("goto-distractor", "test", 40):
+        obs, _ = env.reset(seed=s)
+        assert split_of(layout_hash(obs["image"], obs["mission"])) == "test"
+
+
+class _Recorder(ExpertController):
+    """The expert, remembering which envs it was asked to act for at each step."""
+
+    def begin(self, envs, obs):
+        super().begin(envs, obs)
+        self.envs, self.asked = envs, []
+
+    def act(self, envs, obs, active):
+        self.asked.append(active.copy())
+        return super().act(envs, obs, active)
+
+
+def test_finished_environments_stop_stepping():
+    recorder = _Recorder()
+    report = evaluate("goto-distractor", ["standard"], lambda: recorder, "expert", episodes=16, budget=18)
+    steps = np.array([env.step_count for env in recorder.envs])
+    lengths = np.array([len(expert_plan_at(s)) for s in split_seeds("goto-distractor", "test", 16)])
+    assert np.array_equal(steps, np.maximum(lengths, 1))  # no env stepped after it succeeded
+    assert report["results"]["standard"]["mean_steps_to_success"] == pytest.approx(steps.mean())
+    # Envs that finished were reported inactive from then on.
+    asked = np.array(recorder.asked)
+    for i, n in enumerate(steps):
+        assert asked[:n, i].all() and not asked[n:, i].any()
+
+
+def expert_plan_at(seed):
+    env = make_env("goto-distractor", "standard")
+    env.reset(seed=seed)
+    return expert_plan(env)
+
+
+def test_budget_limits_steps():
+    report = evaluate("goto-distractor-large", ["left_right"], ExpertController, "expert", episodes=8, budget=5)
+    assert report["config"]["budget"] == 5
+    assert report["results"]["left_right"]["success_rate"] < 1.0
+
+
+def test_ucap_path_runs_for_an_unseen_agent(ivd_data, tmp_path):
+    from ucap.planner.planner import Planner
+    from ucap.planner.train import TrainConfig, train_planner
+
+    out = train_planner(TrainConfig(data=str(ivd_data["root"] / "0.zarr"), out=str(tmp_path / "p"), preset="tiny",
+                                    steps=2, batch_size=8, encoder="hash", precision="fp32", ckpt_every=2),
+                        progress=False)
+    planner = Planner.load(out)
+    ivds = load_ivds(ivd_data["ivds"])
+    report = evaluate("goto-distractor", ["all_diagonal"],
+                      lambda: PlanningController("ucap", planner_frames(planner, "euler", 2), ivds, snap="project"),
+                      "ucap", episodes=6, budget=6)
+    r = report["results"]["all_diagonal"]
+    assert r["episodes"] == 6 and 0.0 <= r["success_rate"] <= 1.0
+    assert r["plan_diagnostics"]["planned_transitions"] >= 6 * 3
+    assert r["plan_diagnostics"]["valid_rate"] == 1.0  # projection always gives valid grids
+    with pytest.raises(UcapError, match="no IVD"):
+        evaluate("goto-distractor", ["all_diagonal"],
+                 lambda: PlanningController("ucap", planner_frames(planner), {}), "ucap", episodes=2)
+
+
+def test_evaluate_cli_expert_json(tmp_path):
+    out = tmp_path / "report.json"
+    result = subprocess.run([sys.executable, "-m", "ucap.cli", "evaluate", "--level", "goto", "--agent", "wsad,dir8",
+                             "--episodes", "20", "--expert", "--json", "--quiet", "--out", str(out)],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report == json.loads(out.read_text()) or report["results"] == json.loads(out.read_text())["results"]
+    assert report["level"] == "goto" and report["method"] == "expert"
+    assert set(report["results"]) == {"wsad", "dir8"}
+    assert report["results"]["wsad"]["episodes"] == 20 and report["results"]["wsad"]["success_rate"] == 1.0
+    bad = subprocess.run([sys.executable, "-m", "ucap.cli", "evaluate", "--level", "goto", "--oracle-planner"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.strip().startswith("ucap: error:") and "--ivd" in bad.stderr
