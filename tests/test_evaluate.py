@@ -249,3 +249,19 @@ def test_evaluate_cli_expert_json(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "ucap.cli", "evaluate", "--level", "goto", "--oracle-planner"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.strip().startswith("ucap: error:") and "--ivd" in bad.stderr
+
+
+def test_render_draws_an_episode_with_its_plans(ivd_data, tmp_path):
+    from PIL import Image
+
+    from ucap.render import render_episode, save_gif
+
+    ivds = load_ivds(ivd_data["ivds"])
+    images, success = render_episode("goto-distractor", get_embodiment("wsad"), 5,
+                                     PlanningController("oracle-planner", oracle_frames(3), ivds))
+    assert success and len(images) >= 2
+    path = save_gif(images, tmp_path / "episode.gif")
+    gif = Image.open(path)
+    assert gif.n_frames == len(images) and gif.size == (images[0].shape[1], images[0].shape[0])
+    # The plan shown beside the first real frame is the oracle's true next frame, not a blank.
+    assert images[0][:, images[0].shape[1] // 4 + 8:].any()

@@ -315,14 +315,13 @@ def cmd_train_ivd(args) -> None:
         print(f"{name:<13} {path}  validation accuracy {acc:.4f}" if acc is not None else f"{name:<13} {path}")
 
 
-def cmd_evaluate(args) -> None:
+def _controller_factory(args) -> tuple[str, object, dict]:
+    """(method name, fresh-controller factory, config) from --planner/--ivd/--oracle-planner/--expert."""
     from ucap import agents as controllers
-    from ucap.evaluate import evaluate, write_report
 
     chosen = [m for m in ("planner", "expert", "oracle_planner") if getattr(args, m)]
     if len(chosen) != 1:
         raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, or --expert")
-    agents = parse_agents(args.agent)
     config = {"sampler": args.sampler, "nfe": args.nfe, "snap": args.snap}
     if args.expert:
         method, make = "expert", controllers.ExpertController
@@ -337,14 +336,23 @@ def cmd_evaluate(args) -> None:
         else:
             from ucap.planner.planner import Planner
             planner = Planner.load(args.planner, examples=args.examples)
-            if planner.level != args.level:
+            from ucap.envs import get_level
+            if planner.level != get_level(args.level).name:
                 raise UcapError(f"the planner was trained on {planner.level}, not {args.level}")
             method, plan_frames = "ucap", controllers.planner_frames(planner, args.sampler, args.nfe, args.seed)
             config.update(planner=args.planner, conditioning=planner.config.conditioning)
 
         def make():
             return controllers.PlanningController(method, plan_frames, ivds, snap=args.snap)
+    return method, make, config
+
+
+def cmd_evaluate(args) -> None:
     from ucap.envs import get_level
+    from ucap.evaluate import evaluate, write_report
+
+    agents = parse_agents(args.agent)
+    method, make, config = _controller_factory(args)
     budget = args.budget or get_level(args.level).eval_steps
     with tqdm(total=len(agents) * budget, desc=f"evaluate {method}", unit="step", disable=args.quiet,
               file=sys.stderr, dynamic_ncols=True) as bar:
@@ -366,7 +374,42 @@ def cmd_evaluate(args) -> None:
     print(f"  mean over agents: {report['aggregate']['mean_success_rate']:.3f}")
 
 
+def cmd_render(args) -> None:
+    from ucap.embodiments import get_embodiment
+    from ucap.render import render_episode, save_gif
+
+    method, make, _ = _controller_factory(args)
+    images, success = render_episode(args.level, get_embodiment(args.agent), args.seed, make(), args.budget)
+    print(save_gif(images, args.out))
+    print(f"{method}, agent {args.agent}, seed {args.seed}: {'success' if success else 'failure'} after "
+          f"{len(images) - 1} steps (left: the real grid; right: the plan being executed)")
+
+
+def _add_method_options(p) -> None:
+    p.add_argument("--planner", help="planner run directory (UCAP)")
+    p.add_argument("--ivd", help="IVD directory (from `ucap train ivd --agent all`)")
+    p.add_argument("--expert", action="store_true", help="the shortest-path expert")
+    p.add_argument("--oracle-planner", action="store_true",
+                   help="plan with the expert's true next 3 frames (validates the IVDs and the harness)")
+    p.add_argument("--sampler", default="heun", help="heun (default), dpmpp_2m or euler")
+    p.add_argument("--nfe", type=_positive, help="network evaluations per plan (default: the sampler's)")
+    p.add_argument("--snap", default="none", choices=["none", "project"],
+                   help="none: round planned codes; project: snap each planned frame to the nearest valid grid")
+    p.add_argument("--examples", help="example trajectories for an example-conditioned planner")
+    p.add_argument("--budget", type=_positive, help="step budget (default: 18 on 8x8 levels, 102 in the maze)")
+
+
 def _add_evaluate_command(sub) -> None:
+    p = sub.add_parser("render", help="draw one episode and its plans as a GIF",
+                       description="Run one episode with a method and save a GIF: at each step the real grid and "
+                                   "the plan being executed, drawn with minigrid's renderer.")
+    p.add_argument("--level", required=True)
+    p.add_argument("--agent", default="standard")
+    p.add_argument("--seed", type=_non_negative, default=0, help="layout seed")
+    p.add_argument("--out", required=True, help="GIF file")
+    _add_method_options(p)
+    p.set_defaults(func=cmd_render)
+
     p = sub.add_parser("evaluate", help="evaluate a method on the shared test layouts",
                        description=(
                            "Evaluate the expert, the oracle planner + IVDs, or UCAP (planner + IVDs) on the same "
@@ -376,17 +419,7 @@ def _add_evaluate_command(sub) -> None:
     p.add_argument("--level", required=True)
     p.add_argument("--agent", default="all", help="agent name or id, a comma list, or 'all' (the 8 paper agents)")
     p.add_argument("--episodes", type=_positive, default=512, help="test episodes per agent (default: 512)")
-    p.add_argument("--planner", help="planner run directory (UCAP)")
-    p.add_argument("--ivd", help="IVD directory (from `ucap train ivd --agent all`)")
-    p.add_argument("--expert", action="store_true", help="evaluate the shortest-path expert")
-    p.add_argument("--oracle-planner", action="store_true",
-                   help="plan with the expert's true next 3 frames (validates the IVDs and the harness)")
-    p.add_argument("--sampler", default="heun", help="heun (default), dpmpp_2m or euler")
-    p.add_argument("--nfe", type=_positive, help="network evaluations per plan (default: the sampler's)")
-    p.add_argument("--snap", default="none", choices=["none", "project"],
-                   help="none: round planned codes; project: snap each planned frame to the nearest valid grid")
-    p.add_argument("--examples", help="example trajectories for an example-conditioned planner")
-    p.add_argument("--budget", type=_positive, help="step budget (default: 18 on 8x8 levels, 102 in the maze)")
+    _add_method_options(p)
     p.add_argument("--seed", type=_non_negative, default=0, help="root of the test seed stream (default: 0)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--out", help="also write the JSON report to this file")

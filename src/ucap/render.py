@@ -69,3 +69,39 @@ def save_png(image: np.ndarray, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(image).save(path)
     return path
+
+
+def render_episode(level, agent, seed: int, controller, budget: int | None = None, tile_size: int = 16):
+    """Run one episode and draw each step: the real grid, then the plan being executed (if any).
+
+    Returns (list of RGB images, success).
+    """
+    from ucap.envs import get_level, make_env
+
+    spec = get_level(level)
+    env = make_env(spec, agent)
+    obs, _ = env.reset(seed=seed)
+    controller.begin([env], [obs])
+    images, success = [], False
+    blank = np.zeros_like(obs["image"])
+    for _ in range(budget or spec.eval_steps):
+        action = int(controller.act([env], [obs], np.array([True]))[0])
+        plan = controller.plans_log[0][-1] if getattr(controller, "plans_log", None) and controller.plans_log[0] \
+            else [blank] * 3
+        images.append(render_strip([obs["image"], *plan], tile_size))
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            success = info["success"]
+            break
+    images.append(render_strip([obs["image"], blank, blank, blank], tile_size))
+    return images, success
+
+
+def save_gif(images: list[np.ndarray], path: str | Path, ms_per_frame: int = 500) -> Path:
+    from PIL import Image
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames = [Image.fromarray(im) for im in images]
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=ms_per_frame, loop=0)
+    return path

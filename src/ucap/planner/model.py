@@ -31,7 +31,9 @@ CONDITIONINGS = ("none", "agent-id", "action-space", "example")
 #: Network sizes: ``reference`` is the paper's (~6M parameters), ``default`` is sized for CPUs.
 UNET_PRESETS = {
     "reference": UNetConfig(channels=64, channel_mult=(2, 2), num_res_blocks=2, heads=4, emb_dim=256),
-    "default": UNetConfig(channels=32, channel_mult=(2, 2), num_res_blocks=1, heads=4, emb_dim=128),
+    # Attention only at the coarse level: at 8x8 it cost 3.5x the training time (benchmarks/bench_planner.py).
+    "default": UNetConfig(channels=32, channel_mult=(2, 2), num_res_blocks=1, heads=4, emb_dim=128,
+                          attention_from_level=1),
     "tiny": UNetConfig(channels=8, channel_mult=(1, 2), num_res_blocks=1, heads=2, emb_dim=32, groups=4),
 }
 

@@ -30,6 +30,7 @@ class UNetConfig:
     channel_mult: tuple[int, ...] = (2, 2)
     num_res_blocks: int = 1
     attention: bool = True
+    attention_from_level: int = 0  # levels below this (the finest ones) skip attention
     heads: int = 4
     emb_dim: int = 256
     groups: int = 8
@@ -115,17 +116,18 @@ class UNet3D(nn.Module):
         self.factor = 2 ** (len(widths) - 1)
         self.inp = nn.Conv3d(in_channels, config.channels, (1, 3, 3), padding=(0, 1, 1))
 
-        def stage(cin, cout, blocks):
+        def stage(cin, cout, blocks, level):
             layers = nn.ModuleList()
             for i in range(blocks):
                 layers.append(ResBlock(cin if i == 0 else cout, cout, config.emb_dim, config.groups))
-            attn = AttentionBlock(cout, config.heads, config.groups) if config.attention else nn.Identity()
+            wanted = config.attention and level >= config.attention_from_level
+            attn = AttentionBlock(cout, config.heads, config.groups) if wanted else nn.Identity()
             return layers, attn
 
         self.down, self.down_attn, self.downsample = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()
         cin = config.channels
         for i, width in enumerate(widths):
-            blocks, attn = stage(cin, width, config.num_res_blocks)
+            blocks, attn = stage(cin, width, config.num_res_blocks, i)
             self.down.append(blocks)
             self.down_attn.append(attn)
             last = i == len(widths) - 1
@@ -137,7 +139,7 @@ class UNet3D(nn.Module):
         self.mid2 = ResBlock(cin, cin, config.emb_dim, config.groups)
         self.up, self.up_attn, self.upsample = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()
         for i, width in reversed(list(enumerate(widths))):
-            blocks, attn = stage(cin + width, width, config.num_res_blocks + 1)
+            blocks, attn = stage(cin + width, width, config.num_res_blocks + 1, i)
             self.up.append(blocks)
             self.up_attn.append(attn)
             self.upsample.append(nn.Identity() if i == 0 else nn.Sequential(
