@@ -30,7 +30,7 @@ from ucap.data.windows import WindowLoader
 from ucap.embodiments import Embodiment, get_embodiment
 from ucap.errors import UcapError
 from ucap.planner.model import normalize
-from ucap.training import Run, fit, load_checkpoint, resumable_batches
+from ucap.training import LoopConfig, Run, fit, load_checkpoint, resumable_batches
 
 CHECKPOINT_FORMAT = "ucap-ivd"
 
@@ -142,32 +142,19 @@ def load_ivds(path: str | Path) -> dict[int, IVD]:
 
 # --- training --------------------------------------------------------------------------------
 
-@dataclass
-class IVDTrainConfig:
+@dataclass(kw_only=True)
+class IVDTrainConfig(LoopConfig):
     data: str
     out: str
     agent: str = "all"
-    val_data: str | None = None
+    val_data: str | None = None  # default: every 20th episode of the agent is held out
     channels: int = 128
     blocks: int = 1
     steps: int = 1500
     batch_size: int = 256
     lr: float = 2e-3
     warmup: int = 50
-    schedule: str = "cosine"
-    weight_decay: float = 0.0
-    ema: float = 0.0
-    grad_clip: float = 1.0
-    precision: str = "auto"
-    seed: int = 0
     log_every: int = 50
-    val_every: int = 250
-    ckpt_every: int = 250
-    device: str = "auto"
-    check_replicas: bool = False
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @torch.no_grad()

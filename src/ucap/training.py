@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -140,6 +140,30 @@ class Logger:
 
 # --- the loop -------------------------------------------------------------------------------
 
+@dataclass(kw_only=True)
+class LoopConfig:
+    """The fields :func:`fit` reads; each trainer's config extends it and sets its own defaults."""
+
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 1e-3
+    warmup: int = 100
+    schedule: str = "cosine"
+    weight_decay: float = 0.0
+    ema: float = 0.0
+    grad_clip: float = 1.0
+    precision: str = "auto"
+    seed: int = 0
+    log_every: int = 25
+    val_every: int = 250
+    ckpt_every: int = 250
+    device: str = "auto"
+    check_replicas: bool = False  # each rank writes a digest of its final weights (to check DDP)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
 @dataclass
 class Run:
     """What a model-specific trainer hands to :func:`fit`.
@@ -168,13 +192,11 @@ def step_seed(seed: int, rank: int, step: int) -> int:
     return (seed * 1_000_003 + rank * 7_919 + step) % (2 ** 63)
 
 
-def fit(run: Run, config, state: dict | None = None, progress: bool = True, stop_at: int | None = None) -> Path:
+def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool = True, stop_at: int | None = None) -> Path:
     """The shared training loop: AdamW with warm-up and schedule, autocast, clipping, EMA,
     logging, validation, atomic checkpoints, resume, DDP and a NaN guard.
 
-    ``config`` provides steps, lr, warmup, schedule, weight_decay, ema,
-    grad_clip, precision, seed, log_every, val_every, ckpt_every, device and
-    check_replicas. ``state`` is the ``last.pt`` payload to resume from.
+    ``config`` is a :class:`LoopConfig`; ``state`` is the ``last.pt`` payload to resume from.
     """
     import copy
     import hashlib

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +34,7 @@ from ucap.data.examples import pad_front
 from ucap.data.store import Dataset, open_dataset
 from ucap.data.windows import WindowLoader
 from ucap.errors import UcapError
-from ucap.training import Run, fit, resumable_batches
+from ucap.training import LoopConfig, Run, fit, resumable_batches
 from ucap.training import load_checkpoint as _load_checkpoint
 from ucap.planner.model import (
     UNET_PRESETS,
@@ -48,8 +48,8 @@ from ucap.planner.model import (
 CHECKPOINT_FORMAT = "ucap-planner"
 
 
-@dataclass
-class TrainConfig:
+@dataclass(kw_only=True)
+class TrainConfig(LoopConfig):
     """A planner training run. Defaults are the ``default`` preset (sized for CPUs)."""
 
     data: str
@@ -58,26 +58,9 @@ class TrainConfig:
     val_data: str | None = None  # default: every 20th training episode is held out
     examples: str | None = None
     preset: str = "default"
-    steps: int = 2000
-    batch_size: int = 64
-    lr: float = 1e-3
-    warmup: int = 100
-    schedule: str = "cosine"
-    weight_decay: float = 0.0
-    ema: float = 0.999
-    grad_clip: float = 1.0
-    precision: str = "auto"
     encoder: str = "minilm"
-    seed: int = 0
-    log_every: int = 25
-    val_every: int = 250
     val_batches: int = 8
-    ckpt_every: int = 250
-    device: str = "auto"
-    check_replicas: bool = False  # each rank writes a digest of its final weights (to check DDP)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+    ema: float = 0.999
 
 
 #: Training presets: hyper-parameters that go with each network size.
