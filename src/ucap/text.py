@@ -113,6 +113,8 @@ class _MeanPoolEncoder:
             raise UcapError(
                 f"the {self.name} instruction encoder needs the 'transformers' package "
                 f"({e}); install it, or use the 'hash' encoder for tests") from e
+        transformers.utils.logging.set_verbosity_error()  # no "Loading weights" bar on every load
+        transformers.utils.logging.disable_progress_bar()
         try:
             tokenizer = transformers.AutoTokenizer.from_pretrained(
                 str(self.model_dir), local_files_only=True)
