@@ -319,10 +319,17 @@ def _controller_factory(args) -> tuple[str, object, dict]:
     """(method name, fresh-controller factory, config) from --planner/--ivd/--oracle-planner/--expert."""
     from ucap import agents as controllers
 
-    chosen = [m for m in ("planner", "expert", "oracle_planner") if getattr(args, m)]
+    chosen = [m for m in ("planner", "expert", "oracle_planner", "policy") if getattr(args, m)]
     if len(chosen) != 1:
-        raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, or --expert")
+        raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --policy DIR "
+                        "or --expert")
     config = {"sampler": args.sampler, "nfe": args.nfe, "snap": args.snap}
+    if args.policy:
+        from ucap.baselines import Policy, PolicyController
+        policy = Policy.load(args.policy)
+        config = {"policy": args.policy, "variant": policy.net.config.variant,
+                  "illegal_actions": "masked to the agent's legal actions"}
+        return "il-" + policy.net.config.variant, lambda: PolicyController(policy), config
     if args.expert:
         method, make = "expert", controllers.ExpertController
     else:
@@ -345,6 +352,18 @@ def _controller_factory(args) -> tuple[str, object, dict]:
         def make():
             return controllers.PlanningController(method, plan_frames, ivds, snap=args.snap)
     return method, make, config
+
+
+_IL_FLAGS = ("agent", "val_data", "steps", "batch_size", "lr", "warmup", "channels", "encoder", "precision", "seed",
+             "log_every", "val_every", "ckpt_every", "device")
+
+
+def cmd_train_il(args) -> None:
+    from ucap.baselines import ILTrainConfig, train_il
+
+    explicit = {k: getattr(args, k) for k in _IL_FLAGS if getattr(args, k) is not None}
+    print(train_il(ILTrainConfig(data=args.data, out=args.out, variant=args.variant, **explicit),
+                   resume=args.resume, progress=not args.quiet))
 
 
 def cmd_evaluate(args) -> None:
@@ -388,6 +407,7 @@ def cmd_render(args) -> None:
 def _add_method_options(p) -> None:
     p.add_argument("--planner", help="planner run directory (UCAP)")
     p.add_argument("--ivd", help="IVD directory (from `ucap train ivd --agent all`)")
+    p.add_argument("--policy", help="imitation-learning policy run directory (from `ucap train il`)")
     p.add_argument("--expert", action="store_true", help="the shortest-path expert")
     p.add_argument("--oracle-planner", action="store_true",
                    help="plan with the expert's true next 3 frames (validates the IVDs and the harness)")
@@ -428,7 +448,7 @@ def _add_evaluate_command(sub) -> None:
 
 
 def _add_train_commands(sub) -> None:
-    train = sub.add_parser("train", help="train models (planner, ivd)", description="Train ucap models.")
+    train = sub.add_parser("train", help="train models (planner, ivd, il)", description="Train ucap models.")
     tsub = train.add_subparsers(dest="train_command", required=True, parser_class=_Parser)
     p = tsub.add_parser("planner", help="train the EDM diffusion planner",
                         description=(
@@ -489,6 +509,33 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run(s) in --out")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train_ivd)
+
+    p = tsub.add_parser("il", help="train an imitation-learning baseline (sa, union or heads)",
+                        description=(
+                            "Train a BabyAI-style policy (conv + FiLM on the instruction + MLP) on every transition "
+                            "of a dataset: sa = one agent's own action space; union = all 19 primitives with the "
+                            "agent as input (its logits are masked to the agent's legal actions when acting); "
+                            "heads = a shared trunk with one head per agent."))
+    p.add_argument("--variant", required=True, choices=["sa", "union", "heads"])
+    p.add_argument("--data", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--agent", help="the agent of an sa policy (default: the only agent in the data)")
+    p.add_argument("--val-data", help="validation dataset (default: every 20th episode is held out)")
+    p.add_argument("--steps", type=_positive)
+    p.add_argument("--batch-size", type=_positive)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--warmup", type=_non_negative)
+    p.add_argument("--channels", type=_positive)
+    p.add_argument("--encoder", help="instruction encoder: minilm (default), t5-small:/local/dir, hash")
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"])
+    p.add_argument("--seed", type=_non_negative)
+    p.add_argument("--log-every", type=_positive)
+    p.add_argument("--val-every", type=_positive)
+    p.add_argument("--ckpt-every", type=_positive)
+    p.add_argument("--device")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train_il)
 
     p = sub.add_parser("sample", help="render a real start state and the planner's imagined next frames",
                        description="Plan from a real start state and save a PNG: the start and the planned frames "

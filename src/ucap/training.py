@@ -264,8 +264,11 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
         optimizer.step()
         with torch.no_grad():
+            decay = min(max(config.ema, 0.0), (1 + step) / (10 + step))  # EMA warm-up: early weights fade fast
             for p_ema, p in zip(ema.parameters(), model.parameters()):
-                p_ema.lerp_(p, 1.0 - max(config.ema, 0.0))
+                p_ema.lerp_(p, 1.0 - decay)
+            for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. batch-norm statistics
+                b_ema.copy_(b)
         losses.append(loss.item())
         done = step + 1
         bar.update(1)

@@ -1,0 +1,275 @@
+"""Imitation-learning baselines: BabyAI-style policies trained on expert transitions.
+
+A convolutional encoder of the grid, FiLM layers conditioned on the
+instruction embedding (the planner's encoder and cache), a global max pool
+and an MLP head. It works on any grid size (the reference hard-codes 8x8).
+Variants (REFERENCE.md section 7):
+
+* ``sa``: one policy per agent, over its own action space;
+* ``union``: one policy over all 19 primitives, with the agent given as input
+  (a one-hot over agent ids joined to the instruction for FiLM);
+* ``heads``: a shared trunk and one head per agent, over that agent's actions.
+
+Rule for ``union`` (decided here; the reference lets an illegal pick fall
+through as a no-op): a union policy acts with its logits *masked to the
+agent's legal actions*, so it always picks the best legal action.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ucap.data.store import open_dataset
+from ucap.data.windows import WindowLoader
+from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
+from ucap.errors import UcapError
+from ucap.planner.model import normalize
+from ucap.training import LoopConfig, Run, fit, load_checkpoint, resumable_batches
+
+CHECKPOINT_FORMAT = "ucap-il"
+VARIANTS = ("sa", "union", "heads")
+AGENT_SLOTS = 32  # size of the union policy's agent one-hot
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    variant: str
+    grid: tuple[int, int]
+    text_dim: int
+    agents: dict[str, tuple[int, ...]] = field(default_factory=dict)  # agent id (str) -> its actions
+    channels: int = 64
+    film_layers: int = 2
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        return cls(**{**d, "grid": tuple(d["grid"]), "agents": {k: tuple(v) for k, v in d["agents"].items()}})
+
+
+class _FiLM(nn.Module):
+    def __init__(self, channels: int, cond_dim: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.norm = nn.BatchNorm2d(channels)
+        self.film = nn.Linear(cond_dim, 2 * channels)
+
+    def forward(self, x, cond):
+        gamma, beta = self.film(cond).chunk(2, dim=1)
+        h = F.relu(self.conv1(x))
+        h = self.norm(self.conv2(h)) * gamma[:, :, None, None] + beta[:, :, None, None]
+        return x + F.relu(h)
+
+
+class PolicyNet(nn.Module):
+    """``(grid, instruction embedding, agent ids)`` -> logits (per head)."""
+
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        if config.variant not in VARIANTS:
+            raise UcapError(f"unknown variant {config.variant!r}; choose from {', '.join(VARIANTS)}")
+        self.config = config
+        c = config.channels
+        cond_dim = config.text_dim + (AGENT_SLOTS if config.variant == "union" else 0)
+        self.stem = nn.Sequential(nn.Conv2d(7, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU(),
+                                  nn.Conv2d(c, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU())
+        self.films = nn.ModuleList([_FiLM(c, cond_dim) for _ in range(config.film_layers)])
+        self.trunk = nn.Sequential(nn.Linear(c, c), nn.ReLU())
+        if config.variant == "union":
+            self.heads = nn.ModuleDict({"union": nn.Linear(c, NUM_PRIMITIVES)})
+        else:
+            self.heads = nn.ModuleDict({k: nn.Linear(c, len(v)) for k, v in config.agents.items()})
+
+    def features(self, frames: torch.Tensor, text: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
+        x = normalize(frames[:, None])[:, :, 0]                     # (B, 3, X, Y)
+        is_agent = (frames[..., 0] == 10)
+        pose = F.one_hot(frames[..., 2].long().clamp(0, 3), 4).float() * is_agent[..., None]
+        h = self.stem(torch.cat([x, pose.permute(0, 3, 1, 2)], dim=1))
+        cond = text
+        if self.config.variant == "union":
+            cond = torch.cat([text, F.one_hot(agents.long(), AGENT_SLOTS).float()], dim=1)
+        for film in self.films:
+            h = film(h, cond)
+        return self.trunk(h.amax(dim=(2, 3)))
+
+    def logits(self, features: torch.Tensor, head: str) -> torch.Tensor:
+        return self.heads[head](features)
+
+
+def head_of(config: PolicyConfig, agent_id: int) -> str:
+    return "union" if config.variant == "union" else str(agent_id)
+
+
+def legal_logits(config: PolicyConfig, logits: torch.Tensor, agent_id: int) -> tuple[torch.Tensor, tuple[int, ...]]:
+    """Logits over the agent's legal actions (and those action ids), whatever the variant."""
+    emb = get_embodiment(agent_id)
+    if config.variant == "union":
+        return logits[:, list(emb.actions)], emb.actions
+    return logits, config.agents[str(agent_id)]
+
+
+class Policy:
+    """A trained IL policy: ``act(frames, missions, agent)`` -> global primitive ids."""
+
+    def __init__(self, net: PolicyNet, missions: list[str], text: torch.Tensor, encoder: str, level: str):
+        self.net, self.level, self.encoder = net.eval(), level, encoder
+        self.row = {m: i for i, m in enumerate(missions)}
+        self.text = text
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Policy":
+        path = Path(path)
+        ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path, CHECKPOINT_FORMAT)
+        net = PolicyNet(PolicyConfig.from_dict(json.loads(ckpt["policy_config"])))
+        net.load_state_dict(ckpt["ema"])
+        return cls(net, list(ckpt["missions"]), ckpt["text"], ckpt["encoder"], ckpt["level"])
+
+    def _text(self, missions: list[str]) -> torch.Tensor:
+        unseen = [m for m in dict.fromkeys(missions) if m not in self.row]
+        if unseen:
+            from ucap.text import embed_missions
+            self.text = torch.cat([self.text, torch.from_numpy(embed_missions(self.encoder, unseen))])
+            self.row.update({m: len(self.row) + i for i, m in enumerate(unseen)})
+        return self.text[torch.tensor([self.row[m] for m in missions])]
+
+    @torch.no_grad()
+    def act(self, frames: np.ndarray, missions: list[str], agent) -> np.ndarray:
+        emb = get_embodiment(agent)
+        config = self.net.config
+        if config.variant != "union" and str(emb.id) not in config.agents:
+            raise UcapError(f"this {config.variant} policy has no head for agent {emb.name!r}; finetune it first")
+        frames_t = torch.as_tensor(np.asarray(frames))
+        agents = torch.full((len(frames),), emb.id)
+        feats = self.net.features(frames_t, self._text(missions), agents)
+        logits, actions = legal_logits(config, self.net.logits(feats, head_of(config, emb.id)), emb.id)
+        return np.asarray(actions)[logits.argmax(dim=1).numpy()]
+
+
+class PolicyController:
+    """Drives a batch of envs of one agent with an IL policy (same interface as :mod:`ucap.agents`)."""
+
+    name = "policy"
+
+    def __init__(self, policy: Policy):
+        self.policy = policy
+
+    def begin(self, envs, obs) -> None:
+        self.agent = envs[0].unwrapped.embodiment
+
+    def act(self, envs, obs, active) -> np.ndarray:
+        actions = np.full(len(envs), 6)
+        idx = np.flatnonzero(active)
+        if len(idx):
+            actions[idx] = self.policy.act(np.stack([obs[i]["image"] for i in idx]),
+                                           [obs[i]["mission"] for i in idx], self.agent)
+        return actions
+
+
+# --- training ---------------------------------------------------------------------------------
+
+@dataclass(kw_only=True)
+class ILTrainConfig(LoopConfig):
+    data: str
+    out: str
+    variant: str = "union"
+    agent: str | None = None          # sa: the agent (default: the only agent in the data)
+    val_data: str | None = None
+    encoder: str = "minilm"
+    channels: int = 64
+    steps: int = 2000
+    batch_size: int = 256
+    lr: float = 1e-3
+    warmup: int = 50
+    log_every: int = 50
+    val_batches: int = 8
+
+
+def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True, stop_at: int | None = None,
+             init: dict | None = None) -> Path:
+    """Train an IL policy on every transition of the data; ``init`` starts from another run's weights."""
+    from ucap.text import embed_missions
+
+    out = Path(config.out)
+    data = open_dataset(config.data)
+    val = open_dataset(config.val_data) if config.val_data else None
+    present = sorted(set(data.agents.tolist()))
+    if config.variant == "sa":
+        agent = get_embodiment(config.agent) if config.agent else get_embodiment(present[0])
+        if config.agent is None and len(present) > 1:
+            raise UcapError("an sa policy is for one agent: pass --agent (the data has several)")
+        present = [agent.id]
+    episodes = np.flatnonzero(np.isin(data.agents, present))
+    if not len(episodes):
+        raise UcapError("the dataset has no episodes of the requested agent")
+    held_out = None
+    if val is None:
+        val, held_out = data, episodes[::20]
+        episodes = np.setdiff1d(episodes, held_out)
+    missions = sorted(set(data.missions) | set(val.missions))
+    text = torch.from_numpy(embed_missions(config.encoder, missions))
+    row = {m: i for i, m in enumerate(missions)}
+    agents_table = {str(a): get_embodiment(a).actions for a in present}
+    if init is not None:
+        base = PolicyConfig.from_dict(json.loads(init["policy_config"]))
+        agents_table = {**base.agents, **agents_table}
+    policy_config = PolicyConfig(variant=config.variant, grid=tuple(data.grid), text_dim=text.shape[1],
+                                 agents=agents_table, channels=config.channels)
+    state = None
+    if (out / "last.pt").exists():
+        if not resume:
+            raise UcapError(f"{out} already holds a run; use --resume to continue it or choose another --out")
+        state = load_checkpoint(out / "last.pt", CHECKPOINT_FORMAT)
+        policy_config = PolicyConfig.from_dict(json.loads(state["policy_config"]))
+    torch.manual_seed(config.seed)  # the initial weights depend on the seed only
+    net = PolicyNet(policy_config)
+    if init is not None and state is None:
+        missing = net.load_state_dict(init["ema"], strict=False)
+        if missing.unexpected_keys:
+            raise UcapError(f"--from: weights do not fit this policy ({missing.unexpected_keys[:3]})")
+
+    def step_loss(model, batch, ds_missions):
+        frames = torch.as_tensor(batch["frames"][:, 0])
+        text_rows = text[torch.tensor([row[ds_missions[m]] for m in batch["mission"].tolist()])]
+        feats = model.features(frames, text_rows, torch.as_tensor(batch["agent"]))
+        total = 0.0
+        for a in np.unique(batch["agent"]).tolist():
+            pick = torch.as_tensor(batch["agent"] == a)
+            logits, actions = legal_logits(policy_config, model.logits(feats[pick], head_of(policy_config, a)), a)
+            local = {g: i for i, g in enumerate(actions)}
+            labels = torch.tensor([local[int(g)] for g in batch["actions"][pick.numpy(), 0]])
+            total = total + F.cross_entropy(logits.float(), labels, reduction="sum")
+        return total / len(frames)
+
+    def loss(model, batch, rng, gen):
+        return step_loss(model, batch, data.missions)
+
+    def batches(start_step):
+        return resumable_batches(lambda epoch: WindowLoader(data, batch_size=config.batch_size, window=2,
+                                                            episodes=episodes, every_start=True,
+                                                            seed=[config.seed, epoch]), start_step)
+
+    @torch.no_grad()
+    def validate(model, amp):
+        model.eval()
+        val_eps = held_out if held_out is not None else np.flatnonzero(np.isin(val.agents, present))
+        losses = []
+        for k, batch in enumerate(WindowLoader(val, batch_size=config.batch_size, window=2, episodes=val_eps,
+                                               every_start=True, seed=0, drop_last=False)):
+            if k >= config.val_batches:
+                break
+            losses.append(float(step_loss(model, batch, val.missions)))
+        model.train()
+        return {"val_loss": float(np.mean(losses))}
+
+    run = Run(kind=CHECKPOINT_FORMAT, out=out, model=net, loss=loss, batches=batches, validate=validate,
+              desc=f"train il {config.variant}", meta={
+                  "level": data.level, "grid": list(data.grid), "policy_config": json.dumps(asdict(policy_config)),
+                  "train_config": json.dumps(config.to_dict()), "missions": missions, "text": text,
+                  "encoder": config.encoder})
+    return fit(run, config, state=state, progress=progress, stop_at=stop_at)
