@@ -257,14 +257,44 @@ def _add_data_commands(sub) -> None:
     p.set_defaults(func=cmd_data_info)
 
 
-_TRAIN_FLAGS = ("val_data", "examples", "steps", "batch_size", "lr", "warmup", "schedule", "ema", "grad_clip",
-                "precision", "encoder", "seed", "log_every", "val_every", "val_batches", "ckpt_every", "device")
+#: Flags every training command shares (the fields of ucap.training.LoopConfig).
+_LOOP_FLAGS = ("steps", "batch_size", "lr", "warmup", "schedule", "ema", "grad_clip", "precision", "seed",
+               "log_every", "val_every", "ckpt_every", "device")
+
+
+def _add_loop_options(p) -> None:
+    """The options of the shared training loop; unset ones take the trainer's (or preset's) default."""
+    p.add_argument("--val-data", help="validation dataset (default: every 20th training episode is held out)")
+    p.add_argument("--steps", type=_positive, help="total optimisation steps of the run")
+    p.add_argument("--batch-size", type=_positive)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--warmup", type=_non_negative)
+    p.add_argument("--schedule", choices=["cosine", "constant"])
+    p.add_argument("--ema", type=float, help="EMA decay of the evaluation weights (0 = no EMA)")
+    p.add_argument("--grad-clip", type=float, help="gradient norm clip (0 = off)")
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"],
+                   help="auto: bf16 autocast where the CPU/GPU runs it fast, else fp32")
+    p.add_argument("--seed", type=_non_negative)
+    p.add_argument("--log-every", type=_positive)
+    p.add_argument("--val-every", type=_positive)
+    p.add_argument("--ckpt-every", type=_positive)
+    p.add_argument("--device", help="auto (default), cpu or cuda")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _explicit(args, extra: tuple[str, ...]) -> dict:
+    """The training options the user set (the rest keep the config's defaults)."""
+    return {k: getattr(args, k) for k in ("val_data", *_LOOP_FLAGS, *extra) if getattr(args, k, None) is not None}
+
+
+_TRAIN_EXTRA = ("examples", "encoder", "val_batches")
 
 
 def cmd_train_planner(args) -> None:
     from ucap.planner.train import TrainConfig, apply_preset, train_planner
 
-    explicit = {k: getattr(args, k) for k in _TRAIN_FLAGS if getattr(args, k) is not None}
+    explicit = _explicit(args, _TRAIN_EXTRA)
     config = apply_preset(TrainConfig(data=args.data, out=args.out, conditioning=args.conditioning,
                                       preset=args.preset, check_replicas=args.check_replicas, **explicit),
                           set(explicit))
@@ -298,14 +328,13 @@ def cmd_sample(args) -> None:
           "bottom row = start + the expert's true next frames")
 
 
-_IVD_FLAGS = ("val_data", "steps", "batch_size", "lr", "warmup", "channels", "blocks", "precision", "seed",
-              "log_every", "val_every", "ckpt_every", "device")
+_IVD_EXTRA = ("channels", "blocks")
 
 
 def cmd_train_ivd(args) -> None:
     from ucap.ivd import IVDTrainConfig, train_ivds
 
-    explicit = {k: getattr(args, k) for k in _IVD_FLAGS if getattr(args, k) is not None}
+    explicit = _explicit(args, _IVD_EXTRA)
     config = IVDTrainConfig(data=args.data, out=args.out, agent=args.agent, **explicit)
     runs = train_ivds(config, resume=args.resume, progress=not args.quiet)
     from ucap.ivd import IVD
@@ -354,14 +383,13 @@ def _controller_factory(args) -> tuple[str, object, dict]:
     return method, make, config
 
 
-_IL_FLAGS = ("agent", "val_data", "steps", "batch_size", "lr", "warmup", "channels", "encoder", "precision", "seed",
-             "log_every", "val_every", "ckpt_every", "device")
+_IL_EXTRA = ("agent", "channels", "encoder")
 
 
 def cmd_train_il(args) -> None:
     from ucap.baselines import ILTrainConfig, train_il
 
-    explicit = {k: getattr(args, k) for k in _IL_FLAGS if getattr(args, k) is not None}
+    explicit = _explicit(args, _IL_EXTRA)
     print(train_il(ILTrainConfig(data=args.data, out=args.out, variant=args.variant, **explicit),
                    resume=args.resume, progress=not args.quiet))
 
@@ -462,28 +490,12 @@ def _add_train_commands(sub) -> None:
                    choices=["none", "agent-id", "action-space", "example"], help="agent conditioning")
     p.add_argument("--preset", default="default", choices=["default", "reference", "tiny"],
                    help="network size and hyper-parameters: reference = the paper's (~6M parameters)")
-    p.add_argument("--val-data", help="validation dataset (default: every 20th training episode is held out)")
     p.add_argument("--examples", help="example trajectories (needed by --conditioning example)")
-    p.add_argument("--steps", type=_positive, help="total optimisation steps of the run")
-    p.add_argument("--batch-size", type=_positive)
-    p.add_argument("--lr", type=float)
-    p.add_argument("--warmup", type=_non_negative)
-    p.add_argument("--schedule", choices=["cosine", "constant"])
-    p.add_argument("--ema", type=float, help="EMA decay of the sampling weights (0 = no EMA)")
-    p.add_argument("--grad-clip", type=float, help="gradient norm clip (0 = off)")
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"],
-                   help="auto: bf16 autocast where the CPU/GPU runs it fast, else fp32")
     p.add_argument("--encoder", help="instruction encoder: minilm (default), t5-small:/local/dir, hash")
-    p.add_argument("--seed", type=_non_negative)
-    p.add_argument("--log-every", type=_positive)
-    p.add_argument("--val-every", type=_positive)
-    p.add_argument("--val-batches", type=_positive)
-    p.add_argument("--ckpt-every", type=_positive)
-    p.add_argument("--device", help="auto (default), cpu or cuda")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--val-batches", type=_positive, help="batches of the validation loss (default: 8)")
     p.add_argument("--check-replicas", action="store_true",
                    help="each process writes a digest of its final weights (checks that DDP replicas agree)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_loop_options(p)
     p.set_defaults(func=cmd_train_planner)
 
     p = tsub.add_parser("ivd", help="train inverse dynamics models (one per agent)",
@@ -493,21 +505,9 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--data", required=True, help="dataset (plain or pooled)")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--agent", default="all", help="agent name or id, or 'all' (every agent in the data)")
-    p.add_argument("--val-data", help="validation dataset (default: every 20th episode is held out)")
-    p.add_argument("--steps", type=_positive, help="total optimisation steps (default: 1500)")
-    p.add_argument("--batch-size", type=_positive, help="transitions per batch (default: 256)")
-    p.add_argument("--lr", type=float)
-    p.add_argument("--warmup", type=_non_negative)
     p.add_argument("--channels", type=_positive, help="convolution width (default: 128)")
     p.add_argument("--blocks", type=_positive, help="residual blocks (default: 1)")
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"])
-    p.add_argument("--seed", type=_non_negative)
-    p.add_argument("--log-every", type=_positive)
-    p.add_argument("--val-every", type=_positive)
-    p.add_argument("--ckpt-every", type=_positive)
-    p.add_argument("--device")
-    p.add_argument("--resume", action="store_true", help="continue the run(s) in --out")
-    p.add_argument("--quiet", action="store_true")
+    _add_loop_options(p)
     p.set_defaults(func=cmd_train_ivd)
 
     p = tsub.add_parser("il", help="train an imitation-learning baseline (sa, union or heads)",
@@ -520,21 +520,9 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--data", required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--agent", help="the agent of an sa policy (default: the only agent in the data)")
-    p.add_argument("--val-data", help="validation dataset (default: every 20th episode is held out)")
-    p.add_argument("--steps", type=_positive)
-    p.add_argument("--batch-size", type=_positive)
-    p.add_argument("--lr", type=float)
-    p.add_argument("--warmup", type=_non_negative)
-    p.add_argument("--channels", type=_positive)
+    p.add_argument("--channels", type=_positive, help="convolution width (default: 64)")
     p.add_argument("--encoder", help="instruction encoder: minilm (default), t5-small:/local/dir, hash")
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"])
-    p.add_argument("--seed", type=_non_negative)
-    p.add_argument("--log-every", type=_positive)
-    p.add_argument("--val-every", type=_positive)
-    p.add_argument("--ckpt-every", type=_positive)
-    p.add_argument("--device")
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--quiet", action="store_true")
+    _add_loop_options(p)
     p.set_defaults(func=cmd_train_il)
 
     p = sub.add_parser("sample", help="render a real start state and the planner's imagined next frames",
