@@ -96,3 +96,66 @@ def test_il_resume_and_errors(data, tmp_path):
         train_il(cfg, progress=False)
     with pytest.raises(UcapError, match="--agent"):
         train_il(_config(data, tmp_path / "sa", variant="sa"), progress=False)
+
+
+def test_finetuning_a_heads_policy_adds_only_the_new_agents_head(trained, tmp_path):
+    from ucap.finetune import finetune
+
+    lr_data = generate(GenerationConfig("goto-distractor", "left_right", 120, block_size=120),
+                       tmp_path / "left_right.zarr", workers=1)
+    out = finetune("il", trained["heads"], lr_data, "left_right", tmp_path / "ft", steps=40, progress=False)
+    before = load_checkpoint(trained["heads"] / "best.pt", "ucap-il")["ema"]
+    after = load_checkpoint(out / "best.pt", "ucap-il")["ema"]
+    new = str(get_embodiment("left_right").id)
+    assert f"heads.{new}.weight" in after and f"heads.{new}.weight" not in before
+    for key in before:
+        if key.startswith("heads."):  # the other agents' heads got no gradient
+            assert torch.equal(before[key], after[key]), key
+    assert not torch.equal(before["stem.0.weight"], after["stem.0.weight"])  # the trunk did learn
+    policy = Policy.load(out)
+    actions = policy.act(np.zeros((2, 8, 8, 3), np.uint8) + 1, ["go to the red ball"] * 2, "left_right")
+    assert set(actions.tolist()) <= get_embodiment("left_right").action_set
+    with pytest.raises(UcapError, match="no episodes of agent"):
+        finetune("il", trained["heads"], lr_data, "wsad", tmp_path / "ft2", steps=2, progress=False)
+
+
+def test_finetuning_a_planner(data, tmp_path):
+    from ucap.finetune import finetune
+    from ucap.planner.train import TrainConfig, load_checkpoint as load_planner, train_planner
+
+    pooled = train_planner(TrainConfig(data=str(data["pooled"]), out=str(tmp_path / "p"), preset="tiny", steps=3,
+                                       batch_size=16, encoder="hash", precision="fp32", ckpt_every=3),
+                           progress=False)
+    out = finetune("planner", pooled, data["paths"]["wsad"], "wsad", tmp_path / "pft", steps=3, progress=False)
+    a, b = load_planner(pooled / "best.pt"), load_planner(out / "best.pt")
+    assert a["planner_config"] == b["planner_config"]
+    assert any(not torch.equal(a["ema"][k], b["ema"][k]) for k in a["ema"])
+    with pytest.raises(UcapError, match="own dataset"):
+        finetune("planner", pooled, data["pooled"], "wsad", tmp_path / "pft2", steps=2, progress=False)
+
+
+def test_policy_works_on_the_maze_grid():
+    from ucap.baselines import PolicyConfig, PolicyNet
+
+    net = PolicyNet(PolicyConfig(variant="union", grid=(19, 19), text_dim=8, channels=8))
+    feats = net.features(torch.zeros(2, 19, 19, 3, dtype=torch.uint8) + 1, torch.zeros(2, 8), torch.tensor([0, 7]))
+    assert net.logits(feats, "union").shape == (2, 19)
+
+
+def test_torchrun_il_replicas_agree(data, tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "ucap.cli",
+           "train", "il", "--variant", "heads", "--data", str(data["pooled"]), "--out", str(out), "--encoder", "hash",
+           "--steps", "4", "--batch-size", "32", "--channels", "8", "--precision", "fp32", "--ckpt-every", "2",
+           "--val-every", "2", "--check-replicas", "--quiet"]
+    result = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                            timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    digests = sorted(out.glob("replica-*.sha256"))
+    assert len(digests) == 2 and digests[0].read_text() == digests[1].read_text()
+    assert json.loads((out / "config.json").read_text())["world_size"] == 2

@@ -31,7 +31,7 @@ from ucap.data.windows import WindowLoader
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
 from ucap.errors import UcapError
 from ucap.planner.model import normalize
-from ucap.training import LoopConfig, Run, fit, load_checkpoint, resumable_batches
+from ucap.training import LoopConfig, Run, fit, load_checkpoint, rank_and_world, resumable_batches
 
 CHECKPOINT_FORMAT = "ucap-il"
 VARIANTS = ("sa", "union", "heads")
@@ -100,6 +100,11 @@ class PolicyNet(nn.Module):
 
     def logits(self, features: torch.Tensor, head: str) -> torch.Tensor:
         return self.heads[head](features)
+
+    def forward(self, frames: torch.Tensor, text: torch.Tensor, agents: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Every head's logits for every sample (so DDP sees all parameters used)."""
+        features = self.features(frames, text, agents)
+        return {name: head(features) for name, head in self.heads.items()}
 
 
 def head_of(config: PolicyConfig, agent_id: int) -> str:
@@ -178,7 +183,7 @@ class ILTrainConfig(LoopConfig):
     data: str
     out: str
     variant: str = "union"
-    agent: str | None = None          # sa: the agent (default: the only agent in the data)
+    agent: str | None = None          # train on this agent's episodes only (sa default: the only agent)
     val_data: str | None = None
     encoder: str = "minilm"
     channels: int = 64
@@ -199,11 +204,10 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
     data = open_dataset(config.data)
     val = open_dataset(config.val_data) if config.val_data else None
     present = sorted(set(data.agents.tolist()))
-    if config.variant == "sa":
-        agent = get_embodiment(config.agent) if config.agent else get_embodiment(present[0])
-        if config.agent is None and len(present) > 1:
-            raise UcapError("an sa policy is for one agent: pass --agent (the data has several)")
-        present = [agent.id]
+    if config.variant == "sa" and config.agent is None and len(present) > 1:
+        raise UcapError("an sa policy is for one agent: pass --agent (the data has several)")
+    if config.agent is not None:  # train on that agent's episodes only
+        present = [get_embodiment(config.agent).id]
     episodes = np.flatnonzero(np.isin(data.agents, present))
     if not len(episodes):
         raise UcapError("the dataset has no episodes of the requested agent")
@@ -211,6 +215,8 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
     if val is None:
         val, held_out = data, episodes[::20]
         episodes = np.setdiff1d(episodes, held_out)
+    rank, world = rank_and_world()
+    episodes = episodes[rank::world]  # under torchrun each process trains on its own shard
     missions = sorted(set(data.missions) | set(val.missions))
     text = torch.from_numpy(embed_missions(config.encoder, missions))
     row = {m: i for i, m in enumerate(missions)}
@@ -236,11 +242,11 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
     def step_loss(model, batch, ds_missions):
         frames = torch.as_tensor(batch["frames"][:, 0])
         text_rows = text[torch.tensor([row[ds_missions[m]] for m in batch["mission"].tolist()])]
-        feats = model.features(frames, text_rows, torch.as_tensor(batch["agent"]))
+        outputs = model(frames, text_rows, torch.as_tensor(batch["agent"]))
         total = 0.0
         for a in np.unique(batch["agent"]).tolist():
             pick = torch.as_tensor(batch["agent"] == a)
-            logits, actions = legal_logits(policy_config, model.logits(feats[pick], head_of(policy_config, a)), a)
+            logits, actions = legal_logits(policy_config, outputs[head_of(policy_config, a)][pick], a)
             local = {g: i for i, g in enumerate(actions)}
             labels = torch.tensor([local[int(g)] for g in batch["actions"][pick.numpy(), 0]])
             total = total + F.cross_entropy(logits.float(), labels, reduction="sum")
@@ -252,7 +258,7 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
     def batches(start_step):
         return resumable_batches(lambda epoch: WindowLoader(data, batch_size=config.batch_size, window=2,
                                                             episodes=episodes, every_start=True,
-                                                            seed=[config.seed, epoch]), start_step)
+                                                            seed=[config.seed, rank, epoch]), start_step)
 
     @torch.no_grad()
     def validate(model, amp):

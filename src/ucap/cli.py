@@ -259,7 +259,7 @@ def _add_data_commands(sub) -> None:
 
 #: Flags every training command shares (the fields of ucap.training.LoopConfig).
 _LOOP_FLAGS = ("steps", "batch_size", "lr", "warmup", "schedule", "ema", "grad_clip", "precision", "seed",
-               "log_every", "val_every", "ckpt_every", "device")
+               "log_every", "val_every", "ckpt_every", "device", "check_replicas")
 
 
 def _add_loop_options(p) -> None:
@@ -280,6 +280,8 @@ def _add_loop_options(p) -> None:
     p.add_argument("--ckpt-every", type=_positive)
     p.add_argument("--device", help="auto (default), cpu or cuda")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--check-replicas", action="store_true",
+                   help="each process writes a digest of its final weights (checks that DDP replicas agree)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -296,8 +298,7 @@ def cmd_train_planner(args) -> None:
 
     explicit = _explicit(args, _TRAIN_EXTRA)
     config = apply_preset(TrainConfig(data=args.data, out=args.out, conditioning=args.conditioning,
-                                      preset=args.preset, check_replicas=args.check_replicas, **explicit),
-                          set(explicit))
+                                      preset=args.preset, **explicit), set(explicit))
     print(train_planner(config, resume=args.resume, progress=not args.quiet))
 
 
@@ -394,6 +395,13 @@ def cmd_train_il(args) -> None:
                    resume=args.resume, progress=not args.quiet))
 
 
+def cmd_finetune(args) -> None:
+    from ucap.finetune import finetune
+
+    print(finetune(args.kind, args.source, args.data, args.agent, args.out, steps=args.steps, preset=args.preset,
+                   progress=not args.quiet))
+
+
 def cmd_evaluate(args) -> None:
     from ucap.envs import get_level
     from ucap.evaluate import evaluate, write_report
@@ -447,6 +455,24 @@ def _add_method_options(p) -> None:
     p.add_argument("--budget", type=_positive, help="step budget (default: 18 on 8x8 levels, 102 in the maze)")
 
 
+def _add_finetune_command(sub) -> None:
+    p = sub.add_parser("finetune", help="continue training a pooled model on one agent's data",
+                       description=(
+                           "Finetune a pooled IL policy or planner on one (unseen) agent's own dataset, with the "
+                           "same budget for both (--preset). A heads policy gains a head for the agent; a planner "
+                           "also needs that agent's IVD (`ucap train ivd`)."))
+    p.add_argument("kind", choices=["il", "planner"])
+    p.add_argument("--from", dest="source", required=True, help="the pooled run directory (or checkpoint)")
+    p.add_argument("--data", required=True, help="the agent's training dataset")
+    p.add_argument("--agent", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--steps", type=_positive, help="finetuning steps (default: the preset's)")
+    p.add_argument("--preset", default="quick", choices=["demo", "quick", "paper"],
+                   help="finetuning budget: demo 200, quick 1000, paper 20000 steps")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_finetune)
+
+
 def _add_evaluate_command(sub) -> None:
     p = sub.add_parser("render", help="draw one episode and its plans as a GIF",
                        description="Run one episode with a method and save a GIF: at each step the real grid and "
@@ -493,8 +519,6 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--examples", help="example trajectories (needed by --conditioning example)")
     p.add_argument("--encoder", help="instruction encoder: minilm (default), t5-small:/local/dir, hash")
     p.add_argument("--val-batches", type=_positive, help="batches of the validation loss (default: 8)")
-    p.add_argument("--check-replicas", action="store_true",
-                   help="each process writes a digest of its final weights (checks that DDP replicas agree)")
     _add_loop_options(p)
     p.set_defaults(func=cmd_train_planner)
 
@@ -578,6 +602,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_data_commands(sub)
     _add_train_commands(sub)
     _add_evaluate_command(sub)
+    _add_finetune_command(sub)
     return parser
 
 

@@ -187,6 +187,12 @@ class Run:
     desc: str = "train"
 
 
+def rank_and_world() -> tuple[int, int]:
+    """This process's rank and the world size under torchrun (``0, 1`` otherwise), before any init."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return (int(os.environ.get("RANK", "0")), world) if world > 1 else (0, 1)
+
+
 def step_seed(seed: int, rank: int, step: int) -> int:
     """All randomness of one step comes from ``(seed, rank, step)``: resuming replays it exactly."""
     return (seed * 1_000_003 + rank * 7_919 + step) % (2 ** 63)
@@ -290,8 +296,8 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
                 dist.barrier()
     bar.close()
     logger.close()
-    if config.check_replicas:
-        digest = hashlib.sha256(b"".join(t.detach().cpu().numpy().tobytes() for t in model.state_dict().values()))
+    if config.check_replicas:  # parameters (what DDP keeps equal; batch-norm statistics stay per process)
+        digest = hashlib.sha256(b"".join(t.detach().cpu().numpy().tobytes() for t in model.parameters()))
         (out / f"replica-{ddp.rank}.sha256").write_text(digest.hexdigest())
     if ddp.world > 1:
         dist.barrier()

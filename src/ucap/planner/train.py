@@ -23,7 +23,6 @@ and only rank 0 writes checkpoints and logs.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -34,7 +33,7 @@ from ucap.data.examples import pad_front
 from ucap.data.store import Dataset, open_dataset
 from ucap.data.windows import WindowLoader
 from ucap.errors import UcapError
-from ucap.training import LoopConfig, Run, fit, resumable_batches
+from ucap.training import LoopConfig, Run, fit, rank_and_world, resumable_batches
 from ucap.training import load_checkpoint as _load_checkpoint
 from ucap.planner.model import (
     UNET_PRESETS,
@@ -161,11 +160,12 @@ def validation_loss(denoiser, ds: Dataset, conditioner: Conditioner, config: Tra
 
 
 def train_planner(config: TrainConfig, resume: bool = False, progress: bool = True,
-                  stop_at: int | None = None) -> Path:
+                  stop_at: int | None = None, init: dict | None = None) -> Path:
     """Train (or, with ``resume``, continue) a planner run; returns the run directory.
 
     ``stop_at`` ends this call early at that step, with a checkpoint, as an
-    interruption would (the run is still ``config.steps`` long).
+    interruption would (the run is still ``config.steps`` long). ``init`` (a
+    planner checkpoint) starts from its EMA weights and network: finetuning.
     """
     out = Path(config.out)
     data = open_dataset(config.data)
@@ -190,7 +190,12 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
 
     missions = sorted(set(data.missions) | set(val.missions if val else []))
     texts = text_table(config.encoder, missions)
-    if state is None:
+    if state is None and init is not None:
+        planner_config = PlannerConfig.from_dict(json.loads(init["planner_config"]))
+        if list(planner_config.grid) != list(data.grid) or planner_config.text_dim != texts.shape[1]:
+            raise UcapError(f"--from: the planner is for a {planner_config.grid} grid with {planner_config.text_dim}-d "
+                            f"instructions, the data is {data.grid} with {texts.shape[1]}-d ({config.encoder})")
+    elif state is None:
         planner_config = PlannerConfig(grid=tuple(data.grid), conditioning=config.conditioning,
                                        text_dim=texts.shape[1], unet=net_config)
     examples = {}
@@ -206,7 +211,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
         val, held_out = data, np.arange(0, data.num_episodes, 20)
     train_episodes = np.setdiff1d(np.arange(data.num_episodes), held_out) if held_out is not None \
         else np.arange(data.num_episodes)
-    rank, world = _rank_and_world()
+    rank, world = rank_and_world()
     episodes = train_episodes[rank::world]
     if len(episodes) < config.batch_size:
         raise UcapError(f"the dataset has fewer episodes ({len(episodes)}) than one batch ({config.batch_size})")
@@ -225,7 +230,10 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
         return {"val_loss": validation_loss(ema, val, conditioner, config, ema_device(ema), amp, held_out)}
 
     torch.manual_seed(config.seed)
-    run = Run(kind=CHECKPOINT_FORMAT, out=out, model=build_denoiser(planner_config), loss=loss, batches=batches,
+    model = build_denoiser(planner_config)
+    if init is not None and state is None:
+        model.load_state_dict(init["ema"])
+    run = Run(kind=CHECKPOINT_FORMAT, out=out, model=model, loss=loss, batches=batches,
               validate=validate if val is not None else None, desc="train planner", meta={
                   "level": data.level, "grid": list(data.grid), "planner": planner_config.to_dict(),
                   "planner_config": json.dumps(planner_config.to_dict()),
@@ -238,6 +246,3 @@ def ema_device(module: torch.nn.Module) -> torch.device:
     return next(module.parameters()).device
 
 
-def _rank_and_world() -> tuple[int, int]:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    return (int(os.environ.get("RANK", "0")), world) if world > 1 else (0, 1)

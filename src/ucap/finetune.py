@@ -1,0 +1,61 @@
+"""Finetuning pooled models on one (unseen) agent's own data: the paper's protocol for agents 6 and 7.
+
+The same data and the same budget for IL and UCAP, so the comparison is fair:
+a finetuning run continues from a pooled model's weights on the target
+agent's training dataset for the preset's number of steps (REFERENCE.md
+section 7). For the planner the agent also needs its own IVD (trained on
+that same dataset, ``ucap train ivd``). A ``heads`` policy gains a new head
+for the agent (the other heads receive no gradient); a ``union`` policy uses
+the agent's slot of its agent input.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import fields
+from pathlib import Path
+
+from ucap.embodiments import get_embodiment
+from ucap.errors import UcapError
+from ucap.training import load_checkpoint
+
+#: Finetuning steps per preset, the same for IL and the planner (on the agent's ``<agent>-train`` data).
+FINETUNE_STEPS = {"demo": 200, "quick": 1000, "paper": 20000}
+
+
+def _best(path: str | Path) -> Path:
+    path = Path(path)
+    return path / "best.pt" if path.is_dir() else path
+
+
+def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | Path, steps: int | None = None,
+             preset: str = "quick", progress: bool = True) -> Path:
+    """Continue training the model at ``source`` on ``agent``'s episodes of ``data`` into ``out``."""
+    if preset not in FINETUNE_STEPS:
+        raise UcapError(f"unknown finetuning preset {preset!r}; known: {', '.join(FINETUNE_STEPS)}")
+    steps = steps or FINETUNE_STEPS[preset]
+    emb = get_embodiment(agent)
+    from ucap.data import open_dataset
+    if emb.id not in set(open_dataset(data).agents.tolist()):
+        raise UcapError(f"{data} has no episodes of agent {emb.name!r}; finetune on the agent's own dataset")
+    if kind == "il":
+        from ucap.baselines import CHECKPOINT_FORMAT, ILTrainConfig, train_il
+        init = load_checkpoint(_best(source), CHECKPOINT_FORMAT)
+        saved = json.loads(init["train_config"])
+        if saved["variant"] == "sa" and saved.get("agent") not in (None, emb.name):
+            raise UcapError("an sa policy has its own agent's action space: finetune a union or heads policy")
+        keep = {f.name for f in fields(ILTrainConfig)} - {"data", "out", "steps", "val_data", "agent", "warmup"}
+        config = ILTrainConfig(**{k: v for k, v in saved.items() if k in keep}, data=str(data), out=str(out),
+                               steps=steps, agent=emb.name, warmup=0)
+        return train_il(config, progress=progress, init=init)
+    if kind == "planner":
+        from ucap.planner.train import CHECKPOINT_FORMAT, TrainConfig, train_planner
+        if set(open_dataset(data).agents.tolist()) != {emb.id}:
+            raise UcapError(f"finetune the planner on {emb.name}'s own dataset (this one has other agents too)")
+        init = load_checkpoint(_best(source), CHECKPOINT_FORMAT)
+        saved = json.loads(init["train_config"])
+        keep = {f.name for f in fields(TrainConfig)} - {"data", "out", "steps", "val_data", "warmup"}
+        config = TrainConfig(**{k: v for k, v in saved.items() if k in keep}, data=str(data), out=str(out),
+                             steps=steps, warmup=0)
+        return train_planner(config, progress=progress, init=init)
+    raise UcapError(f"unknown model kind {kind!r}: use il or planner")
