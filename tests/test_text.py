@@ -266,3 +266,15 @@ def test_persistent_cache_dir_and_concurrent_writers_merge(tmp_path, monkeypatch
     assert sorted(EmbeddingCache.persistent(enc).table(["a", "b"])[0]) == ["a", "b"] and enc.calls == []
     odd = cache_file_for("t5-small:/some/dir with spaces/../t5")
     assert odd.parent == tmp_path / "cache" and "/" not in odd.name and " " not in odd.name
+
+
+def test_mission_table_embeds_unseen_missions_once():
+    from ucap.text import MissionTable, get_encoder
+
+    table = MissionTable("hash", ["go to the red ball", "go to a red ball"])
+    assert table.dim == get_encoder("hash").dim and len(table.missions) == 2
+    vectors = table.lookup(["go to a red ball", "go to the grey key", "go to the grey key"])
+    assert len(table.missions) == 3 and table.missions[-1] == "go to the grey key"
+    assert np.array_equal(vectors[1], vectors[2])
+    assert np.array_equal(vectors[0], table.vectors[1])
+    assert np.allclose(vectors[1], get_encoder("hash").encode(["go to the grey key"])[0])

@@ -31,6 +31,7 @@ from ucap.data.windows import WindowLoader
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
 from ucap.errors import UcapError
 from ucap.planner.model import normalize
+from ucap.text import MissionTable
 from ucap.training import LoopConfig, Run, fit, load_checkpoint, rank_and_world, resumable_batches
 
 CHECKPOINT_FORMAT = "ucap-il"
@@ -122,10 +123,8 @@ def legal_logits(config: PolicyConfig, logits: torch.Tensor, agent_id: int) -> t
 class Policy:
     """A trained IL policy: ``act(frames, missions, agent)`` -> global primitive ids."""
 
-    def __init__(self, net: PolicyNet, missions: list[str], text: torch.Tensor, encoder: str, level: str):
-        self.net, self.level, self.encoder = net.eval(), level, encoder
-        self.row = {m: i for i, m in enumerate(missions)}
-        self.text = text
+    def __init__(self, net: PolicyNet, text: MissionTable, level: str):
+        self.net, self.text, self.level = net.eval(), text, level
 
     @classmethod
     def load(cls, path: str | Path) -> "Policy":
@@ -133,15 +132,7 @@ class Policy:
         ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path, CHECKPOINT_FORMAT)
         net = PolicyNet(PolicyConfig.from_dict(json.loads(ckpt["policy_config"])))
         net.load_state_dict(ckpt["ema"])
-        return cls(net, list(ckpt["missions"]), ckpt["text"], ckpt["encoder"], ckpt["level"])
-
-    def _text(self, missions: list[str]) -> torch.Tensor:
-        unseen = [m for m in dict.fromkeys(missions) if m not in self.row]
-        if unseen:
-            from ucap.text import embed_missions
-            self.text = torch.cat([self.text, torch.from_numpy(embed_missions(self.encoder, unseen))])
-            self.row.update({m: len(self.row) + i for i, m in enumerate(unseen)})
-        return self.text[torch.tensor([self.row[m] for m in missions])]
+        return cls(net, MissionTable(ckpt["encoder"], list(ckpt["missions"]), ckpt["text"].numpy()), ckpt["level"])
 
     @torch.no_grad()
     def act(self, frames: np.ndarray, missions: list[str], agent) -> np.ndarray:
@@ -151,7 +142,7 @@ class Policy:
             raise UcapError(f"this {config.variant} policy has no head for agent {emb.name!r}; finetune it first")
         frames_t = torch.as_tensor(np.asarray(frames))
         agents = torch.full((len(frames),), emb.id)
-        feats = self.net.features(frames_t, self._text(missions), agents)
+        feats = self.net.features(frames_t, torch.from_numpy(self.text.lookup(missions)), agents)
         logits, actions = legal_logits(config, self.net.logits(feats, head_of(config, emb.id)), emb.id)
         return np.asarray(actions)[logits.argmax(dim=1).numpy()]
 
@@ -198,8 +189,6 @@ class ILTrainConfig(LoopConfig):
 def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True, stop_at: int | None = None,
              init: dict | None = None) -> Path:
     """Train an IL policy on every transition of the data; ``init`` starts from another run's weights."""
-    from ucap.text import embed_missions
-
     out = Path(config.out)
     data = open_dataset(config.data)
     val = open_dataset(config.val_data) if config.val_data else None
@@ -218,13 +207,12 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
     rank, world = rank_and_world()
     episodes = episodes[rank::world]  # under torchrun each process trains on its own shard
     missions = sorted(set(data.missions) | set(val.missions))
-    text = torch.from_numpy(embed_missions(config.encoder, missions))
-    row = {m: i for i, m in enumerate(missions)}
+    text = MissionTable(config.encoder, missions)
     agents_table = {str(a): get_embodiment(a).actions for a in present}
     if init is not None:
         base = PolicyConfig.from_dict(json.loads(init["policy_config"]))
         agents_table = {**base.agents, **agents_table}
-    policy_config = PolicyConfig(variant=config.variant, grid=tuple(data.grid), text_dim=text.shape[1],
+    policy_config = PolicyConfig(variant=config.variant, grid=tuple(data.grid), text_dim=text.dim,
                                  agents=agents_table, channels=config.channels)
     state = None
     if (out / "last.pt").exists():
@@ -241,7 +229,7 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
 
     def step_loss(model, batch, ds_missions):
         frames = torch.as_tensor(batch["frames"][:, 0])
-        text_rows = text[torch.tensor([row[ds_missions[m]] for m in batch["mission"].tolist()])]
+        text_rows = torch.from_numpy(text.lookup([ds_missions[m] for m in batch["mission"].tolist()]))
         outputs = model(frames, text_rows, torch.as_tensor(batch["agent"]))
         total = 0.0
         for a in np.unique(batch["agent"]).tolist():
@@ -276,6 +264,6 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
     run = Run(kind=CHECKPOINT_FORMAT, out=out, model=net, loss=loss, batches=batches, validate=validate,
               desc=f"train il {config.variant}", meta={
                   "level": data.level, "grid": list(data.grid), "policy_config": json.dumps(asdict(policy_config)),
-                  "train_config": json.dumps(config.to_dict()), "missions": missions, "text": text,
+                  "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(text.vectors),
                   "encoder": config.encoder})
     return fit(run, config, state=state, progress=progress, stop_at=stop_at)

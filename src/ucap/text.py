@@ -389,3 +389,32 @@ def embed_missions(spec: str, missions: list[str]) -> np.ndarray:
     if len(cache) > known:
         cache.save()
     return vectors
+
+
+class MissionTable:
+    """Instruction embeddings looked up by mission string, as every model needs them.
+
+    Built from a vocabulary (embedded once, through the on-disk cache) or from
+    the vectors stored in a checkpoint; a mission never seen before is
+    embedded on first use and kept, so evaluation works on new instructions.
+    """
+
+    def __init__(self, encoder: str, missions: list[str], vectors: np.ndarray | None = None):
+        self.encoder = encoder
+        self.missions = list(missions)
+        self.vectors = np.asarray(embed_missions(encoder, self.missions) if vectors is None else vectors,
+                                  dtype=np.float32)
+        self.row = {m: i for i, m in enumerate(self.missions)}
+
+    @property
+    def dim(self) -> int:
+        return self.vectors.shape[1]
+
+    def lookup(self, missions: list[str]) -> np.ndarray:
+        """``(len(missions), dim)`` embeddings."""
+        unseen = [m for m in dict.fromkeys(missions) if m not in self.row]
+        if unseen:
+            self.vectors = np.concatenate([self.vectors, embed_missions(self.encoder, unseen)])
+            self.row.update({m: len(self.missions) + i for i, m in enumerate(unseen)})
+            self.missions += unseen
+        return self.vectors[[self.row[m] for m in missions]]

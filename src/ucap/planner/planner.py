@@ -16,6 +16,7 @@ import torch
 from ucap.errors import UcapError
 from ucap.planner.edm import sample
 from ucap.planner.model import PlannerConfig, agent_condition, build_denoiser, denormalize, normalize
+from ucap.text import MissionTable
 from ucap.planner.train import Conditioner, load_checkpoint, load_examples
 
 
@@ -43,22 +44,10 @@ class Planner:
             if not source:
                 raise UcapError("this planner is example-conditioned: pass --examples PATH")
             bank = load_examples(source, config.example_frames)
-        conditioner = Conditioner(config, list(ckpt["missions"]), ckpt["text"], bank, ckpt["encoder"])
+        conditioner = Conditioner(config, MissionTable(ckpt["encoder"], list(ckpt["missions"]), ckpt["text"].numpy()),
+                                  bank)
         device = torch.device(device)
         return cls(denoiser.to(device), config, conditioner, ckpt["level"], device)
-
-    def _text(self, missions: list[str]) -> torch.Tensor:
-        """Instruction embeddings; instructions unseen in training are embedded (once) on the fly."""
-        unseen = [m for m in dict.fromkeys(missions) if m not in self.conditioner.row]
-        if unseen:
-            from ucap.text import EmbeddingCache, get_encoder
-
-            extra = torch.from_numpy(EmbeddingCache(get_encoder(self.conditioner.encoder)).embed(unseen))
-            self.conditioner.text_table = torch.cat([self.conditioner.text_table, extra])
-            self.conditioner.missions = self.conditioner.missions + unseen
-            self.conditioner.row.update({m: len(self.conditioner.row) + i for i, m in enumerate(unseen)})
-        rows = torch.tensor([self.conditioner.row[m] for m in missions])
-        return self.conditioner.text_table[rows]
 
     @torch.no_grad()
     def plan(self, frames: np.ndarray, missions: list[str], agents, sampler: str = "heun",
@@ -67,7 +56,7 @@ class Planner:
         frames = np.asarray(frames)
         if tuple(frames.shape[1:3]) != tuple(self.config.grid):
             raise UcapError(f"this planner is for {self.config.grid} grids, got {frames.shape[1:3]}")
-        cond = {"x0": normalize(frames[:, None])[:, :, 0].to(self.device), "text": self._text(missions).to(self.device)}
+        cond = {"x0": normalize(frames[:, None])[:, :, 0].to(self.device), "text": torch.from_numpy(self.conditioner.text.lookup(missions)).to(self.device)}
         agent = agent_condition(self.config, agents)
         if agent is not None:
             cond["agent"] = agent.to(self.device)

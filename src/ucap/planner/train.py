@@ -33,6 +33,7 @@ from ucap.data.examples import pad_front
 from ucap.data.store import Dataset, open_dataset
 from ucap.data.windows import WindowLoader
 from ucap.errors import UcapError
+from ucap.text import MissionTable
 from ucap.training import LoopConfig, Run, fit, rank_and_world, resumable_batches
 from ucap.training import load_checkpoint as _load_checkpoint
 from ucap.planner.model import (
@@ -87,19 +88,14 @@ class Conditioner:
     """Turns a batch of windows into the network's conditioning inputs."""
 
     config: PlannerConfig
-    missions: list[str]
-    text_table: torch.Tensor                    # (num_missions, text_dim), rows in ``missions`` order
+    text: MissionTable
     examples: dict[int, np.ndarray] = field(default_factory=dict)  # agent id -> (K, E, X, Y, 3) uint8
-    encoder: str = "minilm"                     # to embed instructions unseen in training
-
-    def __post_init__(self):
-        self.row = {m: i for i, m in enumerate(self.missions)}
 
     def __call__(self, batch: dict, vocabulary: list[str], rng: np.random.Generator | None,
                  device: torch.device) -> dict:
         """``batch["mission"]`` indexes ``vocabulary`` (the dataset's missions)."""
-        rows = torch.tensor([self.row[vocabulary[m]] for m in np.asarray(batch["mission"]).tolist()])
-        cond = {"x0": normalize(batch["frames"][:, :1])[:, :, 0].to(device), "text": self.text_table[rows].to(device)}
+        text = self.text.lookup([vocabulary[m] for m in np.asarray(batch["mission"]).tolist()])
+        cond = {"x0": normalize(batch["frames"][:, :1])[:, :, 0].to(device), "text": torch.from_numpy(text).to(device)}
         agent = agent_condition(self.config, batch["agent"])
         if agent is not None:
             cond["agent"] = agent.to(device)
@@ -125,12 +121,6 @@ def load_examples(path: str, length: int) -> dict[int, np.ndarray]:
         ep = ds.episode(i)
         bank.setdefault(ep["agent"], []).append(pad_front(ep["frames"], length))
     return {a: np.stack(v) for a, v in bank.items()}
-
-
-def text_table(encoder_spec: str, missions: list[str]) -> torch.Tensor:
-    from ucap.text import embed_missions
-
-    return torch.from_numpy(embed_missions(encoder_spec, missions))
 
 
 # --- the training loop --------------------------------------------------------------------
@@ -189,21 +179,21 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
         raise UcapError(f"{out} already holds a run; use --resume to continue it or choose another --out")
 
     missions = sorted(set(data.missions) | set(val.missions if val else []))
-    texts = text_table(config.encoder, missions)
+    texts = MissionTable(config.encoder, missions)
     if state is None and init is not None:
         planner_config = PlannerConfig.from_dict(json.loads(init["planner_config"]))
-        if list(planner_config.grid) != list(data.grid) or planner_config.text_dim != texts.shape[1]:
+        if list(planner_config.grid) != list(data.grid) or planner_config.text_dim != texts.dim:
             raise UcapError(f"--from: the planner is for a {planner_config.grid} grid with {planner_config.text_dim}-d "
-                            f"instructions, the data is {data.grid} with {texts.shape[1]}-d ({config.encoder})")
+                            f"instructions, the data is {data.grid} with {texts.dim}-d ({config.encoder})")
     elif state is None:
         planner_config = PlannerConfig(grid=tuple(data.grid), conditioning=config.conditioning,
-                                       text_dim=texts.shape[1], unet=net_config)
+                                       text_dim=texts.dim, unet=net_config)
     examples = {}
     if planner_config.conditioning == "example":
         if not config.examples:
             raise UcapError("--conditioning example needs --examples PATH (see `ucap data examples`)")
         examples = load_examples(config.examples, planner_config.example_frames)
-    conditioner = Conditioner(planner_config, missions, texts, examples, config.encoder)
+    conditioner = Conditioner(planner_config, texts, examples)
 
     # Without --val-data, every 20th episode is held out for the validation loss.
     held_out = None
@@ -237,7 +227,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
               validate=validate if val is not None else None, desc="train planner", meta={
                   "level": data.level, "grid": list(data.grid), "planner": planner_config.to_dict(),
                   "planner_config": json.dumps(planner_config.to_dict()),
-                  "train_config": json.dumps(config.to_dict()), "missions": missions, "text": texts,
+                  "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(texts.vectors),
                   "encoder": config.encoder})
     return fit(run, config, state=state, progress=progress, stop_at=stop_at)
 
