@@ -20,8 +20,9 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
+# The main job: the whole Table 1 pipeline at demo scale (about 10 minutes on 2 CPU cores), printed at the end.
 demo: $(VENV)/.installed
-	$(VENV)/bin/ucap expert --level all --agent all --episodes 200
+	$(VENV)/bin/ucap reproduce table1 --level goto-distractor --preset demo --workers 2 --out results/demo
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q

@@ -74,14 +74,18 @@ def test_each_agent_gets_only_its_own_actions(trained, data, variant):
         assert set(actions.tolist()) <= get_embodiment(name).action_set
 
 
-def test_heads_policy_refuses_an_agent_without_a_head(trained):
+def test_heads_policy_borrows_the_closest_head_for_an_unseen_agent(trained):
+    from ucap.baselines import borrowed_head
     policy = Policy.load(trained["heads"])
-    with pytest.raises(UcapError, match="no head"):
-        policy.act(np.zeros((1, 8, 8, 3), np.uint8), ["go to the red ball"], "left_right")
+    unseen = get_embodiment("left_right")  # not among the trained agents
+    head = borrowed_head(policy.net.config, unseen)
+    shared = {h: len(set(a) & unseen.action_set) for h, a in policy.net.config.agents.items()}
+    assert shared[head] == max(shared.values())
+    frames = np.zeros((4, 8, 8, 3), np.uint8) + 1
+    assert set(policy.act(frames, ["go to the red ball"] * 4, unseen).tolist()) <= unseen.action_set
     # The union policy accepts any agent (masked to its legal actions).
     union = Policy.load(trained["union"])
-    assert union.act(np.zeros((1, 8, 8, 3), np.uint8) + 1, ["go to the red ball"], "left_right")[0] in \
-        get_embodiment("left_right").action_set
+    assert union.act(frames[:1], ["go to the red ball"], "left_right")[0] in get_embodiment("left_right").action_set
 
 
 def test_il_resume_and_errors(data, tmp_path):

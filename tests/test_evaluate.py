@@ -41,7 +41,7 @@ def test_frame_dynamics_match_the_environment(level, paper_agent):
             predicted = plans.step_frame(before, action)
             obs, _, terminated, _, _ = env.step(action)
             if predicted is not None:
-                assert plans._same_ignoring_hidden(predicted, obs["image"]), (seed, t, action)
+                assert plans.same_ignoring_hidden(predicted, obs["image"]), (seed, t, action)
                 assert plans.feasible(before, obs["image"], emb) or action in (3, 4)
                 checked += 1
             if terminated:

@@ -47,16 +47,20 @@ def _config(datasets, out, **overrides):
 
 @pytest.mark.parametrize("conditioning", ["none", "agent-id", "action-space", "example"])
 @pytest.mark.parametrize("grid", [(8, 8), (19, 19)])
-def test_forward_backward_shapes(conditioning, grid):
-    config = PlannerConfig(grid=grid, conditioning=conditioning, unet=UNET_PRESETS["tiny"], text_dim=16)
+@pytest.mark.parametrize("codec,layout", [("raw", "time"), ("field", "stacked"), ("onehot", "time")])
+def test_forward_backward_shapes(conditioning, grid, codec, layout):
+    from ucap.planner.codec import get_codec
+    config = PlannerConfig(grid=grid, conditioning=conditioning, unet=UNET_PRESETS["tiny"], text_dim=16,
+                           codec=codec, layout=layout)
+    c = get_codec(codec)
     denoiser = build_denoiser(config)
-    x = torch.randn(2, 3, 3, *grid)
-    cond = {"x0": torch.randn(2, 3, *grid), "text": torch.randn(2, 16)}
+    x = torch.randn(2, c.channels, 3, *grid)
+    cond = {"x0": torch.randn(2, c.context_channels, *grid), "text": torch.randn(2, 16)}
     agent = agent_condition(config, [0, 7])
     if agent is not None:
         cond["agent"] = agent
     if conditioning == "example":
-        cond["example"] = torch.randn(2, 3, 10, *grid)
+        cond["example"] = torch.randn(2, c.channels, 10, *grid)
     out = denoiser(x, torch.tensor([0.1, 5.0]), **cond)
     assert out.shape == x.shape and torch.isfinite(out).all()
     out.square().mean().backward()

@@ -12,7 +12,10 @@ Variants (REFERENCE.md section 7):
 
 Rule for ``union`` (decided here; the reference lets an illegal pick fall
 through as a no-op): a union policy acts with its logits *masked to the
-agent's legal actions*, so it always picks the best legal action.
+agent's legal actions*, so it always picks the best legal action. A
+``heads`` policy asked to act for an agent it has no head for (an unseen
+agent, before finetuning) borrows the head of the training agent that shares
+most legal actions with it, masked to the shared actions.
 """
 
 from __future__ import annotations
@@ -138,13 +141,31 @@ class Policy:
     def act(self, frames: np.ndarray, missions: list[str], agent) -> np.ndarray:
         emb = get_embodiment(agent)
         config = self.net.config
-        if config.variant != "union" and str(emb.id) not in config.agents:
-            raise UcapError(f"this {config.variant} policy has no head for agent {emb.name!r}; finetune it first")
+        head = head_of(config, emb.id)
+        if config.variant == "sa" and str(emb.id) not in config.agents:
+            raise UcapError(f"this sa policy is for another agent, not {emb.name!r}")
+        if config.variant == "heads" and head not in config.agents:
+            head = borrowed_head(config, emb)
         frames_t = torch.as_tensor(np.asarray(frames))
         agents = torch.full((len(frames),), emb.id)
         feats = self.net.features(frames_t, torch.from_numpy(self.text.lookup(missions)), agents)
-        logits, actions = legal_logits(config, self.net.logits(feats, head_of(config, emb.id)), emb.id)
+        logits = self.net.logits(feats, head)
+        if head == head_of(config, emb.id):
+            logits, actions = legal_logits(config, logits, emb.id)
+        else:  # a borrowed head: only the actions the agent also has
+            actions = config.agents[head]
+            logits = logits.masked_fill(~torch.tensor([a in emb.actions for a in actions]), -torch.inf)
         return np.asarray(actions)[logits.argmax(dim=1).numpy()]
+
+
+def borrowed_head(config: PolicyConfig, emb) -> str:
+    """The head a heads policy acts with for an agent it has no head for (before finetuning): the
+    training agent's head that shares most legal actions with it, masked to those actions."""
+    shared = {h: len(set(acts) & set(emb.actions)) for h, acts in config.agents.items()}
+    head = max(shared, key=lambda h: (shared[h], -int(h)))
+    if shared[head] == 0:
+        raise UcapError(f"this heads policy shares no action with agent {emb.name!r}; finetune it first")
+    return head
 
 
 class PolicyController:

@@ -259,7 +259,7 @@ def _add_data_commands(sub) -> None:
 
 #: Flags every training command shares (the fields of ucap.training.LoopConfig).
 _LOOP_FLAGS = ("steps", "batch_size", "lr", "warmup", "schedule", "ema", "grad_clip", "precision", "seed",
-               "log_every", "val_every", "ckpt_every", "device", "check_replicas")
+               "log_every", "val_every", "ckpt_every", "device", "check_replicas", "max_minutes", "snapshot_minutes")
 
 
 def _add_loop_options(p) -> None:
@@ -280,9 +280,23 @@ def _add_loop_options(p) -> None:
     p.add_argument("--ckpt-every", type=_positive)
     p.add_argument("--device", help="auto (default), cpu or cuda")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this many minutes of training")
+    p.add_argument("--snapshot-minutes", type=_minutes_list,
+                   help="comma list of training minutes at which to also save the sampling weights as "
+                        "OUT/snapshot-<m>min.pt (learning curves), e.g. 5,10,20,30")
     p.add_argument("--check-replicas", action="store_true",
                    help="each process writes a digest of its final weights (checks that DDP replicas agree)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _minutes_list(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a comma list of minutes, got {text!r}") from None
+    if any(v <= 0 for v in values):
+        raise argparse.ArgumentTypeError("minutes must be positive")
+    return values
 
 
 def _explicit(args, extra: tuple[str, ...]) -> dict:
@@ -290,7 +304,7 @@ def _explicit(args, extra: tuple[str, ...]) -> dict:
     return {k: getattr(args, k) for k in ("val_data", *_LOOP_FLAGS, *extra) if getattr(args, k, None) is not None}
 
 
-_TRAIN_EXTRA = ("examples", "encoder", "val_batches")
+_TRAIN_EXTRA = ("examples", "encoder", "val_batches", "codec", "layout", "noise_mean", "noise_std", "film")
 
 
 def cmd_train_planner(args) -> None:
@@ -346,42 +360,12 @@ def cmd_train_ivd(args) -> None:
 
 
 def _controller_factory(args) -> tuple[str, object, dict]:
-    """(method name, fresh-controller factory, config) from --planner/--ivd/--oracle-planner/--expert."""
-    from ucap import agents as controllers
+    """(method name, fresh-controller factory, config) from --planner/--ivd/--oracle-planner/--expert/--policy."""
+    from ucap.evaluate import controller_factory
 
-    chosen = [m for m in ("planner", "expert", "oracle_planner", "policy") if getattr(args, m)]
-    if len(chosen) != 1:
-        raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --policy DIR "
-                        "or --expert")
-    config = {"sampler": args.sampler, "nfe": args.nfe, "snap": args.snap}
-    if args.policy:
-        from ucap.baselines import Policy, PolicyController
-        policy = Policy.load(args.policy)
-        config = {"policy": args.policy, "variant": policy.net.config.variant,
-                  "illegal_actions": "masked to the agent's legal actions"}
-        return "il-" + policy.net.config.variant, lambda: PolicyController(policy), config
-    if args.expert:
-        method, make = "expert", controllers.ExpertController
-    else:
-        if not args.ivd:
-            raise UcapError("planning methods need --ivd DIR (see `ucap train ivd`)")
-        from ucap.ivd import load_ivds
-        ivds = load_ivds(args.ivd)
-        config["ivd"] = args.ivd
-        if args.oracle_planner:
-            method, plan_frames = "oracle-planner", controllers.oracle_frames(3)
-        else:
-            from ucap.planner.planner import Planner
-            planner = Planner.load(args.planner, examples=args.examples)
-            from ucap.envs import get_level
-            if planner.level != get_level(args.level).name:
-                raise UcapError(f"the planner was trained on {planner.level}, not {args.level}")
-            method, plan_frames = "ucap", controllers.planner_frames(planner, args.sampler, args.nfe, args.seed)
-            config.update(planner=args.planner, conditioning=planner.config.conditioning)
-
-        def make():
-            return controllers.PlanningController(method, plan_frames, ivds, snap=args.snap)
-    return method, make, config
+    return controller_factory(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
+                              oracle_planner=args.oracle_planner, sampler=args.sampler, nfe=args.nfe, snap=args.snap,
+                              examples=args.examples, seed=args.seed, precision=getattr(args, "precision", "auto"))
 
 
 _IL_EXTRA = ("agent", "channels", "encoder")
@@ -452,6 +436,8 @@ def _add_method_options(p) -> None:
     p.add_argument("--snap", default="none", choices=["none", "project"],
                    help="none: round planned codes; project: snap each planned frame to the nearest valid grid")
     p.add_argument("--examples", help="example trajectories for an example-conditioned planner")
+    p.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"],
+                   help="planner network evaluations: auto = bf16 where the hardware is fast (default)")
     p.add_argument("--budget", type=_positive, help="step budget (default: 18 on 8x8 levels, 102 in the maze)")
 
 
@@ -514,11 +500,23 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--conditioning", default="action-space",
                    choices=["none", "agent-id", "action-space", "example"], help="agent conditioning")
-    p.add_argument("--preset", default="default", choices=["default", "reference", "tiny"],
+    p.add_argument("--preset", default="default", choices=["default", "wide", "reference", "tiny"],
                    help="network size and hyper-parameters: reference = the paper's (~6M parameters)")
     p.add_argument("--examples", help="example trajectories (needed by --conditioning example)")
     p.add_argument("--encoder", help="instruction encoder: minilm (default), t5-small:/local/dir, hash")
     p.add_argument("--val-batches", type=_positive, help="batches of the validation loss (default: 8)")
+    p.add_argument("--codec", choices=["field", "onehot", "raw"],
+                   help="frame representation: field (default) or onehot = generate only the agent's pose and the "
+                        "doors, the layout is copied from the current grid; raw = every cell's codes (the reference)")
+    p.add_argument("--layout", choices=["stacked", "time"],
+                   help="stacked = planned frames on the channels of a 2D U-Net (default); time = 3D U-Net over "
+                        "a time axis (the reference)")
+    p.add_argument("--noise-mean", type=float, help="training noise levels: ln(sigma) ~ N(mean, std^2); EDM's "
+                                                    "P_mean (default -1.2)")
+    p.add_argument("--noise-std", type=float, help="EDM's P_std (default 1.2)")
+    p.add_argument("--film", action=argparse.BooleanOptionalAction, default=None,
+                   help="condition the U-Net by FiLM, scale and shift (default), or --no-film: an added bias "
+                        "(the reference)")
     _add_loop_options(p)
     p.set_defaults(func=cmd_train_planner)
 
@@ -563,10 +561,52 @@ def _add_train_commands(sub) -> None:
     p.set_defaults(func=cmd_sample)
 
 
+def cmd_reproduce(args) -> None:
+    from ucap.experiments.reproduce import reproduce
+
+    paths = reproduce(args.what, args.level, args.preset, args.out, seeds=args.seeds, workers=args.workers,
+                      ray=args.ray, device=args.device, episodes=args.episodes)
+    for path in paths:
+        print(path)
+    if args.what == "table1":
+        print()
+        print(paths[0].read_text())
+
+
+def _add_reproduce_command(sub) -> None:
+    p = sub.add_parser("reproduce", help="reproduce the paper: Table 1, Figure 1, success against NFE",
+                       description=(
+                           "Build (or reuse) every dataset, IVD, planner and baseline a result needs, evaluate "
+                           "them on the shared test episodes and write the result into --out. Every stage is "
+                           "cached in OUT/stages by the content of its config and inputs: running again after "
+                           "an interruption, or with one setting changed, rebuilds only what changed. Presets: "
+                           "demo (about 10 minutes on 2 CPU cores, a smoke test), quick (meaningful numbers on "
+                           "2 CPU cores, about an hour per seed), paper (the reference's sizes and 4 seeds, "
+                           "for GPUs). Independent stages run in parallel (--workers, or a Ray cluster)."))
+    p.add_argument("what", choices=["table1", "figure1", "nfe"],
+                   help="table1: every method on agents 0-5 and 6-7; figure1: agent conditioning for the "
+                        "standard agent, plus positive transfer; nfe: success against network evaluations")
+    p.add_argument("--level", default="goto-distractor",
+                   help="goto-distractor (default) or goto-distractor-large (the maze), or goto")
+    p.add_argument("--preset", default="demo", choices=["demo", "quick", "paper"])
+    p.add_argument("--seeds", type=_positive, help="training seeds (default: the preset's: 1, 2, 4)")
+    p.add_argument("--out", required=True, help="results directory (also holds the stage cache)")
+    p.add_argument("--workers", type=_positive, default=1,
+                   help="local worker processes for independent stages (default: 1; each gets cores/workers "
+                        "torch threads)")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="run stages on a Ray cluster instead ('auto', 'ray://host:10001', or 'local'); needs "
+                        "pip install 'ucap[ray]' and a file system every node sees")
+    p.add_argument("--device", default="auto", help="auto (default), cpu or cuda")
+    p.add_argument("--episodes", type=_positive, help="test episodes per agent (default: the preset's)")
+    p.set_defaults(func=cmd_reproduce)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ucap", description=(
         "Universal cross-agent policies on BabyAI GoTo levels: embodiments, levels, "
-        "the shortest-path expert and expert datasets (planners and evaluation are coming)."))
+        "the shortest-path expert, expert datasets, the diffusion planner, IVDs, IL baselines, one evaluation "
+        "harness, and `ucap reproduce` for the paper's Table 1 and Figure 1."))
     from ucap import __version__
     parser.add_argument("--version", action="version", version=f"ucap {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -603,6 +643,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train_commands(sub)
     _add_evaluate_command(sub)
     _add_finetune_command(sub)
+    _add_reproduce_command(sub)
     return parser
 
 

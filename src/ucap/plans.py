@@ -116,12 +116,12 @@ def feasible(before: np.ndarray, after: np.ndarray, embodiment: Embodiment) -> b
         return False
     for action in embodiment.actions:
         nxt = step_frame(before, action)
-        if nxt is not None and _same_ignoring_hidden(nxt, after):
+        if nxt is not None and same_ignoring_hidden(nxt, after):
             return True
     return False
 
 
-def _same_ignoring_hidden(a: np.ndarray, b: np.ndarray) -> bool:
+def same_ignoring_hidden(a: np.ndarray, b: np.ndarray) -> bool:
     """Equal, except that the colour of a door the agent just left cannot be known from frames."""
     diff = a != b
     if not diff.any():

@@ -159,6 +159,8 @@ class LoopConfig:
     ckpt_every: int = 250
     device: str = "auto"
     check_replicas: bool = False  # each rank writes a digest of its final weights (to check DDP)
+    max_minutes: float | None = None  # stop (with a checkpoint) after this much training time in this call
+    snapshot_minutes: tuple[float, ...] = ()  # also save the EMA weights as snapshot-<min>min.pt at these times
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -253,6 +255,7 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
 
     batches = run.batches(start)
     started, losses = time.perf_counter(), []
+    snapshots = sorted(config.snapshot_minutes)
     for step in range(start, end):
         batch = next(batches)
         seed = step_seed(config.seed, ddp.rank, step)
@@ -290,10 +293,23 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
             logger.log({"step": done, **metrics})
             bar.set_postfix(loss=f"{np.mean(losses) if losses else float('nan'):.4f}",
                             **{k: f"{v:.4f}" for k, v in metrics.items()}, refresh=False)
-        if done % config.ckpt_every == 0 or done == end:
+        minutes = (time.perf_counter() - started) / 60
+        out_of_time = config.max_minutes is not None and minutes >= config.max_minutes
+        if ddp.world > 1 and config.max_minutes is not None:  # every rank stops at the same step
+            flag = torch.tensor(float(out_of_time), device=device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            out_of_time = bool(flag.item())
+        while snapshots and minutes >= snapshots[0] and ddp.main:
+            save_checkpoint(out / f"snapshot-{snapshots[0]:g}min.pt", {
+                "format": run.kind, "version": CHECKPOINT_VERSION, **run.meta, "step": done,
+                "minutes": minutes, "ema": ema.state_dict(), "metrics": metrics or {}})
+            snapshots.pop(0)
+        if done % config.ckpt_every == 0 or done == end or out_of_time:
             checkpoint(done, metrics)
             if ddp.world > 1:
                 dist.barrier()
+        if out_of_time:
+            break
     bar.close()
     logger.close()
     if config.check_replicas:  # parameters (what DDP keeps equal; batch-norm statistics stay per process)

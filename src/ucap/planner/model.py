@@ -9,8 +9,11 @@
     noisy future frames x1..x3 (c_in scaled) ++ x0 on channels ┘
     [example trajectory frames prepended along time, for "example"]
 
-Frames are normalised as ``(x - 5) / 5`` (REFERENCE.md section 6) and laid
-out ``(B, 3, T, X, Y)``: the three channels are object, colour and state.
+Frames go through a codec (:mod:`ucap.planner.codec`): ``raw`` normalises
+every cell's codes as ``(x - 5) / 5`` (REFERENCE.md section 6); ``agent``
+generates only what can change (the agent's pose, doors) and copies the
+layout from the current grid. Tensors are ``(B, C, T, X, Y)``; with the
+``stacked`` layout the planned frames are stacked on channels of a 2D U-Net.
 """
 
 from __future__ import annotations
@@ -24,31 +27,25 @@ from torch import nn
 
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
 from ucap.errors import UcapError
+from ucap.planner.codec import denormalize, get_codec, normalize  # noqa: F401 (re-exported)
 from ucap.planner.edm import EDMConfig, EDMLoss, EDMPrecond
 from ucap.planner.unet import UNet3D, UNetConfig, noise_embedding
 
 CONDITIONINGS = ("none", "agent-id", "action-space", "example")
+#: How frames meet the network: ``time`` keeps frames on a time axis (3D U-Net, the reference);
+#: ``stacked`` puts the planned frames on the channel axis of a 2D U-Net (faster on CPUs).
+LAYOUTS = ("time", "stacked")
 #: Network sizes: ``reference`` is the paper's (~6M parameters), ``default`` is sized for CPUs.
 UNET_PRESETS = {
     "reference": UNetConfig(channels=64, channel_mult=(2, 2), num_res_blocks=2, heads=4, emb_dim=256),
     # Attention only at the coarse level: at 8x8 it cost 3.5x the training time (benchmarks/bench_planner.py).
     "default": UNetConfig(channels=32, channel_mult=(2, 2), num_res_blocks=1, heads=4, emb_dim=128,
                           attention_from_level=1),
+    # The MEASUREMENTS.md prototype's widths (64/128).
+    "wide": UNetConfig(channels=64, channel_mult=(1, 2), num_res_blocks=1, heads=4, emb_dim=128,
+                       attention_from_level=1),
     "tiny": UNetConfig(channels=8, channel_mult=(1, 2), num_res_blocks=1, heads=2, emb_dim=32, groups=4),
 }
-
-
-def normalize(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
-    """uint8 grids ``(..., T, X, Y, 3)`` -> float ``(..., 3, T, X, Y)`` in about [-1, 1]."""
-    x = torch.as_tensor(frames).float()
-    x = (x - 5.0) / 5.0
-    return x.movedim(-1, -4)
-
-
-def denormalize(x: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`normalize`, rounded to the nearest valid code: ``(..., 3, T, X, Y) -> uint8 (..., T, X, Y, 3)``."""
-    codes = torch.round(x * 5.0 + 5.0).clamp(0, 255).to(torch.uint8)
-    return codes.movedim(-4, -1)
 
 
 @dataclass(frozen=True)
@@ -61,10 +58,15 @@ class PlannerConfig:
     example_frames: int = 10
     num_agent_ids: int = 32
     edm: EDMConfig = field(default_factory=EDMConfig)
+    codec: str = "raw"  # see ucap.planner.codec
+    layout: str = "time"
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
             raise UcapError(f"unknown conditioning {self.conditioning!r}; choose from {', '.join(CONDITIONINGS)}")
+        if self.layout not in LAYOUTS:
+            raise UcapError(f"unknown layout {self.layout!r}; choose from {', '.join(LAYOUTS)}")
+        get_codec(self.codec)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -78,14 +80,26 @@ class PlannerConfig:
 
 
 class PlannerNet(nn.Module):
-    """EDM's raw network ``F(c_in x, c_noise; x0, text, agent)``."""
+    """EDM's raw network ``F(c_in x, c_noise; x0, text, agent)``.
+
+    Inputs are in the codec's representation: ``x_in (B, C, T, X, Y)`` noisy
+    planned frames, ``x0 (B, Cc, X, Y)`` the encoded current grid, ``example
+    (B, C, E, X, Y)`` encoded example frames; ``text (B, text_dim)``; ``agent``:
+    ids ``(B,)`` or action vectors ``(B, 19)``.
+    """
 
     def __init__(self, config: PlannerConfig):
         super().__init__()
         self.config = config
-        emb = config.unet.emb_dim
+        codec = get_codec(config.codec)
+        c, cc, t, e = codec.channels, codec.context_channels, config.horizon, config.example_frames
         example = config.conditioning == "example"
-        self.unet = UNet3D(in_channels=6 + int(example), out_channels=3, config=config.unet)
+        emb = config.unet.emb_dim
+        if config.layout == "time":
+            cin, cout = c + cc + int(example), c
+        else:
+            cin, cout = t * c + cc + (e * c if example else 0), t * c
+        self.unet = UNet3D(in_channels=cin, out_channels=cout, config=config.unet, temporal=config.layout == "time")
         self.noise_mlp = nn.Sequential(nn.Linear(emb, emb), nn.SiLU(), nn.Linear(emb, emb))
         self.text = nn.Linear(config.text_dim, emb)
         if config.conditioning == "agent-id":
@@ -95,13 +109,17 @@ class PlannerNet(nn.Module):
 
     def forward(self, x_in: torch.Tensor, c_noise: torch.Tensor, *, x0: torch.Tensor, text: torch.Tensor,
                 agent: torch.Tensor | None = None, example: torch.Tensor | None = None) -> torch.Tensor:
-        """``x_in (B, 3, T, X, Y)``, ``x0 (B, 3, X, Y)``, ``text (B, text_dim)``; ``agent``: ids
-        ``(B,)`` or action vectors ``(B, 19)``; ``example (B, 3, E, X, Y)`` normalised."""
         emb = self.noise_mlp(noise_embedding(c_noise, self.config.unet.emb_dim)) + self.text(text)
         if self.config.conditioning in ("agent-id", "action-space"):
             emb = emb + self.agent(agent)
         emb = F.silu(emb)
-        horizon = x_in.shape[2]
+        b, c, horizon = x_in.shape[:3]
+        if self.config.layout == "stacked":  # (B, T*C [+ Cc + E*C], 1, X, Y): a 2D U-Net
+            parts = [x_in.flatten(1, 2), x0]
+            if self.config.conditioning == "example":
+                parts.append(example.flatten(1, 2))
+            out = self.unet(torch.cat(parts, dim=1)[:, :, None], emb)[:, :, 0]
+            return out.reshape(b, c, horizon, *out.shape[-2:])
         h = torch.cat([x_in, x0[:, :, None].expand(-1, -1, horizon, -1, -1)], dim=1)
         if self.config.conditioning == "example":
             frames = example.shape[2]

@@ -1,8 +1,9 @@
 """A trained planner, loaded for sampling plans.
 
 ``Planner.plan`` takes current grids, instructions and agents and returns the
-next ``horizon`` grids it imagines, as integer codes (rounded and clamped to
-valid code ranges; projecting onto valid states is the UCAP agent's job).
+next ``horizon`` grids it imagines, decoded by the planner's codec: rounded
+and clamped codes (``raw``; projecting onto valid states is then the UCAP
+agent's job) or valid grids with the current layout (``agent``).
 """
 
 from __future__ import annotations
@@ -15,19 +16,23 @@ import torch
 
 from ucap.errors import UcapError
 from ucap.planner.edm import sample
-from ucap.planner.model import PlannerConfig, agent_condition, build_denoiser, denormalize, normalize
+from ucap.planner.model import PlannerConfig, build_denoiser, get_codec
 from ucap.text import MissionTable
+from ucap.training import autocast_dtype
 from ucap.planner.train import Conditioner, load_checkpoint, load_examples
 
 
 class Planner:
     def __init__(self, denoiser, config: PlannerConfig, conditioner: Conditioner, level: str,
-                 device: torch.device = torch.device("cpu")):
+                 device: torch.device = torch.device("cpu"), precision: str = "auto"):
         self.denoiser, self.config, self.conditioner = denoiser.eval(), config, conditioner
         self.level, self.device = level, device
+        self.precision = precision
+        self.amp = autocast_dtype(precision, device)  # bf16 network evaluations where the hardware is fast
 
     @classmethod
-    def load(cls, path: str | Path, examples: str | None = None, device: str = "cpu") -> "Planner":
+    def load(cls, path: str | Path, examples: str | None = None, device: str = "cpu",
+             precision: str = "auto") -> "Planner":
         """From a run directory (its ``best.pt``) or a checkpoint file."""
         path = Path(path)
         ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path)
@@ -47,7 +52,7 @@ class Planner:
         conditioner = Conditioner(config, MissionTable(ckpt["encoder"], list(ckpt["missions"]), ckpt["text"].numpy()),
                                   bank)
         device = torch.device(device)
-        return cls(denoiser.to(device), config, conditioner, ckpt["level"], device)
+        return cls(denoiser.to(device), config, conditioner, ckpt["level"], device, precision)
 
     @torch.no_grad()
     def plan(self, frames: np.ndarray, missions: list[str], agents, sampler: str = "heun",
@@ -56,15 +61,11 @@ class Planner:
         frames = np.asarray(frames)
         if tuple(frames.shape[1:3]) != tuple(self.config.grid):
             raise UcapError(f"this planner is for {self.config.grid} grids, got {frames.shape[1:3]}")
-        cond = {"x0": normalize(frames[:, None])[:, :, 0].to(self.device), "text": torch.from_numpy(self.conditioner.text.lookup(missions)).to(self.device)}
-        agent = agent_condition(self.config, agents)
-        if agent is not None:
-            cond["agent"] = agent.to(self.device)
-        if self.config.conditioning == "example":
-            cond["example"] = normalize(self.conditioner.example_frames(
-                [a if isinstance(a, int) else a.id for a in agents], None)).to(self.device)
-        shape = (len(frames), 3, self.config.horizon, *self.config.grid)
+        cond = self.conditioner.inputs(frames, list(missions), list(agents), None, self.device)
+        codec = get_codec(self.config.codec)
+        shape = (len(frames), codec.channels, self.config.horizon, *self.config.grid)
         generator = torch.Generator(device=self.device).manual_seed(seed)
-        x = sample(self.denoiser, shape, sampler=sampler, nfe=nfe, num_steps=num_steps, generator=generator,
-                   device=self.device, **cond)
-        return denormalize(x.float().cpu()).numpy()
+        with torch.autocast(self.device.type, dtype=self.amp, enabled=self.amp is not None):
+            x = sample(self.denoiser, shape, sampler=sampler, nfe=nfe, num_steps=num_steps, generator=generator,
+                       device=self.device, **cond)
+        return codec.decode(x.float().cpu(), frames)

@@ -36,13 +36,14 @@ from ucap.errors import UcapError
 from ucap.text import MissionTable
 from ucap.training import LoopConfig, Run, fit, rank_and_world, resumable_batches
 from ucap.training import load_checkpoint as _load_checkpoint
+from ucap.planner.edm import EDMConfig
 from ucap.planner.model import (
     UNET_PRESETS,
     PlannerConfig,
     agent_condition,
     build_denoiser,
     build_loss,
-    normalize,
+    get_codec,
 )
 
 CHECKPOINT_FORMAT = "ucap-planner"
@@ -55,6 +56,11 @@ class TrainConfig(LoopConfig):
     data: str
     out: str
     conditioning: str = "action-space"
+    codec: str = "field"  # ucap.planner.codec: raw (the reference), onehot or field (generate only what can change)
+    layout: str = "stacked"  # time (3D U-Net, the reference) or stacked (frames on channels, 2D U-Net)
+    film: bool = True  # condition the U-Net by FiLM (scale and shift) rather than an added bias (the reference)
+    noise_mean: float = -1.2  # training noise levels: ln(sigma) ~ N(noise_mean, noise_std^2) (EDM's P_mean, P_std)
+    noise_std: float = 1.2
     val_data: str | None = None  # default: every 20th training episode is held out
     examples: str | None = None
     preset: str = "default"
@@ -68,7 +74,9 @@ TRAIN_PRESETS = {
     "default": {},
     # REFERENCE.md section 6: Adam lr 2e-5, batch 64, no EMA; 500k-1M steps on a GPU.
     "reference": {"lr": 2e-5, "warmup": 0, "schedule": "constant", "ema": 0.0, "batch_size": 64,
-                  "grad_clip": 0.0},
+                  "grad_clip": 0.0, "codec": "raw", "layout": "time",
+                  "film": False},
+    "wide": {},
     "tiny": {"batch_size": 16},
 }
 
@@ -94,14 +102,26 @@ class Conditioner:
     def __call__(self, batch: dict, vocabulary: list[str], rng: np.random.Generator | None,
                  device: torch.device) -> dict:
         """``batch["mission"]`` indexes ``vocabulary`` (the dataset's missions)."""
-        text = self.text.lookup([vocabulary[m] for m in np.asarray(batch["mission"]).tolist()])
-        cond = {"x0": normalize(batch["frames"][:, :1])[:, :, 0].to(device), "text": torch.from_numpy(text).to(device)}
-        agent = agent_condition(self.config, batch["agent"])
+        missions = [vocabulary[m] for m in np.asarray(batch["mission"]).tolist()]
+        return self.inputs(batch["frames"][:, 0], missions, batch["agent"], rng, device)
+
+    def inputs(self, current: np.ndarray, missions: list[str], agents, rng: np.random.Generator | None,
+               device: torch.device) -> dict:
+        """Conditioning for current grids ``(B, X, Y, 3)``, their instructions and agents."""
+        codec = get_codec(self.config.codec)
+        cond = {"x0": codec.encode_context(current).to(device),
+                "text": torch.from_numpy(self.text.lookup(missions)).to(device)}
+        agent = agent_condition(self.config, agents)
         if agent is not None:
             cond["agent"] = agent.to(device)
         if self.config.conditioning == "example":
-            cond["example"] = normalize(self.example_frames(batch["agent"], rng)).to(device)
+            ids = [a if isinstance(a, (int, np.integer)) else a.id for a in agents]
+            cond["example"] = codec.encode_target(self.example_frames(ids, rng)).to(device)
         return cond
+
+    def target(self, batch: dict, device: torch.device) -> torch.Tensor:
+        """The frames to generate, encoded: ``(B, C, T, X, Y)``."""
+        return get_codec(self.config.codec).encode_target(batch["frames"][:, 1:]).to(device)
 
     def example_frames(self, agents, rng: np.random.Generator | None) -> np.ndarray:
         out = []
@@ -142,7 +162,7 @@ def validation_loss(denoiser, ds: Dataset, conditioner: Conditioner, config: Tra
                 break
             rng = np.random.default_rng(k)
             gen = torch.Generator(device=device).manual_seed(k)
-            target = normalize(batch["frames"][:, 1:]).to(device)
+            target = conditioner.target(batch, device)
             with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
                 loss = loss_fn(denoiser, target, generator=gen, **conditioner(batch, ds.missions, rng, device))
             losses.append(float(loss.mean()))
@@ -162,14 +182,15 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     val = open_dataset(config.val_data) if config.val_data else None
     if val is not None and (val.level != data.level):
         raise UcapError(f"validation data is from {val.level}, training data from {data.level}")
-    net_config = UNET_PRESETS[config.preset] if config.preset in UNET_PRESETS else UNET_PRESETS["default"]
+    net_config = replace(UNET_PRESETS[config.preset] if config.preset in UNET_PRESETS else UNET_PRESETS["default"],
+                         scale_shift=config.film)
 
     # Resume: the run's own config wins, and it must match what was asked for.
     state = None
     if resume and (out / "last.pt").exists():
         state = load_checkpoint(out / "last.pt")
         saved = json.loads(state["train_config"])
-        for key in ("conditioning", "preset", "batch_size", "seed", "encoder"):
+        for key in ("conditioning", "preset", "batch_size", "seed", "encoder", "codec", "layout"):
             if saved[key] != getattr(config, key):
                 raise UcapError(f"--resume: the run in {out} has {key}={saved[key]!r}, not {getattr(config, key)!r}")
         planner_config = PlannerConfig.from_dict(json.loads(state["planner_config"]))
@@ -187,7 +208,8 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
                             f"instructions, the data is {data.grid} with {texts.dim}-d ({config.encoder})")
     elif state is None:
         planner_config = PlannerConfig(grid=tuple(data.grid), conditioning=config.conditioning,
-                                       text_dim=texts.dim, unet=net_config)
+                                       text_dim=texts.dim, unet=net_config, codec=config.codec, layout=config.layout,
+                                       edm=EDMConfig(P_mean=config.noise_mean, P_std=config.noise_std))
     examples = {}
     if planner_config.conditioning == "example":
         if not config.examples:
@@ -208,7 +230,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     loss_fn = build_loss(planner_config)
 
     def loss(model, batch, rng, gen):
-        target = normalize(batch["frames"][:, 1:]).to(gen.device)
+        target = conditioner.target(batch, gen.device)
         return loss_fn(model, target, generator=gen, **conditioner(batch, data.missions, rng, gen.device)).mean()
 
     def batches(start_step):

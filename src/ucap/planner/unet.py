@@ -34,22 +34,39 @@ class UNetConfig:
     heads: int = 4
     emb_dim: int = 256
     groups: int = 8
+    scale_shift: bool = False  # conditioning scales and shifts features (FiLM) instead of only adding a bias
+
+
+class FrameConv(nn.Conv2d):
+    """A 2D convolution applied to every frame of ``(B, C, T, X, Y)``: a 3D convolution with a
+    ``1 x k x k`` kernel, computed as 2D (about 1.7x faster on CPUs in bf16)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, t, h, w = x.shape
+        y = super().forward(x.transpose(1, 2).reshape(b * t, c, h, w))
+        return y.reshape(b, t, *y.shape[1:]).transpose(1, 2)
 
 
 class ResBlock(nn.Module):
-    def __init__(self, cin: int, cout: int, emb_dim: int, groups: int):
+    def __init__(self, cin: int, cout: int, emb_dim: int, groups: int, scale_shift: bool = False):
         super().__init__()
+        self.scale_shift = scale_shift
         self.norm1 = nn.GroupNorm(min(groups, cin), cin)
-        self.conv1 = nn.Conv3d(cin, cout, (1, 3, 3), padding=(0, 1, 1))
-        self.emb = nn.Linear(emb_dim, cout)
+        self.conv1 = FrameConv(cin, cout, 3, padding=1)
+        self.emb = nn.Linear(emb_dim, 2 * cout if scale_shift else cout)
         self.norm2 = nn.GroupNorm(min(groups, cout), cout)
-        self.conv2 = nn.Conv3d(cout, cout, (1, 3, 3), padding=(0, 1, 1))
-        self.skip = nn.Conv3d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.conv2 = FrameConv(cout, cout, 3, padding=1)
+        self.skip = FrameConv(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
         h = self.conv1(F.silu(self.norm1(x)))
-        h = h + self.emb(emb)[:, :, None, None, None]  # conditioning added to every block
-        h = self.conv2(F.silu(self.norm2(h)))
+        e = self.emb(emb)[:, :, None, None, None]
+        if self.scale_shift:  # FiLM on the normalised features
+            scale, shift = e.chunk(2, dim=1)
+            h = self.norm2(h) * (1 + scale) + shift
+        else:  # conditioning added to every block (the reference)
+            h = self.norm2(h + e)
+        h = self.conv2(F.silu(h))
         return self.skip(x) + h
 
 
@@ -97,31 +114,33 @@ class Attention(nn.Module):
 
 
 class AttentionBlock(nn.Module):
-    def __init__(self, channels: int, heads: int, groups: int):
+    def __init__(self, channels: int, heads: int, groups: int, temporal: bool = True):
         super().__init__()
         self.spatial = Attention(channels, heads, groups, "space")
-        self.temporal = Attention(channels, heads, groups, "time")
+        self.temporal = Attention(channels, heads, groups, "time") if temporal else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.temporal(self.spatial(x))
 
 
 class UNet3D(nn.Module):
-    """``forward(x, emb)``: ``x (B, in_channels, T, X, Y)`` -> ``(B, out_channels, T, X, Y)``."""
+    """``forward(x, emb)``: ``x (B, in_channels, T, X, Y)`` -> ``(B, out_channels, T, X, Y)``.
 
-    def __init__(self, in_channels: int, out_channels: int, config: UNetConfig):
+    ``temporal=False`` drops temporal attention (for single-frame inputs: the stacked layout)."""
+
+    def __init__(self, in_channels: int, out_channels: int, config: UNetConfig, temporal: bool = True):
         super().__init__()
         self.config = config
         widths = [config.channels * m for m in config.channel_mult]
         self.factor = 2 ** (len(widths) - 1)
-        self.inp = nn.Conv3d(in_channels, config.channels, (1, 3, 3), padding=(0, 1, 1))
+        self.inp = FrameConv(in_channels, config.channels, 3, padding=1)
 
         def stage(cin, cout, blocks, level):
             layers = nn.ModuleList()
             for i in range(blocks):
-                layers.append(ResBlock(cin if i == 0 else cout, cout, config.emb_dim, config.groups))
+                layers.append(ResBlock(cin if i == 0 else cout, cout, config.emb_dim, config.groups, config.scale_shift))
             wanted = config.attention and level >= config.attention_from_level
-            attn = AttentionBlock(cout, config.heads, config.groups) if wanted else nn.Identity()
+            attn = AttentionBlock(cout, config.heads, config.groups, temporal) if wanted else nn.Identity()
             return layers, attn
 
         self.down, self.down_attn, self.downsample = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()
@@ -132,11 +151,11 @@ class UNet3D(nn.Module):
             self.down_attn.append(attn)
             last = i == len(widths) - 1
             self.downsample.append(nn.Identity() if last else
-                                   nn.Conv3d(width, width, (1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1)))
+                                   FrameConv(width, width, 3, stride=2, padding=1))
             cin = width
-        self.mid1 = ResBlock(cin, cin, config.emb_dim, config.groups)
-        self.mid_attn = AttentionBlock(cin, config.heads, config.groups) if config.attention else nn.Identity()
-        self.mid2 = ResBlock(cin, cin, config.emb_dim, config.groups)
+        self.mid1 = ResBlock(cin, cin, config.emb_dim, config.groups, config.scale_shift)
+        self.mid_attn = AttentionBlock(cin, config.heads, config.groups, temporal) if config.attention else nn.Identity()
+        self.mid2 = ResBlock(cin, cin, config.emb_dim, config.groups, config.scale_shift)
         self.up, self.up_attn, self.upsample = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()
         for i, width in reversed(list(enumerate(widths))):
             blocks, attn = stage(cin + width, width, config.num_res_blocks + 1, i)
@@ -144,10 +163,10 @@ class UNet3D(nn.Module):
             self.up_attn.append(attn)
             self.upsample.append(nn.Identity() if i == 0 else nn.Sequential(
                 nn.Upsample(scale_factor=(1, 2, 2), mode="nearest"),
-                nn.Conv3d(width, widths[i - 1], (1, 3, 3), padding=(0, 1, 1))))
+                FrameConv(width, widths[i - 1], 3, padding=1)))
             cin = width if i == 0 else widths[i - 1]
         self.out_norm = nn.GroupNorm(min(config.groups, cin), cin)
-        self.out = nn.Conv3d(cin, out_channels, (1, 3, 3), padding=(0, 1, 1))
+        self.out = FrameConv(cin, out_channels, 3, padding=1)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 

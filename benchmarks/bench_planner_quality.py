@@ -1,0 +1,167 @@
+"""Planner quality per CPU-minute: learning curves and success against NFE, efficient vs reference-faithful.
+
+    python benchmarks/bench_planner_quality.py --data DIR/pooled-train.zarr --val-data DIR/pooled-val.zarr \\
+        --ivd IVD_DIR --level goto-distractor --agents 0-5 --minutes 30 --out bench-quality/
+
+Both planner configurations train **at the same time, one CPU core each**
+(a conservative stand-in for "30 minutes on 2 cores": each gets half the
+machine), saving their sampling weights at --snapshots minutes. Then, with
+the machine otherwise idle, each snapshot is evaluated with the evaluation
+harness (same test episodes for both), and the last one of each config over
+an NFE grid of every sampler. Finally evaluation speed: episodes/s of the
+efficient config at its NFE against the reference configuration (64 Heun
+steps = 127 NFE, reference-size network, fp32), on the same episodes.
+
+Prints one table per measurement and writes everything to OUT/quality.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+CONFIGS = {
+    # The efficient configuration (the default of `ucap train planner`).
+    "efficient": ["--preset", "default", "--codec", "field", "--layout", "stacked", "--noise-mean", "0.8", "--film"],
+    # Reference-faithful: raw codes, 3D U-Net with attention everywhere (~6M), Adam 2e-5, no EMA.
+    "reference": ["--preset", "reference"],
+}
+
+
+def _ucap() -> list[str]:
+    return [sys.executable, "-m", "ucap.cli"]
+
+
+def train_side_by_side(args, out: Path) -> dict[str, Path]:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    procs, runs = {}, {}
+    for name in args.configs:
+        run = out / f"planner-{name}"
+        runs[name] = run
+        if (run / f"snapshot-{args.snapshots[-1]:g}min.pt").exists():
+            continue  # already trained (re-running the benchmark only re-evaluates)
+        cmd = _ucap() + ["train", "planner", "--data", args.data, "--val-data", args.val_data, "--out", str(run),
+                         "--conditioning", "action-space", "--steps", str(args.steps.get(name, 1_000_000)),
+                         "--max-minutes", str(args.minutes), "--snapshot-minutes",
+                         ",".join(f"{m:g}" for m in args.snapshots), "--device", "cpu", "--quiet",
+                         "--val-every", "1000", "--ckpt-every", "1000"] + CONFIGS[name]
+        if (run / "last.pt").exists():
+            cmd.append("--resume")
+        print("$", " ".join(cmd[2:]), flush=True)
+        procs[name] = subprocess.Popen(cmd, env=env)
+    for name, proc in procs.items():
+        if proc.wait() != 0:
+            raise SystemExit(f"training {name} failed")
+    return runs
+
+
+def evaluate(planner: Path, args, sampler: str, nfe: int | None, episodes: int, precision: str = "auto") -> dict:
+    cmd = _ucap() + ["evaluate", "--level", args.level, "--agent", args.agents, "--planner", str(planner),
+                     "--ivd", args.ivd, "--sampler", sampler, "--episodes", str(episodes), "--json", "--quiet",
+                     "--precision", precision]
+    if nfe:
+        cmd += ["--nfe", str(nfe)]
+    started = time.perf_counter()
+    report = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+    seconds = time.perf_counter() - started
+    agents = len(report["results"])
+    return {"success": report["aggregate"]["mean_success_rate"], "stderr": report["aggregate"]["stderr_over_agents"],
+            "per_agent": {a: r["success_rate"] for a, r in report["results"].items()},
+            "episodes_per_s": agents * episodes / report["seconds"], "wall_s": seconds}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--val-data", required=True)
+    parser.add_argument("--ivd", required=True)
+    parser.add_argument("--level", default="goto-distractor")
+    parser.add_argument("--agents", default="standard,no_left,no_right,diagonal,wsad,dir8")
+    parser.add_argument("--minutes", type=float, default=30)
+    parser.add_argument("--snapshots", default="5,10,20,30")
+    parser.add_argument("--configs", default="efficient,reference")
+    parser.add_argument("--efficient-steps", type=int, default=16000,
+                        help="length of the efficient run's cosine schedule (about --minutes at 1 core)")
+    parser.add_argument("--episodes", type=int, default=512, help="test episodes per agent (efficient config)")
+    parser.add_argument("--reference-episodes", type=int, default=128,
+                        help="test episodes per agent for the reference config (its network is 5x slower)")
+    parser.add_argument("--sampler", default="dpmpp_2m")
+    parser.add_argument("--nfe", type=int, default=10)
+    parser.add_argument("--nfe-grid", default="heun:5,heun:9,heun:19,heun:39,heun:127,dpmpp_2m:3,dpmpp_2m:5,"
+                                               "dpmpp_2m:10,dpmpp_2m:20,euler:5,euler:10,euler:20")
+    parser.add_argument("--reference-nfe-grid", default="heun:19,dpmpp_2m:5,dpmpp_2m:10,dpmpp_2m:20",
+                        help="the reference network is 5x slower: a shorter grid")
+    parser.add_argument("--nfe-episodes", type=int, default=256)
+    parser.add_argument("--speed-episodes", type=int, default=32,
+                        help="episodes per agent for the speed comparison (127-NFE reference runs are slow)")
+    parser.add_argument("--out", required=True)
+    args = parser.parse_args()
+    args.snapshots = [float(m) for m in args.snapshots.split(",")]
+    args.configs = args.configs.split(",")
+    args.steps = {"efficient": args.efficient_steps}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results_path = out / "quality.json"
+    results = json.loads(results_path.read_text()) if results_path.exists() else {}
+
+    def save():
+        results_path.write_text(json.dumps(results, indent=2))
+
+    runs = train_side_by_side(args, out)
+    for name, run in runs.items():
+        log = [json.loads(line) for line in open(run / "log.jsonl")]
+        speeds = [r["steps_per_s"] for r in log if "steps_per_s" in r]
+        results.setdefault(name, {})["train_steps_per_s_1core"] = speeds[-1] if speeds else None
+    save()
+
+    print(f"\nlearning curve: mean success over {args.agents}, {args.sampler} at {args.nfe} NFE for both")
+    for name, run in runs.items():
+        curve = results[name].setdefault("curve", {})
+        for minutes in args.snapshots:
+            key = f"{minutes:g}"
+            if key not in curve:
+                snap = run / f"snapshot-{key}min.pt"
+                sampler, nfe = args.sampler, args.nfe
+                episodes = args.episodes if name == "efficient" else args.reference_episodes
+                curve[key] = {**evaluate(snap, args, sampler, nfe, episodes), "sampler": sampler, "nfe": nfe,
+                              "episodes": episodes}
+                save()
+            r = curve[key]
+            print(f"  {name:<10} {key:>4} min  success {r['success']:.3f} ({r['stderr']:.3f})  "
+                  f"[{r['sampler']} {r['nfe'] or 127} NFE, {r['episodes']} episodes]", flush=True)
+
+    print(f"\nsuccess against NFE (last snapshot, {args.nfe_episodes} episodes per agent)")
+    last = f"{args.snapshots[-1]:g}"
+    for name, run in runs.items():
+        grid = results[name].setdefault("nfe", {})
+        for item in (args.nfe_grid if name == "efficient" else args.reference_nfe_grid).split(","):
+            if item not in grid:
+                sampler, n = item.split(":")
+                episodes = args.nfe_episodes if name == "efficient" else args.reference_episodes // 2
+                grid[item] = {**evaluate(run / f"snapshot-{last}min.pt", args, sampler, int(n), episodes),
+                              "episodes": episodes}
+                save()
+            r = grid[item]
+            print(f"  {name:<10} {item:<12} success {r['success']:.3f} ({r['stderr']:.3f})  "
+                  f"{r['episodes_per_s']:.2f} episodes/s", flush=True)
+
+    if "efficient" in runs and "reference" in runs:
+        fast = evaluate(runs["efficient"] / f"snapshot-{last}min.pt", args, args.sampler, args.nfe,
+                        args.speed_episodes)
+        slow = evaluate(runs["reference"] / f"snapshot-{last}min.pt", args, "heun", None, args.speed_episodes,
+                        precision="fp32")
+        results["speed"] = {"efficient": fast, "reference": slow, "ratio": fast["episodes_per_s"] / slow["episodes_per_s"]}
+        save()
+        print(f"\nevaluation speed ({args.speed_episodes} episodes per agent): efficient {args.sampler} {args.nfe} NFE "
+              f"{fast['episodes_per_s']:.2f} episodes/s, reference heun 127 NFE {slow['episodes_per_s']:.2f} "
+              f"episodes/s: x{results['speed']['ratio']:.1f}")
+    print(f"\nwrote {results_path}")
+
+
+if __name__ == "__main__":
+    main()

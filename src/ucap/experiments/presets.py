@@ -1,0 +1,65 @@
+"""Reproduction presets: one scale for every stage of a pipeline.
+
+* ``demo`` -- the whole Table 1 pipeline in about 10 minutes on 2 CPU cores
+  (tiny data and training: numbers are a smoke test, not results);
+* ``quick`` -- meaningful numbers on 2 CPU cores in about an hour per seed;
+* ``paper`` -- the reference's data sizes, training length and 4 seeds
+  (REFERENCE.md sections 5-8), with the reference-faithful planner; for GPUs.
+
+``demo`` and ``quick`` use the efficient planner (field codec, stacked 2D
+U-Net, few-step sampler; see README "Planner quality per CPU-minute").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from ucap.errors import UcapError
+
+
+@dataclass(frozen=True)
+class ReproducePreset:
+    data: str                       # dataset preset (ucap.data.presets)
+    seeds: int
+    planner: dict                   # planner TrainConfig fields (pooled and single-agent planners)
+    ivd: dict                       # IVDTrainConfig fields
+    il: dict                        # ILTrainConfig fields (every IL model)
+    finetune_steps: int             # the same for IL and the planner
+    episodes: int                   # test episodes per agent
+    sampler: str = "dpmpp_2m"
+    nfe: int | None = 10
+    nfe_grid: tuple[int, ...] = (3, 5, 10, 20, 40)
+    extra: dict = field(default_factory=dict)
+
+    def with_overrides(self, **overrides) -> "ReproducePreset":
+        return replace(self, **{k: v for k, v in overrides.items() if v is not None})
+
+
+EFFICIENT = {"codec": "field", "layout": "stacked", "noise_mean": 0.8}
+
+PRESETS = {
+    "demo": ReproducePreset(
+        data="demo", seeds=1, episodes=64, finetune_steps=150,
+        planner={**EFFICIENT, "steps": 1500, "val_every": 500, "ckpt_every": 500},
+        ivd={"steps": 300, "channels": 32, "val_every": 300, "ckpt_every": 300},
+        il={"steps": 300, "channels": 32, "batch_size": 128, "val_every": 300, "ckpt_every": 300},
+        nfe_grid=(3, 5, 10, 20)),
+    "quick": ReproducePreset(
+        data="quick", seeds=2, episodes=256, finetune_steps=1000,
+        planner={**EFFICIENT, "steps": 12000, "val_every": 1000, "ckpt_every": 1000},
+        ivd={"steps": 600, "channels": 64, "val_every": 300, "ckpt_every": 300},
+        il={"steps": 2000, "channels": 64, "val_every": 500, "ckpt_every": 500}),
+    "paper": ReproducePreset(
+        data="paper", seeds=4, episodes=512, finetune_steps=20000, sampler="heun", nfe=None,
+        planner={"preset": "reference", "codec": "raw", "layout": "time", "steps": 500_000, "val_every": 10_000,
+                 "ckpt_every": 10_000},
+        ivd={"steps": 20_000, "channels": 128, "val_every": 2000, "ckpt_every": 2000},
+        il={"steps": 100_000, "channels": 128, "val_every": 5000, "ckpt_every": 5000},
+        nfe_grid=(5, 10, 20, 40, 79, 127)),
+}
+
+
+def get_preset(name: str) -> ReproducePreset:
+    if name not in PRESETS:
+        raise UcapError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    return PRESETS[name]

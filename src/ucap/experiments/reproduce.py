@@ -1,0 +1,48 @@
+"""``ucap reproduce table1|figure1|nfe``: build the stage graph, run what is missing, write the outputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ucap.envs import get_level
+from ucap.experiments.executor import make_executor, run_pipeline
+from ucap.experiments.figure1 import figure1_stages, nfe_stages, transfer_stages, write_figure1, write_nfe
+from ucap.experiments.graph import ID_AGENTS, Builder
+from ucap.experiments.presets import get_preset
+from ucap.experiments.table1 import all_stages, summarize, table1_stages, write_table
+
+
+def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | None = None,
+              workers: int = 1, ray: str | None = None, device: str = "auto", episodes: int | None = None,
+              overrides: dict | None = None, report=print) -> list[Path]:
+    """Run one pipeline into ``out`` (its stages under ``out/stages``); the files it wrote.
+
+    ``overrides`` replaces fields of the preset (e.g. ``{"planner": {...}}``), for
+    small test runs and ablations; they change the stage keys they touch.
+    """
+    level = get_level(level).name
+    scale = get_preset(preset).with_overrides(**{**(overrides or {}), **({"episodes": episodes} if episodes else {})})
+    seeds = seeds or scale.seeds
+    builder = Builder(level, scale, device=device)
+    out = Path(out)
+    if what == "table1":
+        plan = table1_stages(builder, seeds)
+        targets = all_stages(plan)
+    elif what == "figure1":
+        plan, transfer = figure1_stages(builder, seeds), transfer_stages(builder, seeds)
+        targets = [s for v in plan.values() for s in v] + [s for v in transfer.values() for r in v for s in r]
+    elif what == "nfe":
+        plan = nfe_stages(builder, seeds, ID_AGENTS)
+        targets = [s for by_nfe in plan.values() for v in by_nfe.values() for s in v]
+    else:
+        raise ValueError(what)
+    run_pipeline(targets, out, make_executor(ray, workers), report=report)
+    (out / f"{what}-config.json").write_text(json.dumps(
+        {"level": level, "preset": preset, "seeds": seeds, "scale": scale.__dict__}, indent=2, default=str))
+    if what == "table1":
+        rows = summarize(plan, out)
+        return list(write_table(rows, out, f"Table 1 ({level}, preset {preset}, {seeds} seed(s))"))
+    if what == "figure1":
+        return write_figure1(plan, transfer, out, out, level)
+    return write_nfe(plan, out, out, level)

@@ -1,0 +1,87 @@
+"""Frame codecs: exact round trips on real episodes, valid decoded grids from any tensor, and the
+network pieces that changed with them (2D convolutions per frame, FiLM)."""
+
+import numpy as np
+import pytest
+import torch
+
+from ucap import plans
+from ucap.data import GenerationConfig, generate, open_dataset
+from ucap.data.windows import WindowLoader
+from ucap.errors import UcapError
+from ucap.planner.codec import get_codec
+from ucap.planner.unet import FrameConv, UNet3D, UNetConfig
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module", params=["goto-distractor", "goto-distractor-large"])
+def windows(request, tmp_path_factory):
+    """Real windows of 4 frames; the maze has doors that open and an agent standing in doorways."""
+    root = tmp_path_factory.mktemp("codec")
+    path = generate(GenerationConfig(request.param, "standard", 24, block_size=24), root / "d.zarr", workers=1)
+    loader = WindowLoader(open_dataset(path), batch_size=64, window=4, seed=0, every_start=True, drop_last=False)
+    return np.concatenate([b["frames"] for b in loader])
+
+
+@pytest.mark.parametrize("name", ["raw", "onehot", "field"])
+def test_round_trip_is_exact_on_real_episodes(windows, name):
+    codec = get_codec(name)
+    target = codec.encode_target(windows[:, 1:])
+    assert target.shape == (len(windows), codec.channels, 3, *windows.shape[2:4])
+    assert codec.encode_context(windows[:, 0]).shape == (len(windows), codec.context_channels, *windows.shape[2:4])
+    decoded = codec.decode(target, windows[:, 0])
+    if name == "raw":
+        assert np.array_equal(decoded, windows[:, 1:])
+    else:  # exact, except the colour of a door the agent stood in at the start (frames hide it)
+        assert all(plans.same_ignoring_hidden(a, b) for a, b in zip(decoded.reshape(-1, *decoded.shape[2:]),
+                                                                     windows[:, 1:].reshape(-1, *decoded.shape[2:])))
+
+
+@pytest.mark.parametrize("name", ["onehot", "field"])
+def test_any_generated_tensor_decodes_to_a_valid_grid_with_the_real_layout(windows, name):
+    codec = get_codec(name)
+    current = windows[:32, 0]
+    noise = torch.randn(32, codec.channels, 3, *current.shape[1:3]) * 3
+    for plan, start in zip(codec.decode(noise, current), current):
+        for frame in plan:
+            assert plans.is_valid(frame) and plans.static_layout_kept(frame, start)
+
+
+def test_field_decoding_averages_noise_away(windows):
+    codec = get_codec("field")
+    target = codec.encode_target(windows[:, 1:])
+    noisy = target + 0.1 * torch.randn(target.shape, generator=torch.Generator().manual_seed(0))
+    assert np.array_equal(codec.decode(noisy, windows[:, 0]), codec.decode(target, windows[:, 0]))
+
+
+def test_codecs_reject_bad_grids():
+    bad = np.zeros((1, 8, 8, 3), np.uint8)
+    bad[0, 0, 0, 0] = 42
+    with pytest.raises(UcapError, match="unknown"):
+        get_codec("onehot").encode_context(bad)
+    with pytest.raises(UcapError, match="exactly one agent"):
+        get_codec("field").encode_target(np.ones((1, 1, 8, 8, 3), np.uint8))
+    with pytest.raises(UcapError, match="unknown frame codec"):
+        get_codec("jpeg")
+
+
+def test_frame_conv_is_a_1x3x3_3d_convolution():
+    conv = FrameConv(4, 6, 3, padding=1, stride=2)
+    ref = torch.nn.Conv3d(4, 6, (1, 3, 3), padding=(0, 1, 1), stride=(1, 2, 2))
+    with torch.no_grad():
+        ref.weight.copy_(conv.weight[:, :, None])
+        ref.bias.copy_(conv.bias)
+    x = torch.randn(2, 4, 3, 8, 8)
+    assert torch.allclose(conv(x), ref(x), atol=1e-5)
+
+
+def test_film_conditioning_changes_the_output_through_scale_and_shift():
+    torch.manual_seed(0)
+    net = UNet3D(3, 3, UNetConfig(channels=8, channel_mult=(1, 2), heads=2, emb_dim=16, groups=4, scale_shift=True),
+                 temporal=False)
+    torch.nn.init.normal_(net.out.weight)
+    x = torch.randn(2, 3, 1, 8, 8)
+    a, b = net(x, torch.zeros(2, 16)), net(x, torch.ones(2, 16))
+    assert not torch.allclose(a, b)
+    assert all(block.emb.out_features == 2 * block.conv1.out_channels for stage in net.down for block in stage)
