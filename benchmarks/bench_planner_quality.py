@@ -1,9 +1,12 @@
 """Planner quality per CPU-minute: learning curves and success against NFE, efficient vs reference-faithful.
 
     python benchmarks/bench_planner_quality.py --data DIR/pooled-train.zarr --val-data DIR/pooled-val.zarr \\
-        --ivd IVD_DIR --level goto-distractor --agents 0-5 --minutes 30 --out bench-quality/
+        --ivd IVD_DIR --level goto-distractor --minutes 30 --out bench-quality/
+    # ablations: the efficient config with one change undone, 10 minutes, two at a time
+    python benchmarks/bench_planner_quality.py ... --configs raw-codec,no-film --minutes 10 --snapshots 10 \\
+        --episodes 256 --out bench-ablation-1/
 
-Both planner configurations train **at the same time, one CPU core each**
+The planner configurations train **at the same time, one CPU core each**
 (a conservative stand-in for "30 minutes on 2 cores": each gets half the
 machine), saving their sampling weights at --snapshots minutes. Then, with
 the machine otherwise idle, each snapshot is evaluated with the evaluation
@@ -20,17 +23,28 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+EFFICIENT = ["--preset", "default", "--codec", "field", "--layout", "stacked", "--noise-mean", "0.8", "--film"]
 CONFIGS = {
     # The efficient configuration (the default of `ucap train planner`).
-    "efficient": ["--preset", "default", "--codec", "field", "--layout", "stacked", "--noise-mean", "0.8", "--film"],
+    "efficient": EFFICIENT,
     # Reference-faithful: raw codes, 3D U-Net with attention everywhere (~6M), Adam 2e-5, no EMA.
     "reference": ["--preset", "reference"],
+    # Ablations: the efficient configuration with one change undone.
+    "raw-codec": EFFICIENT + ["--codec", "raw"],
+    "onehot-codec": EFFICIENT + ["--codec", "onehot"],
+    "time-layout": EFFICIENT + ["--layout", "time"],
+    "no-film": EFFICIENT + ["--no-film"],
+    "edm-noise": EFFICIENT + ["--noise-mean", "-1.2"],
 }
+#: Training steps per minute at 1 core relative to the efficient config (benchmarks/bench_planner.py), so that
+#: each ablation's cosine schedule ends with its time budget as the efficient one's does.
+SPEED = {"time-layout": 0.45}
 
 
 def _ucap() -> list[str]:
@@ -45,11 +59,12 @@ def train_side_by_side(args, out: Path) -> dict[str, Path]:
         runs[name] = run
         if (run / f"snapshot-{args.snapshots[-1]:g}min.pt").exists():
             continue  # already trained (re-running the benchmark only re-evaluates)
+        budget = ["--max-minutes", str(args.minutes), "--snapshot-minutes", ",".join(f"{m:g}" for m in args.snapshots)]
+        if args.fixed_steps:  # the steps each config makes in --minutes on an idle core: immune to contention
+                budget = []
         cmd = _ucap() + ["train", "planner", "--data", args.data, "--val-data", args.val_data, "--out", str(run),
                          "--conditioning", "action-space", "--steps", str(args.steps.get(name, 1_000_000)),
-                         "--max-minutes", str(args.minutes), "--snapshot-minutes",
-                         ",".join(f"{m:g}" for m in args.snapshots), "--device", "cpu", "--quiet",
-                         "--val-every", "1000", "--ckpt-every", "1000"] + CONFIGS[name]
+                         "--device", "cpu", "--quiet", "--val-every", "1000", "--ckpt-every", "1000"] + budget + CONFIGS[name]
         if (run / "last.pt").exists():
             cmd.append("--resume")
         print("$", " ".join(cmd[2:]), flush=True)
@@ -57,6 +72,9 @@ def train_side_by_side(args, out: Path) -> dict[str, Path]:
     for name, proc in procs.items():
         if proc.wait() != 0:
             raise SystemExit(f"training {name} failed")
+        snap = runs[name] / f"snapshot-{args.snapshots[-1]:g}min.pt"
+        if args.fixed_steps and not snap.exists():
+            shutil.copy(runs[name] / "last.pt", snap)  # the final weights stand for the budget's end
     return runs
 
 
@@ -84,26 +102,33 @@ def main() -> None:
     parser.add_argument("--agents", default="standard,no_left,no_right,diagonal,wsad,dir8")
     parser.add_argument("--minutes", type=float, default=30)
     parser.add_argument("--snapshots", default="5,10,20,30")
-    parser.add_argument("--configs", default="efficient,reference")
+    parser.add_argument("--configs", default="efficient,reference",
+                        help=f"comma list of: {', '.join(CONFIGS)} (all train side by side, one core each)")
     parser.add_argument("--efficient-steps", type=int, default=16000,
-                        help="length of the efficient run's cosine schedule (about --minutes at 1 core)")
+                        help="length of the efficient run's cosine schedule for 30 minutes at 1 core "
+                             "(scaled to --minutes)")
     parser.add_argument("--episodes", type=int, default=512, help="test episodes per agent (efficient config)")
-    parser.add_argument("--reference-episodes", type=int, default=128,
+    parser.add_argument("--reference-episodes", type=int, default=32,
                         help="test episodes per agent for the reference config (its network is 5x slower)")
     parser.add_argument("--sampler", default="dpmpp_2m")
     parser.add_argument("--nfe", type=int, default=10)
-    parser.add_argument("--nfe-grid", default="heun:5,heun:9,heun:19,heun:39,heun:127,dpmpp_2m:3,dpmpp_2m:5,"
-                                               "dpmpp_2m:10,dpmpp_2m:20,euler:5,euler:10,euler:20")
-    parser.add_argument("--reference-nfe-grid", default="heun:19,dpmpp_2m:5,dpmpp_2m:10,dpmpp_2m:20",
+    parser.add_argument("--nfe-grid", default="heun:9,heun:19,heun:39,heun:127,dpmpp_2m:3,dpmpp_2m:5,dpmpp_2m:10,"
+                                               "dpmpp_2m:20,euler:5,euler:10")
+    parser.add_argument("--reference-nfe-grid", default="dpmpp_2m:5,dpmpp_2m:20",
                         help="the reference network is 5x slower: a shorter grid")
-    parser.add_argument("--nfe-episodes", type=int, default=256)
-    parser.add_argument("--speed-episodes", type=int, default=32,
+    parser.add_argument("--nfe-episodes", type=int, default=128)
+    parser.add_argument("--speed-episodes", type=int, default=16,
                         help="episodes per agent for the speed comparison (127-NFE reference runs are slow)")
+    parser.add_argument("--fixed-steps", action="store_true",
+                        help="train each config for the steps it makes in --minutes on an idle core (--efficient-steps "
+                             "scaled, times its relative speed) instead of by the clock: for ablations on a busy "
+                             "machine; evaluates the final weights only")
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     args.snapshots = [float(m) for m in args.snapshots.split(",")]
     args.configs = args.configs.split(",")
-    args.steps = {"efficient": args.efficient_steps}
+    args.steps = {name: round(args.efficient_steps * args.minutes / 30 * SPEED.get(name, 1.0))
+                  for name in CONFIGS if name != "reference"}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results_path = out / "quality.json"
@@ -139,7 +164,8 @@ def main() -> None:
     last = f"{args.snapshots[-1]:g}"
     for name, run in runs.items():
         grid = results[name].setdefault("nfe", {})
-        for item in (args.nfe_grid if name == "efficient" else args.reference_nfe_grid).split(","):
+        items = args.nfe_grid if name == "efficient" else args.reference_nfe_grid if name == "reference" else ""
+        for item in filter(None, items.split(",")):
             if item not in grid:
                 sampler, n = item.split(":")
                 episodes = args.nfe_episodes if name == "efficient" else args.reference_episodes // 2

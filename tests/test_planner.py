@@ -191,3 +191,16 @@ def test_torchrun_two_processes_agree(datasets, tmp_path):
     assert len(digests) == 2
     assert digests[0].read_text() == digests[1].read_text()
     assert json.loads((out / "config.json").read_text())["world_size"] == 2
+
+
+def test_time_budget_stops_with_a_checkpoint_and_snapshots_load(datasets, tmp_path):
+    run = train_planner(_config(datasets, tmp_path / "t", steps=50, max_minutes=1e-9, snapshot_minutes=(1e-9,)),
+                        progress=False)
+    last = load_checkpoint(run / "last.pt")
+    assert last["step"] == 1  # out of time after the first step, and a resumable checkpoint was written
+    snap = run / f"snapshot-{1e-9:g}min.pt"
+    planner = Planner.load(snap)
+    from ucap.envs import make_env
+    obs, _ = make_env("goto-distractor", "standard").reset(seed=0)
+    plan = planner.plan(obs["image"][None], [obs["mission"]], ["standard"], sampler="euler", nfe=2)
+    assert plan.shape == (1, 3, 8, 8, 3)

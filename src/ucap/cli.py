@@ -512,7 +512,7 @@ def _add_train_commands(sub) -> None:
                    help="stacked = planned frames on the channels of a 2D U-Net (default); time = 3D U-Net over "
                         "a time axis (the reference)")
     p.add_argument("--noise-mean", type=float, help="training noise levels: ln(sigma) ~ N(mean, std^2); EDM's "
-                                                    "P_mean (default -1.2)")
+                                                    "P_mean (default 0.8; the reference: -1.2)")
     p.add_argument("--noise-std", type=float, help="EDM's P_std (default 1.2)")
     p.add_argument("--film", action=argparse.BooleanOptionalAction, default=None,
                    help="condition the U-Net by FiLM, scale and shift (default), or --no-film: an added bias "

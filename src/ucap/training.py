@@ -161,6 +161,7 @@ class LoopConfig:
     check_replicas: bool = False  # each rank writes a digest of its final weights (to check DDP)
     max_minutes: float | None = None  # stop (with a checkpoint) after this much training time in this call
     snapshot_minutes: tuple[float, ...] = ()  # also save the EMA weights as snapshot-<min>min.pt at these times
+    # (a run that finishes earlier writes the rest with its final weights: what training had made by then)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -299,7 +300,8 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
             flag = torch.tensor(float(out_of_time), device=device)
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
             out_of_time = bool(flag.item())
-        while snapshots and minutes >= snapshots[0] and ddp.main:
+        finished = done == config.steps  # a finished run is its own snapshot for every later time
+        while snapshots and (minutes >= snapshots[0] or finished) and ddp.main:
             save_checkpoint(out / f"snapshot-{snapshots[0]:g}min.pt", {
                 "format": run.kind, "version": CHECKPOINT_VERSION, **run.meta, "step": done,
                 "minutes": minutes, "ema": ema.state_dict(), "metrics": metrics or {}})

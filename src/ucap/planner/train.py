@@ -59,7 +59,8 @@ class TrainConfig(LoopConfig):
     codec: str = "field"  # ucap.planner.codec: raw (the reference), onehot or field (generate only what can change)
     layout: str = "stacked"  # time (3D U-Net, the reference) or stacked (frames on channels, 2D U-Net)
     film: bool = True  # condition the U-Net by FiLM (scale and shift) rather than an added bias (the reference)
-    noise_mean: float = -1.2  # training noise levels: ln(sigma) ~ N(noise_mean, noise_std^2) (EDM's P_mean, P_std)
+    noise_mean: float = 0.8  # training noise levels: ln(sigma) ~ N(noise_mean, noise_std^2) (EDM's P_mean, P_std;
+    # the reference's -1.2 spends most steps denoising; the policy is learned at high noise)
     noise_std: float = 1.2
     val_data: str | None = None  # default: every 20th training episode is held out
     examples: str | None = None
@@ -75,7 +76,7 @@ TRAIN_PRESETS = {
     # REFERENCE.md section 6: Adam lr 2e-5, batch 64, no EMA; 500k-1M steps on a GPU.
     "reference": {"lr": 2e-5, "warmup": 0, "schedule": "constant", "ema": 0.0, "batch_size": 64,
                   "grad_clip": 0.0, "codec": "raw", "layout": "time",
-                  "film": False},
+                  "film": False, "noise_mean": -1.2},
     "wide": {},
     "tiny": {"batch_size": 16},
 }
