@@ -152,7 +152,7 @@ def main() -> None:
             if key not in curve:
                 snap = run / f"snapshot-{key}min.pt"
                 sampler, nfe = args.sampler, args.nfe
-                episodes = args.episodes if name == "efficient" else args.reference_episodes
+                episodes = args.reference_episodes if name == "reference" else args.episodes
                 curve[key] = {**evaluate(snap, args, sampler, nfe, episodes), "sampler": sampler, "nfe": nfe,
                               "episodes": episodes}
                 save()

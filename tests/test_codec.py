@@ -85,3 +85,11 @@ def test_film_conditioning_changes_the_output_through_scale_and_shift():
     a, b = net(x, torch.zeros(2, 16)), net(x, torch.ones(2, 16))
     assert not torch.allclose(a, b)
     assert all(block.emb.out_features == 2 * block.conv1.out_channels for stage in net.down for block in stage)
+
+
+def test_field_codec_encodes_padding_frames_of_examples_as_no_pose(windows):
+    frames = windows[:2, :2].copy()
+    frames[:, 0] = 0  # an example trajectory's front padding
+    planes = get_codec("field").encode_target(frames)
+    assert torch.all(planes[:, :4, 0] == 0) and torch.equal(planes[:, :, 1], get_codec("field").encode_target(
+        windows[:2, 1:2])[:, :, 0])

@@ -158,7 +158,8 @@ class FieldCodec:
         grid = f.shape[-3:-1]
         flat = f.reshape(-1, *grid, 3)
         agent = flat[..., 0] == AGENT
-        if not bool((agent.flatten(1).sum(1) == 1).all()):
+        padding = (flat == 0).flatten(1).all(1)  # the empty frames that front-pad example trajectories
+        if not bool(((agent.flatten(1).sum(1) == 1) | padding).all()):
             raise UcapError("the field codec needs exactly one agent in every frame")
         idx = agent.flatten(1).float().argmax(1)
         ax, ay = (idx // grid[1]).float(), (idx % grid[1]).float()
@@ -170,6 +171,7 @@ class FieldCodec:
         sin = heading.sin()[:, None, None].expand(-1, *grid)
         door = _open_door_plane(flat[..., 0], flat[..., 2]).float() * 2 - 1
         planes = torch.stack([dx, dy, cos, sin, door], dim=1)
+        planes[padding, :4] = 0.0  # no agent: no pose
         return planes.reshape(*f.shape[:-4], f.shape[-4], 5, *grid).movedim(-3, -4)
 
     def encode_context(self, frame) -> torch.Tensor:
