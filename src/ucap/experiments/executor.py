@@ -98,7 +98,7 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
             for stage in [s for s in todo if all(d.key in finished for d in s.inputs.values())]:
                 todo.remove(stage)
                 running[executor.submit(stage, root)] = stage
-                report(f"  start  {stage.label or stage.kind} [{stage.kind}-{stage.key}]")
+                report(f"  queued {stage.label or stage.kind} [{stage.kind}-{stage.key}]")
             if not running:
                 raise UcapError("the stage graph has stages whose inputs can never finish")
             for future in executor.wait_any(list(running)):
