@@ -61,7 +61,7 @@ def train_side_by_side(args, out: Path) -> dict[str, Path]:
             continue  # already trained (re-running the benchmark only re-evaluates)
         budget = ["--max-minutes", str(args.minutes), "--snapshot-minutes", ",".join(f"{m:g}" for m in args.snapshots)]
         if args.fixed_steps:  # the steps each config makes in --minutes on an idle core: immune to contention
-                budget = []
+            budget = []
         cmd = _ucap() + ["train", "planner", "--data", args.data, "--val-data", args.val_data, "--out", str(run),
                          "--conditioning", "action-space", "--steps", str(args.steps.get(name, 1_000_000)),
                          "--device", "cpu", "--quiet", "--val-every", "1000", "--ckpt-every", "1000"] + budget + CONFIGS[name]
