@@ -29,7 +29,8 @@ import sys
 import time
 from pathlib import Path
 
-EFFICIENT = ["--preset", "default", "--codec", "field", "--layout", "stacked", "--noise-mean", "0.8", "--film"]
+EFFICIENT = ["--preset", "default", "--codec", "field", "--layout", "stacked", "--noise-mean", "0.8", "--film",
+             "--text", "planes"]
 CONFIGS = {
     # The efficient configuration (the default of `ucap train planner`).
     "efficient": EFFICIENT,
@@ -41,6 +42,9 @@ CONFIGS = {
     "time-layout": EFFICIENT + ["--layout", "time"],
     "no-film": EFFICIENT + ["--no-film"],
     "edm-noise": EFFICIENT + ["--noise-mean", "-1.2"],
+    "text-bias": EFFICIENT + ["--text", "bias"],
+    "words": EFFICIENT + ["--encoder", "words"],
+    "words-bias": EFFICIENT + ["--encoder", "words", "--text", "bias"],
 }
 #: Training steps per minute at 1 core relative to the efficient config (benchmarks/bench_planner.py), so that
 #: each ablation's cosine schedule ends with its time budget as the efficient one's does.

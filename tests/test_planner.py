@@ -47,11 +47,12 @@ def _config(datasets, out, **overrides):
 
 @pytest.mark.parametrize("conditioning", ["none", "agent-id", "action-space", "example"])
 @pytest.mark.parametrize("grid", [(8, 8), (19, 19)])
-@pytest.mark.parametrize("codec,layout", [("raw", "time"), ("field", "stacked"), ("onehot", "time")])
-def test_forward_backward_shapes(conditioning, grid, codec, layout):
+@pytest.mark.parametrize("codec,layout,text", [("raw", "time", "bias"), ("field", "stacked", "planes"),
+                                               ("onehot", "time", "planes")])
+def test_forward_backward_shapes(conditioning, grid, codec, layout, text):
     from ucap.planner.codec import get_codec
     config = PlannerConfig(grid=grid, conditioning=conditioning, unet=UNET_PRESETS["tiny"], text_dim=16,
-                           codec=codec, layout=layout)
+                           codec=codec, layout=layout, text=text)
     c = get_codec(codec)
     denoiser = build_denoiser(config)
     x = torch.randn(2, c.channels, 3, *grid)

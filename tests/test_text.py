@@ -16,7 +16,9 @@ from ucap.text import (
     MINILM_DIM,
     MINILM_NAME,
     EmbeddingCache,
+    BABYAI_WORDS,
     HashEncoder,
+    WordsEncoder,
     cache_file_for,
     get_encoder,
     minilm_model_dir,
@@ -127,6 +129,25 @@ def test_hash_encoder_deterministic_dim_unit_norm_distinct():
     assert len({row.tobytes() for row in v}) == len(distinct)
     assert get_encoder("hash").name == "hash-128" != HashEncoder(128, seed=1).name
     assert not np.allclose(HashEncoder(128, seed=1).encode(["x"]), HashEncoder(128).encode(["x"]))
+
+
+# ---------------------------------------------------------------- words
+
+
+def test_words_encoder_counts_each_babyai_word_on_its_own_axis():
+    enc = get_encoder("words")
+    v = enc.encode(MISSIONS)
+    assert isinstance(enc, WordsEncoder) and v.shape == (36, enc.dim) and v.dtype == np.float32
+    assert len({row.tobytes() for row in v}) == 36  # every GoTo mission is distinct
+    red_ball, blue_ball = enc.encode(["go to the red ball", "go to the blue ball"])
+    diff = np.flatnonzero(red_ball != blue_ball)
+    assert [BABYAI_WORDS[i] for i in diff] == ["red", "blue"]  # exactly the colour words differ
+    assert red_ball.sum() == 5
+    # case and punctuation do not matter; unknown words land in the hash buckets, deterministically
+    np.testing.assert_array_equal(enc.encode(["Go to the RED ball!"]), enc.encode(["go to the red ball"]))
+    odd = enc.encode(["go to the crimson ball"])[0]
+    assert odd[len(BABYAI_WORDS):].sum() == 1 and odd[BABYAI_WORDS.index("red")] == 0
+    np.testing.assert_array_equal(odd, WordsEncoder().encode(["go to the crimson ball"])[0])
 
 
 # ---------------------------------------------------------------- get_encoder

@@ -304,7 +304,7 @@ def _explicit(args, extra: tuple[str, ...]) -> dict:
     return {k: getattr(args, k) for k in ("val_data", *_LOOP_FLAGS, *extra) if getattr(args, k, None) is not None}
 
 
-_TRAIN_EXTRA = ("examples", "encoder", "val_batches", "codec", "layout", "noise_mean", "noise_std", "film")
+_TRAIN_EXTRA = ("examples", "encoder", "val_batches", "codec", "layout", "text", "noise_mean", "noise_std", "film")
 
 
 def cmd_train_planner(args) -> None:
@@ -503,7 +503,7 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--preset", default="default", choices=["default", "wide", "reference", "tiny"],
                    help="network size and hyper-parameters: reference = the paper's (~6M parameters)")
     p.add_argument("--examples", help="example trajectories (needed by --conditioning example)")
-    p.add_argument("--encoder", help="instruction encoder: minilm (default), t5-small:/local/dir, hash")
+    p.add_argument("--encoder", help="instruction encoder: minilm (default), words (bag of BabyAI words), t5-small:/local/dir, hash")
     p.add_argument("--val-batches", type=_positive, help="batches of the validation loss (default: 8)")
     p.add_argument("--codec", choices=["field", "onehot", "raw"],
                    help="frame representation: field (default) or onehot = generate only the agent's pose and the "
@@ -511,6 +511,9 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--layout", choices=["stacked", "time"],
                    help="stacked = planned frames on the channels of a 2D U-Net (default); time = 3D U-Net over "
                         "a time axis (the reference)")
+    p.add_argument("--text", choices=["planes", "bias"],
+                   help="how the instruction enters: planes = layer-normalised, into the conditioning vector and "
+                        "broadcast as input planes (default); bias = into the conditioning vector only (the reference)")
     p.add_argument("--noise-mean", type=float, help="training noise levels: ln(sigma) ~ N(mean, std^2); EDM's "
                                                     "P_mean (default 0.8; the reference: -1.2)")
     p.add_argument("--noise-std", type=float, help="EDM's P_std (default 1.2)")
@@ -543,7 +546,7 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--agent", help="the agent of an sa policy (default: the only agent in the data)")
     p.add_argument("--channels", type=_positive, help="convolution width (default: 64)")
-    p.add_argument("--encoder", help="instruction encoder: minilm (default), t5-small:/local/dir, hash")
+    p.add_argument("--encoder", help="instruction encoder: minilm (default), words (bag of BabyAI words), t5-small:/local/dir, hash")
     _add_loop_options(p)
     p.set_defaults(func=cmd_train_il)
 

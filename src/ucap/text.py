@@ -20,6 +20,11 @@ Specs for :func:`get_encoder`:
 ``t5-small:/path/to/dir``
     the paper's encoder: a local directory with Hugging Face T5 files,
     encoder only, mean over non-padding tokens (not normalised), 512-d.
+``words``
+    a bag of words over BabyAI's vocabulary (:class:`WordsEncoder`): one
+    dimension per word, so "red ball" and "blue ball" differ in two
+    orthogonal coordinates where a sentence encoder puts them at cosine 0.8.
+    No weights, exact, and it composes to unseen colour/object pairs.
 ``hash`` or ``hash:DIM``
     a dependency-free stand-in for tests: NOT semantic (see
     :class:`HashEncoder`).
@@ -235,6 +240,39 @@ class HashEncoder:
         return out.astype(np.float32)
 
 
+#: BabyAI's instruction words (minigrid's colour and object names and the grammar of its levels' missions).
+BABYAI_WORDS = ("red", "green", "blue", "purple", "yellow", "grey", "ball", "box", "key", "door", "wall", "goal",
+                "go", "to", "the", "a", "pick", "up", "open", "put", "next", "and", "then", "after", "you", "on",
+                "your", "left", "right", "in", "front", "of", "behind", "it")
+WORDS_HASH_BUCKETS = 16
+
+
+class WordsEncoder:
+    """Bag of words: one count per BabyAI word, unknown words hashed into a few extra buckets.
+
+    Lower-cased, split on non-letters. Deterministic and dependency-free;
+    semantic only in that each word is its own axis (word order is lost, so
+    "put the ball next to the key" equals "put the key next to the ball":
+    fine for GoTo, not for PutNext).
+    """
+
+    name = "words-v1"
+    dim = len(BABYAI_WORDS) + WORDS_HASH_BUCKETS
+    _index = {w: i for i, w in enumerate(BABYAI_WORDS)}
+
+    def encode(self, texts: list[str]) -> np.ndarray:
+        texts = _check_texts(texts)
+        out = np.zeros((len(texts), self.dim), np.float32)
+        for i, text in enumerate(texts):
+            for word in re.findall(r"[a-z]+", text.lower()):
+                j = self._index.get(word)
+                if j is None:
+                    digest = hashlib.blake2b(word.encode(), digest_size=4).digest()
+                    j = len(BABYAI_WORDS) + int.from_bytes(digest, "little") % WORDS_HASH_BUCKETS
+                out[i, j] += 1
+        return out
+
+
 def get_encoder(spec: str = DEFAULT_SPEC, device: str = "cpu") -> InstructionEncoder:
     """Parse ``minilm`` | ``t5-small:/path`` | ``hash[:dim]`` into an encoder (loaded lazily)."""
     spec = spec.strip() if isinstance(spec, str) else spec
@@ -246,9 +284,11 @@ def get_encoder(spec: str = DEFAULT_SPEC, device: str = "cpu") -> InstructionEnc
             raise UcapError("the t5-small encoder needs a local directory: 't5-small:/path/to/t5-small' "
                             "(weights cannot be downloaded here)")
         return T5Encoder(path, device=device)
+    if spec == "words":
+        return WordsEncoder()
     if isinstance(spec, str) and (m := re.fullmatch(r"hash(?::(\d+))?", spec)):
         return HashEncoder(int(m.group(1)) if m.group(1) else DEFAULT_HASH_DIM)
-    raise UcapError(f"unknown instruction encoder {spec!r}: use 'minilm', "
+    raise UcapError(f"unknown instruction encoder {spec!r}: use 'minilm', 'words', "
                     "'t5-small:/path/to/dir' or 'hash[:dim]'")
 
 

@@ -36,6 +36,12 @@ CONDITIONINGS = ("none", "agent-id", "action-space", "example")
 #: ``stacked`` puts the planned frames on the channel axis of a 2D U-Net (faster on CPUs).
 LAYOUTS = ("time", "stacked")
 #: Network sizes: ``reference`` is the paper's (~6M parameters), ``default`` is sized for CPUs.
+#: How the instruction enters the network: ``bias`` projects the embedding into the U-Net's conditioning
+#: vector (the reference); ``planes`` layer-normalises it first (sentence embeddings of different
+#: instructions are close: cosine 0.8 for "red ball" vs "blue ball") and also broadcasts a projection of it
+#: as extra input planes, so the first convolutions can match it against each cell's object and colour.
+TEXT_INPUTS = ("bias", "planes")
+TEXT_PLANES = 16
 UNET_PRESETS = {
     "reference": UNetConfig(channels=64, channel_mult=(2, 2), num_res_blocks=2, heads=4, emb_dim=256),
     # Attention only at the coarse level: at 8x8 it cost 3.5x the training time (benchmarks/bench_planner.py).
@@ -60,12 +66,15 @@ class PlannerConfig:
     edm: EDMConfig = field(default_factory=EDMConfig)
     codec: str = "raw"  # see ucap.planner.codec
     layout: str = "time"
+    text: str = "bias"  # how the instruction enters: see TEXT_INPUTS
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
             raise UcapError(f"unknown conditioning {self.conditioning!r}; choose from {', '.join(CONDITIONINGS)}")
         if self.layout not in LAYOUTS:
             raise UcapError(f"unknown layout {self.layout!r}; choose from {', '.join(LAYOUTS)}")
+        if self.text not in TEXT_INPUTS:
+            raise UcapError(f"unknown text input {self.text!r}; choose from {', '.join(TEXT_INPUTS)}")
         get_codec(self.codec)
 
     def to_dict(self) -> dict:
@@ -95,6 +104,8 @@ class PlannerNet(nn.Module):
         c, cc, t, e = codec.channels, codec.context_channels, config.horizon, config.example_frames
         example = config.conditioning == "example"
         emb = config.unet.emb_dim
+        planes = TEXT_PLANES if config.text == "planes" else 0
+        cc += planes
         if config.layout == "time":
             cin, cout = c + cc + int(example), c
         else:
@@ -102,6 +113,9 @@ class PlannerNet(nn.Module):
         self.unet = UNet3D(in_channels=cin, out_channels=cout, config=config.unet, temporal=config.layout == "time")
         self.noise_mlp = nn.Sequential(nn.Linear(emb, emb), nn.SiLU(), nn.Linear(emb, emb))
         self.text = nn.Linear(config.text_dim, emb)
+        if planes:
+            self.text_norm = nn.LayerNorm(config.text_dim)
+            self.text_planes = nn.Linear(config.text_dim, planes)
         if config.conditioning == "agent-id":
             self.agent = nn.Embedding(config.num_agent_ids, emb)
         elif config.conditioning == "action-space":
@@ -109,6 +123,9 @@ class PlannerNet(nn.Module):
 
     def forward(self, x_in: torch.Tensor, c_noise: torch.Tensor, *, x0: torch.Tensor, text: torch.Tensor,
                 agent: torch.Tensor | None = None, example: torch.Tensor | None = None) -> torch.Tensor:
+        if self.config.text == "planes":
+            text = self.text_norm(text)
+            x0 = torch.cat([x0, self.text_planes(text)[:, :, None, None].expand(-1, -1, *x0.shape[-2:])], dim=1)
         emb = self.noise_mlp(noise_embedding(c_noise, self.config.unet.emb_dim)) + self.text(text)
         if self.config.conditioning in ("agent-id", "action-space"):
             emb = emb + self.agent(agent)

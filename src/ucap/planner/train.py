@@ -58,6 +58,7 @@ class TrainConfig(LoopConfig):
     conditioning: str = "action-space"
     codec: str = "field"  # ucap.planner.codec: raw (the reference), onehot or field (generate only what can change)
     layout: str = "stacked"  # time (3D U-Net, the reference) or stacked (frames on channels, 2D U-Net)
+    text: str = "planes"  # instruction input: planes (normalised, also broadcast as input planes) or bias (the reference)
     film: bool = True  # condition the U-Net by FiLM (scale and shift) rather than an added bias (the reference)
     noise_mean: float = 0.8  # training noise levels: ln(sigma) ~ N(noise_mean, noise_std^2) (EDM's P_mean, P_std;
     # the reference's -1.2 spends most steps denoising; the policy is learned at high noise)
@@ -76,7 +77,7 @@ TRAIN_PRESETS = {
     # REFERENCE.md section 6: Adam lr 2e-5, batch 64, no EMA; 500k-1M steps on a GPU.
     "reference": {"lr": 2e-5, "warmup": 0, "schedule": "constant", "ema": 0.0, "batch_size": 64,
                   "grad_clip": 0.0, "codec": "raw", "layout": "time",
-                  "film": False, "noise_mean": -1.2},
+                  "text": "bias", "film": False, "noise_mean": -1.2},
     "wide": {},
     "tiny": {"batch_size": 16},
 }
@@ -191,9 +192,10 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     if resume and (out / "last.pt").exists():
         state = load_checkpoint(out / "last.pt")
         saved = json.loads(state["train_config"])
-        for key in ("conditioning", "preset", "batch_size", "seed", "encoder", "codec", "layout"):
-            if saved[key] != getattr(config, key):
-                raise UcapError(f"--resume: the run in {out} has {key}={saved[key]!r}, not {getattr(config, key)!r}")
+        for key in ("conditioning", "preset", "batch_size", "seed", "encoder", "codec", "layout", "text"):
+            had = saved.get(key, "bias" if key == "text" else None)  # runs from before --text used "bias"
+            if had != getattr(config, key):
+                raise UcapError(f"--resume: the run in {out} has {key}={had!r}, not {getattr(config, key)!r}")
         planner_config = PlannerConfig.from_dict(json.loads(state["planner_config"]))
         if list(planner_config.grid) != list(data.grid):
             raise UcapError(f"--resume: the run in {out} is for a {planner_config.grid} grid, the data is {data.grid}")
@@ -210,6 +212,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     elif state is None:
         planner_config = PlannerConfig(grid=tuple(data.grid), conditioning=config.conditioning,
                                        text_dim=texts.dim, unet=net_config, codec=config.codec, layout=config.layout,
+                                       text=config.text,
                                        edm=EDMConfig(P_mean=config.noise_mean, P_std=config.noise_std))
     examples = {}
     if planner_config.conditioning == "example":
