@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 EFFICIENT = ["--preset", "default", "--codec", "field", "--layout", "stacked", "--noise-mean", "0.8", "--film",
-             "--text", "planes"]
+             "--text", "bias"]
 CONFIGS = {
     # The efficient configuration (the default of `ucap train planner`).
     "efficient": EFFICIENT,
@@ -42,9 +42,9 @@ CONFIGS = {
     "time-layout": EFFICIENT + ["--layout", "time"],
     "no-film": EFFICIENT + ["--no-film"],
     "edm-noise": EFFICIENT + ["--noise-mean", "-1.2"],
-    "text-bias": EFFICIENT + ["--text", "bias"],
+    "text-planes": EFFICIENT + ["--text", "planes"],
     "words": EFFICIENT + ["--encoder", "words"],
-    "words-bias": EFFICIENT + ["--encoder", "words", "--text", "bias"],
+    "words-planes": EFFICIENT + ["--encoder", "words", "--text", "planes"],
 }
 #: Training steps per minute at 1 core relative to the efficient config (benchmarks/bench_planner.py), so that
 #: each ablation's cosine schedule ends with its time budget as the efficient one's does.

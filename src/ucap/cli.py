@@ -512,8 +512,8 @@ def _add_train_commands(sub) -> None:
                    help="stacked = planned frames on the channels of a 2D U-Net (default); time = 3D U-Net over "
                         "a time axis (the reference)")
     p.add_argument("--text", choices=["planes", "bias"],
-                   help="how the instruction enters: planes = layer-normalised, into the conditioning vector and "
-                        "broadcast as input planes (default); bias = into the conditioning vector only (the reference)")
+                   help="how the instruction enters: bias = projected into the conditioning vector (default, the "
+                        "reference); planes = layer-normalised first and also broadcast as input planes")
     p.add_argument("--noise-mean", type=float, help="training noise levels: ln(sigma) ~ N(mean, std^2); EDM's "
                                                     "P_mean (default 0.8; the reference: -1.2)")
     p.add_argument("--noise-std", type=float, help="EDM's P_std (default 1.2)")
@@ -584,7 +584,7 @@ def _add_reproduce_command(sub) -> None:
                            "cached in OUT/stages by the content of its config and inputs: running again after "
                            "an interruption, or with one setting changed, rebuilds only what changed. Presets: "
                            "demo (about 10 minutes on 2 CPU cores, a smoke test), quick (meaningful numbers on "
-                           "2 CPU cores, about an hour per seed), paper (the reference's sizes and 4 seeds, "
+                           "2 CPU cores, about an hour for 2 seeds), paper (the reference's sizes and 4 seeds, "
                            "for GPUs). Independent stages run in parallel (--workers, or a Ray cluster)."))
     p.add_argument("what", choices=["table1", "figure1", "nfe"],
                    help="table1: every method on agents 0-5 and 6-7; figure1: agent conditioning for the "

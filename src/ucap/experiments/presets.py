@@ -2,7 +2,7 @@
 
 * ``demo`` -- the whole Table 1 pipeline in about 10 minutes on 2 CPU cores
   (tiny data and training: numbers are a smoke test, not results);
-* ``quick`` -- meaningful numbers on 2 CPU cores in about an hour per seed;
+* ``quick`` -- meaningful numbers on 2 CPU cores in about an hour for its 2 seeds;
 * ``paper`` -- the reference's data sizes, training length and 4 seeds
   (REFERENCE.md sections 5-8), with the reference-faithful planner; for GPUs.
 
@@ -46,9 +46,9 @@ PRESETS = {
         nfe_grid=(3, 5, 10, 20)),
     "quick": ReproducePreset(
         data="quick", seeds=2, episodes=256, finetune_steps=1000,
-        planner={**EFFICIENT, "steps": 12000, "val_every": 1000, "ckpt_every": 1000},
+        planner={**EFFICIENT, "steps": 8000, "val_every": 1000, "ckpt_every": 1000},
         ivd={"steps": 600, "channels": 64, "val_every": 300, "ckpt_every": 300},
-        il={"steps": 2000, "channels": 64, "val_every": 500, "ckpt_every": 500}),
+        il={"steps": 1000, "channels": 64, "val_every": 500, "ckpt_every": 500}),
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000, sampler="heun", nfe=None,
         planner={"preset": "reference", "codec": "raw", "layout": "time", "steps": 500_000, "val_every": 10_000,

@@ -58,7 +58,8 @@ class TrainConfig(LoopConfig):
     conditioning: str = "action-space"
     codec: str = "field"  # ucap.planner.codec: raw (the reference), onehot or field (generate only what can change)
     layout: str = "stacked"  # time (3D U-Net, the reference) or stacked (frames on channels, 2D U-Net)
-    text: str = "planes"  # instruction input: planes (normalised, also broadcast as input planes) or bias (the reference)
+    text: str = "bias"  # instruction input: bias (the reference) or planes (normalised, also broadcast as input planes;
+    # measured no better, README "Planner quality per CPU-minute")
     film: bool = True  # condition the U-Net by FiLM (scale and shift) rather than an added bias (the reference)
     noise_mean: float = 0.8  # training noise levels: ln(sigma) ~ N(noise_mean, noise_std^2) (EDM's P_mean, P_std;
     # the reference's -1.2 spends most steps denoising; the policy is learned at high noise)
