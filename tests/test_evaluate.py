@@ -100,6 +100,62 @@ def test_projection_gives_a_valid_grid_with_the_current_layout():
     assert np.array_equal(projected, after)
 
 
+@pytest.mark.parametrize("agent", PAPER_AGENTS)
+def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_per_step(agent):
+    emb = get_embodiment(agent)
+    env = make_env("goto-distractor", agent)
+    obs, _ = env.reset(seed=11)
+    current = obs["image"]
+    truth = np.stack([env.step(a)[0]["image"] for a in expert_plan(env)[:3]])
+    np.testing.assert_array_equal(plans.project_feasible(truth, current, emb), truth)  # feasible plans unchanged
+    # A plan that teleports the agent: each projected frame is one legal action from the previous one
+    # and no farther from the planned pose than where it started (greedy: a turn-limited agent may stay put).
+    (x, y), = plans.agent_cells(current)
+    free = [(i, j) for i in range(8) for j in range(8) if current[i, j, 0] == 1 and abs(i - x) + abs(j - y) >= 4]
+    far = current.copy()
+    far[x, y], far[free[0]] = (1, 0, 0), (10, 0, 0)
+    projected = plans.project_feasible(np.stack([far] * 3), current, emb)
+    chain = [current, *projected]
+    for before, after in zip(chain, chain[1:]):
+        assert plans.feasible(before, after, emb) and plans.static_layout_kept(after, current)
+    distances = [plans._pose_distance(frame, far) for frame in chain]
+    assert distances == sorted(distances, reverse=True)
+    # Invalid planned frames (two agents) are projected onto valid grids first.
+    two = far.copy()
+    two[free[1]] = (10, 0, 1)
+    assert plans.feasible(current, plans.project_feasible(two[None], current, emb)[0], emb)
+
+
+def test_feasible_snap_and_execute_one_action_per_plan():
+    calls = {"n": 0}
+    oracle = oracle_frames(3)
+
+    def counting(envs, obs, indices):
+        calls["n"] += len(indices)
+        return oracle(envs, obs, indices)
+
+    class Replay:  # an "IVD" that labels with the true action, found by the frame dynamics
+        def __init__(self, emb):
+            self.emb = emb
+
+        def predict(self, before, after):
+            return np.array([next(a for a in self.emb.actions if (n := plans.step_frame(b, a)) is not None
+                                  and plans.same_ignoring_hidden(n, c)) for b, c in zip(before, after)])
+
+    ivds = {0: Replay(get_embodiment("standard"))}
+    report = evaluate("goto-distractor", ["standard"],
+                      lambda: PlanningController("oracle", counting, ivds, snap="feasible", execute=1),
+                      "oracle", episodes=8)
+    r = report["results"]["standard"]
+    assert r["success_rate"] == 1.0 and r["plan_diagnostics"]["feasible_rate"] == 1.0
+    steps = r["mean_steps_to_success"] * 8
+    assert calls["n"] == steps  # one plan per executed action
+    with pytest.raises(UcapError, match="--execute"):
+        PlanningController("x", counting, ivds, execute=4)
+    with pytest.raises(UcapError, match="--snap"):
+        PlanningController("x", counting, ivds, snap="nearest")
+
+
 # --- IVDs -----------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -31,6 +31,8 @@ from ucap.errors import UcapError
 from ucap.expert import expert_plan
 
 DONE = 6
+#: What happens to planned frames before the IVD labels them (``--snap``).
+SNAPS = ("none", "project", "feasible")
 
 
 class ExpertController:
@@ -77,10 +79,15 @@ class PlanningController:
     supplies the plans: the diffusion planner, or the oracle.
     """
 
-    def __init__(self, name: str, plan_frames, ivds: dict, horizon: int = 3, snap: str = "none"):
-        if snap not in ("none", "project"):
-            raise UcapError(f"unknown --snap {snap!r}: use none (rounding only) or project (nearest valid grid)")
+    def __init__(self, name: str, plan_frames, ivds: dict, horizon: int = 3, snap: str = "none",
+                 execute: int | None = None):
+        if snap not in SNAPS:
+            raise UcapError(f"unknown --snap {snap!r}: use none (rounding only), project (nearest valid grid) or "
+                            "feasible (nearest chain of one-action successors)")
         self.name, self.plan_frames, self.ivds, self.horizon, self.snap = name, plan_frames, ivds, horizon, snap
+        self.execute = horizon if execute is None else execute  # actions run open loop per plan (the reference: all)
+        if not 1 <= self.execute <= horizon:
+            raise UcapError(f"--execute must be between 1 and the plan horizon ({horizon}), got {execute}")
         self.diagnostics = Diagnostics()
 
     def begin(self, envs, obs) -> None:
@@ -111,6 +118,8 @@ class PlanningController:
         planned = self.plan_frames(envs, obs, need)
         if self.snap == "project":
             planned = np.stack([[plans.project(p, c) for p in plan] for plan, c in zip(planned, current)])
+        elif self.snap == "feasible":
+            planned = np.stack([plans.project_feasible(plan, c, self.embodiment) for plan, c in zip(planned, current)])
         chain = np.concatenate([current[:, None], planned], axis=1)  # x0, p1, ..., pH
         labels = [self.ivd.predict(chain[:, k], chain[:, k + 1]) for k in range(self.horizon)]
         for j, i in enumerate(need):
@@ -123,8 +132,9 @@ class PlanningController:
                 d.valid += int(plans.is_valid(after))
                 d.static += int(plans.static_layout_kept(after, current[j]))
                 d.feasible += int(plans.feasible(before, after, self.embodiment))
-                q.actions.append(int(labels[k][j]))
-                q.frames.append(after)
+                if k < self.execute:
+                    q.actions.append(int(labels[k][j]))
+                    q.frames.append(after)
             self.plans_log[i].append(planned[j])
 
 

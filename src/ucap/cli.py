@@ -365,7 +365,8 @@ def _controller_factory(args) -> tuple[str, object, dict]:
 
     return controller_factory(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
                               oracle_planner=args.oracle_planner, sampler=args.sampler, nfe=args.nfe, snap=args.snap,
-                              examples=args.examples, seed=args.seed, precision=getattr(args, "precision", "auto"))
+                              examples=args.examples, seed=args.seed, precision=getattr(args, "precision", "auto"),
+                              execute=getattr(args, "execute", None))
 
 
 _IL_EXTRA = ("agent", "channels", "encoder")
@@ -433,8 +434,12 @@ def _add_method_options(p) -> None:
                    help="plan with the expert's true next 3 frames (validates the IVDs and the harness)")
     p.add_argument("--sampler", default="heun", help="heun (default), dpmpp_2m or euler")
     p.add_argument("--nfe", type=_positive, help="network evaluations per plan (default: the sampler's)")
-    p.add_argument("--snap", default="none", choices=["none", "project"],
-                   help="none: round planned codes; project: snap each planned frame to the nearest valid grid")
+    p.add_argument("--snap", default="none", choices=["none", "project", "feasible"],
+                   help="none: round planned codes; project: snap each planned frame to the nearest valid grid; "
+                        "feasible: snap the plan to the nearest chain of states the agent reaches one legal action "
+                        "at a time (uses the agent's action semantics)")
+    p.add_argument("--execute", type=_positive, choices=[1, 2, 3],
+                   help="actions run open loop per plan before replanning (default: all 3, the reference)")
     p.add_argument("--examples", help="example trajectories for an example-conditioned planner")
     p.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"],
                    help="planner network evaluations: auto = bf16 where the hardware is fast (default)")

@@ -101,7 +101,7 @@ def write_report(report: dict, path: str | Path) -> Path:
 def controller_factory(level, *, planner=None, ivd=None, policy=None, expert: bool = False,
                        oracle_planner: bool = False, sampler: str = "heun", nfe: int | None = None,
                        snap: str = "none", examples=None, seed: int = 0,
-                       precision: str = "auto") -> tuple[str, object, dict]:
+                       precision: str = "auto", execute: int | None = None) -> tuple[str, object, dict]:
     """``(method name, fresh-controller factory, config)`` for exactly one method:
     ``planner`` + ``ivd`` (UCAP), ``oracle_planner`` + ``ivd``, ``policy`` (IL) or ``expert``."""
     from ucap import agents as controllers
@@ -111,7 +111,7 @@ def controller_factory(level, *, planner=None, ivd=None, policy=None, expert: bo
     if len(chosen) != 1:
         raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --policy DIR "
                         "or --expert")
-    config = {"sampler": sampler, "nfe": nfe, "snap": snap}
+    config = {"sampler": sampler, "nfe": nfe, "snap": snap, "execute": execute or 3}
     if policy:
         from ucap.baselines import Policy, PolicyController
         loaded = Policy.load(policy)
@@ -139,5 +139,5 @@ def controller_factory(level, *, planner=None, ivd=None, policy=None, expert: bo
                       precision=str(loaded.amp).replace("torch.", "") if loaded.amp else "float32")
 
     def make():
-        return controllers.PlanningController(method, plan_frames, ivds, snap=snap)
+        return controllers.PlanningController(method, plan_frames, ivds, snap=snap, execute=execute)
     return method, make, config

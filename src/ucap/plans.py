@@ -1,7 +1,9 @@
 """Planned frames: validity, projection onto valid grids, and per-transition diagnostics.
 
 A diffusion planner imagines grids; nothing forces them to be grids an agent
-could be in. These functions say how far a plan is from the truth, per
+could be in, or ones this agent could reach in one action. :func:`project` maps
+a frame to the nearest valid grid; :func:`project_feasible` maps a whole plan
+to the nearest chain of states the agent can reach one legal action at a time. These functions say how far a plan is from the truth, per
 planned transition ``p_k -> p_{k+1}`` (``p_0`` is the real current grid):
 
 * **valid**: ``p_{k+1}`` decodes to a grid with known codes and exactly one agent;
@@ -152,3 +154,35 @@ def project(planned: np.ndarray, current: np.ndarray) -> np.ndarray:
     direction = int(np.clip(planned[x, y, 2], 0, 3)) if planned[x, y, 0] == AGENT else int(current[cx, cy, 2])
     out[x, y] = (AGENT, 0, direction)
     return out
+
+
+def _pose_distance(a: np.ndarray, b: np.ndarray) -> int:
+    """Cells between the agents, plus quarter turns between their headings, plus doors in another state."""
+    (ax, ay), = agent_cells(a)
+    (bx, by), = agent_cells(b)
+    turns = (int(a[ax, ay, 2]) - int(b[bx, by, 2])) % 4
+    doors = (a[..., 0] == DOOR) & (b[..., 0] == DOOR) & (a[..., 2] != b[..., 2])
+    return abs(int(ax) - int(bx)) + abs(int(ay) - int(by)) + min(turns, 4 - turns) + int(doors.sum())
+
+
+def nearest_successor(before: np.ndarray, planned: np.ndarray, embodiment: Embodiment) -> np.ndarray:
+    """Of the frames one legal action of ``embodiment`` leads to from ``before``, the one closest to
+    ``planned`` (ties go to the earlier action in the agent's action order)."""
+    successors = [nxt for a in embodiment.actions if (nxt := step_frame(before, a)) is not None]
+    return min(successors, key=lambda nxt: _pose_distance(nxt, planned))
+
+
+def project_feasible(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment) -> np.ndarray:
+    """A plan ``(H, X, Y, 3)`` made feasible for the agent: each frame becomes the successor of the
+    previous (projected) frame nearest to it, so every planned transition is one legal action.
+
+    This uses the agent's action semantics (as the expert does), not the IVD: the IVD still
+    labels the projected transitions. Invalid planned frames are first projected onto valid grids.
+    """
+    out, before = [], current
+    for frame in plan:
+        if not is_valid(frame):
+            frame = project(frame, current)
+        before = nearest_successor(before, frame, embodiment)
+        out.append(before)
+    return np.stack(out)
