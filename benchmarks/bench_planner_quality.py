@@ -43,6 +43,7 @@ CONFIGS = {
     "no-film": EFFICIENT + ["--no-film"],
     "edm-noise": EFFICIENT + ["--noise-mean", "-1.2"],
     "text-planes": EFFICIENT + ["--text", "planes"],
+    "goal-loss": EFFICIENT + ["--goal-loss", "0.1"],
     "words": EFFICIENT + ["--encoder", "words"],
     "words-planes": EFFICIENT + ["--encoder", "words", "--text", "planes"],
 }

@@ -131,6 +131,45 @@ def test_example_conditioning_trains_and_plans(datasets, tmp_path):
         train_planner(_config(datasets, tmp_path / "ex2", conditioning="example", steps=2), progress=False)
 
 
+@pytest.mark.parametrize("layout", ["stacked", "time"])
+def test_goal_loss_learns_where_the_instruction_points(datasets, tmp_path, layout):
+    from ucap.data import open_dataset
+    from ucap.planner.codec import get_codec
+
+    out = train_planner(_config(datasets, tmp_path / layout, codec="field", layout=layout, goal_loss=1.0, steps=60,
+                                lr=3e-3, val_every=1000), progress=False)
+    planner = Planner.load(out)
+    assert planner.config.goal_head
+    ds = open_dataset(datasets["pooled"])
+    goals = ds.final_front_cells()
+    episodes = [ds.episode(i) for i in range(32)]
+    frames = np.stack([e["frames"][0] for e in episodes])
+    cond = planner.conditioner.inputs(frames, [e["mission"] for e in episodes], [e["agent"] for e in episodes],
+                                      None, planner.device)
+    x = torch.zeros(32, get_codec("field").channels, 3, 8, 8)
+    with torch.no_grad():
+        planner.denoiser(x, torch.full((32,), 10.0), **cond)
+    logits = planner.denoiser.net.goal_logits.flatten(1)
+    ce = torch.nn.functional.cross_entropy(logits, torch.from_numpy(goals[:32]))
+    assert ce < np.log(36) - 0.5  # better than knowing only that objects stand inside the walls
+    plan = planner.plan(frames[:2], ["go to the red ball"] * 2, [0, 1], sampler="euler", nfe=2)
+    assert plan.shape == (2, 3, 8, 8, 3)
+
+
+def test_final_front_cells_are_the_instructions_objects(datasets):
+    from ucap.data import open_dataset
+    from ucap.envs import make_env
+
+    ds = open_dataset(datasets["pooled"])
+    cells = ds.final_front_cells(block=100)  # several blocks
+    np.testing.assert_array_equal(cells, ds.final_front_cells())
+    for i in range(0, len(ds), max(1, len(ds) // 20)):
+        ep = ds.episode(i)
+        env = make_env(ds.level, ep["agent"])
+        env.reset(seed=ep["seed"])
+        assert cells[i] in {x * ds.grid[1] + y for x, y in env.unwrapped.target_cells}
+
+
 def generate_examples_frame():
     from ucap.envs import make_env
     return make_env("goto-distractor").reset(seed=1)[0]["image"]

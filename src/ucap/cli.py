@@ -304,7 +304,7 @@ def _explicit(args, extra: tuple[str, ...]) -> dict:
     return {k: getattr(args, k) for k in ("val_data", *_LOOP_FLAGS, *extra) if getattr(args, k, None) is not None}
 
 
-_TRAIN_EXTRA = ("examples", "encoder", "val_batches", "codec", "layout", "text", "noise_mean", "noise_std", "film")
+_TRAIN_EXTRA = ("examples", "encoder", "val_batches", "codec", "layout", "text", "goal_loss", "noise_mean", "noise_std", "film")
 
 
 def cmd_train_planner(args) -> None:
@@ -519,6 +519,9 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--text", choices=["planes", "bias"],
                    help="how the instruction enters: bias = projected into the conditioning vector (default, the "
                         "reference); planes = layer-normalised first and also broadcast as input planes")
+    p.add_argument("--goal-loss", type=float,
+                   help="weight of an auxiliary loss: predict the cell of the object each episode ends facing "
+                        "(default 0 = off, the reference)")
     p.add_argument("--noise-mean", type=float, help="training noise levels: ln(sigma) ~ N(mean, std^2); EDM's "
                                                     "P_mean (default 0.8; the reference: -1.2)")
     p.add_argument("--noise-std", type=float, help="EDM's P_std (default 1.2)")

@@ -47,7 +47,7 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from ucap import __version__
-from ucap.embodiments import embodiment_table
+from ucap.embodiments import DIR_VECTORS, embodiment_table
 from ucap.errors import UcapError
 
 FORMAT = "ucap-episodes"
@@ -296,6 +296,34 @@ class Dataset:
             "seed": int(self.seeds[i]),
             "start_hash": int(self.start_hashes[i]),
         }
+
+    def final_front_cells(self, block: int = 1 << 20) -> np.ndarray:
+        """``(num_episodes,)`` flat index ``x * height + y`` of the cell the agent faces in each
+        episode's last frame: the object an expert GoTo episode went to (-1 where it is off the grid).
+
+        Reads the frames once, sequentially, in blocks of ``block`` frames.
+        """
+        width, height = self.grid
+        out = []
+        for source in self.sources:
+            starts = source.tables["episode_frame_start"].astype(np.int64)
+            last = starts + source.tables["episode_length"].astype(np.int64)
+            frames, dirs = source.group["frames"], source.group["directions"][:]
+            cells = np.empty(len(last), dtype=np.int64)
+            for lo in range(0, int(frames.shape[0]), block):
+                hit = np.flatnonzero((last >= lo) & (last < lo + block))
+                if len(hit) == 0:
+                    continue
+                chunk = frames[lo:min(lo + block, frames.shape[0])]
+                agent = chunk[last[hit] - lo, ..., 0] == 10
+                flat = agent.reshape(len(hit), -1).argmax(1)
+                x, y = flat // height, flat % height
+                dx, dy = np.array(DIR_VECTORS)[dirs[last[hit]] % 4].T
+                fx, fy = x + dx, y + dy
+                inside = (fx >= 0) & (fx < width) & (fy >= 0) & (fy < height)
+                cells[hit] = np.where(inside, fx * height + fy, -1)
+            out.append(cells)
+        return np.concatenate(out)
 
     def verify(self) -> list[str]:
         """Full check of every source's checksums; returns problems (empty when intact)."""

@@ -67,6 +67,7 @@ class PlannerConfig:
     codec: str = "raw"  # see ucap.planner.codec
     layout: str = "time"
     text: str = "bias"  # how the instruction enters: see TEXT_INPUTS
+    goal_head: bool = False  # an extra output map of logits over cells: where the instruction's object is
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
@@ -110,7 +111,10 @@ class PlannerNet(nn.Module):
             cin, cout = c + cc + int(example), c
         else:
             cin, cout = t * c + cc + (e * c if example else 0), t * c
-        self.unet = UNet3D(in_channels=cin, out_channels=cout, config=config.unet, temporal=config.layout == "time")
+        goal = int(config.goal_head)
+        self.unet = UNet3D(in_channels=cin, out_channels=cout + goal, config=config.unet,
+                           temporal=config.layout == "time")
+        self.goal_logits: torch.Tensor | None = None  # (B, X, Y) of the last forward, for the auxiliary loss
         self.noise_mlp = nn.Sequential(nn.Linear(emb, emb), nn.SiLU(), nn.Linear(emb, emb))
         self.text = nn.Linear(config.text_dim, emb)
         if planes:
@@ -136,6 +140,8 @@ class PlannerNet(nn.Module):
             if self.config.conditioning == "example":
                 parts.append(example.flatten(1, 2))
             out = self.unet(torch.cat(parts, dim=1)[:, :, None], emb)[:, :, 0]
+            if self.config.goal_head:
+                self.goal_logits, out = out[:, -1], out[:, :-1]
             return out.reshape(b, c, horizon, *out.shape[-2:])
         h = torch.cat([x_in, x0[:, :, None].expand(-1, -1, horizon, -1, -1)], dim=1)
         if self.config.conditioning == "example":
@@ -144,6 +150,8 @@ class PlannerNet(nn.Module):
             flag = torch.zeros_like(h[:, :1]), torch.ones_like(ex[:, :1])
             h = torch.cat([torch.cat([ex, flag[1]], dim=1), torch.cat([h, flag[0]], dim=1)], dim=2)
         out = self.unet(h, emb)
+        if self.config.goal_head:
+            self.goal_logits, out = out[:, -1].mean(1), out[:, :-1]
         return out[:, :, -horizon:]
 
 

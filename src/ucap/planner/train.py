@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ucap.data.examples import pad_front
 from ucap.data.store import Dataset, open_dataset
@@ -60,6 +61,8 @@ class TrainConfig(LoopConfig):
     layout: str = "stacked"  # time (3D U-Net, the reference) or stacked (frames on channels, 2D U-Net)
     text: str = "bias"  # instruction input: bias (the reference) or planes (normalised, also broadcast as input planes;
     # measured no better, README "Planner quality per CPU-minute")
+    goal_loss: float = 0.0  # weight of an auxiliary cross-entropy: predict, from the same network, the cell
+    # of the object the episode ends facing (the instruction's referent); 0 = off (the reference)
     film: bool = True  # condition the U-Net by FiLM (scale and shift) rather than an added bias (the reference)
     noise_mean: float = 0.8  # training noise levels: ln(sigma) ~ N(noise_mean, noise_std^2) (EDM's P_mean, P_std;
     # the reference's -1.2 spends most steps denoising; the policy is learned at high noise)
@@ -213,7 +216,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     elif state is None:
         planner_config = PlannerConfig(grid=tuple(data.grid), conditioning=config.conditioning,
                                        text_dim=texts.dim, unet=net_config, codec=config.codec, layout=config.layout,
-                                       text=config.text,
+                                       text=config.text, goal_head=config.goal_loss > 0,
                                        edm=EDMConfig(P_mean=config.noise_mean, P_std=config.noise_std))
     examples = {}
     if planner_config.conditioning == "example":
@@ -233,10 +236,18 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     if len(episodes) < config.batch_size:
         raise UcapError(f"the dataset has fewer episodes ({len(episodes)}) than one batch ({config.batch_size})")
     loss_fn = build_loss(planner_config)
+    goals = torch.from_numpy(data.final_front_cells()) if config.goal_loss > 0 else None
+    if goals is not None and not planner_config.goal_head:
+        raise UcapError("--goal-loss needs a planner with a goal head (this run was started without one)")
 
     def loss(model, batch, rng, gen):
         target = conditioner.target(batch, gen.device)
-        return loss_fn(model, target, generator=gen, **conditioner(batch, data.missions, rng, gen.device)).mean()
+        value = loss_fn(model, target, generator=gen, **conditioner(batch, data.missions, rng, gen.device)).mean()
+        if goals is not None:  # the network's goal map after the same forward pass
+            logits = getattr(model, "module", model).net.goal_logits.float().flatten(1)
+            goal = goals[torch.as_tensor(batch["episode"], dtype=torch.long)].to(logits.device)
+            value = value + config.goal_loss * F.cross_entropy(logits, goal, ignore_index=-1)
+        return value
 
     def batches(start_step):
         return resumable_batches(lambda epoch: WindowLoader(data, batch_size=config.batch_size, window=4,
