@@ -123,7 +123,7 @@ def main() -> None:
                         help="the reference network is 5x slower: a shorter grid")
     parser.add_argument("--nfe-episodes", type=int, default=128)
     parser.add_argument("--speed-episodes", type=int, default=16,
-                        help="episodes per agent for the speed comparison (127-NFE reference runs are slow)")
+                        help="episodes per agent for the speed comparison (127-NFE reference runs are slow; 0 skips it)")
     parser.add_argument("--fixed-steps", action="store_true",
                         help="train each config for the steps it makes in --minutes on an idle core (--efficient-steps "
                              "scaled, times its relative speed) instead of by the clock: for ablations on a busy "
@@ -181,7 +181,7 @@ def main() -> None:
             print(f"  {name:<10} {item:<12} success {r['success']:.3f} ({r['stderr']:.3f})  "
                   f"{r['episodes_per_s']:.2f} episodes/s", flush=True)
 
-    if "efficient" in runs and "reference" in runs:
+    if "efficient" in runs and "reference" in runs and args.speed_episodes > 0:
         fast = evaluate(runs["efficient"] / f"snapshot-{last}min.pt", args, args.sampler, args.nfe,
                         args.speed_episodes)
         slow = evaluate(runs["reference"] / f"snapshot-{last}min.pt", args, "heun", None, args.speed_episodes,
