@@ -85,6 +85,38 @@ def test_failed_stage_is_reported_and_not_marked_done(tmp_path):
     assert not bad.inputs["model"].done(tmp_path)
 
 
+class _Recording:
+    """An executor that records submission order and marks stages done without running them."""
+
+    def __init__(self, root):
+        self.root, self.submitted = root, []
+
+    def submit(self, stage, root):
+        self.submitted.append(stage.kind)
+        stage.path(root).mkdir(parents=True)
+        (stage.path(root) / "stage.json").write_text(json.dumps({"result": {}}))
+        return stage
+
+    def wait_any(self, futures):
+        return futures[:1]
+
+    def outcome(self, future):
+        return None
+
+    def close(self):
+        pass
+
+
+def test_ready_stages_are_submitted_longest_first(tmp_path):
+    data = Stage("data", {"preset": "tiny"})
+    stages = [Stage("evaluate", {"n": 1}, {"data": data}), Stage("il", {"n": 2}, {"data": data}),
+              Stage("planner", {"n": 3}, {"data": data}), Stage("evaluate", {"n": 4}, {"data": data})]
+    executor = _Recording(tmp_path)
+    run_pipeline(stages, tmp_path, executor, report=lambda _: None)
+    assert executor.submitted == ["data", "planner", "il", "evaluate", "evaluate"]
+    assert all(s.done(tmp_path) for s in stages)
+
+
 def test_ray_executor_runs_stages_on_a_local_runtime(tmp_path):
     pytest.importorskip("ray")
     from ucap.experiments.executor import RayExecutor

@@ -82,6 +82,12 @@ def make_executor(ray: str | None = None, workers: int = 1):
     return RayExecutor(ray) if ray else LocalExecutor(workers)
 
 
+#: Rough relative cost of a stage kind: ready stages are submitted longest first, so a long
+#: training run does not wait behind a queue of short evaluations (executors start work in
+#: submission order).
+STAGE_COST = {"data": 5, "planner": 4, "finetune": 3, "il": 2, "ivd": 2, "evaluate": 1}
+
+
 def run_pipeline(targets: list[Stage], root: str | Path, executor,
                  report: Callable[[str], None] = print) -> dict[str, dict]:
     """Run every stage ``targets`` need that is not done yet; results by stage key."""
@@ -95,7 +101,8 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
     started = time.perf_counter()
     try:
         while todo or running:
-            for stage in [s for s in todo if all(d.key in finished for d in s.inputs.values())]:
+            ready = [s for s in todo if all(d.key in finished for d in s.inputs.values())]
+            for stage in sorted(ready, key=lambda s: -STAGE_COST.get(s.kind, 0)):
                 todo.remove(stage)
                 running[executor.submit(stage, root)] = stage
                 report(f"  queued {stage.label or stage.kind} [{stage.kind}-{stage.key}]")
@@ -109,7 +116,7 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
                     raise UcapError(f"stage {stage.label or stage.kind} failed: {error} "
                                     f"(its directory: {stage.path(root)})") from error
                 finished.add(stage.key)
-                report(f"  done   {stage.label or stage.kind} ({time.perf_counter() - started:.0f} s)")
+                report(f"  done   {stage.label or stage.kind} (at {time.perf_counter() - started:.0f} s)")
     finally:
         executor.close()
     return {s.key: s.result(root) for s in stages}
