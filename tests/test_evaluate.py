@@ -108,8 +108,8 @@ def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_pe
     current = obs["image"]
     truth = np.stack([env.step(a)[0]["image"] for a in expert_plan(env)[:3]])
     np.testing.assert_array_equal(plans.project_feasible(truth, current, emb), truth)  # feasible plans unchanged
-    # A plan that teleports the agent: each projected frame is one legal action from the previous one
-    # and no farther from the planned pose than where it started (greedy: a turn-limited agent may stay put).
+    # A plan that teleports the agent: each projected frame is one legal action from the previous one,
+    # the one nearest the planned pose among those that change the state.
     (x, y), = plans.agent_cells(current)
     free = [(i, j) for i in range(8) for j in range(8) if current[i, j, 0] == 1 and abs(i - x) + abs(j - y) >= 4]
     far = current.copy()
@@ -118,8 +118,11 @@ def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_pe
     chain = [current, *projected]
     for before, after in zip(chain, chain[1:]):
         assert plans.feasible(before, after, emb) and plans.static_layout_kept(after, current)
-    distances = [plans._pose_distance(frame, far) for frame in chain]
-    assert distances == sorted(distances, reverse=True)
+    for before, after in zip(chain, chain[1:]):
+        moves = [n for a in emb.actions if (n := plans.step_frame(before, a)) is not None
+                 and not np.array_equal(n, before) and plans.static_layout_kept(n, before)]
+        assert not np.array_equal(after, before)
+        assert plans._pose_distance(after, far) == min(plans._pose_distance(n, far) for n in moves)
     # Invalid planned frames (two agents) are projected onto valid grids first.
     two = far.copy()
     two[free[1]] = (10, 0, 1)

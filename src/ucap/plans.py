@@ -167,9 +167,16 @@ def _pose_distance(a: np.ndarray, b: np.ndarray) -> int:
 
 def nearest_successor(before: np.ndarray, planned: np.ndarray, embodiment: Embodiment) -> np.ndarray:
     """Of the frames one legal action of ``embodiment`` leads to from ``before``, the one closest to
-    ``planned`` (ties go to the earlier action in the agent's action order)."""
+    ``planned`` (ties go to the earlier action in the agent's action order).
+
+    Successors equal to ``before`` (a blocked move) are left out while another exists: standing
+    still never helps in GoTo, and the IVD can only label it with an arbitrary no-op, which may
+    be ``pickup`` or ``toggle`` and change the world. So are successors that change the layout
+    (toggling a box destroys it).
+    """
     successors = [nxt for a in embodiment.actions if (nxt := step_frame(before, a)) is not None]
-    return min(successors, key=lambda nxt: _pose_distance(nxt, planned))
+    moving = [nxt for nxt in successors if not np.array_equal(nxt, before) and static_layout_kept(nxt, before)]
+    return min(moving or successors, key=lambda nxt: _pose_distance(nxt, planned))
 
 
 def project_feasible(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment) -> np.ndarray:
