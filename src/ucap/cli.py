@@ -592,7 +592,7 @@ def _add_reproduce_command(sub) -> None:
                            "cached in OUT/stages by the content of its config and inputs: running again after "
                            "an interruption, or with one setting changed, rebuilds only what changed. Presets: "
                            "demo (about 10 minutes on 2 CPU cores, a smoke test), quick (meaningful numbers on "
-                           "2 CPU cores, about an hour for 2 seeds), paper (the reference's sizes and 4 seeds, "
+                           "2 CPU cores, 1 to 1.5 hours for 2 seeds), paper (the reference's sizes and 4 seeds, "
                            "for GPUs). Independent stages run in parallel (--workers, or a Ray cluster)."))
     p.add_argument("what", choices=["table1", "figure1", "nfe"],
                    help="table1: every method on agents 0-5 and 6-7; figure1: agent conditioning for the "
