@@ -67,7 +67,8 @@ class PlannerConfig:
     codec: str = "raw"  # see ucap.planner.codec
     layout: str = "time"
     text: str = "bias"  # how the instruction enters: see TEXT_INPUTS
-    goal_head: bool = False  # an extra output map of logits over cells: where the instruction's object is
+    goal_head: bool = False  # a grounding stage: logits over cells of where the instruction's object is, whose
+    # softmax enters the U-Net as an input plane (trained by TrainConfig.goal_loss)
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
@@ -106,13 +107,16 @@ class PlannerNet(nn.Module):
         example = config.conditioning == "example"
         emb = config.unet.emb_dim
         planes = TEXT_PLANES if config.text == "planes" else 0
-        cc += planes
+        if config.goal_head:  # a grounding stage: instruction x cell features -> logits; its softmax is an input plane
+            self.ground_cells = nn.Sequential(nn.Conv2d(cc, 32, 3, padding=1), nn.SiLU(), nn.Conv2d(32, 32, 1))
+            self.ground_text = nn.Linear(config.text_dim, 32)
+            self.ground_out = nn.Conv2d(32, 1, 1)
+        cc += planes + int(config.goal_head)
         if config.layout == "time":
             cin, cout = c + cc + int(example), c
         else:
             cin, cout = t * c + cc + (e * c if example else 0), t * c
-        goal = int(config.goal_head)
-        self.unet = UNet3D(in_channels=cin, out_channels=cout + goal, config=config.unet,
+        self.unet = UNet3D(in_channels=cin, out_channels=cout, config=config.unet,
                            temporal=config.layout == "time")
         self.goal_logits: torch.Tensor | None = None  # (B, X, Y) of the last forward, for the auxiliary loss
         self.noise_mlp = nn.Sequential(nn.Linear(emb, emb), nn.SiLU(), nn.Linear(emb, emb))
@@ -130,6 +134,11 @@ class PlannerNet(nn.Module):
         if self.config.text == "planes":
             text = self.text_norm(text)
             x0 = torch.cat([x0, self.text_planes(text)[:, :, None, None].expand(-1, -1, *x0.shape[-2:])], dim=1)
+        if self.config.goal_head:  # cell features times instruction features: a per-cell match score
+            h = self.ground_cells(x0) * self.ground_text(text)[:, :, None, None]
+            self.goal_logits = self.ground_out(F.silu(h))[:, 0]
+            heat = self.goal_logits.flatten(1).softmax(1).view_as(self.goal_logits)
+            x0 = torch.cat([x0, heat[:, None] * heat.shape[-1] * heat.shape[-2] / 4], dim=1)  # ~1 on a 4-object grid
         emb = self.noise_mlp(noise_embedding(c_noise, self.config.unet.emb_dim)) + self.text(text)
         if self.config.conditioning in ("agent-id", "action-space"):
             emb = emb + self.agent(agent)
@@ -140,8 +149,6 @@ class PlannerNet(nn.Module):
             if self.config.conditioning == "example":
                 parts.append(example.flatten(1, 2))
             out = self.unet(torch.cat(parts, dim=1)[:, :, None], emb)[:, :, 0]
-            if self.config.goal_head:
-                self.goal_logits, out = out[:, -1], out[:, :-1]
             return out.reshape(b, c, horizon, *out.shape[-2:])
         h = torch.cat([x_in, x0[:, :, None].expand(-1, -1, horizon, -1, -1)], dim=1)
         if self.config.conditioning == "example":
@@ -150,8 +157,6 @@ class PlannerNet(nn.Module):
             flag = torch.zeros_like(h[:, :1]), torch.ones_like(ex[:, :1])
             h = torch.cat([torch.cat([ex, flag[1]], dim=1), torch.cat([h, flag[0]], dim=1)], dim=2)
         out = self.unet(h, emb)
-        if self.config.goal_head:
-            self.goal_logits, out = out[:, -1].mean(1), out[:, :-1]
         return out[:, :, -horizon:]
 
 

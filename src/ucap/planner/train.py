@@ -61,8 +61,8 @@ class TrainConfig(LoopConfig):
     layout: str = "stacked"  # time (3D U-Net, the reference) or stacked (frames on channels, 2D U-Net)
     text: str = "bias"  # instruction input: bias (the reference) or planes (normalised, also broadcast as input planes;
     # measured no better, README "Planner quality per CPU-minute")
-    goal_loss: float = 0.0  # weight of an auxiliary cross-entropy: predict, from the same network, the cell
-    # of the object the episode ends facing (the instruction's referent); 0 = off (the reference)
+    goal_loss: float = 0.0  # > 0 adds a grounding stage (PlannerConfig.goal_head) trained by cross-entropy, with
+    # this weight, to point at the cell of the object the episode ends facing; 0 = off (the reference)
     film: bool = True  # condition the U-Net by FiLM (scale and shift) rather than an added bias (the reference)
     noise_mean: float = 0.8  # training noise levels: ln(sigma) ~ N(noise_mean, noise_std^2) (EDM's P_mean, P_std;
     # the reference's -1.2 spends most steps denoising; the policy is learned at high noise)
