@@ -304,7 +304,8 @@ def _explicit(args, extra: tuple[str, ...]) -> dict:
     return {k: getattr(args, k) for k in ("val_data", *_LOOP_FLAGS, *extra) if getattr(args, k, None) is not None}
 
 
-_TRAIN_EXTRA = ("examples", "encoder", "val_batches", "codec", "layout", "text", "goal_loss", "noise_mean", "noise_std", "film")
+_TRAIN_EXTRA = ("examples", "encoder", "val_batches", "codec", "layout", "text", "goal_loss", "noise_mean",
+                "noise_std", "film")
 
 
 def cmd_train_planner(args) -> None:
@@ -370,6 +371,7 @@ def _controller_factory(args) -> tuple[str, object, dict]:
 
 
 _IL_EXTRA = ("agent", "channels", "encoder")
+ENCODER_HELP = "instruction encoder: minilm (default), words (bag of BabyAI words), t5-small:/local/dir, hash"
 
 
 def cmd_train_il(args) -> None:
@@ -508,7 +510,7 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--preset", default="default", choices=["default", "wide", "reference", "tiny"],
                    help="network size and hyper-parameters: reference = the paper's (~6M parameters)")
     p.add_argument("--examples", help="example trajectories (needed by --conditioning example)")
-    p.add_argument("--encoder", help="instruction encoder: minilm (default), words (bag of BabyAI words), t5-small:/local/dir, hash")
+    p.add_argument("--encoder", help=ENCODER_HELP)
     p.add_argument("--val-batches", type=_positive, help="batches of the validation loss (default: 8)")
     p.add_argument("--codec", choices=["field", "onehot", "raw"],
                    help="frame representation: field (default) or onehot = generate only the agent's pose and the "
@@ -555,7 +557,7 @@ def _add_train_commands(sub) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--agent", help="the agent of an sa policy (default: the only agent in the data)")
     p.add_argument("--channels", type=_positive, help="convolution width (default: 64)")
-    p.add_argument("--encoder", help="instruction encoder: minilm (default), words (bag of BabyAI words), t5-small:/local/dir, hash")
+    p.add_argument("--encoder", help=ENCODER_HELP)
     _add_loop_options(p)
     p.set_defaults(func=cmd_train_il)
 

@@ -3,8 +3,9 @@
 A diffusion planner imagines grids; nothing forces them to be grids an agent
 could be in, or ones this agent could reach in one action. :func:`project` maps
 a frame to the nearest valid grid; :func:`project_feasible` maps a whole plan
-to the nearest chain of states the agent can reach one legal action at a time. These functions say how far a plan is from the truth, per
-planned transition ``p_k -> p_{k+1}`` (``p_0`` is the real current grid):
+to the nearest chain of states the agent can reach one legal action at a time.
+These functions say how far a plan is from the truth, per planned transition
+``p_k -> p_{k+1}`` (``p_0`` is the real current grid):
 
 * **valid**: ``p_{k+1}`` decodes to a grid with known codes and exactly one agent;
 * **static**: the layout (walls, objects, doors' kind and colour) is the one of

@@ -49,6 +49,7 @@ from zarr.codecs import BloscCodec
 from ucap import __version__
 from ucap.embodiments import DIR_VECTORS, embodiment_table
 from ucap.errors import UcapError
+from ucap.plans import AGENT
 
 FORMAT = "ucap-episodes"
 FORMAT_VERSION = 1
@@ -315,7 +316,7 @@ class Dataset:
                 if len(hit) == 0:
                     continue
                 chunk = frames[lo:min(lo + block, frames.shape[0])]
-                agent = chunk[last[hit] - lo, ..., 0] == 10
+                agent = chunk[last[hit] - lo, ..., 0] == AGENT
                 flat = agent.reshape(len(hit), -1).argmax(1)
                 x, y = flat // height, flat % height
                 dx, dy = np.array(DIR_VECTORS)[dirs[last[hit]] % 4].T

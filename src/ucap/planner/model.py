@@ -35,13 +35,13 @@ CONDITIONINGS = ("none", "agent-id", "action-space", "example")
 #: How frames meet the network: ``time`` keeps frames on a time axis (3D U-Net, the reference);
 #: ``stacked`` puts the planned frames on the channel axis of a 2D U-Net (faster on CPUs).
 LAYOUTS = ("time", "stacked")
-#: Network sizes: ``reference`` is the paper's (~6M parameters), ``default`` is sized for CPUs.
 #: How the instruction enters the network: ``bias`` projects the embedding into the U-Net's conditioning
 #: vector (the reference); ``planes`` layer-normalises it first (sentence embeddings of different
 #: instructions are close: cosine 0.8 for "red ball" vs "blue ball") and also broadcasts a projection of it
 #: as extra input planes, so the first convolutions can match it against each cell's object and colour.
 TEXT_INPUTS = ("bias", "planes")
 TEXT_PLANES = 16
+#: Network sizes: ``reference`` is the paper's (~6M parameters), ``default`` is sized for CPUs.
 UNET_PRESETS = {
     "reference": UNetConfig(channels=64, channel_mult=(2, 2), num_res_blocks=2, heads=4, emb_dim=256),
     # Attention only at the coarse level: at 8x8 it cost 3.5x the training time (benchmarks/bench_planner.py).
@@ -116,8 +116,7 @@ class PlannerNet(nn.Module):
             cin, cout = c + cc + int(example), c
         else:
             cin, cout = t * c + cc + (e * c if example else 0), t * c
-        self.unet = UNet3D(in_channels=cin, out_channels=cout, config=config.unet,
-                           temporal=config.layout == "time")
+        self.unet = UNet3D(in_channels=cin, out_channels=cout, config=config.unet, temporal=config.layout == "time")
         self.goal_logits: torch.Tensor | None = None  # (B, X, Y) of the last forward, for the auxiliary loss
         self.noise_mlp = nn.Sequential(nn.Linear(emb, emb), nn.SiLU(), nn.Linear(emb, emb))
         self.text = nn.Linear(config.text_dim, emb)
