@@ -11,7 +11,10 @@ The planner configurations train **at the same time, one CPU core each**
 machine), saving their sampling weights at --snapshots minutes. Then, with
 the machine otherwise idle, each snapshot is evaluated with the evaluation
 harness (same test episodes for both), and the last one of each config over
-an NFE grid of every sampler. Finally evaluation speed: episodes/s of the
+an NFE grid of every sampler. The efficient configs plan as `ucap reproduce`'s
+demo and quick presets do (--nfe 3 DPM-Solver++, --snap feasible, --execute 1);
+the reference config as the paper does (no snapping, 3 actions per plan), with
+--reference-nfe DPM-Solver++ for its curve. Finally evaluation speed: episodes/s of the
 efficient config at its NFE against the reference configuration (64 Heun
 steps = 127 NFE, reference-size network, fp32), on the same episodes.
 
@@ -30,7 +33,7 @@ import time
 from pathlib import Path
 
 EFFICIENT = ["--preset", "default", "--codec", "field", "--layout", "stacked", "--noise-mean", "0.8", "--film",
-             "--text", "bias"]
+             "--text", "bias", "--goal-loss", "0.1"]
 CONFIGS = {
     # The efficient configuration (the default of `ucap train planner`).
     "efficient": EFFICIENT,
@@ -43,22 +46,23 @@ CONFIGS = {
     "no-film": EFFICIENT + ["--no-film"],
     "edm-noise": EFFICIENT + ["--noise-mean", "-1.2"],
     "text-planes": EFFICIENT + ["--text", "planes"],
-    "goal-loss": EFFICIENT + ["--goal-loss", "0.1"],
+    "no-goal-loss": EFFICIENT + ["--goal-loss", "0"],
     "words": EFFICIENT + ["--encoder", "words"],
     "words-planes": EFFICIENT + ["--encoder", "words", "--text", "planes"],
 }
 #: Training steps per minute at 1 core relative to the efficient config (benchmarks/bench_planner.py), so that
 #: each ablation's cosine schedule ends with its time budget as the efficient one's does.
-SPEED = {"time-layout": 0.45}
+SPEED = {"time-layout": 0.45, "no-goal-loss": 1.16}
 
 
 def _ucap() -> list[str]:
     return [sys.executable, "-m", "ucap.cli"]
 
 
-def train_side_by_side(args, out: Path) -> dict[str, Path]:
+def train_side_by_side(args, out: Path) -> tuple[dict[str, Path], dict[str, float]]:
+    """Train the configs at once, one core each; returns their run directories and peak resident MB."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    procs, runs = {}, {}
+    procs, runs, peak_mb = {}, {}, {}
     for name in args.configs:
         run = out / f"planner-{name}"
         runs[name] = run
@@ -75,18 +79,22 @@ def train_side_by_side(args, out: Path) -> dict[str, Path]:
         print("$", " ".join(cmd[2:]), flush=True)
         procs[name] = subprocess.Popen(cmd, env=env)
     for name, proc in procs.items():
-        if proc.wait() != 0:
+        _, status, usage = os.wait4(proc.pid, 0)  # wait4: this child's own peak memory
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
             raise SystemExit(f"training {name} failed")
+        peak_mb[name] = usage.ru_maxrss / 1024
         snap = runs[name] / f"snapshot-{args.snapshots[-1]:g}min.pt"
         if args.fixed_steps and not snap.exists():
             shutil.copy(runs[name] / "last.pt", snap)  # the final weights stand for the budget's end
-    return runs
+    return runs, peak_mb
 
 
-def evaluate(planner: Path, args, sampler: str, nfe: int | None, episodes: int, precision: str = "auto") -> dict:
+def evaluate(planner: Path, args, sampler: str, nfe: int | None, episodes: int, precision: str = "auto",
+             snap: str = "none", execute: int = 3) -> dict:
     cmd = _ucap() + ["evaluate", "--level", args.level, "--agent", args.agents, "--planner", str(planner),
                      "--ivd", args.ivd, "--sampler", sampler, "--episodes", str(episodes), "--json", "--quiet",
-                     "--precision", precision]
+                     "--precision", precision, "--snap", snap, "--execute", str(execute)]
     if nfe:
         cmd += ["--nfe", str(nfe)]
     started = time.perf_counter()
@@ -96,6 +104,14 @@ def evaluate(planner: Path, args, sampler: str, nfe: int | None, episodes: int, 
     return {"success": report["aggregate"]["mean_success_rate"], "stderr": report["aggregate"]["stderr_over_agents"],
             "per_agent": {a: r["success_rate"] for a, r in report["results"].items()},
             "episodes_per_s": agents * episodes / report["seconds"], "wall_s": seconds}
+
+
+def inference(name: str, args) -> dict:
+    """How a config's plans are sampled and executed: the reference-faithful config plans as the paper does (no
+    snapping, 3 actions per plan), with a fast sampler so that its curve is affordable."""
+    if name == "reference":
+        return {"sampler": args.reference_sampler, "nfe": args.reference_nfe, "snap": "none", "execute": 3}
+    return {"sampler": args.sampler, "nfe": args.nfe, "snap": args.snap, "execute": args.execute}
 
 
 def main() -> None:
@@ -109,14 +125,18 @@ def main() -> None:
     parser.add_argument("--snapshots", default="5,10,20,30")
     parser.add_argument("--configs", default="efficient,reference",
                         help=f"comma list of: {', '.join(CONFIGS)} (all train side by side, one core each)")
-    parser.add_argument("--efficient-steps", type=int, default=16000,
+    parser.add_argument("--efficient-steps", type=int, default=15000,
                         help="length of the efficient run's cosine schedule for 30 minutes at 1 core "
                              "(scaled to --minutes)")
     parser.add_argument("--episodes", type=int, default=512, help="test episodes per agent (efficient config)")
     parser.add_argument("--reference-episodes", type=int, default=32,
                         help="test episodes per agent for the reference config (its network is 5x slower)")
     parser.add_argument("--sampler", default="dpmpp_2m")
-    parser.add_argument("--nfe", type=int, default=10)
+    parser.add_argument("--nfe", type=int, default=3)
+    parser.add_argument("--snap", default="feasible", choices=["none", "project", "feasible"])
+    parser.add_argument("--execute", type=int, default=1, choices=[1, 2, 3])
+    parser.add_argument("--reference-sampler", default="dpmpp_2m")
+    parser.add_argument("--reference-nfe", type=int, default=10)
     parser.add_argument("--nfe-grid", default="heun:9,heun:19,heun:39,heun:127,dpmpp_2m:3,dpmpp_2m:5,dpmpp_2m:10,"
                                                "dpmpp_2m:20,euler:5,euler:10")
     parser.add_argument("--reference-nfe-grid", default="dpmpp_2m:5,dpmpp_2m:20",
@@ -142,28 +162,31 @@ def main() -> None:
     def save():
         results_path.write_text(json.dumps(results, indent=2))
 
-    runs = train_side_by_side(args, out)
+    runs, peak_mb = train_side_by_side(args, out)
+    for name, mb in peak_mb.items():
+        results.setdefault(name, {})["train_peak_rss_mb"] = mb
+        print(f"  {name:<10} training peak resident memory {mb:.0f} MB")
     for name, run in runs.items():
         log = [json.loads(line) for line in open(run / "log.jsonl")]
         speeds = [r["steps_per_s"] for r in log if "steps_per_s" in r]
         results.setdefault(name, {})["train_steps_per_s_1core"] = speeds[-1] if speeds else None
     save()
 
-    print(f"\nlearning curve: mean success over {args.agents}, {args.sampler} at {args.nfe} NFE for both")
+    print(f"\nlearning curve: mean success over {args.agents}")
     for name, run in runs.items():
         curve = results[name].setdefault("curve", {})
         for minutes in args.snapshots:
             key = f"{minutes:g}"
             if key not in curve:
                 snap = run / f"snapshot-{key}min.pt"
-                sampler, nfe = args.sampler, args.nfe
+                how = inference(name, args)
                 episodes = args.reference_episodes if name == "reference" else args.episodes
-                curve[key] = {**evaluate(snap, args, sampler, nfe, episodes), "sampler": sampler, "nfe": nfe,
-                              "episodes": episodes}
+                curve[key] = {**evaluate(snap, args, episodes=episodes, **how), **how, "episodes": episodes}
                 save()
             r = curve[key]
             print(f"  {name:<10} {key:>4} min  success {r['success']:.3f} ({r['stderr']:.3f})  "
-                  f"[{r['sampler']} {r['nfe'] or 127} NFE, {r['episodes']} episodes]", flush=True)
+                  f"[{r['sampler']} {r['nfe'] or 127} NFE, snap {r.get('snap', 'none')}, execute "
+                  f"{r.get('execute', 3)}, {r['episodes']} episodes]", flush=True)
 
     print(f"\nsuccess against NFE (last snapshot, {args.nfe_episodes} episodes per agent)")
     last = f"{args.snapshots[-1]:g}"
@@ -174,7 +197,8 @@ def main() -> None:
             if item not in grid:
                 sampler, n = item.split(":")
                 episodes = args.nfe_episodes if name == "efficient" else args.reference_episodes // 2
-                grid[item] = {**evaluate(run / f"snapshot-{last}min.pt", args, sampler, int(n), episodes),
+                how = {**inference(name, args), "sampler": sampler, "nfe": int(n)}
+                grid[item] = {**evaluate(run / f"snapshot-{last}min.pt", args, episodes=episodes, **how), **how,
                               "episodes": episodes}
                 save()
             r = grid[item]
@@ -182,14 +206,14 @@ def main() -> None:
                   f"{r['episodes_per_s']:.2f} episodes/s", flush=True)
 
     if "efficient" in runs and "reference" in runs and args.speed_episodes > 0:
-        fast = evaluate(runs["efficient"] / f"snapshot-{last}min.pt", args, args.sampler, args.nfe,
-                        args.speed_episodes)
+        fast = evaluate(runs["efficient"] / f"snapshot-{last}min.pt", args, episodes=args.speed_episodes,
+                        **inference("efficient", args))
         slow = evaluate(runs["reference"] / f"snapshot-{last}min.pt", args, "heun", None, args.speed_episodes,
                         precision="fp32")
         results["speed"] = {"efficient": fast, "reference": slow, "ratio": fast["episodes_per_s"] / slow["episodes_per_s"]}
         save()
         print(f"\nevaluation speed ({args.speed_episodes} episodes per agent): efficient {args.sampler} {args.nfe} NFE "
-              f"{fast['episodes_per_s']:.2f} episodes/s, reference heun 127 NFE {slow['episodes_per_s']:.2f} "
+              f"(snap {args.snap}, execute {args.execute}) {fast['episodes_per_s']:.2f} episodes/s, reference heun 127 NFE {slow['episodes_per_s']:.2f} "
               f"episodes/s: x{results['speed']['ratio']:.1f}")
     print(f"\nwrote {results_path}")
 

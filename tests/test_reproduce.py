@@ -11,6 +11,7 @@ from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import reproduce
 from ucap.experiments.stages import Stage
 from ucap.experiments.table1 import ROWS
+from ucap.planner.train import TrainConfig, apply_preset
 
 TINY = {
     "data": "tiny", "episodes": 4, "finetune_steps": 4,
@@ -49,6 +50,19 @@ def test_table1_has_every_row_and_column(table1):
     reports = [json.loads(p.read_text()) for p in (out / "stages").glob("evaluate-*/report.json")]
     assert reports and {r["config"]["budget"] for r in reports} == {18}
     assert len({tuple(r["config"]["first_seeds"]) for r in reports}) == 1
+    # UCAP plans as the demo preset says: few-step plans snapped to feasible successors, replanned every action.
+    planned = [r for r in reports if "snap" in r["config"]]
+    assert planned and {(r["config"]["snap"], r["config"]["execute"], r["config"]["nfe"]) for r in planned} == {
+        ("feasible", 1, 3)}
+
+
+def test_paper_preset_plans_as_the_paper():
+    builder = Builder("goto-distractor", get_preset("paper"))
+    config = builder.evaluate(builder.planner(0), ["standard"]).config
+    assert (config["sampler"], config["nfe"], config["snap"], config["execute"]) == ("heun", None, "none", 3)
+    train = builder.planner(0).config["train"]
+    planner = apply_preset(TrainConfig(data="d", out="o", **train), set(train))
+    assert (planner.codec, planner.layout, planner.goal_loss, planner.film) == ("raw", "time", 0.0, False)
 
 
 def test_cache_reuses_unchanged_stages_and_rebuilds_changed_ones(table1):

@@ -523,8 +523,8 @@ def _add_train_commands(sub) -> None:
                         "reference); planes = layer-normalised first and also broadcast as input planes")
     p.add_argument("--goal-loss", type=float,
                    help="add a grounding stage whose map of the instruction's object feeds the U-Net, trained "
-                        "with this weight to point at the cell each episode ends facing (default 0 = off, the "
-                        "reference; measured at 0.1)")
+                        "with this weight to point at the cell each episode ends facing (default 0.1; 0 = off, "
+                        "the reference)")
     p.add_argument("--noise-mean", type=float, help="training noise levels: ln(sigma) ~ N(mean, std^2); EDM's "
                                                     "P_mean (default 0.8; the reference: -1.2)")
     p.add_argument("--noise-std", type=float, help="EDM's P_std (default 1.2)")

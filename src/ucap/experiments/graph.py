@@ -56,6 +56,6 @@ class Builder:
         inputs = {"model": model}
         if ucap:
             config.update(sampler=sampler or self.preset.sampler, nfe=nfe if sampler else self.preset.nfe,
-                          examples=examples)
+                          snap=self.preset.snap, execute=self.preset.execute, examples=examples)
             inputs.update({f"ivd:{a}": self.ivd(a) for a in agents}, data=self.data)
         return Stage("evaluate", config, inputs, label=f"evaluate {model.label} on {', '.join(agents)}")

@@ -70,7 +70,8 @@ def evaluate(config: dict, inputs: dict, out: Path) -> dict:
     ivds = [path for name, path in sorted(inputs.items()) if name.startswith("ivd:")]
     if config["method"] == "ucap":
         method = controller_factory(config["level"], planner=model, ivd=ivds, sampler=config["sampler"],
-                                    nfe=config["nfe"], examples=config.get("examples") and str(
+                                    nfe=config["nfe"], snap=config.get("snap", "none"),
+                                    execute=config.get("execute"), examples=config.get("examples") and str(
                                         inputs["data"] / config["level"] / "examples.zarr"))
     else:
         method = controller_factory(config["level"], policy=model)

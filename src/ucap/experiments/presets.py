@@ -8,7 +8,9 @@
   (REFERENCE.md sections 5-8), with the reference-faithful planner; for GPUs.
 
 ``demo`` and ``quick`` use the efficient planner (field codec, stacked 2D
-U-Net, few-step sampler; see README "Planner quality per CPU-minute").
+U-Net, grounding stage) and its inference (3-NFE DPM-Solver++, plans snapped
+to feasible successors, replanning after every action); see README "Planner
+quality per CPU-minute".
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ class ReproducePreset:
     finetune_steps: int             # the same for IL and the planner
     episodes: int                   # test episodes per agent
     sampler: str = "dpmpp_2m"
-    nfe: int | None = 10
+    nfe: int | None = 3
+    snap: str = "feasible"          # plans snapped to the nearest chain of one-legal-action successors
+    execute: int = 1                # planned actions run before replanning (the reference: 3)
     nfe_grid: tuple[int, ...] = (3, 5, 10, 20, 40)
     extra: dict = field(default_factory=dict)
 
@@ -36,7 +40,7 @@ class ReproducePreset:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-EFFICIENT = {"codec": "field", "layout": "stacked", "noise_mean": 0.8}
+EFFICIENT = {"codec": "field", "layout": "stacked", "noise_mean": 0.8, "goal_loss": 0.1}
 
 PRESETS = {
     "demo": ReproducePreset(
@@ -52,6 +56,7 @@ PRESETS = {
         il={"steps": 1000, "channels": 64, "val_every": 500, "ckpt_every": 500}),
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000, sampler="heun", nfe=None,
+        snap="none", execute=3,
         planner={"preset": "reference", "codec": "raw", "layout": "time", "steps": 500_000, "val_every": 10_000,
                  "ckpt_every": 10_000},
         ivd={"steps": 20_000, "channels": 128, "val_every": 2000, "ckpt_every": 2000},

@@ -61,7 +61,7 @@ class TrainConfig(LoopConfig):
     layout: str = "stacked"  # time (3D U-Net, the reference) or stacked (frames on channels, 2D U-Net)
     text: str = "bias"  # instruction input: bias (the reference) or planes (normalised, also broadcast as input planes;
     # measured no better, README "Planner quality per CPU-minute")
-    goal_loss: float = 0.0  # > 0 adds a grounding stage (PlannerConfig.goal_head) trained by cross-entropy, with
+    goal_loss: float = 0.1  # > 0 adds a grounding stage (PlannerConfig.goal_head) trained by cross-entropy, with
     # this weight, to point at the cell of the object the episode ends facing; 0 = off (the reference)
     film: bool = True  # condition the U-Net by FiLM (scale and shift) rather than an added bias (the reference)
     noise_mean: float = 0.8  # training noise levels: ln(sigma) ~ N(noise_mean, noise_std^2) (EDM's P_mean, P_std;
@@ -81,10 +81,14 @@ TRAIN_PRESETS = {
     # REFERENCE.md section 6: Adam lr 2e-5, batch 64, no EMA; 500k-1M steps on a GPU.
     "reference": {"lr": 2e-5, "warmup": 0, "schedule": "constant", "ema": 0.0, "batch_size": 64,
                   "grad_clip": 0.0, "codec": "raw", "layout": "time",
-                  "text": "bias", "film": False, "noise_mean": -1.2},
+                  "text": "bias", "film": False, "noise_mean": -1.2, "goal_loss": 0.0},
     "wide": {},
     "tiny": {"batch_size": 16},
 }
+
+
+#: What runs saved before an option existed used: --text bias, no grounding stage.
+OLD_RUN_DEFAULTS = {"text": "bias", "goal_loss": 0.0}
 
 
 def apply_preset(config: TrainConfig, explicit: set[str]) -> TrainConfig:
@@ -196,8 +200,8 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     if resume and (out / "last.pt").exists():
         state = load_checkpoint(out / "last.pt")
         saved = json.loads(state["train_config"])
-        for key in ("conditioning", "preset", "batch_size", "seed", "encoder", "codec", "layout", "text"):
-            had = saved.get(key, "bias" if key == "text" else None)  # runs from before --text used "bias"
+        for key in ("conditioning", "preset", "batch_size", "seed", "encoder", "codec", "layout", "text", "goal_loss"):
+            had = saved.get(key, OLD_RUN_DEFAULTS.get(key))
             if had != getattr(config, key):
                 raise UcapError(f"--resume: the run in {out} has {key}={had!r}, not {getattr(config, key)!r}")
         planner_config = PlannerConfig.from_dict(json.loads(state["planner_config"]))
@@ -218,6 +222,8 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
                                        text_dim=texts.dim, unet=net_config, codec=config.codec, layout=config.layout,
                                        text=config.text, goal_head=config.goal_loss > 0,
                                        edm=EDMConfig(P_mean=config.noise_mean, P_std=config.noise_std))
+    if config.goal_loss > 0 and not planner_config.goal_head:
+        raise UcapError("--goal-loss: the planner being continued has no grounding stage; use --goal-loss 0")
     examples = {}
     if planner_config.conditioning == "example":
         if not config.examples:
