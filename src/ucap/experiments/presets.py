@@ -3,7 +3,7 @@
 * ``demo`` -- the whole Table 1 pipeline in about 10 minutes on 2 CPU cores
   (tiny data and training: numbers are a smoke test, not results);
 * ``quick`` -- meaningful numbers on 2 CPU cores in 1 to 1.5 hours for its 2
-  seeds (85 minutes measured, README "The quick table");
+  seeds (85 minutes measured, README "The `quick` table");
 * ``paper`` -- the reference's data sizes, training length and 4 seeds
   (REFERENCE.md sections 5-8), with the reference-faithful planner; for GPUs.
 
