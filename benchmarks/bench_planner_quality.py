@@ -14,8 +14,8 @@ harness (same test episodes for both), and the last one of each config over
 an NFE grid of every sampler. The efficient configs plan as `ucap reproduce`'s
 demo and quick presets do (--nfe 3 DPM-Solver++, --snap feasible, --execute 1);
 the reference config as the paper does (no snapping, 3 actions per plan), with
---reference-nfe DPM-Solver++ for its curve. Finally evaluation speed: episodes/s of the
-efficient config at its NFE against the reference configuration (64 Heun
+--reference-nfe DPM-Solver++ for its curve. Finally evaluation speed:
+episodes/s of the efficient config at its NFE against the reference configuration (64 Heun
 steps = 127 NFE, reference-size network, fp32), on the same episodes.
 
 Prints one table per measurement and writes everything to OUT/quality.json.
@@ -213,8 +213,8 @@ def main() -> None:
         results["speed"] = {"efficient": fast, "reference": slow, "ratio": fast["episodes_per_s"] / slow["episodes_per_s"]}
         save()
         print(f"\nevaluation speed ({args.speed_episodes} episodes per agent): efficient {args.sampler} {args.nfe} NFE "
-              f"(snap {args.snap}, execute {args.execute}) {fast['episodes_per_s']:.2f} episodes/s, reference heun 127 NFE {slow['episodes_per_s']:.2f} "
-              f"episodes/s: x{results['speed']['ratio']:.1f}")
+              f"(snap {args.snap}, execute {args.execute}) {fast['episodes_per_s']:.2f} episodes/s, "
+              f"reference heun 127 NFE {slow['episodes_per_s']:.2f} episodes/s: x{results['speed']['ratio']:.1f}")
     print(f"\nwrote {results_path}")
 
 
