@@ -31,8 +31,7 @@ from ucap.errors import UcapError
 from ucap.expert import expert_plan
 
 DONE = 6
-#: What happens to planned frames before the IVD labels them (``--snap``).
-SNAPS = ("none", "project", "feasible")
+SNAPS = plans.SNAPS
 
 
 class ExpertController:

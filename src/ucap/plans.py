@@ -29,6 +29,10 @@ AGENT, EMPTY, FLOOR, DOOR, BOX, GOAL = 10, 1, 3, 4, 7, 8
 MAX_OBJECT, MAX_COLOR, MAX_STATE = 10, 5, 2
 TOGGLE = 5
 ENTERABLE = (EMPTY, FLOOR, GOAL)
+#: What happens to planned frames before the IVD labels them: ``none`` rounds the planned codes,
+#: ``project`` snaps each frame to the nearest valid grid (:func:`project`), ``feasible`` snaps the plan
+#: to the nearest chain of one-legal-action successors (:func:`project_feasible`).
+SNAPS = ("none", "project", "feasible")
 
 
 def agent_cells(frame: np.ndarray) -> np.ndarray:

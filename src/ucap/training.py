@@ -34,12 +34,16 @@ def cpu_has_fast_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
+#: Network precision: ``auto`` = bf16 autocast where the hardware runs it fast, else fp32.
+PRECISIONS = ("auto", "bf16", "fp32")
+
+
 def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     """bf16 where the hardware runs it fast (AMX / AVX512-BF16 CPUs, recent GPUs), else fp32."""
+    if precision not in PRECISIONS:
+        raise UcapError(f"unknown precision {precision!r}; use {', '.join(PRECISIONS)}")
     if precision == "fp32":
         return None
-    if precision not in ("auto", "bf16"):
-        raise UcapError(f"unknown precision {precision!r}; use auto, bf16 or fp32")
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
     if precision == "bf16" or cpu_has_fast_bf16():

@@ -1,0 +1,148 @@
+"""Config dataclasses are the only source of options: the CLI is generated from their fields.
+
+A field declared with :func:`option` carries its help text and its choices
+(always a module constant, never a restated list); :func:`add_options` turns
+every such field of a dataclass into ``--field-name`` with the field's type,
+its choices and its default shown in ``--help``. Parsed values stay ``None``
+unless the user gives the flag, so :func:`explicit` knows what was set and a
+preset can fill the rest (``ucap.planner.train.apply_preset``)::
+
+    @dataclass
+    class InferenceConfig:
+        sampler: str = option("dpmpp_2m", "diffusion sampler", choices=SAMPLERS)
+
+    add_options(parser, InferenceConfig)            # --sampler {heun,dpmpp_2m,euler} (default: dpmpp_2m)
+    InferenceConfig(**explicit(args, InferenceConfig))
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import typing
+from collections.abc import Iterable
+
+MISSING = dataclasses.MISSING
+
+
+def option(default=MISSING, help: str = "", *, choices: Iterable | None = None, minimum: float | None = None,
+           maximum: float | None = None, default_factory=MISSING, metavar: str | None = None,
+           cli: bool = True):
+    """A dataclass field that is also a command-line option.
+
+    ``choices`` is the module constant of allowed values (a tuple or the keys
+    of a dict); ``minimum``/``maximum`` bound numbers (inclusive); ``cli=False``
+    keeps a documented field off the command line.
+    """
+    metadata = {"help": help, "choices": tuple(choices) if choices is not None else None, "minimum": minimum,
+                "maximum": maximum, "metavar": metavar, "cli": cli}
+    if default_factory is not MISSING:
+        return dataclasses.field(default_factory=default_factory, metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def cli_fields(config_class) -> list[dataclasses.Field]:
+    """The fields of ``config_class`` that are command-line options."""
+    return [f for f in dataclasses.fields(config_class) if f.metadata.get("cli")]
+
+
+def flag_name(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _base_type(config_class, f: dataclasses.Field):
+    """The field's value type, without ``| None``."""
+    hint = typing.get_type_hints(config_class)[f.name]
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if typing.get_origin(hint) in (typing.Union, getattr(__import__("types"), "UnionType", None)) and len(args) == 1:
+        hint = args[0]
+    return hint
+
+
+def _number(kind, name: str, minimum, maximum):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            what = "a whole number" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if isinstance(value, float) and not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        if minimum is not None and value < minimum:
+            raise argparse.ArgumentTypeError(f"expected a number >= {minimum:g}, got {value:g}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"expected a number <= {maximum:g}, got {value:g}")
+        return value
+    parse.__name__ = name
+    return parse
+
+
+def _number_list(name: str, minimum):
+    item = _number(float, name, minimum, None)
+
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            return tuple(item(v) for v in text.split(","))
+        except argparse.ArgumentTypeError as error:
+            raise argparse.ArgumentTypeError(f"expected a comma list: {error}") from None
+    parse.__name__ = name
+    return parse
+
+
+def default_text(f: dataclasses.Field) -> str:
+    if f.default is not MISSING:
+        value = f.default
+    elif f.default_factory is not MISSING:
+        value = f.default_factory()
+    else:
+        return "required"
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if isinstance(value, tuple):
+        return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in value) or "none"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def add_options(parser: argparse.ArgumentParser, config_class, *, exclude: Iterable[str] = (),
+                required: Iterable[str] = (), defaults: dict | None = None) -> list[str]:
+    """Add ``--field-name`` for every option field of ``config_class``; returns the field names added.
+
+    ``required`` fields must be given; ``defaults`` overrides the default shown
+    in ``--help`` (a preset's value, say) without changing what is parsed.
+    """
+    exclude, required, defaults = set(exclude), set(required), defaults or {}
+    added = []
+    for f in cli_fields(config_class):
+        if f.name in exclude:
+            continue
+        meta, kind = f.metadata, _base_type(config_class, f)
+        kwargs = {"dest": f.name, "default": None}
+        help_text = meta["help"]
+        shown = defaults.get(f.name, None if f.name in required else default_text(f))
+        if kind is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif kind in (int, float):
+            kwargs["type"] = _number(kind, kind.__name__, meta["minimum"], meta["maximum"])
+        elif typing.get_origin(kind) is tuple:
+            kwargs["type"] = _number_list("list", meta["minimum"])
+        if meta["choices"] is not None:
+            kwargs["choices"] = meta["choices"]
+        if meta["metavar"]:
+            kwargs["metavar"] = meta["metavar"]
+        if f.name in required:
+            kwargs["required"] = True
+        if shown is not None:
+            help_text = f"{help_text} (default: {shown})" if help_text else f"default: {shown}"
+        parser.add_argument(flag_name(f.name), help=help_text, **kwargs)
+        added.append(f.name)
+    return added
+
+
+def explicit(args: argparse.Namespace, config_class, exclude: Iterable[str] = ()) -> dict:
+    """The option fields of ``config_class`` the user set on the command line."""
+    exclude = set(exclude)
+    return {f.name: getattr(args, f.name) for f in cli_fields(config_class)
+            if f.name not in exclude and getattr(args, f.name, None) is not None}
