@@ -34,7 +34,8 @@ from ucap.data.windows import WindowLoader
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
 from ucap.errors import UcapError
 from ucap.planner.model import normalize
-from ucap.text import MissionTable
+from ucap.options import option
+from ucap.text import ENCODER_HELP, MissionTable
 from ucap.training import LoopConfig, Run, fit, load_checkpoint, rank_and_world, resumable_batches
 
 CHECKPOINT_FORMAT = "ucap-il"
@@ -192,19 +193,23 @@ class PolicyController:
 
 @dataclass(kw_only=True)
 class ILTrainConfig(LoopConfig):
-    data: str
-    out: str
-    variant: str = "union"
-    agent: str | None = None          # train on this agent's episodes only (sa default: the only agent)
-    val_data: str | None = None
-    encoder: str = "minilm"
-    channels: int = 64
+    data: str = option(help="training dataset (plain or pooled)", metavar="PATH")
+    out: str = option(help="run directory", metavar="DIR")
+    variant: str = option("union", "sa = one agent's own action space; union = all 19 primitives with the agent "
+                                   "as input (masked to its legal actions when acting); heads = a shared trunk "
+                                   "with one head per agent", choices=VARIANTS)
+    agent: str | None = option(None, "train on this agent's episodes only (none: every agent in the data; an sa "
+                                     "policy needs exactly one)")
+    val_data: str | None = option(None, "validation dataset (none: every 20th episode is held out)",
+                                  metavar="PATH")
+    encoder: str = option("minilm", ENCODER_HELP)
+    channels: int = option(64, "convolution width", minimum=1)
     steps: int = 2000
     batch_size: int = 256
     lr: float = 1e-3
     warmup: int = 50
     log_every: int = 50
-    val_batches: int = 8
+    val_batches: int = option(8, "batches of the validation loss", minimum=1)
 
 
 def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True, stop_at: int | None = None,

@@ -15,29 +15,62 @@ from tqdm import tqdm
 
 from ucap.embodiments import PRIMITIVES, all_embodiments, parse_agents
 from ucap.errors import UcapError
+from ucap.options import add_options, explicit, number
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse, but bad arguments give one error line instead of usage + error."""
+    """argparse, but bad arguments give one error line instead of usage + error; --help shows defaults."""
 
     def error(self, message):
         self.exit(2, f"ucap: error: {message} (see '{self.prog} --help')\n")
 
 
-def _whole_number(minimum: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected a number >= {minimum}, got {value}")
-        return value
-    return parse
+_non_negative = number(int, 0)
+_positive = number(int, 1)
 
 
-_non_negative = _whole_number(0)
-_positive = _whole_number(1)
+# --- arguments shared by several commands: each name, help and default is written here once ----------
+
+AGENTS_HELP = ("agent name or id, a comma list, or 'all' for the 8 paper agents; the union embodiment is '8' or "
+               "'union'")
+LEVEL_HELP = "goto, goto-distractor or goto-distractor-large"
+
+
+def _add_level(p, required: bool = True, help: str = LEVEL_HELP) -> None:
+    p.add_argument("--level", required=required, help=help)
+
+
+def _add_agent(p, default: str | None = None, help: str = AGENTS_HELP, required: bool = False) -> None:
+    shown = f" (default: {default})" if default is not None else ""
+    p.add_argument("--agent", default=default, required=required, help=help + shown)
+
+
+def _add_out(p, help: str, required: bool = True) -> None:
+    p.add_argument("--out", required=required, help=help)
+
+
+def _add_seed(p, help: str) -> None:
+    p.add_argument("--seed", type=_non_negative, default=0, help=f"{help} (default: 0)")
+
+
+def _add_episodes(p, default: int, help: str) -> None:
+    p.add_argument("--episodes", type=_positive, default=default, help=f"{help} (default: {default})")
+
+
+def _add_json(p, help: str = "print the result as JSON") -> None:
+    p.add_argument("--json", action="store_true", help=help)
+
+
+def _add_quiet(p) -> None:
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_scale(p, help: str, default: str | None = None) -> None:
+    """``--preset``: a run scale (demo, quick, paper; ucap.experiments.presets)."""
+    from ucap.experiments.presets import PRESETS
+
+    shown = f" (default: {default})" if default else ""
+    p.add_argument("--preset", choices=tuple(PRESETS), default=default, help=help + shown)
 
 
 def cmd_agents(args) -> None:
@@ -135,23 +168,24 @@ def cmd_data_generate(args) -> None:
     from ucap.data.generate import GenerationConfig, generate
     from ucap.data.presets import build_preset
 
+    given = explicit(args, GenerationConfig)
     if args.preset:
-        if args.shard or args.episodes or args.split != "train" or args.agent:
-            raise UcapError("--preset builds every agent's datasets: drop --agent/--episodes/--split/--shard")
+        if args.shard or given.keys() - {"level", "seed", "min_length"}:
+            raise UcapError("--preset builds every agent's datasets: drop --agent/--episodes/--split/--block-size/"
+                            "--shard")
         progress = _Progress(args.quiet, "generate")
         try:
-            paths = build_preset(args.preset, args.level, args.out, workers=args.workers, seed=args.seed,
-                                 min_length=args.min_length, command=_command_line(),
-                                 on_start=progress.start, progress=progress)
+            paths = build_preset(args.preset, args.level, args.out, workers=args.workers, command=_command_line(),
+                                 on_start=progress.start, progress=progress,
+                                 **{k: v for k, v in given.items() if k != "level"})
         finally:
             progress.close()
         for stem, path in paths.items():
             print(f"{stem:<22} {path}")
         return
-    if not args.agent or not args.episodes:
+    if "agent" not in given or "episodes" not in given:
         raise UcapError("give --agent and --episodes (or --preset)")
-    config = GenerationConfig(level=args.level, agent=args.agent, episodes=args.episodes, split=args.split,
-                              seed=args.seed, min_length=args.min_length, block_size=args.block_size)
+    config = GenerationConfig(**given)
     total = sum(config.generated(b) for b in range(config.num_blocks))
     progress = _Progress(args.quiet, f"{config.level}/{config.agent}/{config.split}")
     progress.start(f"{config.level}/{config.agent}/{config.split}", total)
@@ -198,7 +232,9 @@ def cmd_data_info(args) -> None:
 
 
 def _add_data_commands(sub) -> None:
-    data = sub.add_parser("data", help="expert datasets: generate, merge, mix, examples, info",
+    from ucap.data.generate import GenerationConfig
+
+    data = sub.add_parser("data", help=COMMANDS["data"],
                           description="Expert demonstration datasets (zarr).")
     dsub = data.add_subparsers(dest="data_command", required=True, parser_class=_Parser)
 
@@ -207,114 +243,85 @@ def _add_data_commands(sub) -> None:
                             "Generate expert episodes for one agent, or with --preset every dataset of a "
                             "preset for one level. The same arguments always give the same episodes, "
                             "whatever --workers. If killed, run the same command again to finish the job."))
-    p.add_argument("--level", required=True, help="goto, goto-distractor or goto-distractor-large")
-    p.add_argument("--agent", help="agent name or id")
-    p.add_argument("--episodes", type=_positive, help="number of episodes")
-    p.add_argument("--split", default="train", choices=["train", "val", "test"],
-                   help="the split whose layouts to use (splits are disjoint by layout content)")
-    p.add_argument("--out", required=True, help="dataset path (NAME.zarr), or a directory with --preset")
+    add_options(p, GenerationConfig, required={"level"},
+                defaults={"agent": "none, give it without --preset", "episodes": "none, give it without --preset"})
+    _add_out(p, "dataset path (NAME.zarr), or a directory with --preset")
     p.add_argument("--workers", type=_positive, default=None, help="processes (default: all cores)")
-    p.add_argument("--min-length", type=_non_negative, default=4,
-                   help="skip layouts whose expert plan has fewer actions (default: 4)")
-    p.add_argument("--seed", type=_non_negative, default=0, help="root seed of the layout stream (default: 0)")
     p.add_argument("--shard", help="i/n: make only shard i of n (join them with `ucap data merge`)")
-    p.add_argument("--block-size", type=_non_negative, default=0,
-                   help="episodes per block (part of the dataset's definition; default: per level)")
-    p.add_argument("--preset", choices=["demo", "quick", "paper"],
-                   help="build every agent's train/val/large datasets, the pooled mixes and examples")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_scale(p, "build every agent's train/val/large datasets, the pooled mixes and examples")
+    _add_quiet(p)
     p.set_defaults(func=cmd_data_generate)
 
     p = dsub.add_parser("merge", help="join the shards of one generation",
                         description="Join shards made with --shard i/n into the dataset one machine would make.")
     p.add_argument("shards", nargs="+", help="shard directories")
-    p.add_argument("--out", required=True, help="dataset path")
+    _add_out(p, "dataset path")
     p.set_defaults(func=cmd_data_merge)
 
     p = dsub.add_parser("mix", help="pool datasets of one level (no frames copied)",
                         description="A pooled dataset over several datasets of the same level; frames are "
                                     "referenced, not copied, and the agent of each episode is kept.")
     p.add_argument("datasets", nargs="+", help="dataset paths")
-    p.add_argument("--out", required=True, help="path of the mix")
+    _add_out(p, "path of the mix")
     p.set_defaults(func=cmd_data_mix)
 
     p = dsub.add_parser("examples", help="example trajectories for example conditioning",
                         description="For each agent, trajectories from real train layouts that execute each of "
                                     "its legal moves and turns once.")
-    p.add_argument("--level", required=True)
-    p.add_argument("--out", required=True)
-    p.add_argument("--agent", default="all", help="agents (default: the 8 paper agents)")
+    _add_level(p)
+    _add_out(p, "path of the examples dataset")
+    _add_agent(p, "all")
     p.add_argument("--per-agent", type=_positive, default=1, help="examples per agent (default: 1)")
-    p.add_argument("--seed", type=_non_negative, default=0)
+    _add_seed(p, "root seed of the layout stream")
     p.set_defaults(func=cmd_data_examples)
 
     p = dsub.add_parser("info", help="describe and verify a dataset",
                         description="Episodes, frames, agents, lengths, unique start states, split, seed range "
                                     "and checksum status of a dataset or mix.")
     p.add_argument("path")
-    p.add_argument("--json", action="store_true")
+    _add_json(p)
     p.add_argument("--no-verify", action="store_true", help="skip recomputing checksums")
     p.set_defaults(func=cmd_data_info)
 
 
-#: Flags every training command shares (the fields of ucap.training.LoopConfig).
-_LOOP_FLAGS = ("steps", "batch_size", "lr", "warmup", "schedule", "ema", "grad_clip", "precision", "seed",
-               "log_every", "val_every", "ckpt_every", "device", "check_replicas", "max_minutes", "snapshot_minutes")
-
-
-def _add_loop_options(p) -> None:
-    """The options of the shared training loop; unset ones take the trainer's (or preset's) default."""
-    p.add_argument("--val-data", help="validation dataset (default: every 20th training episode is held out)")
-    p.add_argument("--steps", type=_positive, help="total optimisation steps of the run")
-    p.add_argument("--batch-size", type=_positive)
-    p.add_argument("--lr", type=float)
-    p.add_argument("--warmup", type=_non_negative)
-    p.add_argument("--schedule", choices=["cosine", "constant"])
-    p.add_argument("--ema", type=float, help="EMA decay of the evaluation weights (0 = no EMA)")
-    p.add_argument("--grad-clip", type=float, help="gradient norm clip (0 = off)")
-    p.add_argument("--precision", choices=["auto", "bf16", "fp32"],
-                   help="auto: bf16 autocast where the CPU/GPU runs it fast, else fp32")
-    p.add_argument("--seed", type=_non_negative)
-    p.add_argument("--log-every", type=_positive)
-    p.add_argument("--val-every", type=_positive)
-    p.add_argument("--ckpt-every", type=_positive)
-    p.add_argument("--device", help="auto (default), cpu or cuda")
+def _add_run_flags(p) -> None:
+    """Flags of a training command that are not part of the run's config."""
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this many minutes of training")
-    p.add_argument("--snapshot-minutes", type=_minutes_list,
-                   help="comma list of training minutes at which to also save the sampling weights as "
-                        "OUT/snapshot-<m>min.pt (learning curves), e.g. 5,10,20,30")
-    p.add_argument("--check-replicas", action="store_true",
-                   help="each process writes a digest of its final weights (checks that DDP replicas agree)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_quiet(p)
 
 
-def _minutes_list(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a comma list of minutes, got {text!r}") from None
-    if any(v <= 0 for v in values):
-        raise argparse.ArgumentTypeError("minutes must be positive")
-    return values
-
-
-def _explicit(args, extra: tuple[str, ...]) -> dict:
-    """The training options the user set (the rest keep the config's defaults)."""
-    return {k: getattr(args, k) for k in ("val_data", *_LOOP_FLAGS, *extra) if getattr(args, k, None) is not None}
-
-
-_TRAIN_EXTRA = ("examples", "encoder", "val_batches", "codec", "layout", "text", "goal_loss", "noise_mean",
-                "noise_std", "film")
+#: Options of a run that the user must give.
+_RUN_REQUIRED = {"data", "out"}
 
 
 def cmd_train_planner(args) -> None:
     from ucap.planner.train import TrainConfig, apply_preset, train_planner
 
-    explicit = _explicit(args, _TRAIN_EXTRA)
-    config = apply_preset(TrainConfig(data=args.data, out=args.out, conditioning=args.conditioning,
-                                      preset=args.preset, **explicit), set(explicit))
-    print(train_planner(config, resume=args.resume, progress=not args.quiet))
+    given = explicit(args, TrainConfig)
+    print(train_planner(apply_preset(TrainConfig(**given), set(given)), resume=args.resume,
+                        progress=not args.quiet))
+
+
+def cmd_train_ivd(args) -> None:
+    from ucap.ivd import IVD, IVDTrainConfig, train_ivds
+
+    runs = train_ivds(IVDTrainConfig(**explicit(args, IVDTrainConfig)), resume=args.resume, progress=not args.quiet)
+    for name, path in runs.items():
+        acc = IVD.load(path).metrics.get("val_accuracy")
+        print(f"{name:<13} {path}  validation accuracy {acc:.4f}" if acc is not None else f"{name:<13} {path}")
+
+
+def cmd_train_il(args) -> None:
+    from ucap.baselines import ILTrainConfig, train_il
+
+    print(train_il(ILTrainConfig(**explicit(args, ILTrainConfig)), resume=args.resume, progress=not args.quiet))
+
+
+def _inference(args):
+    """The inference config: ``--inference``'s preset, then every inference option the user set."""
+    from ucap.methods import InferenceConfig, get_inference
+
+    return get_inference(args.inference).with_overrides(**explicit(args, InferenceConfig))
 
 
 def cmd_sample(args) -> None:
@@ -324,13 +331,14 @@ def cmd_sample(args) -> None:
     from ucap.planner.planner import Planner
     from ucap.render import render_strip, save_png
 
-    planner = Planner.load(args.planner, examples=args.examples)
+    inference = _inference(args)
+    planner = Planner.load(args.planner, examples=inference.examples, precision=inference.precision)
     agent = get_embodiment(args.agent)
     level = args.level or planner.level
     env = make_env(level, agent)
     obs, _ = env.reset(seed=args.seed)
-    plan = planner.plan(obs["image"][None], [obs["mission"]], [agent], sampler=args.sampler, nfe=args.nfe,
-                        seed=args.seed)[0]
+    plan = planner.plan(obs["image"][None], [obs["mission"]], [agent], sampler=inference.sampler,
+                        nfe=inference.nfe, seed=args.seed)[0]
     truth = [obs["image"]]
     for action in (expert_plan(env) or [])[:planner.config.horizon]:
         truth.append(env.step(action)[0]["image"])
@@ -344,42 +352,15 @@ def cmd_sample(args) -> None:
           "bottom row = start + the expert's true next frames")
 
 
-_IVD_EXTRA = ("channels", "blocks")
-
-
-def cmd_train_ivd(args) -> None:
-    from ucap.ivd import IVDTrainConfig, train_ivds
-
-    explicit = _explicit(args, _IVD_EXTRA)
-    config = IVDTrainConfig(data=args.data, out=args.out, agent=args.agent, **explicit)
-    runs = train_ivds(config, resume=args.resume, progress=not args.quiet)
-    from ucap.ivd import IVD
-    for name, path in runs.items():
-        metrics = IVD.load(path).metrics
-        acc = metrics.get("val_accuracy")
-        print(f"{name:<13} {path}  validation accuracy {acc:.4f}" if acc is not None else f"{name:<13} {path}")
-
-
 def _controller_factory(args) -> tuple[str, object, dict]:
-    """(method name, fresh-controller factory, config) from --planner/--ivd/--oracle-planner/--expert/--policy."""
+    """(method name, fresh-controller factory, config) from the method options."""
     from ucap.evaluate import controller_factory
 
+    inference = _inference(args)
     return controller_factory(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
-                              oracle_planner=args.oracle_planner, sampler=args.sampler, nfe=args.nfe, snap=args.snap,
-                              examples=args.examples, seed=args.seed, precision=getattr(args, "precision", "auto"),
-                              execute=getattr(args, "execute", None))
-
-
-_IL_EXTRA = ("agent", "channels", "encoder")
-ENCODER_HELP = "instruction encoder: minilm (default), words (bag of BabyAI words), t5-small:/local/dir, hash"
-
-
-def cmd_train_il(args) -> None:
-    from ucap.baselines import ILTrainConfig, train_il
-
-    explicit = _explicit(args, _IL_EXTRA)
-    print(train_il(ILTrainConfig(data=args.data, out=args.out, variant=args.variant, **explicit),
-                   resume=args.resume, progress=not args.quiet))
+                              oracle_planner=args.oracle_planner, sampler=inference.sampler, nfe=inference.nfe,
+                              snap=inference.snap, examples=inference.examples, seed=args.seed,
+                              precision=inference.precision, execute=inference.execute)
 
 
 def cmd_finetune(args) -> None:
@@ -427,29 +408,29 @@ def cmd_render(args) -> None:
           f"{len(images) - 1} steps (left: the real grid; right: the plan being executed)")
 
 
+def _add_inference_options(p, exclude: tuple[str, ...] = ()) -> None:
+    from ucap.methods import INFERENCE_PRESETS, InferenceConfig
+
+    p.add_argument("--inference", choices=tuple(INFERENCE_PRESETS), default="efficient",
+                   help="inference preset, before the options below: efficient = the measured best, reference = "
+                        "the paper's protocol (64 Heun steps, no snapping, the whole plan run) (default: efficient)")
+    add_options(p, InferenceConfig, exclude=exclude)
+
+
 def _add_method_options(p) -> None:
     p.add_argument("--planner", help="planner run directory (UCAP)")
     p.add_argument("--ivd", help="IVD directory (from `ucap train ivd --agent all`)")
     p.add_argument("--policy", help="imitation-learning policy run directory (from `ucap train il`)")
     p.add_argument("--expert", action="store_true", help="the shortest-path expert")
     p.add_argument("--oracle-planner", action="store_true",
-                   help="plan with the expert's true next 3 frames (validates the IVDs and the harness)")
-    p.add_argument("--sampler", default="heun", help="heun (default), dpmpp_2m or euler")
-    p.add_argument("--nfe", type=_positive, help="network evaluations per plan (default: the sampler's)")
-    p.add_argument("--snap", default="none", choices=["none", "project", "feasible"],
-                   help="none: round planned codes; project: snap each planned frame to the nearest valid grid; "
-                        "feasible: snap the plan to the nearest chain of states the agent reaches one legal action "
-                        "at a time (uses the agent's action semantics)")
-    p.add_argument("--execute", type=_positive, choices=[1, 2, 3],
-                   help="actions run open loop per plan before replanning (default: all 3, the reference)")
-    p.add_argument("--examples", help="example trajectories for an example-conditioned planner")
-    p.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"],
-                   help="planner network evaluations: auto = bf16 where the hardware is fast (default)")
-    p.add_argument("--budget", type=_positive, help="step budget (default: 18 on 8x8 levels, 102 in the maze)")
+                   help="plan with the expert's true next frames (validates the IVDs and the harness)")
+    _add_inference_options(p)
+    p.add_argument("--budget", type=_positive, help="step budget (default: the level's, 18 on 8x8 levels, 102 in "
+                                                    "the maze)")
 
 
 def _add_finetune_command(sub) -> None:
-    p = sub.add_parser("finetune", help="continue training a pooled model on one agent's data",
+    p = sub.add_parser("finetune", help=COMMANDS["finetune"],
                        description=(
                            "Finetune a pooled IL policy or planner on one (unseen) agent's own dataset, with the "
                            "same budget for both (--preset). A heads policy gains a head for the agent; a planner "
@@ -457,121 +438,89 @@ def _add_finetune_command(sub) -> None:
     p.add_argument("kind", choices=["il", "planner"])
     p.add_argument("--from", dest="source", required=True, help="the pooled run directory (or checkpoint)")
     p.add_argument("--data", required=True, help="the agent's training dataset")
-    p.add_argument("--agent", required=True)
-    p.add_argument("--out", required=True)
+    _add_agent(p, help="the agent to finetune for", required=True)
+    _add_out(p, "run directory")
     p.add_argument("--steps", type=_positive, help="finetuning steps (default: the preset's)")
-    p.add_argument("--preset", default="quick", choices=["demo", "quick", "paper"],
-                   help="finetuning budget: demo 200, quick 1000, paper 20000 steps")
-    p.add_argument("--quiet", action="store_true")
+    _add_scale(p, "finetuning budget: the run scale's finetuning steps", default="quick")
+    _add_quiet(p)
     p.set_defaults(func=cmd_finetune)
 
 
-def _add_evaluate_command(sub) -> None:
-    p = sub.add_parser("render", help="draw one episode and its plans as a GIF",
+def _add_render_command(sub) -> None:
+    p = sub.add_parser("render", help=COMMANDS["render"],
                        description="Run one episode with a method and save a GIF: at each step the real grid and "
                                    "the plan being executed, drawn with minigrid's renderer.")
-    p.add_argument("--level", required=True)
-    p.add_argument("--agent", default="standard")
-    p.add_argument("--seed", type=_non_negative, default=0, help="layout seed")
-    p.add_argument("--out", required=True, help="GIF file")
+    _add_level(p)
+    _add_agent(p, "standard", help="agent name or id")
+    _add_seed(p, "layout seed")
+    _add_out(p, "GIF file")
     _add_method_options(p)
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("evaluate", help="evaluate a method on the shared test layouts",
+
+def _add_evaluate_command(sub) -> None:
+    p = sub.add_parser("evaluate", help=COMMANDS["evaluate"],
                        description=(
-                           "Evaluate the expert, the oracle planner + IVDs, or UCAP (planner + IVDs) on the same "
-                           "test layouts (never in any training set) with the same step budget, and report per "
-                           "agent the success rate with its standard error, mean reward, steps to success and "
-                           "plan diagnostics."))
-    p.add_argument("--level", required=True)
-    p.add_argument("--agent", default="all", help="agent name or id, a comma list, or 'all' (the 8 paper agents)")
-    p.add_argument("--episodes", type=_positive, default=512, help="test episodes per agent (default: 512)")
+                           "Evaluate the expert, the oracle planner + IVDs, UCAP (planner + IVDs) or an IL policy "
+                           "on the same test layouts (never in any training set) with the same step budget, and "
+                           "report per agent the success rate with its standard error, mean reward, steps to "
+                           "success and plan diagnostics."))
+    _add_level(p)
+    _add_agent(p, "all")
+    _add_episodes(p, 512, "test episodes per agent")
     _add_method_options(p)
-    p.add_argument("--seed", type=_non_negative, default=0, help="root of the test seed stream (default: 0)")
-    p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.add_argument("--out", help="also write the JSON report to this file")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_seed(p, "root of the test seed stream")
+    _add_json(p, "print the report as JSON")
+    _add_out(p, "also write the JSON report to this file", required=False)
+    _add_quiet(p)
     p.set_defaults(func=cmd_evaluate)
 
 
 def _add_train_commands(sub) -> None:
-    train = sub.add_parser("train", help="train models (planner, ivd, il)", description="Train ucap models.")
+    from ucap.baselines import ILTrainConfig
+    from ucap.ivd import IVDTrainConfig
+    from ucap.planner.train import TrainConfig
+
+    train = sub.add_parser("train", help=COMMANDS["train"], description="Train ucap models.")
     tsub = train.add_subparsers(dest="train_command", required=True, parser_class=_Parser)
     p = tsub.add_parser("planner", help="train the EDM diffusion planner",
                         description=(
                             "Train the diffusion planner on windows of 4 frames of an expert dataset (plain or "
                             "pooled). --steps is the total length of the run: the same command with --resume "
                             "continues it, and ends with the same weights as an uninterrupted run. Under "
-                            "torchrun it trains with DistributedDataParallel."))
-    p.add_argument("--data", required=True, help="training dataset (e.g. pooled-train.zarr)")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--conditioning", default="action-space",
-                   choices=["none", "agent-id", "action-space", "example"], help="agent conditioning")
-    p.add_argument("--preset", default="default", choices=["default", "wide", "reference", "tiny"],
-                   help="network size and hyper-parameters: reference = the paper's (~6M parameters)")
-    p.add_argument("--examples", help="example trajectories (needed by --conditioning example)")
-    p.add_argument("--encoder", help=ENCODER_HELP)
-    p.add_argument("--val-batches", type=_positive, help="batches of the validation loss (default: 8)")
-    p.add_argument("--codec", choices=["field", "onehot", "raw"],
-                   help="frame representation: field (default) or onehot = generate only the agent's pose and the "
-                        "doors, the layout is copied from the current grid; raw = every cell's codes (the reference)")
-    p.add_argument("--layout", choices=["stacked", "time"],
-                   help="stacked = planned frames on the channels of a 2D U-Net (default); time = 3D U-Net over "
-                        "a time axis (the reference)")
-    p.add_argument("--text", choices=["planes", "bias"],
-                   help="how the instruction enters: bias = projected into the conditioning vector (default, the "
-                        "reference); planes = layer-normalised first and also broadcast as input planes")
-    p.add_argument("--goal-loss", type=float,
-                   help="add a grounding stage whose map of the instruction's object feeds the U-Net, trained "
-                        "with this weight to point at the cell each episode ends facing (default 0.1; 0 = off, "
-                        "the reference)")
-    p.add_argument("--noise-mean", type=float, help="training noise levels: ln(sigma) ~ N(mean, std^2); EDM's "
-                                                    "P_mean (default 0.8; the reference: -1.2)")
-    p.add_argument("--noise-std", type=float, help="EDM's P_std (default 1.2)")
-    p.add_argument("--film", action=argparse.BooleanOptionalAction, default=None,
-                   help="condition the U-Net by FiLM, scale and shift (default), or --no-film: an added bias "
-                        "(the reference)")
-    _add_loop_options(p)
+                            "torchrun it trains with DistributedDataParallel. Options you do not set take "
+                            "--preset's values, then the defaults shown."))
+    add_options(p, TrainConfig, required=_RUN_REQUIRED)
+    _add_run_flags(p)
     p.set_defaults(func=cmd_train_planner)
 
     p = tsub.add_parser("ivd", help="train inverse dynamics models (one per agent)",
                         description=(
                             "Train an agent's inverse dynamics model on every transition of its episodes. With "
                             "--agent all, one IVD for every agent present in the (pooled) dataset, in OUT/<agent>/."))
-    p.add_argument("--data", required=True, help="dataset (plain or pooled)")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--agent", default="all", help="agent name or id, or 'all' (every agent in the data)")
-    p.add_argument("--channels", type=_positive, help="convolution width (default: 128)")
-    p.add_argument("--blocks", type=_positive, help="residual blocks (default: 1)")
-    _add_loop_options(p)
+    add_options(p, IVDTrainConfig, required=_RUN_REQUIRED)
+    _add_run_flags(p)
     p.set_defaults(func=cmd_train_ivd)
 
     p = tsub.add_parser("il", help="train an imitation-learning baseline (sa, union or heads)",
                         description=(
                             "Train a BabyAI-style policy (conv + FiLM on the instruction + MLP) on every transition "
-                            "of a dataset: sa = one agent's own action space; union = all 19 primitives with the "
-                            "agent as input (its logits are masked to the agent's legal actions when acting); "
-                            "heads = a shared trunk with one head per agent."))
-    p.add_argument("--variant", required=True, choices=["sa", "union", "heads"])
-    p.add_argument("--data", required=True)
-    p.add_argument("--out", required=True)
-    p.add_argument("--agent", help="the agent of an sa policy (default: the only agent in the data)")
-    p.add_argument("--channels", type=_positive, help="convolution width (default: 64)")
-    p.add_argument("--encoder", help=ENCODER_HELP)
-    _add_loop_options(p)
+                            "of a dataset."))
+    add_options(p, ILTrainConfig, required=_RUN_REQUIRED)
+    _add_run_flags(p)
     p.set_defaults(func=cmd_train_il)
 
-    p = sub.add_parser("sample", help="render a real start state and the planner's imagined next frames",
+
+def _add_sample_command(sub) -> None:
+    p = sub.add_parser("sample", help=COMMANDS["sample"],
                        description="Plan from a real start state and save a PNG: the start and the planned frames "
                                    "(top), the start and the expert's true next frames (bottom).")
     p.add_argument("--planner", required=True, help="planner run directory or checkpoint")
-    p.add_argument("--level", help="level (default: the planner's)")
-    p.add_argument("--agent", default="standard")
-    p.add_argument("--seed", type=_non_negative, default=0, help="layout seed")
-    p.add_argument("--out", required=True, help="PNG file")
-    p.add_argument("--sampler", default="heun", help="heun, dpmpp_2m or euler")
-    p.add_argument("--nfe", type=_positive, help="network evaluations per plan (default: the sampler's)")
-    p.add_argument("--examples", help="example trajectories for an example-conditioned planner")
+    _add_level(p, required=False, help="level (default: the planner's)")
+    _add_agent(p, "standard", help="agent name or id")
+    _add_seed(p, "layout seed")
+    _add_out(p, "PNG file")
+    _add_inference_options(p, exclude=("snap", "execute"))
     p.set_defaults(func=cmd_sample)
 
 
@@ -588,7 +537,9 @@ def cmd_reproduce(args) -> None:
 
 
 def _add_reproduce_command(sub) -> None:
-    p = sub.add_parser("reproduce", help="reproduce the paper: Table 1, Figure 1, success against NFE",
+    import os
+
+    p = sub.add_parser("reproduce", help=COMMANDS["reproduce"],
                        description=(
                            "Build (or reuse) every dataset, IVD, planner and baseline a result needs, evaluate "
                            "them on the shared test episodes and write the result into --out. Every stage is "
@@ -601,22 +552,80 @@ def _add_reproduce_command(sub) -> None:
                    help="table1: every method on agents 0-5 and 6-7; figure1: agent conditioning for the "
                         "standard agent, plus positive transfer; nfe: success against network evaluations")
     p.add_argument("--level", default="goto-distractor",
-                   help="goto-distractor (default) or goto-distractor-large (the maze), or goto")
-    p.add_argument("--preset", default="demo", choices=["demo", "quick", "paper"])
-    p.add_argument("--seeds", type=_positive, help="training seeds (default: the preset's: 1, 2, 4)")
-    p.add_argument("--out", required=True, help="results directory (also holds the stage cache)")
-    p.add_argument("--workers", type=_positive, default=1,
-                   help="local worker processes for independent stages (default: 1; each gets cores/workers "
-                        "torch threads)")
+                   help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
+    _add_scale(p, "run scale", default="demo")
+    p.add_argument("--seeds", type=_positive, help="training seeds (default: the preset's)")
+    _add_out(p, "results directory (also holds the stage cache)")
+    cores = os.cpu_count() or 1
+    p.add_argument("--workers", type=_positive, default=cores,
+                   help=f"local worker processes for independent stages, each with cores/workers torch threads "
+                        f"(default: all cores, {cores} here)")
     p.add_argument("--ray", metavar="ADDRESS",
                    help="run stages on a Ray cluster instead ('auto', 'ray://host:10001', or 'local'); needs "
                         "pip install 'ucap[ray]' and a file system every node sees")
-    p.add_argument("--device", default="auto", help="auto (default), cpu or cuda")
+    p.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda (default: auto)")
     p.add_argument("--episodes", type=_positive, help="test episodes per agent (default: the preset's)")
     p.set_defaults(func=cmd_reproduce)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _add_listing_commands(sub) -> None:
+    p = sub.add_parser("agents", help=COMMANDS["agents"],
+                       description="The embodiment registry: id, name and legal primitive actions.")
+    _add_json(p, "print the table as JSON")
+    p.set_defaults(func=cmd_agents)
+
+
+def _add_levels_command(sub) -> None:
+    p = sub.add_parser("levels", help=COMMANDS["levels"],
+                       description="The GoTo levels with their gymnasium ids, grid sizes and step budgets.")
+    _add_json(p, "print the table as JSON")
+    p.set_defaults(func=cmd_levels)
+
+
+def _add_expert_command(sub) -> None:
+    from ucap.data.generate import GenerationConfig
+    from ucap.options import default_of
+
+    p = sub.add_parser("expert", help=COMMANDS["expert"],
+                       description=(
+                           "Run the shortest-path expert for each agent on layouts with seeds S, S+1, ... "
+                           "Layouts whose plan is shorter than --min-length actions are skipped, so each "
+                           "agent gets exactly --episodes episodes. Every agent sees the same layouts."))
+    _add_level(p, help=LEVEL_HELP + ", a comma list, or 'all'")
+    _add_agent(p, "all")
+    _add_episodes(p, 100, "episodes per agent")
+    _add_seed(p, "first layout seed")
+    min_length = default_of(GenerationConfig, "min_length")
+    p.add_argument("--min-length", type=_non_negative, default=min_length,
+                   help=f"skip layouts whose plan has fewer actions (default: {min_length}, as the datasets)")
+    _add_json(p, "print one JSON object (a list for several levels)")
+    _add_quiet(p)
+    p.set_defaults(func=cmd_expert)
+
+
+#: The sub-commands and their one-line help; each builds its full parser only when it runs, so
+#: ``ucap agents`` does not import torch.
+COMMANDS = {
+    "agents": "list the embodiments and their legal actions",
+    "levels": "list the levels",
+    "expert": "run the shortest-path expert and report success and lengths",
+    "data": "expert datasets: generate, merge, mix, examples, info",
+    "train": "train models (planner, ivd, il)",
+    "sample": "render a real start state and the planner's imagined next frames",
+    "evaluate": "evaluate a method on the shared test layouts",
+    "render": "draw one episode and its plans as a GIF",
+    "finetune": "continue training a pooled model on one agent's data",
+    "reproduce": "reproduce the paper: Table 1, Figure 1, success against NFE",
+}
+_BUILDERS = {"agents": _add_listing_commands, "levels": _add_levels_command, "expert": _add_expert_command,
+             "data": _add_data_commands, "train": _add_train_commands, "sample": _add_sample_command,
+             "evaluate": _add_evaluate_command, "render": _add_render_command, "finetune": _add_finetune_command,
+             "reproduce": _add_reproduce_command}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``ucap`` parser; with ``command``, only that sub-command's options are built (the others are
+    listed with their help), so a command imports only what it needs. ``None`` builds every command."""
     parser = _Parser(prog="ucap", description=(
         "Universal cross-agent policies on BabyAI GoTo levels: embodiments, levels, "
         "the shortest-path expert, expert datasets, the diffusion planner, IVDs, IL baselines, one evaluation "
@@ -624,53 +633,36 @@ def build_parser() -> argparse.ArgumentParser:
     from ucap import __version__
     parser.add_argument("--version", action="version", version=f"ucap {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    p = sub.add_parser("agents", help="list the embodiments and their legal actions",
-                       description="The embodiment registry: id, name and legal primitive actions.")
-    p.add_argument("--json", action="store_true", help="print the table as JSON")
-    p.set_defaults(func=cmd_agents)
-
-    p = sub.add_parser("levels", help="list the levels",
-                       description="The GoTo levels with their gymnasium ids, grid sizes and step budgets.")
-    p.add_argument("--json", action="store_true", help="print the table as JSON")
-    p.set_defaults(func=cmd_levels)
-
-    p = sub.add_parser("expert", help="run the shortest-path expert and report success and lengths",
-                       description=(
-                           "Run the shortest-path expert for each agent on layouts with seeds S, S+1, ... "
-                           "Layouts whose plan is shorter than --min-length actions are skipped, so each "
-                           "agent gets exactly --episodes episodes. Every agent sees the same layouts."))
-    p.add_argument("--level", required=True,
-                   help="goto, goto-distractor, goto-distractor-large, a comma list, or 'all'")
-    p.add_argument("--agent", default="all",
-                   help="agent name or id, a comma list, or 'all' for the 8 paper agents (default: all); "
-                        "the union embodiment is '8' or 'union'")
-    p.add_argument("--episodes", type=_positive, default=100, help="episodes per agent (default: 100)")
-    p.add_argument("--seed", type=_non_negative, default=0, help="first layout seed (default: 0)")
-    p.add_argument("--min-length", type=_non_negative, default=4,
-                   help="skip layouts whose plan has fewer actions (default: 4, as the datasets)")
-    p.add_argument("--json", action="store_true", help="print one JSON object (a list for several levels)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=cmd_expert)
-
-    _add_data_commands(sub)
-    _add_train_commands(sub)
-    _add_evaluate_command(sub)
-    _add_finetune_command(sub)
-    _add_reproduce_command(sub)
+    for name, help_text in COMMANDS.items():
+        if command in (None, name):
+            _BUILDERS[name](sub)
+        else:
+            sub.add_parser(name, help=help_text)
     return parser
 
 
+def _command_of(argv: list[str]) -> str | None:
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one command. Exit status: 0 done, 2 an error (one ``ucap: error:`` line), 130 interrupted; a
+    closed output pipe (``ucap agents | head``) ends quietly."""
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(_command_of(argv)).parse_args(argv)
     try:
         args.func(args)
+        sys.stdout.flush()
     except UcapError as error:
         print(f"ucap: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("ucap: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 0
     return 0
 
 

@@ -29,6 +29,7 @@ from ucap.data.store import Dataset, open_dataset
 from ucap.data.windows import WindowLoader
 from ucap.embodiments import Embodiment, get_embodiment
 from ucap.errors import UcapError
+from ucap.options import option
 from ucap.planner.model import normalize
 from ucap.training import LoopConfig, Run, fit, load_checkpoint, resumable_batches
 
@@ -144,12 +145,13 @@ def load_ivds(path: str | Path) -> dict[int, IVD]:
 
 @dataclass(kw_only=True)
 class IVDTrainConfig(LoopConfig):
-    data: str
-    out: str
-    agent: str = "all"
-    val_data: str | None = None  # default: every 20th episode of the agent is held out
-    channels: int = 128
-    blocks: int = 1
+    data: str = option(help="dataset (plain or pooled)", metavar="PATH")
+    out: str = option(help="run directory (with --agent all: one sub-directory per agent)", metavar="DIR")
+    agent: str = option("all", "agent name or id, or 'all' (every agent in the data)")
+    val_data: str | None = option(None, "validation dataset (none: every 20th episode of the agent is held out)",
+                                  metavar="PATH")
+    channels: int = option(128, "convolution width", minimum=1)
+    blocks: int = option(1, "residual blocks", minimum=1)
     steps: int = 1500
     batch_size: int = 256
     lr: float = 2e-3

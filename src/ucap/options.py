@@ -42,9 +42,25 @@ def option(default=MISSING, help: str = "", *, choices: Iterable | None = None, 
     return dataclasses.field(default=default, metadata=metadata)
 
 
+def field_metadata(config_class, name: str) -> dict:
+    """The option metadata of field ``name``: a subclass that only changes a default inherits its help."""
+    for klass in config_class.__mro__:
+        f = getattr(klass, "__dataclass_fields__", {}).get(name)
+        if f is not None and f.metadata:
+            return f.metadata
+    return {}
+
+
+def _depth(config_class, name: str) -> int:
+    """How far up the class hierarchy field ``name`` is documented (0: the class itself), so a
+    command lists its own options before the inherited ones."""
+    return next(i for i, klass in enumerate(config_class.__mro__)
+                if name in vars(klass).get("__annotations__", {}) and klass.__dataclass_fields__[name].metadata)
+
+
 def cli_fields(config_class) -> list[dataclasses.Field]:
     """The fields of ``config_class`` that are command-line options."""
-    return [f for f in dataclasses.fields(config_class) if f.metadata.get("cli")]
+    return [f for f in dataclasses.fields(config_class) if field_metadata(config_class, f.name).get("cli")]
 
 
 def flag_name(name: str) -> str:
@@ -60,7 +76,8 @@ def _base_type(config_class, f: dataclasses.Field):
     return hint
 
 
-def _number(kind, name: str, minimum, maximum):
+def number(kind, minimum: float | None = None, maximum: float | None = None, name: str | None = None):
+    """An argparse type: a finite ``kind`` (int or float) within ``[minimum, maximum]``."""
     def parse(text: str):
         try:
             value = kind(text)
@@ -74,12 +91,12 @@ def _number(kind, name: str, minimum, maximum):
         if maximum is not None and value > maximum:
             raise argparse.ArgumentTypeError(f"expected a number <= {maximum:g}, got {value:g}")
         return value
-    parse.__name__ = name
+    parse.__name__ = name or kind.__name__
     return parse
 
 
 def _number_list(name: str, minimum):
-    item = _number(float, name, minimum, None)
+    item = number(float, minimum)
 
     def parse(text: str) -> tuple[float, ...]:
         try:
@@ -115,17 +132,17 @@ def add_options(parser: argparse.ArgumentParser, config_class, *, exclude: Itera
     """
     exclude, required, defaults = set(exclude), set(required), defaults or {}
     added = []
-    for f in cli_fields(config_class):
+    for f in sorted(cli_fields(config_class), key=lambda f: (f.name not in required, _depth(config_class, f.name))):
         if f.name in exclude:
             continue
-        meta, kind = f.metadata, _base_type(config_class, f)
+        meta, kind = field_metadata(config_class, f.name), _base_type(config_class, f)
         kwargs = {"dest": f.name, "default": None}
         help_text = meta["help"]
         shown = defaults.get(f.name, None if f.name in required else default_text(f))
         if kind is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
         elif kind in (int, float):
-            kwargs["type"] = _number(kind, kind.__name__, meta["minimum"], meta["maximum"])
+            kwargs["type"] = number(kind, meta["minimum"], meta["maximum"])
         elif typing.get_origin(kind) is tuple:
             kwargs["type"] = _number_list("list", meta["minimum"])
         if meta["choices"] is not None:
@@ -136,7 +153,7 @@ def add_options(parser: argparse.ArgumentParser, config_class, *, exclude: Itera
             kwargs["required"] = True
         if shown is not None:
             help_text = f"{help_text} (default: {shown})" if help_text else f"default: {shown}"
-        parser.add_argument(flag_name(f.name), help=help_text, **kwargs)
+        parser.add_argument(flag_name(f.name), help=help_text.replace("%", "%%"), **kwargs)  # argparse formats help
         added.append(f.name)
     return added
 
@@ -146,3 +163,9 @@ def explicit(args: argparse.Namespace, config_class, exclude: Iterable[str] = ()
     exclude = set(exclude)
     return {f.name: getattr(args, f.name) for f in cli_fields(config_class)
             if f.name not in exclude and getattr(args, f.name, None) is not None}
+
+
+def default_of(config_class, name: str):
+    """The default of field ``name`` of ``config_class`` (so callers never restate it)."""
+    f = config_class.__dataclass_fields__[name]
+    return f.default_factory() if f.default_factory is not MISSING else f.default

@@ -53,6 +53,8 @@ MINILM_NAME = "all-MiniLM-L6-v2"
 MINILM_DIM = 384
 DEFAULT_SPEC = "minilm"
 DEFAULT_HASH_DIM = 128
+ENCODER_HELP = ("instruction encoder: minilm (all-MiniLM-L6-v2, offline), words (bag of BabyAI words), "
+                "t5-small:/local/dir (the paper's), hash (tests only, not semantic)")
 CACHE_FORMAT = "ucap-text-embeddings"
 CACHE_FORMAT_VERSION = 1
 CACHE_DIR_ENV = "UCAP_CACHE_DIR"

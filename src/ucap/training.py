@@ -16,6 +16,7 @@ import torch
 import torch.distributed as dist
 
 from ucap.errors import UcapError
+from ucap.options import option
 
 
 def resolve_device(name: str) -> torch.device:
@@ -34,6 +35,8 @@ def cpu_has_fast_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
+#: Learning-rate schedules after warm-up (:func:`lr_factor`).
+SCHEDULES = ("cosine", "constant")
 #: Network precision: ``auto`` = bf16 autocast where the hardware runs it fast, else fp32.
 PRECISIONS = ("auto", "bf16", "fp32")
 
@@ -148,24 +151,30 @@ class Logger:
 class LoopConfig:
     """The fields :func:`fit` reads; each trainer's config extends it and sets its own defaults."""
 
-    steps: int = 2000
-    batch_size: int = 64
-    lr: float = 1e-3
-    warmup: int = 100
-    schedule: str = "cosine"
-    weight_decay: float = 0.0
-    ema: float = 0.0
-    grad_clip: float = 1.0
-    precision: str = "auto"
-    seed: int = 0
-    log_every: int = 25
-    val_every: int = 250
-    ckpt_every: int = 250
-    device: str = "auto"
-    check_replicas: bool = False  # each rank writes a digest of its final weights (to check DDP)
-    max_minutes: float | None = None  # stop (with a checkpoint) after this much training time in this call
-    snapshot_minutes: tuple[float, ...] = ()  # also save the EMA weights as snapshot-<min>min.pt at these times
-    # (a run that finishes earlier writes the rest with its final weights: what training had made by then)
+    steps: int = option(2000, "total optimisation steps of the run (--resume continues to this step)", minimum=1)
+    batch_size: int = option(64, "samples per optimisation step", minimum=1)
+    lr: float = option(1e-3, "peak learning rate (AdamW)", minimum=0)
+    warmup: int = option(100, "steps of linear learning-rate warm-up", minimum=0)
+    schedule: str = option("cosine", "learning-rate schedule after warm-up: cosine decay to 5%, or constant",
+                           choices=SCHEDULES)
+    weight_decay: float = option(0.0, "AdamW weight decay", minimum=0)
+    ema: float = option(0.0, "EMA decay of the evaluation weights (0 = no EMA)", minimum=0, maximum=1)
+    grad_clip: float = option(1.0, "gradient norm clip (0 = off)", minimum=0)
+    precision: str = option("auto", "auto: bf16 autocast where the CPU/GPU runs it fast, else fp32",
+                            choices=PRECISIONS)
+    seed: int = option(0, "seed of the initial weights, data order and noise", minimum=0)
+    log_every: int = option(25, "steps between log lines", minimum=1)
+    val_every: int = option(250, "steps between validations", minimum=1)
+    ckpt_every: int = option(250, "steps between checkpoints", minimum=1)
+    device: str = option("auto", "auto (cuda when available), cpu, cuda or cuda:N")
+    check_replicas: bool = option(False, "each process writes a digest of its final weights (checks that DDP "
+                                         "replicas agree)")
+    max_minutes: float | None = option(None, "stop (with a checkpoint) after this many minutes of training in "
+                                             "this call", minimum=0)
+    snapshot_minutes: tuple[float, ...] = option(
+        (), "comma list of training minutes at which to also save the sampling weights as "
+            "OUT/snapshot-<m>min.pt (learning curves), e.g. 5,10,20,30; a run that finishes earlier writes the "
+            "rest with its final weights", minimum=0)
 
     def to_dict(self) -> dict:
         return asdict(self)

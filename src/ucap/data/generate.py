@@ -34,12 +34,13 @@ from typing import Callable
 
 import numpy as np
 
-from ucap.data.seeds import candidate_seed, check_split, layout_hash, split_of
+from ucap.data.seeds import SPLITS, candidate_seed, check_split, layout_hash, split_of
 from ucap.data.store import DatasetWriter
 from ucap.embodiments import get_embodiment
 from ucap.envs import get_level, make_env
 from ucap.errors import UcapError
 from ucap.expert import expert_plan
+from ucap.options import option
 
 #: Bump when anything that changes generated episodes changes (env, expert, seeds).
 GENERATOR_VERSION = 1
@@ -55,13 +56,15 @@ def default_block_size(level: str) -> int:
 class GenerationConfig:
     """Everything that determines a dataset's content."""
 
-    level: str
-    agent: str
-    episodes: int
-    split: str = "train"
-    seed: int = 0
-    min_length: int = 4
-    block_size: int = 0  # 0: the level's default
+    level: str = option(help="goto, goto-distractor or goto-distractor-large")
+    agent: str = option(help="agent name or id")
+    episodes: int = option(help="number of episodes", minimum=1)
+    split: str = option("train", "the split whose layouts to use (splits are disjoint by layout content)",
+                        choices=SPLITS)
+    seed: int = option(0, "root seed of the layout stream", minimum=0)
+    min_length: int = option(4, "skip layouts whose expert plan has fewer actions", minimum=0)
+    block_size: int = option(0, "episodes per block (part of the dataset's definition; 0: the level's default)",
+                             minimum=0)
 
     def __post_init__(self):
         object.__setattr__(self, "level", get_level(self.level).name)

@@ -34,11 +34,16 @@ from ucap.data.examples import pad_front
 from ucap.data.store import Dataset, open_dataset
 from ucap.data.windows import WindowLoader
 from ucap.errors import UcapError
-from ucap.text import MissionTable
+from ucap.options import option
+from ucap.text import ENCODER_HELP, MissionTable
 from ucap.training import LoopConfig, Run, fit, rank_and_world, resumable_batches
 from ucap.training import load_checkpoint as _load_checkpoint
 from ucap.planner.edm import EDMConfig
+from ucap.planner.codec import CODECS
 from ucap.planner.model import (
+    CONDITIONINGS,
+    LAYOUTS,
+    TEXT_INPUTS,
     UNET_PRESETS,
     PlannerConfig,
     agent_condition,
@@ -52,26 +57,36 @@ CHECKPOINT_FORMAT = "ucap-planner"
 
 @dataclass(kw_only=True)
 class TrainConfig(LoopConfig):
-    """A planner training run. Defaults are the ``default`` preset (sized for CPUs)."""
+    """A planner training run. Defaults are the efficient planner (sized for CPUs)."""
 
-    data: str
-    out: str
-    conditioning: str = "action-space"
-    codec: str = "field"  # ucap.planner.codec: raw (the reference), onehot or field (generate only what can change)
-    layout: str = "stacked"  # time (3D U-Net, the reference) or stacked (frames on channels, 2D U-Net)
-    text: str = "bias"  # instruction input: bias (the reference) or planes (normalised, also broadcast as input planes;
-    # measured no better, README "Planner quality per CPU-minute")
-    goal_loss: float = 0.1  # > 0 adds a grounding stage (PlannerConfig.goal_head) trained by cross-entropy, with
-    # this weight, to point at the cell of the object the episode ends facing; 0 = off (the reference)
-    film: bool = True  # condition the U-Net by FiLM (scale and shift) rather than an added bias (the reference)
-    noise_mean: float = 0.8  # training noise levels: ln(sigma) ~ N(noise_mean, noise_std^2) (EDM's P_mean, P_std;
-    # the reference's -1.2 spends most steps denoising; the policy is learned at high noise)
-    noise_std: float = 1.2
-    val_data: str | None = None  # default: every 20th training episode is held out
-    examples: str | None = None
-    preset: str = "default"
-    encoder: str = "minilm"
-    val_batches: int = 8
+    data: str = option(help="training dataset (e.g. pooled-train.zarr)", metavar="PATH")
+    out: str = option(help="run directory", metavar="DIR")
+    conditioning: str = option("action-space", "agent conditioning", choices=CONDITIONINGS)
+    codec: str = option("field", "frame representation: field or onehot = generate only the agent's pose and the "
+                                 "doors, the layout is copied from the current grid; raw = every cell's codes (the "
+                                 "reference); see ucap.planner.codec", choices=CODECS)
+    layout: str = option("stacked", "stacked = planned frames on the channels of a 2D U-Net; time = 3D U-Net over "
+                                    "a time axis (the reference)", choices=LAYOUTS)
+    text: str = option("bias", "how the instruction enters: bias = projected into the conditioning vector (the "
+                               "reference); planes = layer-normalised first and also broadcast as input planes "
+                               "(measured no better)", choices=TEXT_INPUTS)
+    goal_loss: float = option(0.1, "weight of the grounding stage: a map of the instruction's object that feeds "
+                                   "the U-Net, trained to point at the cell each episode ends facing (0 = off, the "
+                                   "reference)", minimum=0)
+    film: bool = option(True, "condition the U-Net by FiLM, scale and shift, or (--no-film) an added bias (the "
+                              "reference)")
+    noise_mean: float = option(0.8, "training noise levels: ln(sigma) ~ N(mean, std^2), EDM's P_mean (the "
+                                    "reference: -1.2 spends most steps denoising; the policy is learned at high "
+                                    "noise)")
+    noise_std: float = option(1.2, "EDM's P_std", minimum=0)
+    val_data: str | None = option(None, "validation dataset (none: every 20th training episode is held out)",
+                                  metavar="PATH")
+    examples: str | None = option(None, "example trajectories (needed by --conditioning example)", metavar="PATH")
+    preset: str = option("default", "network size and the hyper-parameters that go with it: reference = the "
+                                    "paper's (~6M parameters, fills every option you do not set)",
+                         choices=UNET_PRESETS)
+    encoder: str = option("minilm", ENCODER_HELP)
+    val_batches: int = option(8, "batches of the validation loss", minimum=1)
     ema: float = 0.999
 
 
