@@ -19,10 +19,6 @@ from ucap.embodiments import get_embodiment
 from ucap.errors import UcapError
 from ucap.training import load_checkpoint
 
-#: Finetuning steps per preset, the same for IL and the planner (on the agent's ``<agent>-train`` data).
-FINETUNE_STEPS = {"demo": 200, "quick": 1000, "paper": 20000}
-
-
 def _best(path: str | Path) -> Path:
     path = Path(path)
     return path / "best.pt" if path.is_dir() else path
@@ -30,10 +26,11 @@ def _best(path: str | Path) -> Path:
 
 def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | Path, steps: int | None = None,
              preset: str = "quick", progress: bool = True) -> Path:
-    """Continue training the model at ``source`` on ``agent``'s episodes of ``data`` into ``out``."""
-    if preset not in FINETUNE_STEPS:
-        raise UcapError(f"unknown finetuning preset {preset!r}; known: {', '.join(FINETUNE_STEPS)}")
-    steps = steps or FINETUNE_STEPS[preset]
+    """Continue training the model at ``source`` on ``agent``'s episodes of ``data`` into ``out``, for
+    ``steps`` (default: the run scale ``preset``'s finetuning steps, the same for IL and the planner)."""
+    from ucap.experiments.presets import get_preset
+
+    steps = steps or get_preset(preset).finetune_steps
     emb = get_embodiment(agent)
     from ucap.data import open_dataset
     if emb.id not in set(open_dataset(data).agents.tolist()):

@@ -48,14 +48,20 @@ PRESETS: dict[str, dict[str, LevelSizes]] = {
 }
 
 
+def dataset_path(root: str | Path, level: str, stem: str) -> Path:
+    """Where :func:`build_preset` puts dataset ``stem`` (``standard-train``, ``pooled-val``, ``examples``...)."""
+    return Path(root) / get_level(level).name / f"{stem}.zarr"
+
+
 def preset_sizes(preset: str, level: str) -> LevelSizes:
     if preset not in PRESETS:
         raise UcapError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     return PRESETS[preset][get_level(level).name]
 
 
-def preset_jobs(preset: str, level: str, seed: int = 0, min_length: int = 4) -> dict[str, GenerationConfig]:
-    """Every dataset of a preset, by file stem."""
+def preset_jobs(preset: str, level: str, **settings) -> dict[str, GenerationConfig]:
+    """Every dataset of a preset, by file stem; ``settings`` are :class:`GenerationConfig` fields
+    (``seed``, ``min_length``) shared by all of them."""
     level = get_level(level).name
     sizes = preset_sizes(preset, level)
     jobs = {}
@@ -63,32 +69,33 @@ def preset_jobs(preset: str, level: str, seed: int = 0, min_length: int = 4) -> 
         name = get_embodiment(agent).name
         for stem, n, split in ((f"{name}-train", sizes.small, "train"), (f"{name}-val", sizes.val, "val"),
                                (f"{name}-large", sizes.large, "train")):
-            jobs[stem] = GenerationConfig(level, name, n, split=split, seed=seed, min_length=min_length)
+            jobs[stem] = GenerationConfig(level, name, n, split=split, **settings)
     return jobs
 
 
-def build_preset(preset: str, level: str, out: str | Path, workers: int | None = None, seed: int = 0,
-                 min_length: int = 4, command: str = "",
+def build_preset(preset: str, level: str, out: str | Path, workers: int | None = None, command: str = "",
                  on_start: Callable[[str, int], None] | None = None,
-                 progress: Callable[[int], None] | None = None) -> dict[str, Path]:
-    """Generate (or finish) every dataset of a preset for one level, then the mixes and examples."""
+                 progress: Callable[[int], None] | None = None, **settings) -> dict[str, Path]:
+    """Generate (or finish) every dataset of a preset for one level, then the mixes and examples
+    (``settings``: see :func:`preset_jobs`)."""
     level = get_level(level).name
     root = Path(out) / level
     root.mkdir(parents=True, exist_ok=True)
     paths = {}
-    for stem, config in preset_jobs(preset, level, seed, min_length).items():
+    jobs = preset_jobs(preset, level, **settings)
+    for stem, config in jobs.items():
         if on_start is not None:
             on_start(stem, sum(config.generated(b) for b in range(config.num_blocks)))
-        paths[stem] = generate(config, root / f"{stem}.zarr", workers=workers, command=command,
+        paths[stem] = generate(config, dataset_path(out, level, stem), workers=workers, command=command,
                                progress=progress)
     for split in ("train", "val"):
         sources = [paths[f"{get_embodiment(a).name}-{split}"] for a in IN_DISTRIBUTION]
-        target = root / f"pooled-{split}.zarr"
+        target = dataset_path(out, level, f"pooled-{split}")
         if not _mix_is_current(target, sources):
             write_mix(sources, target, command=command)
         paths[f"pooled-{split}"] = target
-    examples = root / "examples.zarr"
-    sizes = preset_sizes(preset, level)
+    examples = dataset_path(out, level, "examples")
+    sizes, seed = preset_sizes(preset, level), next(iter(jobs.values())).seed
     if examples.exists():
         made_with = open_dataset(examples).attrs.get("config", {})
         if (made_with.get("per_agent"), made_with.get("seed")) != (sizes.examples, seed):

@@ -11,7 +11,9 @@ from pathlib import Path
 
 
 def _dataset(inputs: dict[str, Path], level: str, name: str) -> str:
-    return str(inputs["data"] / level / f"{name}.zarr")
+    from ucap.data.presets import dataset_path
+
+    return str(dataset_path(inputs["data"], level, name))
 
 
 def data(config: dict, inputs: dict, out: Path) -> dict:
@@ -35,7 +37,7 @@ def planner(config: dict, inputs: dict, out: Path) -> dict:
     from ucap.planner.train import TrainConfig, apply_preset, train_planner
 
     level = config["level"]
-    extra = {"examples": str(inputs["data"] / level / "examples.zarr")} if config["train"].get(
+    extra = {"examples": _dataset(inputs, level, "examples")} if config["train"].get(
         "conditioning") == "example" else {}
     cfg = TrainConfig(data=_dataset(inputs, level, config["dataset"]), val_data=_dataset(inputs, level, config["val"]),
                       out=str(out), **config["train"], **extra)

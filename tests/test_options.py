@@ -1,0 +1,103 @@
+"""The config dataclasses are the only source of options: the CLI is checked against them."""
+
+from __future__ import annotations
+
+import argparse
+
+import pytest
+
+from ucap.baselines import VARIANTS, ILTrainConfig
+from ucap.cli import build_parser, main
+from ucap.data.generate import GenerationConfig
+from ucap.ivd import IVDTrainConfig
+from ucap.methods import INFERENCE_PRESETS, InferenceConfig
+from ucap.options import cli_fields, default_text, flag_name
+from ucap.planner.edm import SAMPLERS
+from ucap.planner.train import TrainConfig
+from ucap.plans import SNAPS
+
+#: (sub-command path, the config it is generated from, options of the command that are not config fields)
+COMMANDS = [
+    (("train", "planner"), TrainConfig, {"--resume", "--quiet"}),
+    (("train", "ivd"), IVDTrainConfig, {"--resume", "--quiet"}),
+    (("train", "il"), ILTrainConfig, {"--resume", "--quiet"}),
+    (("evaluate",), InferenceConfig, {"--level", "--agent", "--episodes", "--planner", "--ivd", "--policy", "--expert",
+                                      "--oracle-planner", "--inference", "--budget", "--seed", "--json", "--out",
+                                      "--quiet"}),
+    (("render",), InferenceConfig, {"--level", "--agent", "--seed", "--out", "--planner", "--ivd", "--policy",
+                                    "--expert", "--oracle-planner", "--inference", "--budget"}),
+    (("data", "generate"), GenerationConfig, {"--out", "--workers", "--shard", "--preset", "--quiet"}),
+]
+
+
+def subparser(path: tuple[str, ...]) -> argparse.ArgumentParser:
+    parser = build_parser()
+    for name in path:
+        action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = action.choices[name]
+    return parser
+
+
+def options_of(parser) -> dict[str, argparse.Action]:
+    return {a.option_strings[0]: a for a in parser._actions if a.option_strings and a.dest != "help"}
+
+
+@pytest.mark.parametrize("path,config,extra", COMMANDS, ids=lambda v: " ".join(v) if isinstance(v, tuple) else None)
+def test_every_config_field_is_an_option_and_nothing_else(path, config, extra):
+    flags = set(options_of(subparser(path)))
+    assert flags == {flag_name(f.name) for f in cli_fields(config)} | extra
+
+
+@pytest.mark.parametrize("path,config,extra", COMMANDS, ids=lambda v: " ".join(v) if isinstance(v, tuple) else None)
+def test_help_shows_the_dataclass_defaults(path, config, extra):
+    options = options_of(subparser(path))
+    for f in cli_fields(config):
+        action = options[flag_name(f.name)]
+        if not action.required and path != ("data", "generate"):
+            assert f"(default: {default_text(f)})" in action.help, f.name
+
+
+def test_choices_are_the_module_constants():
+    evaluate = options_of(subparser(("evaluate",)))
+    assert tuple(evaluate["--sampler"].choices) == tuple(SAMPLERS)
+    assert tuple(evaluate["--snap"].choices) == SNAPS
+    assert tuple(options_of(subparser(("train", "il")))["--variant"].choices) == VARIANTS
+
+
+def parse(*argv):
+    return build_parser().parse_args(list(argv))
+
+
+def test_unset_options_keep_the_dataclass_defaults():
+    from ucap.cli import _inference
+    from ucap.options import explicit
+
+    args = parse("train", "il", "--data", "d", "--out", "o")
+    assert ILTrainConfig(**explicit(args, ILTrainConfig)) == ILTrainConfig(data="d", out="o")
+    args = parse("train", "planner", "--data", "d", "--out", "o", "--lr", "3e-4", "--no-film")
+    assert explicit(args, TrainConfig) == {"data": "d", "out": "o", "lr": 3e-4, "film": False}
+    assert _inference(parse("evaluate", "--level", "goto", "--expert")) == InferenceConfig()
+    reference = _inference(parse("evaluate", "--level", "goto", "--expert", "--inference", "reference", "--nfe", "9"))
+    assert reference == INFERENCE_PRESETS["reference"].with_overrides(nfe=9)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["train", "il", "--data", "d", "--out", "o", "--lr", "nan"], "--lr"),
+    (["train", "il", "--data", "d", "--out", "o", "--ema", "2"], "--ema"),
+    (["train", "planner", "--data", "d", "--out", "o", "--steps", "0"], "--steps"),
+    (["evaluate", "--level", "goto", "--expert", "--nfe", "0"], "--nfe"),
+    (["evaluate", "--level", "goto", "--expert", "--snap", "magic"], "--snap"),
+])
+def test_out_of_range_options_are_one_line_errors(argv, needle, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ucap: error:") and needle in lines[0]
+
+
+def test_a_command_builds_only_its_own_options():
+    parser = build_parser("agents")
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert options_of(action.choices["agents"]) == {"--json": options_of(action.choices["agents"])["--json"]}
+    assert not options_of(action.choices["train"])  # listed with its help, not built
