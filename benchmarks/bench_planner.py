@@ -18,7 +18,7 @@ import time
 import torch
 
 from ucap.planner.model import (
-    UNET_PRESETS, PlannerConfig, agent_condition, build_denoiser, build_loss, count_parameters, get_codec)
+    PLANNER_PRESETS, PlannerConfig, agent_condition, build_denoiser, build_loss, count_parameters, get_codec)
 
 
 def _inputs(config: PlannerConfig, batch: int) -> tuple[torch.Tensor, dict]:
@@ -41,7 +41,7 @@ def time_it(fn, repeats: int, inner: int) -> float:
 
 def bench(spec: str, grid: int, repeats: int) -> None:
     preset, codec, layout = spec.split(":")
-    config = PlannerConfig(grid=(grid, grid), conditioning="action-space", unet=UNET_PRESETS[preset],
+    config = PlannerConfig(grid=(grid, grid), conditioning="action-space", unet=PLANNER_PRESETS[preset].unet,
                            codec=codec, layout=layout)
     denoiser = build_denoiser(config)
     loss_fn = build_loss(config)

@@ -14,7 +14,7 @@ from ucap.data import GenerationConfig, generate, write_mix
 from ucap.data.examples import generate_examples
 from ucap.embodiments import get_embodiment, register_embodiment
 from ucap.errors import UcapError
-from ucap.planner.model import UNET_PRESETS, PlannerConfig, agent_condition, build_denoiser, denormalize, normalize
+from ucap.planner.model import PLANNER_PRESETS, PlannerConfig, agent_condition, build_denoiser, denormalize, normalize
 from ucap.planner.planner import Planner
 from ucap.planner.train import TrainConfig, apply_preset, load_checkpoint, train_planner
 
@@ -51,7 +51,7 @@ def _config(datasets, out, **overrides):
                                                ("onehot", "time", "planes")])
 def test_forward_backward_shapes(conditioning, grid, codec, layout, text):
     from ucap.planner.codec import get_codec
-    config = PlannerConfig(grid=grid, conditioning=conditioning, unet=UNET_PRESETS["tiny"], text_dim=16,
+    config = PlannerConfig(grid=grid, conditioning=conditioning, unet=PLANNER_PRESETS["tiny"].unet, text_dim=16,
                            codec=codec, layout=layout, text=text)
     c = get_codec(codec)
     denoiser = build_denoiser(config)
@@ -71,7 +71,7 @@ def test_forward_backward_shapes(conditioning, grid, codec, layout, text):
 
 def test_unseen_agents_accepted_by_action_space_and_example():
     crab = register_embodiment("test_planner_crab", ["left_move_no_turn", "right_move_no_turn", "right", "done"])
-    config = PlannerConfig(grid=(8, 8), conditioning="action-space", unet=UNET_PRESETS["tiny"], text_dim=8)
+    config = PlannerConfig(grid=(8, 8), conditioning="action-space", unet=PLANNER_PRESETS["tiny"].unet, text_dim=8)
     vec = agent_condition(config, [crab])
     assert vec.shape == (1, 19) and vec.sum() == 4
     with pytest.raises(UcapError, match="agent-id table"):

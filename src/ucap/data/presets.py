@@ -43,7 +43,7 @@ PRESETS: dict[str, dict[str, LevelSizes]] = {
     "demo": {"goto": LevelSizes(300, 1_800, 100, 4), "goto-distractor": LevelSizes(1_000, 6_000, 200, 4),
              "goto-distractor-large": LevelSizes(200, 1_200, 100, 4)},
     # Seconds: the end-to-end pipeline tests.
-    "tiny": {"goto": LevelSizes(40, 80, 20, 2), "goto-distractor": LevelSizes(40, 80, 20, 2),
+    "smoke": {"goto": LevelSizes(40, 80, 20, 2), "goto-distractor": LevelSizes(40, 80, 20, 2),
              "goto-distractor-large": LevelSizes(20, 40, 10, 2)},
 }
 

@@ -41,16 +41,31 @@ LAYOUTS = ("time", "stacked")
 #: as extra input planes, so the first convolutions can match it against each cell's object and colour.
 TEXT_INPUTS = ("bias", "planes")
 TEXT_PLANES = 16
-#: Network sizes: ``reference`` is the paper's (~6M parameters), ``default`` is sized for CPUs.
-UNET_PRESETS = {
-    "reference": UNetConfig(channels=64, channel_mult=(2, 2), num_res_blocks=2, heads=4, emb_dim=256),
+@dataclass(frozen=True)
+class PlannerPreset:
+    """A network size and the training settings that go with it (``ucap train planner --preset``):
+    ``train`` holds the :class:`ucap.planner.train.TrainConfig` fields it sets unless the user sets them."""
+
+    unet: UNetConfig
+    train: dict = field(default_factory=dict)
+
+
+#: The planner presets: ``default`` is sized for CPUs, ``reference`` is the paper's network (~6M
+#: parameters) and training (REFERENCE.md section 6: Adam lr 2e-5, batch 64, no EMA, raw codes, a 3D
+#: U-Net; 500k-1M steps on a GPU), ``tiny`` is for tests.
+PLANNER_PRESETS = {
     # Attention only at the coarse level: at 8x8 it cost 3.5x the training time (benchmarks/bench_planner.py).
-    "default": UNetConfig(channels=32, channel_mult=(2, 2), num_res_blocks=1, heads=4, emb_dim=128,
-                          attention_from_level=1),
+    "default": PlannerPreset(UNetConfig(channels=32, channel_mult=(2, 2), num_res_blocks=1, heads=4, emb_dim=128,
+                                        attention_from_level=1)),
     # The MEASUREMENTS.md prototype's widths (64/128).
-    "wide": UNetConfig(channels=64, channel_mult=(1, 2), num_res_blocks=1, heads=4, emb_dim=128,
-                       attention_from_level=1),
-    "tiny": UNetConfig(channels=8, channel_mult=(1, 2), num_res_blocks=1, heads=2, emb_dim=32, groups=4),
+    "wide": PlannerPreset(UNetConfig(channels=64, channel_mult=(1, 2), num_res_blocks=1, heads=4, emb_dim=128,
+                                     attention_from_level=1)),
+    "reference": PlannerPreset(
+        UNetConfig(channels=64, channel_mult=(2, 2), num_res_blocks=2, heads=4, emb_dim=256),
+        {"lr": 2e-5, "warmup": 0, "schedule": "constant", "ema": 0.0, "batch_size": 64, "grad_clip": 0.0,
+         "codec": "raw", "layout": "time", "text": "bias", "film": False, "noise_mean": -1.2, "goal_loss": 0.0}),
+    "tiny": PlannerPreset(UNetConfig(channels=8, channel_mult=(1, 2), num_res_blocks=1, heads=2, emb_dim=32, groups=4),
+                          {"batch_size": 16}),
 }
 
 
@@ -59,7 +74,7 @@ class PlannerConfig:
     grid: tuple[int, int]
     conditioning: str = "action-space"
     text_dim: int = 384
-    unet: UNetConfig = field(default_factory=lambda: UNET_PRESETS["default"])
+    unet: UNetConfig = field(default_factory=lambda: PLANNER_PRESETS["default"].unet)
     horizon: int = 3
     example_frames: int = 10
     num_agent_ids: int = 32

@@ -44,7 +44,7 @@ from ucap.planner.model import (
     CONDITIONINGS,
     LAYOUTS,
     TEXT_INPUTS,
-    UNET_PRESETS,
+    PLANNER_PRESETS,
     PlannerConfig,
     agent_condition,
     build_denoiser,
@@ -84,22 +84,10 @@ class TrainConfig(LoopConfig):
     examples: str | None = option(None, "example trajectories (needed by --conditioning example)", metavar="PATH")
     preset: str = option("default", "network size and the hyper-parameters that go with it: reference = the "
                                     "paper's (~6M parameters, fills every option you do not set)",
-                         choices=UNET_PRESETS)
+                         choices=PLANNER_PRESETS)
     encoder: str = option("minilm", ENCODER_HELP)
     val_batches: int = option(8, "batches of the validation loss", minimum=1)
     ema: float = 0.999
-
-
-#: Training presets: hyper-parameters that go with each network size.
-TRAIN_PRESETS = {
-    "default": {},
-    # REFERENCE.md section 6: Adam lr 2e-5, batch 64, no EMA; 500k-1M steps on a GPU.
-    "reference": {"lr": 2e-5, "warmup": 0, "schedule": "constant", "ema": 0.0, "batch_size": 64,
-                  "grad_clip": 0.0, "codec": "raw", "layout": "time",
-                  "text": "bias", "film": False, "noise_mean": -1.2, "goal_loss": 0.0},
-    "wide": {},
-    "tiny": {"batch_size": 16},
-}
 
 
 #: What runs saved before an option existed used: --text bias, no grounding stage.
@@ -108,9 +96,9 @@ OLD_RUN_DEFAULTS = {"text": "bias", "goal_loss": 0.0}
 
 def apply_preset(config: TrainConfig, explicit: set[str]) -> TrainConfig:
     """Fill every field the user did not set explicitly from the preset."""
-    if config.preset not in TRAIN_PRESETS:
-        raise UcapError(f"unknown preset {config.preset!r}; known: {', '.join(TRAIN_PRESETS)}")
-    values = {k: v for k, v in TRAIN_PRESETS[config.preset].items() if k not in explicit}
+    if config.preset not in PLANNER_PRESETS:
+        raise UcapError(f"unknown preset {config.preset!r}; known: {', '.join(PLANNER_PRESETS)}")
+    values = {k: v for k, v in PLANNER_PRESETS[config.preset].train.items() if k not in explicit}
     return replace(config, **values)
 
 
@@ -207,8 +195,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     val = open_dataset(config.val_data) if config.val_data else None
     if val is not None and (val.level != data.level):
         raise UcapError(f"validation data is from {val.level}, training data from {data.level}")
-    net_config = replace(UNET_PRESETS[config.preset] if config.preset in UNET_PRESETS else UNET_PRESETS["default"],
-                         scale_shift=config.film)
+    net_config = replace(PLANNER_PRESETS[config.preset].unet, scale_shift=config.film)
 
     # Resume: the run's own config wins, and it must match what was asked for.
     state = None
