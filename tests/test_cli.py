@@ -53,3 +53,9 @@ def test_bad_input_is_one_line_and_non_zero(args, needle):
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("ucap: error:") and needle in lines[0]
+
+
+def test_a_closed_pipe_ends_quietly():
+    out = subprocess.run(f"{sys.executable} -m ucap.cli agents | head -1", shell=True, capture_output=True,
+                         text=True)
+    assert out.returncode == 0 and out.stdout.startswith("id") and out.stderr == ""
