@@ -101,3 +101,23 @@ def test_a_command_builds_only_its_own_options():
     action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     assert options_of(action.choices["agents"]) == {"--json": options_of(action.choices["agents"])["--json"]}
     assert not options_of(action.choices["train"])  # listed with its help, not built
+
+
+@pytest.mark.parametrize("name", ["demo", "quick", "paper"])
+def test_every_run_scale_builds_valid_configs(name):
+    from ucap.experiments.presets import get_preset
+    from ucap.experiments.reproduce import check_preset
+
+    check_preset(get_preset(name))
+
+
+def test_a_preset_with_a_wrong_field_fails_before_any_stage():
+    from ucap.errors import UcapError
+    from ucap.experiments.presets import get_preset
+    from ucap.experiments.reproduce import check_preset
+
+    scale = get_preset("demo")
+    with pytest.raises(UcapError, match="unknown fields: stpes"):
+        check_preset(scale.with_overrides(planner={**scale.planner, "stpes": 3}))
+    with pytest.raises(UcapError, match="codec='jpeg'"):
+        check_preset(scale.with_overrides(ivd=scale.ivd, planner={**scale.planner, "codec": "jpeg"}))

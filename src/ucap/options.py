@@ -169,3 +169,23 @@ def default_of(config_class, name: str):
     """The default of field ``name`` of ``config_class`` (so callers never restate it)."""
     f = config_class.__dataclass_fields__[name]
     return f.default_factory() if f.default_factory is not MISSING else f.default
+
+
+def validate(config) -> None:
+    """Check every option field of a config instance against its choices and bounds (what the CLI
+    checks when parsing), so a config built in Python or by a preset fails the same way."""
+    from ucap.errors import UcapError
+
+    for f in cli_fields(type(config)):
+        meta, value = field_metadata(type(config), f.name), getattr(config, f.name)
+        if value is None:
+            continue
+        if meta["choices"] is not None and value not in meta["choices"]:
+            raise UcapError(f"{f.name}={value!r} is not one of {', '.join(map(str, meta['choices']))}")
+        values = value if isinstance(value, tuple) else (value,)
+        for v in values:
+            if not isinstance(v, (int, float)) or isinstance(v, bool):
+                continue
+            if not math.isfinite(v) or (meta["minimum"] is not None and v < meta["minimum"]) or (
+                    meta["maximum"] is not None and v > meta["maximum"]):
+                raise UcapError(f"{f.name}={v!r} is out of range")

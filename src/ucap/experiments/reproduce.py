@@ -13,6 +13,25 @@ from ucap.experiments.presets import get_preset
 from ucap.experiments.table1 import all_stages, summarize, table1_stages, write_table
 
 
+def check_preset(scale) -> None:
+    """Build every config a run scale describes, so a wrong field or value fails before any stage runs."""
+    from dataclasses import fields
+
+    from ucap.baselines import ILTrainConfig
+    from ucap.errors import UcapError
+    from ucap.ivd import IVDTrainConfig
+    from ucap.options import validate
+    from ucap.planner.train import TrainConfig, apply_preset
+
+    for name, config_class in (("planner", TrainConfig), ("ivd", IVDTrainConfig), ("il", ILTrainConfig)):
+        values = getattr(scale, name)
+        unknown = set(values) - {f.name for f in fields(config_class)}
+        if unknown:
+            raise UcapError(f"the preset's {name} settings have unknown fields: {', '.join(sorted(unknown))}")
+        config = config_class(data="", out="", **values)
+        validate(apply_preset(config, set(values)) if config_class is TrainConfig else config)
+
+
 def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | None = None,
               workers: int = 1, ray: str | None = None, device: str = "auto", episodes: int | None = None,
               overrides: dict | None = None, report=print) -> list[Path]:
@@ -23,6 +42,7 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
     """
     level = get_level(level).name
     scale = get_preset(preset).with_overrides(**{**(overrides or {}), **({"episodes": episodes} if episodes else {})})
+    check_preset(scale)
     seeds = seeds or scale.seeds
     builder = Builder(level, scale, device=device)
     out = Path(out)
