@@ -14,7 +14,8 @@ from ucap.data import GenerationConfig, generate, write_mix
 from ucap.data.examples import generate_examples
 from ucap.embodiments import get_embodiment, register_embodiment
 from ucap.errors import UcapError
-from ucap.planner.model import UNET_PRESETS, PlannerConfig, agent_condition, build_denoiser, denormalize, normalize
+from ucap.grid import denormalize, normalize
+from ucap.planner.model import UNET_PRESETS, PlannerConfig, agent_condition, build_denoiser
 from ucap.planner.planner import Planner
 from ucap.planner.train import TrainConfig, apply_preset, load_checkpoint, train_planner
 

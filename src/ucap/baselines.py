@@ -33,7 +33,7 @@ from ucap.data.store import open_dataset
 from ucap.data.windows import WindowLoader
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
 from ucap.errors import UcapError
-from ucap.planner.model import normalize
+from ucap.grid import agent_pose, normalize
 from ucap.text import MissionTable
 from ucap.training import LoopConfig, Run, fit, load_checkpoint, rank_and_world, resumable_batches
 
@@ -92,9 +92,7 @@ class PolicyNet(nn.Module):
 
     def features(self, frames: torch.Tensor, text: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
         x = normalize(frames[:, None])[:, :, 0]                     # (B, 3, X, Y)
-        is_agent = (frames[..., 0] == 10)
-        pose = F.one_hot(frames[..., 2].long().clamp(0, 3), 4).float() * is_agent[..., None]
-        h = self.stem(torch.cat([x, pose.permute(0, 3, 1, 2)], dim=1))
+        h = self.stem(torch.cat([x, agent_pose(frames)], dim=1))
         cond = text
         if self.config.variant == "union":
             cond = torch.cat([text, F.one_hot(agents.long(), AGENT_SLOTS).float()], dim=1)

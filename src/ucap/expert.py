@@ -31,12 +31,7 @@ import numpy as np
 
 from ucap.embodiments import DIR_VECTORS, PRIMITIVES, Embodiment, get_embodiment, move_offset
 from ucap.errors import UcapError
-
-EMPTY, FLOOR, DOOR, GOAL, AGENT = 1, 3, 4, 8, 10
-DOOR_OPEN, DOOR_LOCKED = 0, 2
-TOGGLE, DONE = 5, 6
-#: Cell objects an agent can stand on (the agent's own cell is free too).
-FREE_OBJECTS = (EMPTY, FLOOR, GOAL, AGENT)
+from ucap.grid import DONE, DOOR, DOOR_LOCKED, DOOR_OPEN, FREE_OBJECTS, TOGGLE
 
 
 @dataclass

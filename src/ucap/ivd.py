@@ -29,7 +29,7 @@ from ucap.data.store import Dataset, open_dataset
 from ucap.data.windows import WindowLoader
 from ucap.embodiments import Embodiment, get_embodiment
 from ucap.errors import UcapError
-from ucap.planner.model import normalize
+from ucap.grid import agent_pose_normalized, normalize
 from ucap.training import LoopConfig, Run, fit, load_checkpoint, resumable_batches
 
 CHECKPOINT_FORMAT = "ucap-ivd"
@@ -58,17 +58,6 @@ class _ResBlock(nn.Module):
         return x + self.conv2(F.relu(self.conv1(F.relu(x))))
 
 
-def _agent_pose(frame: torch.Tensor) -> torch.Tensor:
-    """One-hot agent direction at the agent's cell, ``(B, 4, X, Y)``, from a normalised frame.
-
-    In the raw codes a turn changes one channel by 1/5 only; as a one-hot it
-    is a whole feature map, which the IVD picks up in a fraction of the steps.
-    """
-    is_agent = (frame[:, 0] * 5 + 5).round() == 10
-    direction = (frame[:, 2] * 5 + 5).round().clamp(0, 3).long()
-    return F.one_hot(direction, 4).permute(0, 3, 1, 2).float() * is_agent[:, None]
-
-
 class IVDNet(nn.Module):
     """``(s, s')`` as ``(B, 3, X, Y)`` normalised frames -> logits over the agent's actions.
 
@@ -85,7 +74,8 @@ class IVDNet(nn.Module):
         self.head = nn.Linear(2 * config.channels, len(config.actions))
 
     def forward(self, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([before, after, after - before, _agent_pose(before), _agent_pose(after)], dim=1)
+        x = torch.cat([before, after, after - before, agent_pose_normalized(before),
+                       agent_pose_normalized(after)], dim=1)
         h = F.relu(self.blocks(self.inp(x)))
         return self.head(torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1))
 

@@ -24,11 +24,9 @@ from __future__ import annotations
 import numpy as np
 
 from ucap.embodiments import PRIMITIVES, Embodiment, move_offset
+from ucap.grid import (AGENT, BOX, DOOR, DOOR_CLOSED, DOOR_LOCKED, DOOR_OPEN, EMPTY, ENTERABLE, MAX_COLOR, MAX_OBJECT,
+                       MAX_STATE, WALL)
 
-AGENT, EMPTY, FLOOR, DOOR, BOX, GOAL = 10, 1, 3, 4, 7, 8
-MAX_OBJECT, MAX_COLOR, MAX_STATE = 10, 5, 2
-TOGGLE = 5
-ENTERABLE = (EMPTY, FLOOR, GOAL)
 #: What happens to planned frames before the IVD labels them: ``none`` rounds the planned codes,
 #: ``project`` snaps each frame to the nearest valid grid (:func:`project`), ``feasible`` snaps the plan
 #: to the nearest chain of one-legal-action successors (:func:`project_feasible`).
@@ -81,7 +79,7 @@ def step_frame(frame: np.ndarray, action: int) -> np.ndarray | None:
         dx, dy, _ = move_offset(PRIMITIVES[2], direction)  # the front cell
         fx, fy = x + dx, y + dy
         if 0 <= fx < width and 0 <= fy < height:
-            if out[fx, fy, 0] == DOOR and out[fx, fy, 2] != 2:
+            if out[fx, fy, 0] == DOOR and out[fx, fy, 2] != DOOR_LOCKED:
                 out[fx, fy, 2] = 1 - out[fx, fy, 2]
             elif out[fx, fy, 0] == BOX:  # minigrid's toggle opens a box, leaving its (empty) contents
                 out[fx, fy] = (EMPTY, 0, 0)
@@ -93,7 +91,7 @@ def step_frame(frame: np.ndarray, action: int) -> np.ndarray | None:
     if prim.move is not None:
         tx, ty = x + dx, y + dy
         inside = 0 <= tx < width and 0 <= ty < height
-        if inside and (out[tx, ty, 0] in ENTERABLE or (out[tx, ty, 0] == DOOR and out[tx, ty, 2] == 0)):
+        if inside and (out[tx, ty, 0] in ENTERABLE or (out[tx, ty, 0] == DOOR and out[tx, ty, 2] == DOOR_OPEN)):
             below = _under_agent(frame, x, y)
             out[tx, ty] = (AGENT, 0, new_dir)
             out[x, y] = below
@@ -106,10 +104,10 @@ def _under_agent(frame: np.ndarray, x: int, y: int) -> np.ndarray:
     width, height = frame.shape[:2]
 
     def wall(i, j):
-        return not (0 <= i < width and 0 <= j < height) or frame[i, j, 0] == 2
+        return not (0 <= i < width and 0 <= j < height) or frame[i, j, 0] == WALL
 
     if (wall(x - 1, y) and wall(x + 1, y)) or (wall(x, y - 1) and wall(x, y + 1)):
-        return np.array([DOOR, _door_color(frame, x, y), 0], dtype=frame.dtype)
+        return np.array([DOOR, _door_color(frame, x, y), DOOR_OPEN], dtype=frame.dtype)
     return np.array([EMPTY, 0, 0], dtype=frame.dtype)
 
 
@@ -148,10 +146,10 @@ def project(planned: np.ndarray, current: np.ndarray) -> np.ndarray:
     (cx, cy), = agent_cells(current)
     out[cx, cy] = _under_agent(current, cx, cy)
     doors = out[..., 0] == DOOR
-    planned_state = np.clip(planned[..., 2], 0, 1)
-    out[..., 2] = np.where(doors & (out[..., 2] != 2), planned_state, out[..., 2])
+    planned_state = np.clip(planned[..., 2], DOOR_OPEN, DOOR_CLOSED)
+    out[..., 2] = np.where(doors & (out[..., 2] != DOOR_LOCKED), planned_state, out[..., 2])
     closeness = np.abs(planned[..., 0].astype(int) - AGENT)
-    enterable = np.isin(out[..., 0], ENTERABLE) | (doors & (out[..., 2] == 0))
+    enterable = np.isin(out[..., 0], ENTERABLE) | (doors & (out[..., 2] == DOOR_OPEN))
     closeness = np.where(enterable, closeness, 99)
     x, y = np.unravel_index(np.argmin(closeness), closeness.shape)
     if closeness[x, y] > 2:

@@ -13,7 +13,8 @@ import numpy as np
 from minigrid.core.grid import Grid
 from minigrid.core.world_object import WorldObj
 
-AGENT, EMPTY, UNSEEN = 10, 1, 0
+from ucap.grid import AGENT, EMPTY, UNSEEN
+
 INVALID_COLOR = np.array([255, 0, 255], dtype=np.uint8)
 
 

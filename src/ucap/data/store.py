@@ -49,7 +49,7 @@ from zarr.codecs import BloscCodec
 from ucap import __version__
 from ucap.embodiments import DIR_VECTORS, embodiment_table
 from ucap.errors import UcapError
-from ucap.plans import AGENT
+from ucap.grid import AGENT
 
 FORMAT = "ucap-episodes"
 FORMAT_VERSION = 1

@@ -29,9 +29,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ucap.embodiments import NUM_PRIMITIVES, PRIMITIVES, Primitive, get_embodiment, move_offset
-
-AGENT_OBJECT_ID = 10
-DROP = 4
+from ucap.grid import AGENT
 
 
 class EmbodiedMixin:
@@ -72,7 +70,7 @@ class EmbodiedMixin:
             self._grid_code = self.grid.encode()
         image = self._grid_code.copy()
         x, y = self.agent_pos
-        image[x, y] = (AGENT_OBJECT_ID, 0, self.agent_dir)
+        image[x, y] = (AGENT, 0, self.agent_dir)
         return {"image": image, "direction": int(self.agent_dir), "mission": self.mission}
 
     # --- dynamics ------------------------------------------------------------

@@ -21,8 +21,9 @@ from minigrid.envs.babyai.core.roomgrid_level import RoomGridLevel
 from minigrid.envs.babyai.core.verifier import GoToInstr, ObjDesc
 from minigrid.envs.babyai.goto import GoTo
 
-from ucap.envs.embodied import DROP, EmbodiedMixin
+from ucap.envs.embodied import EmbodiedMixin
 from ucap.errors import UcapError
+from ucap.grid import DROP
 
 OBJECT_TYPES = ("ball", "box", "key")
 #: The 18 fixed instructions of the 8x8 levels, as (colour, type).

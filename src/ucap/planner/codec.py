@@ -27,21 +27,12 @@ import numpy as np
 import torch
 
 from ucap.errors import UcapError
-from ucap.plans import AGENT, DOOR, ENTERABLE, _under_agent
+from ucap.grid import (AGENT, DOOR, DOOR_CLOSED, DOOR_LOCKED, DOOR_OPEN, ENTERABLE, MAX_COLOR, MAX_OBJECT,
+                       denormalize, normalize)
+from ucap.plans import _under_agent
 
-NUM_OBJECTS, NUM_COLORS, NUM_STATES = 11, 6, 4  # codes 0..10, 0..5, 0..3 (agent directions use 0..3)
-
-
-def normalize(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
-    """uint8 grids ``(..., T, X, Y, 3)`` -> float ``(..., 3, T, X, Y)`` in about [-1, 1]."""
-    x = (torch.as_tensor(frames).float() - 5.0) / 5.0
-    return x.movedim(-1, -4)
-
-
-def denormalize(x: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`normalize`, rounded to the nearest code: ``(..., 3, T, X, Y) -> uint8 (..., T, X, Y, 3)``."""
-    codes = torch.round(x.float() * 5.0 + 5.0).clamp(0, 255).to(torch.uint8)
-    return codes.movedim(-4, -1)
+NUM_OBJECTS, NUM_COLORS = MAX_OBJECT + 1, MAX_COLOR + 1
+NUM_STATES = 4  # door states 0..2 and agent directions 0..3
 
 
 class RawCodec:
@@ -73,7 +64,7 @@ def _one_hot_context(frame) -> torch.Tensor:
 
 
 def _open_door_plane(obj: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-    return (obj == DOOR) & (state == 0)
+    return (obj == DOOR) & (state == DOOR_OPEN)
 
 
 def _layout_of(current: np.ndarray):
@@ -81,7 +72,7 @@ def _layout_of(current: np.ndarray):
     base = current.copy()
     (cx, cy), = np.argwhere(base[..., 0] == AGENT)
     base[cx, cy] = _under_agent(base, cx, cy)
-    doors = (base[..., 0] == DOOR) & (base[..., 2] != 2)  # locked doors never change
+    doors = (base[..., 0] == DOOR) & (base[..., 2] != DOOR_LOCKED)  # locked doors never change
     return base, doors, (cx, cy)
 
 
@@ -91,7 +82,7 @@ def _frame_with(base, doors, door_open, start, pose_scores) -> np.ndarray:
 
     ``pose_scores(standable) -> (x, y, d)`` picks the pose among standable cells."""
     frame = base.copy()
-    frame[..., 2] = np.where(doors, np.where(door_open, 0, 1), frame[..., 2])
+    frame[..., 2] = np.where(doors, np.where(door_open, DOOR_OPEN, DOOR_CLOSED), frame[..., 2])
     standable = np.isin(frame[..., 0], ENTERABLE) | doors  # an agent in a doorway means that door is open
     standable[start] = True  # staying put is always possible
     x, y, d = pose_scores(standable)

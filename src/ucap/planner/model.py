@@ -27,7 +27,7 @@ from torch import nn
 
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
 from ucap.errors import UcapError
-from ucap.planner.codec import denormalize, get_codec, normalize  # noqa: F401 (re-exported)
+from ucap.planner.codec import get_codec
 from ucap.planner.edm import EDMConfig, EDMLoss, EDMPrecond
 from ucap.planner.unet import UNet3D, UNetConfig, noise_embedding
 
