@@ -102,6 +102,24 @@ def test_il_resume_and_errors(data, tmp_path):
         train_il(_config(data, tmp_path / "sa", variant="sa"), progress=False)
 
 
+def test_il_refuses_validation_data_of_another_level(data, tmp_path):
+    other = generate(GenerationConfig("goto", "standard", 4, split="val", block_size=4), tmp_path / "goto.zarr",
+                     workers=1)
+    with pytest.raises(UcapError, match="validation data is from goto"):
+        train_il(_config(data, tmp_path / "r", val_data=str(other)), progress=False)
+
+
+def test_policy_load_refuses_weights_that_do_not_fit_its_config(trained, tmp_path):
+    import json
+
+    ckpt = load_checkpoint(trained["union"] / "best.pt", "ucap-il")
+    config = json.loads(ckpt["policy_config"])
+    torch.save({**ckpt, "policy_config": json.dumps({**config, "channels": 2 * config["channels"]})},
+               tmp_path / "wider.pt")
+    with pytest.raises(UcapError, match="do not fit the policy config"):
+        Policy.load(tmp_path / "wider.pt")
+
+
 def test_finetuning_a_heads_policy_adds_only_the_new_agents_head(trained, tmp_path):
     from ucap.finetune import finetune
 
@@ -125,7 +143,8 @@ def test_finetuning_a_heads_policy_adds_only_the_new_agents_head(trained, tmp_pa
 
 def test_finetuning_a_planner(data, tmp_path):
     from ucap.finetune import finetune
-    from ucap.planner.train import TrainConfig, load_checkpoint as load_planner, train_planner
+    from ucap.planner.checkpoint import load_checkpoint as load_planner
+    from ucap.planner.train import TrainConfig, train_planner
 
     pooled = train_planner(TrainConfig(data=str(data["pooled"]), out=str(tmp_path / "p"), preset="tiny", steps=3,
                                        batch_size=16, encoder="hash", precision="fp32", ckpt_every=3),

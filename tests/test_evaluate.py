@@ -216,6 +216,26 @@ def test_ivd_resume_and_errors(ivd_data, tmp_path):
         IVD.load(_planner_like(tmp_path))
 
 
+def test_ivd_training_shards_the_agents_episodes_by_rank(ivd_data, tmp_path, monkeypatch):
+    """Under torchrun (RANK, WORLD_SIZE) each rank trains on its own shard of the agent's training episodes."""
+    import ucap.ivd
+    from ucap.data import open_dataset
+
+    runs = []
+    monkeypatch.setattr(ucap.ivd, "fit", lambda run, config, **kw: runs.append(run))  # no process group needed
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    for rank in (0, 1):
+        monkeypatch.setenv("RANK", str(rank))
+        train_ivd(IVDTrainConfig(data=str(ivd_data["pooled"]), out=str(tmp_path / f"r{rank}"), batch_size=64),
+                  "wsad", progress=False)
+    mine = np.flatnonzero(open_dataset(ivd_data["pooled"]).agents == get_embodiment("wsad").id)
+    training = np.setdiff1d(mine, mine[::20])  # every 20th is held out for validation
+    for rank, run in enumerate(runs):
+        batches = run.batches(0)
+        seen = {int(e) for _ in range(100) for e in next(batches)["episode"]}  # several epochs
+        assert seen == set(training[rank::2].tolist()), rank
+
+
 def _planner_like(tmp_path):
     path = tmp_path / "p.pt"
     torch.save({"format": "ucap-planner", "version": 1}, path)

@@ -15,8 +15,9 @@ from ucap.data.examples import generate_examples
 from ucap.embodiments import get_embodiment, register_embodiment
 from ucap.errors import UcapError
 from ucap.planner.model import UNET_PRESETS, PlannerConfig, agent_condition, build_denoiser, denormalize, normalize
+from ucap.planner.checkpoint import load_checkpoint
 from ucap.planner.planner import Planner
-from ucap.planner.train import TrainConfig, apply_preset, load_checkpoint, train_planner
+from ucap.planner.train import TrainConfig, apply_preset, train_planner
 
 torch.set_num_threads(1)
 
@@ -187,6 +188,7 @@ def generate_examples_frame():
 def test_maze_grid_trains_and_plans(datasets, tmp_path):
     out = train_planner(_config(datasets, tmp_path / "maze", data=str(datasets["maze"]), val_data=None,
                                 steps=2, batch_size=8), progress=False)
+    assert "val_loss" in (out / "log.jsonl").read_text()  # 1 of its 16 episodes held out
     planner = Planner.load(out)
     from ucap.envs import make_env
     obs, _ = make_env("goto-distractor-large", "dir8").reset(seed=3)
@@ -194,6 +196,12 @@ def test_maze_grid_trains_and_plans(datasets, tmp_path):
     assert plan.shape == (1, 3, 19, 19, 3)
     with pytest.raises(UcapError, match="grids"):
         planner.plan(np.zeros((1, 8, 8, 3), np.uint8), ["go to the red ball"], ["dir8"])
+
+
+def test_loading_a_planner_does_not_import_the_trainer():
+    code = "import sys, ucap.planner.planner; assert 'ucap.planner.train' not in sys.modules"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
 
 
 def test_damaged_and_foreign_checkpoints(datasets, tmp_path):

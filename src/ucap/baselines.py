@@ -29,13 +29,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ucap.data.store import open_dataset
 from ucap.data.windows import WindowLoader
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
 from ucap.errors import UcapError
 from ucap.planner.model import normalize
 from ucap.text import MissionTable
-from ucap.training import LoopConfig, Run, fit, load_checkpoint, rank_and_world, resumable_batches
+from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
 
 CHECKPOINT_FORMAT = "ucap-il"
 VARIANTS = ("sa", "union", "heads")
@@ -134,7 +133,7 @@ class Policy:
         path = Path(path)
         ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path, CHECKPOINT_FORMAT)
         net = PolicyNet(PolicyConfig.from_dict(json.loads(ckpt["policy_config"])))
-        net.load_state_dict(ckpt["ema"])
+        load_weights(net, ckpt["ema"], path, "policy config")
         return cls(net, MissionTable(ckpt["encoder"], list(ckpt["missions"]), ckpt["text"].numpy()), ckpt["level"])
 
     @torch.no_grad()
@@ -210,24 +209,12 @@ class ILTrainConfig(LoopConfig):
 def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True, stop_at: int | None = None,
              init: dict | None = None) -> Path:
     """Train an IL policy on every transition of the data; ``init`` starts from another run's weights."""
-    out = Path(config.out)
-    data = open_dataset(config.data)
-    val = open_dataset(config.val_data) if config.val_data else None
-    present = sorted(set(data.agents.tolist()))
-    if config.variant == "sa" and config.agent is None and len(present) > 1:
+    agents = None if config.agent is None else [config.agent]  # train on that agent's episodes only
+    training = open_run(config, CHECKPOINT_FORMAT, agents=agents, resume=resume)
+    data, val, present = training.data, training.val, training.agents
+    if config.variant == "sa" and len(present) > 1:
         raise UcapError("an sa policy is for one agent: pass --agent (the data has several)")
-    if config.agent is not None:  # train on that agent's episodes only
-        present = [get_embodiment(config.agent).id]
-    episodes = np.flatnonzero(np.isin(data.agents, present))
-    if not len(episodes):
-        raise UcapError("the dataset has no episodes of the requested agent")
-    held_out = None
-    if val is None:
-        val, held_out = data, episodes[::20]
-        episodes = np.setdiff1d(episodes, held_out)
-    rank, world = rank_and_world()
-    episodes = episodes[rank::world]  # under torchrun each process trains on its own shard
-    missions = sorted(set(data.missions) | set(val.missions))
+    missions = training.missions
     text = MissionTable(config.encoder, missions)
     agents_table = {str(a): get_embodiment(a).actions for a in present}
     if init is not None:
@@ -235,18 +222,12 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
         agents_table = {**base.agents, **agents_table}
     policy_config = PolicyConfig(variant=config.variant, grid=tuple(data.grid), text_dim=text.dim,
                                  agents=agents_table, channels=config.channels)
-    state = None
-    if (out / "last.pt").exists():
-        if not resume:
-            raise UcapError(f"{out} already holds a run; use --resume to continue it or choose another --out")
-        state = load_checkpoint(out / "last.pt", CHECKPOINT_FORMAT)
-        policy_config = PolicyConfig.from_dict(json.loads(state["policy_config"]))
+    if training.state is not None:
+        policy_config = PolicyConfig.from_dict(json.loads(training.state["policy_config"]))
     torch.manual_seed(config.seed)  # the initial weights depend on the seed only
     net = PolicyNet(policy_config)
-    if init is not None and state is None:
-        missing = net.load_state_dict(init["ema"], strict=False)
-        if missing.unexpected_keys:
-            raise UcapError(f"--from: weights do not fit this policy ({missing.unexpected_keys[:3]})")
+    if init is not None and training.state is None:  # a new head (finetuning) starts untrained
+        load_weights(net, init["ema"], "--from", "policy", strict=False)
 
     def step_loss(model, batch, ds_missions):
         frames = torch.as_tensor(batch["frames"][:, 0])
@@ -266,15 +247,15 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
 
     def batches(start_step):
         return resumable_batches(lambda epoch: WindowLoader(data, batch_size=config.batch_size, window=2,
-                                                            episodes=episodes, every_start=True,
-                                                            seed=[config.seed, rank, epoch]), start_step)
+                                                            episodes=training.episodes, every_start=True,
+                                                            seed=[config.seed, training.rank, epoch]), start_step)
 
     @torch.no_grad()
     def validate(model, amp):
         model.eval()
-        val_eps = held_out if held_out is not None else np.flatnonzero(np.isin(val.agents, present))
         losses = []
-        for k, batch in enumerate(WindowLoader(val, batch_size=config.batch_size, window=2, episodes=val_eps,
+        for k, batch in enumerate(WindowLoader(val, batch_size=config.batch_size, window=2,
+                                               episodes=training.val_episodes,
                                                every_start=True, seed=0, drop_last=False)):
             if k >= config.val_batches:
                 break
@@ -282,9 +263,9 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
         model.train()
         return {"val_loss": float(np.mean(losses))}
 
-    run = Run(kind=CHECKPOINT_FORMAT, out=out, model=net, loss=loss, batches=batches, validate=validate,
+    run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=net, loss=loss, batches=batches, validate=validate,
               desc=f"train il {config.variant}", meta={
                   "level": data.level, "grid": list(data.grid), "policy_config": json.dumps(asdict(policy_config)),
                   "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(text.vectors),
                   "encoder": config.encoder})
-    return fit(run, config, state=state, progress=progress, stop_at=stop_at)
+    return fit(run, config, state=training.state, progress=progress, stop_at=stop_at)

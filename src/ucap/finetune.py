@@ -49,11 +49,12 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
                                steps=steps, agent=emb.name, warmup=0)
         return train_il(config, progress=progress, init=init)
     if kind == "planner":
-        from ucap.planner.train import CHECKPOINT_FORMAT, OLD_RUN_DEFAULTS, TrainConfig, train_planner
+        from ucap.planner.checkpoint import CHECKPOINT_FORMAT, saved_train_config
+        from ucap.planner.train import TrainConfig, train_planner
         if set(open_dataset(data).agents.tolist()) != {emb.id}:
             raise UcapError(f"finetune the planner on {emb.name}'s own dataset (this one has other agents too)")
         init = load_checkpoint(_best(source), CHECKPOINT_FORMAT)
-        saved = {**OLD_RUN_DEFAULTS, **json.loads(init["train_config"])}
+        saved = saved_train_config(init)
         keep = {f.name for f in fields(TrainConfig)} - {"data", "out", "steps", "val_data", "warmup"}
         config = TrainConfig(**{k: v for k, v in saved.items() if k in keep}, data=str(data), out=str(out),
                              steps=steps, warmup=0)

@@ -30,7 +30,7 @@ from ucap.data.windows import WindowLoader
 from ucap.embodiments import Embodiment, get_embodiment
 from ucap.errors import UcapError
 from ucap.planner.model import normalize
-from ucap.training import LoopConfig, Run, fit, load_checkpoint, resumable_batches
+from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
 
 CHECKPOINT_FORMAT = "ucap-ivd"
 
@@ -109,11 +109,7 @@ class IVD:
         path = Path(path)
         ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path, CHECKPOINT_FORMAT)
         config = IVDConfig.from_dict(json.loads(ckpt["ivd_config"]))
-        net = IVDNet(config)
-        try:
-            net.load_state_dict(ckpt["ema"])
-        except RuntimeError as error:
-            raise UcapError(f"{path}: the weights do not fit the IVD config ({error})") from None
+        net = load_weights(IVDNet(config), ckpt["ema"], path, "IVD config")
         emb = get_embodiment(config.agent)
         if emb.actions != config.actions:
             raise UcapError(f"{path}: agent {config.agent!r} now has actions {list(emb.actions)}, the IVD was "
@@ -175,38 +171,13 @@ def accuracy(net: IVDNet, ds: Dataset, episodes: np.ndarray, batch_size: int = 1
     return (correct / total if total else float("nan")), (sum(losses) / total if total else float("nan"))
 
 
-def _split(data: Dataset, val: Dataset | None, agent: Embodiment):
-    """Training episodes of ``agent`` and its validation episodes (held out when no val data)."""
-    mine = np.flatnonzero(data.agents == agent.id)
-    if not len(mine):
-        raise UcapError(f"the dataset has no episodes of agent {agent.name!r}")
-    if val is not None:
-        val_mine = np.flatnonzero(val.agents == agent.id)
-        if not len(val_mine):
-            raise UcapError(f"the validation dataset has no episodes of agent {agent.name!r}")
-        return mine, val, val_mine
-    held = mine[::20]
-    return np.setdiff1d(mine, held), data, held
-
-
 def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: bool = True,
               stop_at: int | None = None) -> Path:
     """Train one agent's IVD into ``config.out``."""
     emb = get_embodiment(agent)
-    out = Path(config.out)
-    data = open_dataset(config.data)
-    val = open_dataset(config.val_data) if config.val_data else None
-    if val is not None and val.level != data.level:
-        raise UcapError(f"validation data is from {val.level}, training data from {data.level}")
-    train_eps, val_ds, val_eps = _split(data, val, emb)
-    state = None
-    if (out / "last.pt").exists():
-        if not resume:
-            raise UcapError(f"{out} already holds a run; use --resume to continue it or choose another --out")
-        state = load_checkpoint(out / "last.pt", CHECKPOINT_FORMAT)
-        saved = IVDConfig.from_dict(json.loads(state["ivd_config"]))
-        if saved.agent != emb.name or list(saved.grid) != list(data.grid):
-            raise UcapError(f"--resume: the IVD in {out} is for {saved.agent} on a {saved.grid} grid")
+    training = open_run(config, CHECKPOINT_FORMAT, agents=[emb], resume=resume,
+                        same={"agent": emb.name, "channels": config.channels, "blocks": config.blocks})
+    data = training.data
     ivd_config = IVDConfig(agent=emb.name, actions=emb.actions, grid=tuple(data.grid), channels=config.channels,
                            blocks=config.blocks)
     local = {a: i for i, a in enumerate(emb.actions)}
@@ -222,19 +193,19 @@ def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: boo
 
     def batches(start_step):
         return resumable_batches(lambda epoch: WindowLoader(data, batch_size=config.batch_size, window=2,
-                                                            episodes=train_eps, every_start=True,
+                                                            episodes=training.episodes, every_start=True,
                                                             seed=[config.seed, epoch]), start_step)
 
     def validate(model, amp):
-        acc, ce = accuracy(model, val_ds, val_eps)
+        acc, ce = accuracy(model, training.val, training.val_episodes)
         return {"val_loss": ce, "val_accuracy": acc}
 
     torch.manual_seed(config.seed)
-    run = Run(kind=CHECKPOINT_FORMAT, out=out, model=IVDNet(ivd_config), loss=loss, batches=batches,
+    run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=IVDNet(ivd_config), loss=loss, batches=batches,
               validate=validate, desc=f"train ivd {emb.name}", meta={
                   "level": data.level, "grid": list(data.grid), "agent": emb.name,
                   "ivd_config": json.dumps(asdict(ivd_config)), "train_config": json.dumps(config.to_dict())})
-    return fit(run, config, state=state, progress=progress, stop_at=stop_at)
+    return fit(run, config, state=training.state, progress=progress, stop_at=stop_at)
 
 
 def train_ivds(config: IVDTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Path]:

@@ -1,7 +1,9 @@
 """What every ucap training loop shares: devices, precision, DDP, checkpoints, logs, schedules.
 
 The planner, the IVDs and the imitation-learning baselines all train through
-these, so they log, checkpoint, resume and fail in the same way.
+these, so they log, checkpoint, resume and fail in the same way: each opens
+its run with :func:`open_run` (data, held-out episodes, rank shard, resume)
+and trains it with :func:`fit`.
 """
 
 from __future__ import annotations
@@ -11,11 +13,16 @@ import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+import numpy as np
 import torch
 import torch.distributed as dist
 
 from ucap.errors import UcapError
+
+if TYPE_CHECKING:
+    from ucap.data.store import Dataset
 
 
 def resolve_device(name: str) -> torch.device:
@@ -215,7 +222,6 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
     import hashlib
     import time
 
-    import numpy as np
     from tqdm import tqdm
 
     device = resolve_device(config.device)
@@ -341,3 +347,99 @@ def resumable_batches(make_loader, start_step: int):
             if k >= skip:
                 yield batch
         epoch, skip = epoch + 1, 0
+
+
+# --- opening a run: its data, its episodes, its directory --------------------------------------
+
+@dataclass
+class TrainingData:
+    """What :func:`open_run` hands a trainer."""
+
+    out: Path
+    data: Dataset
+    episodes: np.ndarray       # this rank's training episodes of ``data``
+    val: Dataset               # ``data`` itself when episodes were held out
+    val_episodes: np.ndarray   # the episodes of ``val`` to validate on
+    agents: list[int]          # the ids of the agents trained on
+    rank: int = 0              # this process under torchrun (part of its data order seed)
+    state: dict | None = None  # ``last.pt`` of the run being resumed
+
+    @property
+    def missions(self) -> list[str]:
+        """Every instruction of the training and validation data, sorted."""
+        return sorted(set(self.data.missions) | set(self.val.missions))
+
+
+def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | None = None,
+             defaults: dict | None = None) -> TrainingData:
+    """Open a run of checkpoint ``kind`` for ``config`` (its ``data``, ``val_data`` and ``out``).
+
+    Training episodes are those of ``agents`` (ids or names; default: every
+    agent of the data), and validation episodes those of the same agents in
+    ``val_data``, which must be of the same level and grid. Without
+    ``val_data``, every 20th of the selected episodes (the 1st, 21st, ...) is
+    held out for validation instead, the same rule for every trainer, so that
+    every run has a validation score to pick ``best.pt`` by. Under torchrun
+    each rank then trains on its own shard of the rest (``[rank::world]``).
+
+    ``out`` holding a run is an error unless ``resume``; then its ``last.pt``
+    is loaded, and its grid and the settings in ``same`` (key -> requested
+    value) must be what this call asks for: the saved value of a key is the
+    checkpoint's own (grid, agent) or else its train config's, with
+    ``defaults`` for settings the run predates.
+    """
+    from ucap.data.store import open_dataset  # here: the CLI imports this module at start-up
+    from ucap.embodiments import get_embodiment
+
+    data = open_dataset(config.data)
+    val = open_dataset(config.val_data) if config.val_data else None
+    if val is not None and val.level != data.level:
+        raise UcapError(f"validation data is from {val.level}, training data from {data.level}")
+    if val is not None and tuple(val.grid) != tuple(data.grid):
+        raise UcapError(f"validation data has {tuple(val.grid)} grids, training data {tuple(data.grid)}")
+    if agents is None:
+        ids, whose = sorted(set(data.agents.tolist())), "the training agents"
+    else:
+        embodiments = [get_embodiment(a) for a in agents]
+        ids, whose = [e.id for e in embodiments], "agent " + ", ".join(repr(e.name) for e in embodiments)
+    selected = np.flatnonzero(np.isin(data.agents, ids))
+    if not len(selected):
+        raise UcapError(f"the dataset has no episodes of {whose}")
+    if val is None:
+        val, val_episodes = data, selected[::20]
+        selected = np.setdiff1d(selected, val_episodes)
+    else:
+        val_episodes = np.flatnonzero(np.isin(val.agents, ids))
+        if not len(val_episodes):
+            raise UcapError(f"the validation dataset has no episodes of {whose}")
+    rank, world = rank_and_world()
+
+    out, state = Path(config.out), None
+    if (out / "last.pt").exists():
+        if not resume:
+            raise UcapError(f"{out} already holds a run; use --resume to continue it or choose another --out")
+        state = load_checkpoint(out / "last.pt", kind)
+        check_resumed(state, out, {"grid": list(data.grid), **(same or {})}, defaults)
+    return TrainingData(out=out, data=data, episodes=selected[rank::world], val=val, val_episodes=val_episodes,
+                        agents=ids, rank=rank, state=state)
+
+
+def check_resumed(state: dict, out: Path, same: dict, defaults: dict | None = None) -> None:
+    """A resumed run must go on as it started: each saved setting must equal the requested one."""
+    saved = {**(defaults or {}), **json.loads(state["train_config"]),
+             **{k: state[k] for k in ("grid", "agent") if k in state}}
+    for key, wanted in same.items():
+        if saved.get(key) != wanted:
+            raise UcapError(f"--resume: the run in {out} has {key}={saved.get(key)!r}, not {wanted!r}")
+
+
+def load_weights(model: torch.nn.Module, weights: dict, source, what: str, strict: bool = True) -> torch.nn.Module:
+    """``model.load_state_dict(weights)`` with one clear error when they do not fit the model's config
+    (another size, variant or version), instead of torch's RuntimeError."""
+    try:
+        result = model.load_state_dict(weights, strict=strict)
+    except RuntimeError as error:
+        raise UcapError(f"{source}: the weights do not fit the {what} ({error})") from None
+    if result.unexpected_keys:  # strict=False still refuses weights the model has no place for
+        raise UcapError(f"{source}: the weights do not fit the {what} ({result.unexpected_keys[:3]})")
+    return model

@@ -8,18 +8,18 @@ agent's job) or valid grids with the current layout (``agent``).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from ucap.errors import UcapError
+from ucap.planner.checkpoint import load_checkpoint, saved_planner_config, saved_train_config
+from ucap.planner.conditioning import Conditioner, load_examples
 from ucap.planner.edm import sample
 from ucap.planner.model import PlannerConfig, build_denoiser, get_codec
 from ucap.text import MissionTable
-from ucap.training import autocast_dtype
-from ucap.planner.train import Conditioner, load_checkpoint, load_examples
+from ucap.training import autocast_dtype, load_weights
 
 
 class Planner:
@@ -36,16 +36,11 @@ class Planner:
         """From a run directory (its ``best.pt``) or a checkpoint file."""
         path = Path(path)
         ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path)
-        config = PlannerConfig.from_dict(json.loads(ckpt["planner_config"]))
-        denoiser = build_denoiser(config)
-        try:
-            denoiser.load_state_dict(ckpt["ema"])
-        except RuntimeError as error:
-            raise UcapError(f"{path}: the weights do not fit the planner config ({error})") from None
+        config = saved_planner_config(ckpt)
+        denoiser = load_weights(build_denoiser(config), ckpt["ema"], path, "planner config")
         bank = {}
         if config.conditioning == "example":
-            train = json.loads(ckpt["train_config"])
-            source = examples or train.get("examples")
+            source = examples or saved_train_config(ckpt).get("examples")
             if not source:
                 raise UcapError("this planner is example-conditioned: pass --examples PATH")
             bank = load_examples(source, config.example_frames)

@@ -23,31 +23,27 @@ and only rank 0 writes checkpoints and logs.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ucap.data.examples import pad_front
-from ucap.data.store import Dataset, open_dataset
+from ucap.data.store import Dataset
 from ucap.data.windows import WindowLoader
 from ucap.errors import UcapError
 from ucap.text import MissionTable
-from ucap.training import LoopConfig, Run, fit, rank_and_world, resumable_batches
-from ucap.training import load_checkpoint as _load_checkpoint
+from ucap.training import LoopConfig, Run, fit, load_weights, open_run, resumable_batches
+from ucap.planner.checkpoint import CHECKPOINT_FORMAT, OLD_RUN_DEFAULTS, saved_planner_config
+from ucap.planner.conditioning import Conditioner, load_examples
 from ucap.planner.edm import EDMConfig
 from ucap.planner.model import (
     UNET_PRESETS,
     PlannerConfig,
-    agent_condition,
     build_denoiser,
     build_loss,
-    get_codec,
 )
-
-CHECKPOINT_FORMAT = "ucap-planner"
 
 
 @dataclass(kw_only=True)
@@ -87,8 +83,8 @@ TRAIN_PRESETS = {
 }
 
 
-#: What runs saved before an option existed used: --text bias, no grounding stage.
-OLD_RUN_DEFAULTS = {"text": "bias", "goal_loss": 0.0}
+#: Settings a resumed run must keep (the rest of its config may change, e.g. --steps).
+RESUME_KEYS = ("conditioning", "preset", "batch_size", "seed", "encoder", "codec", "layout", "text", "goal_loss")
 
 
 def apply_preset(config: TrainConfig, explicit: set[str]) -> TrainConfig:
@@ -99,65 +95,7 @@ def apply_preset(config: TrainConfig, explicit: set[str]) -> TrainConfig:
     return replace(config, **values)
 
 
-# --- conditioning inputs ---------------------------------------------------------------
-
-@dataclass
-class Conditioner:
-    """Turns a batch of windows into the network's conditioning inputs."""
-
-    config: PlannerConfig
-    text: MissionTable
-    examples: dict[int, np.ndarray] = field(default_factory=dict)  # agent id -> (K, E, X, Y, 3) uint8
-
-    def __call__(self, batch: dict, vocabulary: list[str], rng: np.random.Generator | None,
-                 device: torch.device) -> dict:
-        """``batch["mission"]`` indexes ``vocabulary`` (the dataset's missions)."""
-        missions = [vocabulary[m] for m in np.asarray(batch["mission"]).tolist()]
-        return self.inputs(batch["frames"][:, 0], missions, batch["agent"], rng, device)
-
-    def inputs(self, current: np.ndarray, missions: list[str], agents, rng: np.random.Generator | None,
-               device: torch.device) -> dict:
-        """Conditioning for current grids ``(B, X, Y, 3)``, their instructions and agents."""
-        codec = get_codec(self.config.codec)
-        cond = {"x0": codec.encode_context(current).to(device),
-                "text": torch.from_numpy(self.text.lookup(missions)).to(device)}
-        agent = agent_condition(self.config, agents)
-        if agent is not None:
-            cond["agent"] = agent.to(device)
-        if self.config.conditioning == "example":
-            ids = [a if isinstance(a, (int, np.integer)) else a.id for a in agents]
-            cond["example"] = codec.encode_target(self.example_frames(ids, rng)).to(device)
-        return cond
-
-    def target(self, batch: dict, device: torch.device) -> torch.Tensor:
-        """The frames to generate, encoded: ``(B, C, T, X, Y)``."""
-        return get_codec(self.config.codec).encode_target(batch["frames"][:, 1:]).to(device)
-
-    def example_frames(self, agents, rng: np.random.Generator | None) -> np.ndarray:
-        out = []
-        for a in np.asarray(agents).tolist():
-            if a not in self.examples:
-                raise UcapError(f"no example trajectory for agent {a}; pass --examples with that agent")
-            bank = self.examples[a]
-            out.append(bank[0 if rng is None else rng.integers(len(bank))])
-        return np.stack(out)
-
-
-def load_examples(path: str, length: int) -> dict[int, np.ndarray]:
-    """Example trajectories by agent id, front-padded to ``length`` frames."""
-    ds = open_dataset(path)
-    bank: dict[int, list[np.ndarray]] = {}
-    for i in range(ds.num_episodes):
-        ep = ds.episode(i)
-        bank.setdefault(ep["agent"], []).append(pad_front(ep["frames"], length))
-    return {a: np.stack(v) for a, v in bank.items()}
-
-
 # --- the training loop --------------------------------------------------------------------
-
-def load_checkpoint(path: str | Path) -> dict:
-    return _load_checkpoint(path, CHECKPOINT_FORMAT)
-
 
 def validation_loss(denoiser, ds: Dataset, conditioner: Conditioner, config: TrainConfig,
                     device: torch.device, amp: torch.dtype | None, episodes: np.ndarray | None = None) -> float:
@@ -187,37 +125,22 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     interruption would (the run is still ``config.steps`` long). ``init`` (a
     planner checkpoint) starts from its EMA weights and network: finetuning.
     """
-    out = Path(config.out)
-    data = open_dataset(config.data)
-    val = open_dataset(config.val_data) if config.val_data else None
-    if val is not None and (val.level != data.level):
-        raise UcapError(f"validation data is from {val.level}, training data from {data.level}")
+    training = open_run(config, CHECKPOINT_FORMAT, resume=resume, defaults=OLD_RUN_DEFAULTS,
+                        same={key: getattr(config, key) for key in RESUME_KEYS})
+    data, episodes, val, val_episodes = training.data, training.episodes, training.val, training.val_episodes
+    rank, state = training.rank, training.state
     net_config = replace(UNET_PRESETS[config.preset] if config.preset in UNET_PRESETS else UNET_PRESETS["default"],
                          scale_shift=config.film)
-
-    # Resume: the run's own config wins, and it must match what was asked for.
-    state = None
-    if resume and (out / "last.pt").exists():
-        state = load_checkpoint(out / "last.pt")
-        saved = json.loads(state["train_config"])
-        for key in ("conditioning", "preset", "batch_size", "seed", "encoder", "codec", "layout", "text", "goal_loss"):
-            had = saved.get(key, OLD_RUN_DEFAULTS.get(key))
-            if had != getattr(config, key):
-                raise UcapError(f"--resume: the run in {out} has {key}={had!r}, not {getattr(config, key)!r}")
-        planner_config = PlannerConfig.from_dict(json.loads(state["planner_config"]))
-        if list(planner_config.grid) != list(data.grid):
-            raise UcapError(f"--resume: the run in {out} is for a {planner_config.grid} grid, the data is {data.grid}")
-    elif (out / "last.pt").exists() and not resume:
-        raise UcapError(f"{out} already holds a run; use --resume to continue it or choose another --out")
-
-    missions = sorted(set(data.missions) | set(val.missions if val else []))
+    missions = training.missions
     texts = MissionTable(config.encoder, missions)
-    if state is None and init is not None:
-        planner_config = PlannerConfig.from_dict(json.loads(init["planner_config"]))
+    if state is not None:  # resuming: the run's own config wins
+        planner_config = saved_planner_config(state)
+    elif init is not None:
+        planner_config = saved_planner_config(init)
         if list(planner_config.grid) != list(data.grid) or planner_config.text_dim != texts.dim:
             raise UcapError(f"--from: the planner is for a {planner_config.grid} grid with {planner_config.text_dim}-d "
                             f"instructions, the data is {data.grid} with {texts.dim}-d ({config.encoder})")
-    elif state is None:
+    else:
         planner_config = PlannerConfig(grid=tuple(data.grid), conditioning=config.conditioning,
                                        text_dim=texts.dim, unet=net_config, codec=config.codec, layout=config.layout,
                                        text=config.text, goal_head=config.goal_loss > 0,
@@ -231,14 +154,6 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
         examples = load_examples(config.examples, planner_config.example_frames)
     conditioner = Conditioner(planner_config, texts, examples)
 
-    # Without --val-data, every 20th episode is held out for the validation loss.
-    held_out = None
-    if val is None and data.num_episodes >= 40:
-        val, held_out = data, np.arange(0, data.num_episodes, 20)
-    train_episodes = np.setdiff1d(np.arange(data.num_episodes), held_out) if held_out is not None \
-        else np.arange(data.num_episodes)
-    rank, world = rank_and_world()
-    episodes = train_episodes[rank::world]
     if len(episodes) < config.batch_size:
         raise UcapError(f"the dataset has fewer episodes ({len(episodes)}) than one batch ({config.batch_size})")
     loss_fn = build_loss(planner_config)
@@ -261,14 +176,14 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
                                  start_step)
 
     def validate(ema, amp):
-        return {"val_loss": validation_loss(ema, val, conditioner, config, ema_device(ema), amp, held_out)}
+        return {"val_loss": validation_loss(ema, val, conditioner, config, ema_device(ema), amp, val_episodes)}
 
     torch.manual_seed(config.seed)
     model = build_denoiser(planner_config)
     if init is not None and state is None:
-        model.load_state_dict(init["ema"])
-    run = Run(kind=CHECKPOINT_FORMAT, out=out, model=model, loss=loss, batches=batches,
-              validate=validate if val is not None else None, desc="train planner", meta={
+        load_weights(model, init["ema"], "--from", "planner config")
+    run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=model, loss=loss, batches=batches,
+              validate=validate, desc="train planner", meta={
                   "level": data.level, "grid": list(data.grid), "planner": planner_config.to_dict(),
                   "planner_config": json.dumps(planner_config.to_dict()),
                   "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(texts.vectors),
