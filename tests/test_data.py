@@ -11,7 +11,6 @@ from __future__ import annotations
 import importlib
 import json
 import shutil
-import zipfile
 from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
