@@ -13,10 +13,10 @@ from __future__ import annotations
 import argparse
 import time
 
-from ucap.agents import PlanningController, planner_frames
 from ucap.embodiments import parse_agents
 from ucap.evaluate import evaluate
 from ucap.ivd import load_ivds
+from ucap.methods import INFERENCE_PRESETS, PlanningController, planner_frames
 from ucap.planner.planner import Planner
 
 
@@ -34,9 +34,10 @@ def main() -> None:
     configs = [("heun", 127)] + [(s, int(n)) for s, n in (item.split(":") for item in args.few.split(","))]
     rows = []
     for sampler, nfe in configs:
+        inference = INFERENCE_PRESETS["reference"].with_overrides(sampler=sampler, nfe=nfe)  # only the sampler varies
         start = time.perf_counter()
         report = evaluate(args.level, agents, lambda: PlanningController(
-            "ucap", planner_frames(planner, sampler, nfe), ivds), "ucap", episodes=args.episodes)
+            "ucap", planner_frames(planner, inference), ivds, inference), "ucap", episodes=args.episodes)
         seconds = time.perf_counter() - start
         episodes = args.episodes * len(agents)
         success = report["aggregate"]["mean_success_rate"]

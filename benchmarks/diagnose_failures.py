@@ -27,8 +27,8 @@ import numpy as np
 from ucap.data.seeds import split_seeds
 from ucap.embodiments import get_embodiment
 from ucap.envs import get_level, make_env
-from ucap.evaluate import controller_factory
 from ucap.expert import shortest_plan
+from ucap.methods import INFERENCE_PRESETS, build_method
 
 OBJECT_TYPES = ("ball", "box", "key")
 
@@ -100,13 +100,13 @@ def main() -> None:
     parser.add_argument("--nfe", type=int, default=10)
     parser.add_argument("--episodes", type=int, default=256)
     args = parser.parse_args()
-    name, make, _ = controller_factory(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy,
-                                       sampler=args.sampler, nfe=args.nfe)
+    method = build_method(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy,
+                          inference=INFERENCE_PRESETS["reference"].with_overrides(sampler=args.sampler, nfe=args.nfe))
     for agent in args.agents.split(","):
-        r = diagnose(args.level, agent, make, args.episodes)
+        r = diagnose(args.level, agent, method.make, args.episodes)
         change = ", ".join(f"{k}: {v:.2f}" for k, v in r["step_distance_change"].items())
-        print(f"{name} {r['agent']}: success {r['success_rate']:.3f} ({args.episodes} episodes); steps by change "
-              f"in distance to the target {{{change}}}; of {r['failures']} failures "
+        print(f"{method.name} {r['agent']}: success {r['success_rate']:.3f} ({args.episodes} episodes); steps by "
+              f"change in distance to the target {{{change}}}; of {r['failures']} failures "
               f"{r['failures_at_a_wrong_object']:.2f} faced a wrong object, "
               f"{r['failures_within_one_action_of_target']:.2f} came within one action of a target")
 

@@ -4,12 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from ucap.baselines import ILTrainConfig, Policy, PolicyController, train_il
+from ucap.baselines import ILTrainConfig, Policy, train_il
 from ucap.data import GenerationConfig, generate, write_mix
 from ucap.embodiments import get_embodiment
 from ucap.errors import UcapError
 from ucap.data import open_dataset
 from ucap.evaluate import evaluate_agent
+from ucap.methods import Controller, PolicyController, build_method
 from ucap.training import load_checkpoint
 
 torch.set_num_threads(1)
@@ -39,6 +40,8 @@ def trained(data, tmp_path_factory):
 
 
 class _Random:
+    name, diagnostics = "random", None
+
     def __init__(self, seed=0):
         self.rng = np.random.default_rng(seed)
 
@@ -52,6 +55,9 @@ class _Random:
 @pytest.mark.parametrize("variant", ["union", "heads", "sa"])
 def test_every_variant_beats_a_random_policy_on_its_training_layouts(trained, data, variant):
     policy = Policy.load(trained[variant])
+    method = build_method("goto-distractor", policy=trained[variant])
+    assert method.name == f"il-{variant}" and method.config["variant"] == variant
+    assert isinstance(method.make(), Controller) and method.make().diagnostics is None
     for name in (["wsad"] if variant == "sa" else AGENTS):
         seeds = open_dataset(data["paths"][name]).seeds[:64].tolist()
         learned = evaluate_agent("goto-distractor", name, PolicyController(policy), seeds, budget=18)

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from ucap import plans
-from ucap.agents import ExpertController, PlanningController, oracle_frames, planner_frames
 from ucap.data import GenerationConfig, generate, write_mix
 from ucap.data.seeds import layout_hash, split_of, split_seeds
 from ucap.embodiments import PAPER_AGENTS, get_embodiment
@@ -18,8 +17,12 @@ from ucap.errors import UcapError
 from ucap.evaluate import evaluate
 from ucap.expert import expert_plan
 from ucap.ivd import IVD, IVDTrainConfig, load_ivds, train_ivd, train_ivds
+from ucap.methods import (DONE, INFERENCE_PRESETS, Controller, ExpertController, InferenceConfig, PlanningController,
+                          PlanSource, PolicyController, build_method, oracle_frames, planner_frames)
+from ucap.planner.model import HORIZON
 
 torch.set_num_threads(1)
+REFERENCE = INFERENCE_PRESETS["reference"]  # rounded plans, every planned action run
 
 
 # --- frame dynamics and diagnostics ------------------------------------------------------
@@ -131,11 +134,11 @@ def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_pe
 
 def test_feasible_snap_and_execute_one_action_per_plan():
     calls = {"n": 0}
-    oracle = oracle_frames(3)
+    oracle = oracle_frames()
 
     def counting(envs, obs, indices):
         calls["n"] += len(indices)
-        return oracle(envs, obs, indices)
+        return oracle.frames(envs, obs, indices)
 
     class Replay:  # an "IVD" that labels with the true action, found by the frame dynamics
         def __init__(self, emb):
@@ -145,18 +148,64 @@ def test_feasible_snap_and_execute_one_action_per_plan():
             return np.array([next(a for a in self.emb.actions if (n := plans.step_frame(b, a)) is not None
                                   and plans.same_ignoring_hidden(n, c)) for b, c in zip(before, after)])
 
+    source = PlanSource(oracle.horizon, counting)
     ivds = {0: Replay(get_embodiment("standard"))}
     report = evaluate("goto-distractor", ["standard"],
-                      lambda: PlanningController("oracle", counting, ivds, snap="feasible", execute=1),
+                      lambda: PlanningController("oracle", source, ivds, InferenceConfig(snap="feasible", execute=1)),
                       "oracle", episodes=8)
     r = report["results"]["standard"]
     assert r["success_rate"] == 1.0 and r["plan_diagnostics"]["feasible_rate"] == 1.0
     steps = r["mean_steps_to_success"] * 8
     assert calls["n"] == steps  # one plan per executed action
     with pytest.raises(UcapError, match="--execute"):
-        PlanningController("x", counting, ivds, execute=4)
-    with pytest.raises(UcapError, match="--snap"):
-        PlanningController("x", counting, ivds, snap="nearest")
+        PlanningController("x", source, ivds, InferenceConfig(execute=4))
+    with pytest.raises(UcapError, match="unknown snap"):
+        InferenceConfig(snap="nearest")
+
+
+class _FakePlanner:
+    """A planner of horizon 2 that imagines the current grid standing still."""
+
+    class config:
+        horizon = 2
+
+    def plan(self, frames, missions, agents, sampler, nfe, seed):
+        return np.repeat(np.asarray(frames)[:, None], self.config.horizon, axis=1)
+
+
+class _Done:  # an "IVD" that always answers done
+    def predict(self, before, after):
+        return np.full(len(before), DONE)
+
+
+def test_the_plan_horizon_is_the_planners():
+    assert oracle_frames().horizon == HORIZON
+    controller = PlanningController("ucap", planner_frames(_FakePlanner()), {0: _Done()}, REFERENCE)
+    envs = [make_env("goto-distractor", "standard") for _ in range(3)]
+    obs = [env.reset(seed=s)[0] for env, s in zip(envs, range(3))]
+    controller.begin(envs, obs)
+    active = np.ones(3, dtype=bool)
+    for _ in range(4):  # two plans per env: each of 2 frames, both actions run
+        assert (controller.act(envs, obs, active) == DONE).all()
+    assert [[p.shape[0] for p in log] for log in controller.plans_log] == [[2, 2]] * 3
+    assert controller.diagnostics.planned == 3 * 2 * 2
+    with pytest.raises(UcapError, match="horizon"):
+        PlanningController("ucap", planner_frames(_FakePlanner()), {}, InferenceConfig(execute=3))
+
+
+def test_every_controller_satisfies_the_protocol():
+    class StubPolicy:
+        def act(self, frames, missions, agent):
+            return np.zeros(len(frames), dtype=int)
+
+    controllers = [ExpertController(), PolicyController(StubPolicy()),
+                   PlanningController("oracle-planner", oracle_frames(), {}),
+                   PlanningController("ucap", planner_frames(_FakePlanner()), {})]
+    for controller in controllers:
+        assert isinstance(controller, Controller), type(controller).__name__
+        assert isinstance(controller.name, str)
+    assert [c.diagnostics is None for c in controllers] == [True, True, False, False]
+    assert isinstance(build_method("goto", expert=True).make(), Controller)
 
 
 # --- IVDs -----------------------------------------------------------------------------------
@@ -189,8 +238,8 @@ def test_ivds_learn_the_dynamics_of_every_agent(ivd_data):
 def test_oracle_planner_with_ivds_nearly_always_succeeds(ivd_data):
     ivds = load_ivds(ivd_data["ivds"])
     report = evaluate("goto-distractor", PAPER_AGENTS,
-                      lambda: PlanningController("oracle-planner", oracle_frames(3), ivds), "oracle-planner",
-                      episodes=24)
+                      lambda: PlanningController("oracle-planner", oracle_frames(), ivds, REFERENCE),
+                      "oracle-planner", episodes=24)
     for name, r in report["results"].items():
         assert r["success_rate"] >= 0.9, (name, r)
         assert r["plan_diagnostics"]["valid_rate"] == 1.0 and r["plan_diagnostics"]["static_rate"] == 1.0
@@ -276,14 +325,17 @@ def test_budget_limits_steps():
 def test_ucap_path_runs_for_an_unseen_agent(ivd_data, tmp_path):
     from ucap.planner.planner import Planner
     from ucap.planner.train import TrainConfig, train_planner
+    from ucap.render import sample_figure
+    from ucap.training import resolve_device
 
     out = train_planner(TrainConfig(data=str(ivd_data["root"] / "0.zarr"), out=str(tmp_path / "p"), preset="tiny",
                                     steps=2, batch_size=8, encoder="hash", precision="fp32", ckpt_every=2),
                         progress=False)
     planner = Planner.load(out)
     ivds = load_ivds(ivd_data["ivds"])
+    inference = InferenceConfig(sampler="euler", nfe=2, snap="project", execute=None)
     report = evaluate("goto-distractor", ["all_diagonal"],
-                      lambda: PlanningController("ucap", planner_frames(planner, "euler", 2), ivds, snap="project"),
+                      lambda: PlanningController("ucap", planner_frames(planner, inference), ivds, inference),
                       "ucap", episodes=6, budget=6)
     r = report["results"]["all_diagonal"]
     assert r["episodes"] == 6 and 0.0 <= r["success_rate"] <= 1.0
@@ -292,6 +344,17 @@ def test_ucap_path_runs_for_an_unseen_agent(ivd_data, tmp_path):
     with pytest.raises(UcapError, match="no IVD"):
         evaluate("goto-distractor", ["all_diagonal"],
                  lambda: PlanningController("ucap", planner_frames(planner), {}), "ucap", episodes=2)
+    # The factory: the planner on the inference device, the inference settings in the report's config.
+    method = build_method("goto-distractor", planner=out, ivd=ivd_data["ivds"], inference=inference)
+    assert method.name == "ucap" and method.config["inference"] == inference.to_dict()
+    assert method.config["device"] == str(resolve_device("auto"))
+    assert isinstance(method.make(), Controller) and method.make().horizon == planner.config.horizon
+    with pytest.raises(UcapError, match="trained on"):
+        build_method("goto", planner=out, ivd=ivd_data["ivds"])
+    # `ucap sample`'s figure: the start and the plan over the start and the expert's next frames.
+    image, mission = sample_figure(planner, "goto-distractor", "standard", 0, inference)
+    tile, gap, frames = 16, 6, 1 + planner.config.horizon
+    assert image.shape == (2 * 8 * tile + gap, frames * 8 * tile + (frames - 1) * gap, 3) and mission
 
 
 def test_evaluate_cli_expert_json(tmp_path):
@@ -317,7 +380,7 @@ def test_render_draws_an_episode_with_its_plans(ivd_data, tmp_path):
 
     ivds = load_ivds(ivd_data["ivds"])
     images, success = render_episode("goto-distractor", get_embodiment("wsad"), 5,
-                                     PlanningController("oracle-planner", oracle_frames(3), ivds))
+                                     PlanningController("oracle-planner", oracle_frames(), ivds, REFERENCE))
     assert success and len(images) >= 2
     path = save_gif(images, tmp_path / "episode.gif")
     gif = Image.open(path)

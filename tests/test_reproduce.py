@@ -11,6 +11,7 @@ from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import reproduce
 from ucap.experiments.stages import Stage
 from ucap.experiments.table1 import ROWS
+from ucap.methods import INFERENCE_PRESETS, InferenceConfig
 from ucap.planner.train import TrainConfig, apply_preset
 
 TINY = {
@@ -51,18 +52,32 @@ def test_table1_has_every_row_and_column(table1):
     assert reports and {r["config"]["budget"] for r in reports} == {18}
     assert len({tuple(r["config"]["first_seeds"]) for r in reports}) == 1
     # UCAP plans as the demo preset says: few-step plans snapped to feasible successors, replanned every action.
-    planned = [r for r in reports if "snap" in r["config"]]
-    assert planned and {(r["config"]["snap"], r["config"]["execute"], r["config"]["nfe"]) for r in planned} == {
-        ("feasible", 1, 3)}
+    planned = [r["config"]["inference"] for r in reports if "inference" in r["config"]]
+    assert planned and {(i["sampler"], i["nfe"], i["snap"], i["execute"]) for i in planned} == {
+        ("dpmpp_2m", 3, "feasible", 1)}
 
 
 def test_paper_preset_plans_as_the_paper():
     builder = Builder("goto-distractor", get_preset("paper"))
-    config = builder.evaluate(builder.planner(0), ["standard"]).config
-    assert (config["sampler"], config["nfe"], config["snap"], config["execute"]) == ("heun", None, "none", 3)
+    inference = InferenceConfig(**builder.evaluate(builder.planner(0), ["standard"]).config["inference"])
+    assert inference == INFERENCE_PRESETS["reference"]
+    assert (inference.sampler, inference.nfe, inference.snap, inference.execute) == ("heun", None, "none", None)
+    nfe = builder.evaluate(builder.planner(0), ["standard"], sampler="dpmpp_2m", nfe=5).config["inference"]
+    assert (nfe["sampler"], nfe["nfe"], nfe["snap"]) == ("dpmpp_2m", 5, "none")  # the NFE grid keeps the protocol
     train = builder.planner(0).config["train"]
     planner = apply_preset(TrainConfig(data="d", out="o", **train), set(train))
     assert (planner.codec, planner.layout, planner.goal_loss, planner.film) == ("raw", "time", 0.0, False)
+
+
+def test_evaluation_keys_do_not_depend_on_the_inference_device():
+    """Where an evaluation runs does not name its result: its stages are shared across machines."""
+    def key(device, **overrides):
+        builder = Builder("goto-distractor", get_preset("demo").with_overrides(
+            inference=InferenceConfig(device=device, **overrides)), device="cpu")
+        return builder.evaluate(builder.planner(0), ["standard"]).key
+
+    assert key("cpu") == key("cuda") == key("cuda:1") == key("auto")
+    assert key("auto", nfe=5) != key("auto")  # settings that change results do change it
 
 
 def test_cache_reuses_unchanged_stages_and_rebuilds_changed_ones(table1):

@@ -168,26 +168,6 @@ def borrowed_head(config: PolicyConfig, emb) -> str:
     return head
 
 
-class PolicyController:
-    """Drives a batch of envs of one agent with an IL policy (same interface as :mod:`ucap.agents`)."""
-
-    name = "policy"
-
-    def __init__(self, policy: Policy):
-        self.policy = policy
-
-    def begin(self, envs, obs) -> None:
-        self.agent = envs[0].unwrapped.embodiment
-
-    def act(self, envs, obs, active) -> np.ndarray:
-        actions = np.full(len(envs), 6)
-        idx = np.flatnonzero(active)
-        if len(idx):
-            actions[idx] = self.policy.act(np.stack([obs[i]["image"] for i in idx]),
-                                           [obs[i]["mission"] for i in idx], self.agent)
-        return actions
-
-
 # --- training ---------------------------------------------------------------------------------
 
 @dataclass(kw_only=True)

@@ -319,28 +319,15 @@ def cmd_train_planner(args) -> None:
 
 def cmd_sample(args) -> None:
     from ucap.embodiments import get_embodiment
-    from ucap.envs import make_env
-    from ucap.expert import expert_plan
-    from ucap.planner.planner import Planner
-    from ucap.render import render_strip, save_png
+    from ucap.methods import InferenceConfig, load_planner
+    from ucap.render import sample_figure, save_png
 
-    planner = Planner.load(args.planner, examples=args.examples)
+    inference = InferenceConfig(sampler=args.sampler, nfe=args.nfe, examples=args.examples)
+    planner = load_planner(args.planner, inference)
     agent = get_embodiment(args.agent)
-    level = args.level or planner.level
-    env = make_env(level, agent)
-    obs, _ = env.reset(seed=args.seed)
-    plan = planner.plan(obs["image"][None], [obs["mission"]], [agent], sampler=args.sampler, nfe=args.nfe,
-                        seed=args.seed)[0]
-    truth = [obs["image"]]
-    for action in (expert_plan(env) or [])[:planner.config.horizon]:
-        truth.append(env.step(action)[0]["image"])
-    truth += [truth[-1]] * (planner.config.horizon + 1 - len(truth))
-    top = render_strip([obs["image"], *plan])
-    bottom = render_strip(truth)
-    import numpy as np
-    image = np.concatenate([top, np.full((6, top.shape[1], 3), 255, np.uint8), bottom], axis=0)
+    image, mission = sample_figure(planner, args.level or planner.level, agent, args.seed, inference)
     print(save_png(image, args.out))
-    print(f"{obs['mission']!r}, agent {agent.name}: top row = start + planned frames, "
+    print(f"{mission!r}, agent {agent.name}: top row = start + planned frames, "
           "bottom row = start + the expert's true next frames")
 
 
@@ -360,14 +347,14 @@ def cmd_train_ivd(args) -> None:
         print(f"{name:<13} {path}  validation accuracy {acc:.4f}" if acc is not None else f"{name:<13} {path}")
 
 
-def _controller_factory(args) -> tuple[str, object, dict]:
-    """(method name, fresh-controller factory, config) from --planner/--ivd/--oracle-planner/--expert/--policy."""
-    from ucap.evaluate import controller_factory
+def _controller_factory(args):
+    """The method (:class:`ucap.methods.Method`) of --planner/--ivd/--oracle-planner/--expert/--policy."""
+    from ucap.methods import InferenceConfig, build_method
 
-    return controller_factory(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
-                              oracle_planner=args.oracle_planner, sampler=args.sampler, nfe=args.nfe, snap=args.snap,
-                              examples=args.examples, seed=args.seed, precision=getattr(args, "precision", "auto"),
-                              execute=getattr(args, "execute", None))
+    inference = InferenceConfig(sampler=args.sampler, nfe=args.nfe, snap=args.snap, execute=args.execute,
+                                precision=args.precision, examples=args.examples)
+    return build_method(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
+                        oracle_planner=args.oracle_planner, inference=inference, seed=args.seed)
 
 
 _IL_EXTRA = ("agent", "channels", "encoder")
@@ -394,18 +381,18 @@ def cmd_evaluate(args) -> None:
     from ucap.evaluate import evaluate, write_report
 
     agents = parse_agents(args.agent)
-    method, make, config = _controller_factory(args)
+    method = _controller_factory(args)
     budget = args.budget or get_level(args.level).eval_steps
-    with tqdm(total=len(agents) * budget, desc=f"evaluate {method}", unit="step", disable=args.quiet,
+    with tqdm(total=len(agents) * budget, desc=f"evaluate {method.name}", unit="step", disable=args.quiet,
               file=sys.stderr, dynamic_ncols=True) as bar:
-        report = evaluate(args.level, agents, make, method, episodes=args.episodes, budget=budget, seed=args.seed,
-                          config=config, progress=bar.update)
+        report = evaluate(args.level, agents, method.make, method.name, episodes=args.episodes, budget=budget,
+                          seed=args.seed, config=method.config, progress=bar.update)
     if args.out:
         write_report(report, args.out)
     if args.json:
         print(json.dumps(report, indent=2))
         return
-    print(f"\n{method} on {report['level']}: {args.episodes} test episodes per agent, budget {budget} steps")
+    print(f"\n{method.name} on {report['level']}: {args.episodes} test episodes per agent, budget {budget} steps")
     print(f"  {'agent':<13} {'success':>7} {'s.e.':>6} {'reward':>6} {'steps':>6}  plan valid/static/feasible/executed")
     for name, r in report["results"].items():
         diag = r.get("plan_diagnostics")
@@ -420,10 +407,10 @@ def cmd_render(args) -> None:
     from ucap.embodiments import get_embodiment
     from ucap.render import render_episode, save_gif
 
-    method, make, _ = _controller_factory(args)
-    images, success = render_episode(args.level, get_embodiment(args.agent), args.seed, make(), args.budget)
+    method = _controller_factory(args)
+    images, success = render_episode(args.level, get_embodiment(args.agent), args.seed, method.make(), args.budget)
     print(save_gif(images, args.out))
-    print(f"{method}, agent {args.agent}, seed {args.seed}: {'success' if success else 'failure'} after "
+    print(f"{method.name}, agent {args.agent}, seed {args.seed}: {'success' if success else 'failure'} after "
           f"{len(images) - 1} steps (left: the real grid; right: the plan being executed)")
 
 

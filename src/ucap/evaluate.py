@@ -25,7 +25,6 @@ from ucap import __version__
 from ucap.data.seeds import split_seeds
 from ucap.embodiments import get_embodiment
 from ucap.envs import get_level, make_env
-from ucap.errors import UcapError
 
 
 def evaluate_agent(level, agent, controller, seeds: list[int], budget: int, progress=None) -> dict:
@@ -56,7 +55,7 @@ def evaluate_agent(level, agent, controller, seeds: list[int], budget: int, prog
     result = {"episodes": n, "success_rate": p, "stderr": math.sqrt(p * (1 - p) / n) if n else 0.0,
               "mean_reward": float(reward.mean()),
               "mean_steps_to_success": float(steps[success].mean()) if success.any() else None}
-    if hasattr(controller, "diagnostics"):
+    if controller.diagnostics is not None:
         result["plan_diagnostics"] = controller.diagnostics.rates()
     return result
 
@@ -97,47 +96,3 @@ def write_report(report: dict, path: str | Path) -> Path:
     tmp.replace(path)
     return path
 
-
-def controller_factory(level, *, planner=None, ivd=None, policy=None, expert: bool = False,
-                       oracle_planner: bool = False, sampler: str = "heun", nfe: int | None = None,
-                       snap: str = "none", examples=None, seed: int = 0,
-                       precision: str = "auto", execute: int | None = None) -> tuple[str, object, dict]:
-    """``(method name, fresh-controller factory, config)`` for exactly one method:
-    ``planner`` + ``ivd`` (UCAP), ``oracle_planner`` + ``ivd``, ``policy`` (IL) or ``expert``."""
-    from ucap import agents as controllers
-
-    chosen = [m for m, v in (("planner", planner), ("expert", expert), ("oracle_planner", oracle_planner),
-                             ("policy", policy)) if v]
-    if len(chosen) != 1:
-        raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --policy DIR "
-                        "or --expert")
-    config = {"sampler": sampler, "nfe": nfe, "snap": snap, "execute": execute or 3}
-    if policy:
-        from ucap.baselines import Policy, PolicyController
-        loaded = Policy.load(policy)
-        config = {"policy": str(policy), "variant": loaded.net.config.variant,
-                  "illegal_actions": "masked to the agent's legal actions"}
-        return "il-" + loaded.net.config.variant, lambda: PolicyController(loaded), config
-    if expert:
-        return "expert", controllers.ExpertController, {}
-    if not ivd:
-        raise UcapError("planning methods need --ivd DIR (see `ucap train ivd`)")
-    from ucap.ivd import load_ivds
-    ivds = {}
-    for path in ivd if isinstance(ivd, (list, tuple)) else [ivd]:  # one IVD directory, or several
-        ivds.update(load_ivds(path))
-    config["ivd"] = [str(p) for p in ivd] if isinstance(ivd, (list, tuple)) else str(ivd)
-    if oracle_planner:
-        method, plan_frames = "oracle-planner", controllers.oracle_frames(3)
-    else:
-        from ucap.planner.planner import Planner
-        loaded = Planner.load(planner, examples=examples, precision=precision)
-        if loaded.level != get_level(level).name:
-            raise UcapError(f"the planner was trained on {loaded.level}, not {level}")
-        method, plan_frames = "ucap", controllers.planner_frames(loaded, sampler, nfe, seed)
-        config.update(planner=str(planner), conditioning=loaded.config.conditioning, codec=loaded.config.codec,
-                      precision=str(loaded.amp).replace("torch.", "") if loaded.amp else "float32")
-
-    def make():
-        return controllers.PlanningController(method, plan_frames, ivds, snap=snap, execute=execute)
-    return method, make, config

@@ -1,21 +1,49 @@
-"""How a method acts: the inference settings every planning method shares.
+"""How a method acts: its inference settings, its controllers, and the one factory that builds it.
 
 :class:`InferenceConfig` is the one source of the planner's inference options
 (``ucap evaluate``, ``ucap render``, the controllers and the reproduction
 presets all take it). Its defaults are the measured best on 8x8 levels
 (README "Planner quality per CPU-minute"); :data:`INFERENCE_PRESETS` keeps the
 paper's protocol one flag away (``--inference reference``).
+
+A controller (:class:`Controller`) drives a batch of environments of one agent::
+
+    controller.begin(envs, obs)                 # new episodes
+    actions = controller.act(envs, obs, active) # one global primitive id per env (ignored where not active)
+    controller.diagnostics                      # plan counts, None for methods that do not plan
+
+The UCAP agent plans ``horizon`` frames for every env whose queue is empty
+(batched through the planner), optionally snaps them (``snap``), labels the
+transitions ``x0 -> p1 -> p2 -> p3`` with the agent's IVD and queues the
+actions; the first ``execute`` run open loop, then it replans::
+
+    real   x0 ──a0──> x1 ──a1──> x2 ──a2──> x3 (replan here)
+    plan   x0    p1        p2        p3       a_k = IVD(p_k, p_{k+1}), p_0 = x0
+
+The oracle-planner agent does the same with the expert's true next frames
+instead of a diffusion model, which validates the IVDs and the harness alone.
+Every planned transition is scored by :mod:`ucap.plans`.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+import copy
+from collections import deque
+from dataclasses import asdict, dataclass, field, replace
+from typing import Callable, Protocol, runtime_checkable
 
+import numpy as np
+
+from ucap import plans
 from ucap.errors import UcapError
+from ucap.expert import expert_plan
 from ucap.options import option
 from ucap.planner.edm import SAMPLERS
+from ucap.planner.model import HORIZON
 from ucap.plans import SNAPS
-from ucap.training import PRECISIONS
+from ucap.training import PRECISIONS, resolve_device
+
+DONE = 6
 
 
 @dataclass(frozen=True)
@@ -65,3 +93,247 @@ def get_inference(name: str) -> InferenceConfig:
     if name not in INFERENCE_PRESETS:
         raise UcapError(f"unknown inference preset {name!r}; known: {', '.join(INFERENCE_PRESETS)}")
     return INFERENCE_PRESETS[name]
+
+
+# --- controllers --------------------------------------------------------------------------------
+
+@runtime_checkable
+class Controller(Protocol):
+    """What the harness drives (see the module docstring); ``diagnostics`` is None for methods that do not plan."""
+
+    name: str
+    diagnostics: "Diagnostics | None"
+
+    def begin(self, envs, obs) -> None: ...
+
+    def act(self, envs, obs, active) -> np.ndarray: ...
+
+
+class ExpertController:
+    """The shortest-path expert (replans from scratch at every episode start)."""
+
+    name = "expert"
+    diagnostics = None
+
+    def begin(self, envs, obs) -> None:
+        self.queues = [deque(expert_plan(env) or [DONE]) for env in envs]
+
+    def act(self, envs, obs, active) -> np.ndarray:
+        return np.array([q.popleft() if (a and q) else DONE for q, a in zip(self.queues, active)])
+
+
+class PolicyController:
+    """Drives a batch of envs of one agent with an IL policy (:class:`ucap.baselines.Policy`)."""
+
+    name = "policy"
+    diagnostics = None
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def begin(self, envs, obs) -> None:
+        self.agent = envs[0].unwrapped.embodiment
+
+    def act(self, envs, obs, active) -> np.ndarray:
+        actions = np.full(len(envs), DONE)
+        idx = np.flatnonzero(active)
+        if len(idx):
+            actions[idx] = self.policy.act(np.stack([obs[i]["image"] for i in idx]),
+                                           [obs[i]["mission"] for i in idx], self.agent)
+        return actions
+
+
+@dataclass
+class Diagnostics:
+    """Counts over planned transitions (see :mod:`ucap.plans`)."""
+
+    planned: int = 0
+    valid: int = 0
+    static: int = 0
+    feasible: int = 0
+    executed: int = 0
+    executed_checked: int = 0
+
+    def rates(self) -> dict:
+        n = max(self.planned, 1)
+        return {"planned_transitions": self.planned, "valid_rate": self.valid / n, "static_rate": self.static / n,
+                "feasible_rate": self.feasible / n,
+                "executed_match_rate": self.executed / max(self.executed_checked, 1)}
+
+
+@dataclass
+class _Queued:
+    actions: deque = field(default_factory=deque)
+    frames: deque = field(default_factory=deque)  # the planned frame each queued action should lead to
+    expected: np.ndarray | None = None             # what the action just executed should have led to
+
+
+@dataclass(frozen=True)
+class PlanSource:
+    """Where a planning controller's plans come from, and how many frames each has:
+    ``frames(envs, obs, indices) -> (len(indices), horizon, X, Y, 3)`` uint8."""
+
+    horizon: int
+    frames: Callable
+
+
+def snap_plans(planned: np.ndarray, current: np.ndarray, snap: str, embodiment) -> np.ndarray:
+    """Plans ``(B, H, X, Y, 3)`` from current grids ``(B, X, Y, 3)``, snapped as ``snap`` says (:data:`SNAPS`)."""
+    if snap == "project":
+        return np.stack([[plans.project(p, c) for p in plan] for plan, c in zip(planned, current)])
+    if snap == "feasible":
+        return np.stack([plans.project_feasible(plan, c, embodiment) for plan, c in zip(planned, current)])
+    return planned
+
+
+class PlanningController:
+    """Plan frames, label them with the agent's IVD, execute open loop, replan.
+
+    ``source`` supplies the plans (the diffusion planner, or the oracle) and
+    their horizon; ``inference`` says how they are snapped and how many of
+    their actions run before the next plan.
+    """
+
+    def __init__(self, name: str, source: PlanSource, ivds: dict, inference: InferenceConfig = InferenceConfig()):
+        self.name, self.source, self.ivds, self.snap = name, source, ivds, inference.snap
+        self.horizon = source.horizon
+        self.execute = self.horizon if inference.execute is None else inference.execute
+        if not 1 <= self.execute <= self.horizon:
+            raise UcapError(f"--execute must be between 1 and the plan horizon ({self.horizon}), "
+                            f"got {inference.execute}")
+        self.diagnostics = Diagnostics()
+
+    def begin(self, envs, obs) -> None:
+        self.queues = [_Queued() for _ in envs]
+        agent = envs[0].unwrapped.embodiment
+        if agent.id not in self.ivds:
+            raise UcapError(f"no IVD for agent {agent.name!r} (train one with `ucap train ivd --agent {agent.name}`)")
+        self.ivd, self.embodiment = self.ivds[agent.id], agent
+        self.plans_log = [[] for _ in envs]
+
+    def act(self, envs, obs, active) -> np.ndarray:
+        for i, q in enumerate(self.queues):  # did the action just executed reach its planned frame?
+            if active[i] and q.expected is not None:
+                self.diagnostics.executed_checked += 1
+                self.diagnostics.executed += int(np.array_equal(q.expected, obs[i]["image"]))
+            q.expected = None
+        need = [i for i, q in enumerate(self.queues) if active[i] and not q.actions]
+        if need:
+            self._replan(envs, obs, need)
+        actions = np.full(len(envs), DONE)
+        for i, q in enumerate(self.queues):
+            if active[i] and q.actions:
+                actions[i], q.expected = q.actions.popleft(), q.frames.popleft()
+        return actions
+
+    def _replan(self, envs, obs, need: list[int]) -> None:
+        current = np.stack([obs[i]["image"] for i in need])
+        planned = snap_plans(self.source.frames(envs, obs, need), current, self.snap, self.embodiment)
+        chain = np.concatenate([current[:, None], planned], axis=1)  # x0, p1, ..., pH
+        labels = [self.ivd.predict(chain[:, k], chain[:, k + 1]) for k in range(self.horizon)]
+        for j, i in enumerate(need):
+            q = self.queues[i]
+            q.frames.clear()
+            for k in range(self.horizon):
+                before, after = chain[j, k], chain[j, k + 1]
+                d = self.diagnostics
+                d.planned += 1
+                d.valid += int(plans.is_valid(after))
+                d.static += int(plans.static_layout_kept(after, current[j]))
+                d.feasible += int(plans.feasible(before, after, self.embodiment))
+                if k < self.execute:
+                    q.actions.append(int(labels[k][j]))
+                    q.frames.append(after)
+            self.plans_log[i].append(planned[j])
+
+
+def oracle_frames(horizon: int = HORIZON) -> PlanSource:
+    """The expert's true next ``horizon`` frames from each env's current state (padded with the last)."""
+
+    def frames(envs, obs, indices):
+        out = []
+        for i in indices:
+            sim = copy.deepcopy(envs[i].unwrapped)
+            planned = [sim.step(action)[0]["image"] for action in (expert_plan(sim) or [])[:horizon]]
+            planned += [planned[-1] if planned else obs[i]["image"]] * (horizon - len(planned))
+            out.append(np.stack(planned))
+        return np.stack(out)
+
+    return PlanSource(horizon, frames)
+
+
+def planner_frames(planner, inference: InferenceConfig = InferenceConfig(), seed: int = 0) -> PlanSource:
+    """Plans from a trained diffusion planner (of its own horizon), batched over the envs that need one."""
+    calls = {"n": 0}
+
+    def frames(envs, obs, indices):
+        calls["n"] += 1
+        current = np.stack([obs[i]["image"] for i in indices])
+        missions = [obs[i]["mission"] for i in indices]
+        agents = [envs[i].unwrapped.embodiment for i in indices]
+        return planner.plan(current, missions, agents, sampler=inference.sampler, nfe=inference.nfe,
+                            seed=seed + calls["n"])
+
+    return PlanSource(planner.config.horizon, frames)
+
+
+# --- the factory --------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Method:
+    """A method ready to evaluate: ``make()`` gives a fresh controller (one per agent, so diagnostics are per
+    agent); ``config`` is what the report records about it."""
+
+    name: str
+    make: Callable[[], Controller]
+    config: dict
+
+
+def load_planner(path, inference: InferenceConfig):
+    """A trained planner on ``inference.device``, evaluating at ``inference.precision``."""
+    from ucap.planner.planner import Planner
+
+    return Planner.load(path, examples=inference.examples, device=resolve_device(inference.device),
+                        precision=inference.precision)
+
+
+def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = False, oracle_planner: bool = False,
+                 inference: InferenceConfig = InferenceConfig(), seed: int = 0) -> Method:
+    """Exactly one method: ``planner`` + ``ivd`` (UCAP), ``oracle_planner`` + ``ivd``, ``policy`` (IL) or
+    ``expert``. ``ivd`` is one IVD directory or a list of them. The planner runs on ``inference.device``;
+    IVDs and policies stay on the CPU (small networks, batched over one step's envs)."""
+    from ucap.envs import get_level
+
+    chosen = [m for m, v in (("planner", planner), ("expert", expert), ("oracle_planner", oracle_planner),
+                             ("policy", policy)) if v]
+    if len(chosen) != 1:
+        raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --policy DIR "
+                        "or --expert")
+    if policy:
+        from ucap.baselines import Policy
+        loaded = Policy.load(policy)
+        config = {"policy": str(policy), "variant": loaded.net.config.variant,
+                  "illegal_actions": "masked to the agent's legal actions"}
+        return Method("il-" + loaded.net.config.variant, lambda: PolicyController(loaded), config)
+    if expert:
+        return Method("expert", ExpertController, {})
+    if not ivd:
+        raise UcapError("planning methods need --ivd DIR (see `ucap train ivd`)")
+    from ucap.ivd import load_ivds
+    paths = list(ivd) if isinstance(ivd, (list, tuple)) else [ivd]
+    ivds = {}
+    for path in paths:
+        ivds.update(load_ivds(path))
+    config = {"inference": inference.to_dict(),
+              "ivd": [str(p) for p in paths] if isinstance(ivd, (list, tuple)) else str(ivd)}
+    if oracle_planner:
+        name, source = "oracle-planner", oracle_frames()
+    else:
+        loaded = load_planner(planner, inference)
+        if loaded.level != get_level(level).name:
+            raise UcapError(f"the planner was trained on {loaded.level}, not {level}")
+        name, source = "ucap", planner_frames(loaded, inference, seed)
+        config.update(planner=str(planner), conditioning=loaded.config.conditioning, codec=loaded.config.codec,
+                      precision=str(loaded.amp).replace("torch.", "") if loaded.amp else "float32",
+                      device=str(loaded.device))
+    return Method(name, lambda: PlanningController(name, source, ivds, inference), config)

@@ -71,12 +71,34 @@ def save_png(image: np.ndarray, path: str | Path) -> Path:
     return path
 
 
+def sample_figure(planner, level, agent, seed: int, inference, tile_size: int = 16) -> tuple[np.ndarray, str]:
+    """One plan from a real start state, as two strips: the start and the planned frames (top), the start
+    and the expert's true next frames (bottom); and the instruction. The plan is drawn as sampled (no
+    snapping), to show what the planner imagines; ``inference`` gives its sampler and NFE."""
+    from ucap.envs import make_env
+    from ucap.expert import expert_plan
+
+    horizon = planner.config.horizon
+    env = make_env(level, agent)
+    obs, _ = env.reset(seed=seed)
+    plan = planner.plan(obs["image"][None], [obs["mission"]], [agent], sampler=inference.sampler, nfe=inference.nfe,
+                        seed=seed)[0]
+    truth = [obs["image"]]
+    for action in (expert_plan(env) or [])[:horizon]:
+        truth.append(env.step(action)[0]["image"])
+    truth += [truth[-1]] * (horizon + 1 - len(truth))
+    top = render_strip([obs["image"], *plan], tile_size)
+    bottom = render_strip(truth, tile_size)
+    return np.concatenate([top, np.full((6, top.shape[1], 3), 255, np.uint8), bottom], axis=0), obs["mission"]
+
+
 def render_episode(level, agent, seed: int, controller, budget: int | None = None, tile_size: int = 16):
     """Run one episode and draw each step: the real grid, then the plan being executed (if any).
 
     Returns (list of RGB images, success).
     """
     from ucap.envs import get_level, make_env
+    from ucap.planner.model import HORIZON
 
     spec = get_level(level)
     env = make_env(spec, agent)
@@ -84,16 +106,17 @@ def render_episode(level, agent, seed: int, controller, budget: int | None = Non
     controller.begin([env], [obs])
     images, success = [], False
     blank = np.zeros_like(obs["image"])
+    horizon = getattr(controller, "horizon", HORIZON)  # blank plans as wide as the real ones
     for _ in range(budget or spec.eval_steps):
         action = int(controller.act([env], [obs], np.array([True]))[0])
         plan = controller.plans_log[0][-1] if getattr(controller, "plans_log", None) and controller.plans_log[0] \
-            else [blank] * 3
+            else [blank] * horizon
         images.append(render_strip([obs["image"], *plan], tile_size))
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             success = info["success"]
             break
-    images.append(render_strip([obs["image"], blank, blank, blank], tile_size))
+    images.append(render_strip([obs["image"], *[blank] * horizon], tile_size))
     return images, success
 
 

@@ -7,6 +7,8 @@ datasets, IVDs and planners.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, PAPER_AGENTS, get_embodiment
 from ucap.experiments.presets import ReproducePreset
 from ucap.experiments.stages import Stage
@@ -14,6 +16,14 @@ from ucap.experiments.stages import Stage
 ID_AGENTS = [get_embodiment(a).name for a in IN_DISTRIBUTION]
 OOD_AGENTS = [get_embodiment(a).name for a in OUT_OF_DISTRIBUTION]
 ALL_AGENTS = [get_embodiment(a).name for a in PAPER_AGENTS]
+
+
+def _recipe(inference) -> dict:
+    """The inference settings that make an evaluation's result: not the device, so a stage evaluated on one
+    machine is reused on another (where it runs is the executing machine's choice)."""
+    recipe = inference.to_dict()
+    del recipe["device"]
+    return recipe
 
 
 class Builder:
@@ -55,7 +65,7 @@ class Builder:
                   "method": "ucap" if ucap else "il"}
         inputs = {"model": model}
         if ucap:
-            config.update(sampler=sampler or self.preset.sampler, nfe=nfe if sampler else self.preset.nfe,
-                          snap=self.preset.snap, execute=self.preset.execute, examples=examples)
+            inference = replace(self.preset.inference, sampler=sampler, nfe=nfe) if sampler else self.preset.inference
+            config.update(inference=_recipe(inference), examples=examples)
             inputs.update({f"ivd:{a}": self.ivd(a) for a in agents}, data=self.data)
         return Stage("evaluate", config, inputs, label=f"evaluate {model.label} on {', '.join(agents)}")

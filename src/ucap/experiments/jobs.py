@@ -64,20 +64,19 @@ def finetune(config: dict, inputs: dict, out: Path) -> dict:
 
 def evaluate(config: dict, inputs: dict, out: Path) -> dict:
     """Evaluate the ``model`` input (a planner with ``ivd:<agent>`` inputs, or an IL policy)."""
-    from ucap.evaluate import controller_factory, evaluate as run, write_report
+    from ucap.evaluate import evaluate as run, write_report
+    from ucap.methods import InferenceConfig, build_method
 
     model = inputs["model"] / "run" if (inputs["model"] / "run").exists() else inputs["model"]
     ivds = [path for name, path in sorted(inputs.items()) if name.startswith("ivd:")]
     if config["method"] == "ucap":
-        method = controller_factory(config["level"], planner=model, ivd=ivds, sampler=config["sampler"],
-                                    nfe=config["nfe"], snap=config.get("snap", "none"),
-                                    execute=config.get("execute"), examples=config.get("examples") and str(
-                                        inputs["data"] / config["level"] / "examples.zarr"))
+        examples = str(inputs["data"] / config["level"] / "examples.zarr") if config["examples"] else None
+        inference = InferenceConfig(**config["inference"]).with_overrides(examples=examples)
+        method = build_method(config["level"], planner=model, ivd=ivds, inference=inference)
     else:
-        method = controller_factory(config["level"], policy=model)
-    name, make, settings = method
-    report = run(config["level"], config["agents"], make, name, episodes=config["episodes"],
-                 config={**settings, "stage": str(out)})
+        method = build_method(config["level"], policy=model)
+    report = run(config["level"], config["agents"], method.make, method.name, episodes=config["episodes"],
+                 config={**method.config, "stage": str(out)})
     write_report(report, out / "report.json")
     return {agent: r["success_rate"] for agent, r in report["results"].items()}
 

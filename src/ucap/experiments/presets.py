@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from ucap.errors import UcapError
+from ucap.methods import INFERENCE_PRESETS, InferenceConfig
 
 
 @dataclass(frozen=True)
@@ -29,10 +30,7 @@ class ReproducePreset:
     il: dict                        # ILTrainConfig fields (every IL model)
     finetune_steps: int             # the same for IL and the planner
     episodes: int                   # test episodes per agent
-    sampler: str = "dpmpp_2m"
-    nfe: int | None = 3
-    snap: str = "feasible"          # plans snapped to the nearest chain of one-legal-action successors
-    execute: int = 1                # planned actions run before replanning (the reference: 3)
+    inference: InferenceConfig = InferenceConfig()  # how UCAP plans and acts (default: the efficient protocol)
     nfe_grid: tuple[int, ...] = (3, 5, 10, 20, 40)
     extra: dict = field(default_factory=dict)
 
@@ -55,8 +53,8 @@ PRESETS = {
         ivd={"steps": 600, "channels": 64, "val_every": 300, "ckpt_every": 300},
         il={"steps": 1000, "channels": 64, "val_every": 500, "ckpt_every": 500}),
     "paper": ReproducePreset(
-        data="paper", seeds=4, episodes=512, finetune_steps=20000, sampler="heun", nfe=None,
-        snap="none", execute=3,
+        data="paper", seeds=4, episodes=512, finetune_steps=20000,
+        inference=INFERENCE_PRESETS["reference"],
         planner={"preset": "reference", "codec": "raw", "layout": "time", "steps": 500_000, "val_every": 10_000,
                  "ckpt_every": 10_000},
         ivd={"steps": 20_000, "channels": 128, "val_every": 2000, "ckpt_every": 2000},

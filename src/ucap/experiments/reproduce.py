@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 from ucap.envs import get_level
@@ -39,7 +40,7 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
         raise ValueError(what)
     run_pipeline(targets, out, make_executor(ray, workers), report=report)
     (out / f"{what}-config.json").write_text(json.dumps(
-        {"level": level, "preset": preset, "seeds": seeds, "scale": scale.__dict__}, indent=2, default=str))
+        {"level": level, "preset": preset, "seeds": seeds, "scale": asdict(scale)}, indent=2, default=str))
     if what == "table1":
         rows = summarize(plan, out)
         return list(write_table(rows, out, f"Table 1 ({level}, preset {preset}, {seeds} seed(s))"))

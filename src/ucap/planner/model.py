@@ -41,6 +41,8 @@ LAYOUTS = ("time", "stacked")
 #: as extra input planes, so the first convolutions can match it against each cell's object and colour.
 TEXT_INPUTS = ("bias", "planes")
 TEXT_PLANES = 16
+#: Frames planned ahead of the current one (the reference's 3); the oracle planner plans as many.
+HORIZON = 3
 #: Network sizes: ``reference`` is the paper's (~6M parameters), ``default`` is sized for CPUs.
 UNET_PRESETS = {
     "reference": UNetConfig(channels=64, channel_mult=(2, 2), num_res_blocks=2, heads=4, emb_dim=256),
@@ -60,7 +62,7 @@ class PlannerConfig:
     conditioning: str = "action-space"
     text_dim: int = 384
     unet: UNetConfig = field(default_factory=lambda: UNET_PRESETS["default"])
-    horizon: int = 3
+    horizon: int = HORIZON
     example_frames: int = 10
     num_agent_ids: int = 32
     edm: EDMConfig = field(default_factory=EDMConfig)
