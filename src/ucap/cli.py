@@ -326,41 +326,24 @@ def _inference(args):
 
 def cmd_sample(args) -> None:
     from ucap.embodiments import get_embodiment
-    from ucap.envs import make_env
-    from ucap.expert import expert_plan
-    from ucap.planner.planner import Planner
-    from ucap.render import render_strip, save_png
+    from ucap.methods import load_planner
+    from ucap.render import sample_figure, save_png
 
     inference = _inference(args)
-    planner = Planner.load(args.planner, examples=inference.examples, precision=inference.precision)
+    planner = load_planner(args.planner, inference)
     agent = get_embodiment(args.agent)
-    level = args.level or planner.level
-    env = make_env(level, agent)
-    obs, _ = env.reset(seed=args.seed)
-    plan = planner.plan(obs["image"][None], [obs["mission"]], [agent], sampler=inference.sampler,
-                        nfe=inference.nfe, seed=args.seed)[0]
-    truth = [obs["image"]]
-    for action in (expert_plan(env) or [])[:planner.config.horizon]:
-        truth.append(env.step(action)[0]["image"])
-    truth += [truth[-1]] * (planner.config.horizon + 1 - len(truth))
-    top = render_strip([obs["image"], *plan])
-    bottom = render_strip(truth)
-    import numpy as np
-    image = np.concatenate([top, np.full((6, top.shape[1], 3), 255, np.uint8), bottom], axis=0)
+    image, mission = sample_figure(planner, args.level or planner.level, agent, args.seed, inference)
     print(save_png(image, args.out))
-    print(f"{obs['mission']!r}, agent {agent.name}: top row = start + planned frames, "
+    print(f"{mission!r}, agent {agent.name}: top row = start + planned frames, "
           "bottom row = start + the expert's true next frames")
 
 
-def _controller_factory(args) -> tuple[str, object, dict]:
-    """(method name, fresh-controller factory, config) from the method options."""
-    from ucap.evaluate import controller_factory
+def _method(args):
+    """The method (:class:`ucap.methods.Method`) of --planner/--ivd/--oracle-planner/--expert/--policy."""
+    from ucap.methods import build_method
 
-    inference = _inference(args)
-    return controller_factory(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
-                              oracle_planner=args.oracle_planner, sampler=inference.sampler, nfe=inference.nfe,
-                              snap=inference.snap, examples=inference.examples, seed=args.seed,
-                              precision=inference.precision, execute=inference.execute)
+    return build_method(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
+                        oracle_planner=args.oracle_planner, inference=_inference(args), seed=args.seed)
 
 
 def cmd_finetune(args) -> None:
@@ -375,18 +358,18 @@ def cmd_evaluate(args) -> None:
     from ucap.evaluate import evaluate, write_report
 
     agents = parse_agents(args.agent)
-    method, make, config = _controller_factory(args)
+    method = _method(args)
     budget = args.budget or get_level(args.level).eval_steps
-    with tqdm(total=len(agents) * budget, desc=f"evaluate {method}", unit="step", disable=args.quiet,
+    with tqdm(total=len(agents) * budget, desc=f"evaluate {method.name}", unit="step", disable=args.quiet,
               file=sys.stderr, dynamic_ncols=True) as bar:
-        report = evaluate(args.level, agents, make, method, episodes=args.episodes, budget=budget, seed=args.seed,
-                          config=config, progress=bar.update)
+        report = evaluate(args.level, agents, method.make, method.name, episodes=args.episodes, budget=budget,
+                          seed=args.seed, config=method.config, progress=bar.update)
     if args.out:
         write_report(report, args.out)
     if args.json:
         print(json.dumps(report, indent=2))
         return
-    print(f"\n{method} on {report['level']}: {args.episodes} test episodes per agent, budget {budget} steps")
+    print(f"\n{method.name} on {report['level']}: {args.episodes} test episodes per agent, budget {budget} steps")
     print(f"  {'agent':<13} {'success':>7} {'s.e.':>6} {'reward':>6} {'steps':>6}  plan valid/static/feasible/executed")
     for name, r in report["results"].items():
         diag = r.get("plan_diagnostics")
@@ -401,10 +384,10 @@ def cmd_render(args) -> None:
     from ucap.embodiments import get_embodiment
     from ucap.render import render_episode, save_gif
 
-    method, make, _ = _controller_factory(args)
-    images, success = render_episode(args.level, get_embodiment(args.agent), args.seed, make(), args.budget)
+    method = _method(args)
+    images, success = render_episode(args.level, get_embodiment(args.agent), args.seed, method.make(), args.budget)
     print(save_gif(images, args.out))
-    print(f"{method}, agent {args.agent}, seed {args.seed}: {'success' if success else 'failure'} after "
+    print(f"{method.name}, agent {args.agent}, seed {args.seed}: {'success' if success else 'failure'} after "
           f"{len(images) - 1} steps (left: the real grid; right: the plan being executed)")
 
 

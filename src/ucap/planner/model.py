@@ -41,6 +41,10 @@ LAYOUTS = ("time", "stacked")
 #: as extra input planes, so the first convolutions can match it against each cell's object and colour.
 TEXT_INPUTS = ("bias", "planes")
 TEXT_PLANES = 16
+#: Frames planned ahead of the current one (the reference's 3); the oracle planner plans as many.
+HORIZON = 3
+
+
 @dataclass(frozen=True)
 class PlannerPreset:
     """A network size and the training settings that go with it (``ucap train planner --preset``):
@@ -75,7 +79,7 @@ class PlannerConfig:
     conditioning: str = "action-space"
     text_dim: int = 384
     unet: UNetConfig = field(default_factory=lambda: PLANNER_PRESETS["default"].unet)
-    horizon: int = 3
+    horizon: int = HORIZON
     example_frames: int = 10
     num_agent_ids: int = 32
     edm: EDMConfig = field(default_factory=EDMConfig)
