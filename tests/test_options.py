@@ -119,5 +119,5 @@ def test_a_preset_with_a_wrong_field_fails_before_any_stage():
     scale = get_preset("demo")
     with pytest.raises(UcapError, match="unknown fields: stpes"):
         check_preset(scale.with_overrides(planner={**scale.planner, "stpes": 3}))
-    with pytest.raises(UcapError, match="codec='jpeg'"):
+    with pytest.raises(UcapError, match="unknown codec 'jpeg'"):
         check_preset(scale.with_overrides(ivd=scale.ivd, planner={**scale.planner, "codec": "jpeg"}))

@@ -181,11 +181,13 @@ def validate(config) -> None:
         if value is None:
             continue
         if meta["choices"] is not None and value not in meta["choices"]:
-            raise UcapError(f"{f.name}={value!r} is not one of {', '.join(map(str, meta['choices']))}")
+            raise UcapError(f"unknown {f.name} {value!r}; choose from {', '.join(map(str, meta['choices']))}")
         values = value if isinstance(value, tuple) else (value,)
         for v in values:
             if not isinstance(v, (int, float)) or isinstance(v, bool):
                 continue
             if not math.isfinite(v) or (meta["minimum"] is not None and v < meta["minimum"]) or (
                     meta["maximum"] is not None and v > meta["maximum"]):
-                raise UcapError(f"{f.name}={v!r} is out of range")
+                bounds = [f">= {meta['minimum']:g}" if meta["minimum"] is not None else "",
+                          f"<= {meta['maximum']:g}" if meta["maximum"] is not None else ""]
+                raise UcapError(f"{f.name} must be a finite number {' and '.join(b for b in bounds if b)}, got {v!r}")
