@@ -231,6 +231,18 @@ def cmd_data_info(args) -> None:
         raise UcapError(f"{args.path} is corrupted: {'; '.join(info['checksums'])}")
 
 
+def cmd_data_export(args) -> None:
+    from ucap.data.minari import export_minari
+
+    print(export_minari(args.path, args.out, dataset_id=args.id))
+
+
+def cmd_data_import(args) -> None:
+    from ucap.data.minari import import_minari
+
+    print(import_minari(args.source, args.out))
+
+
 def _add_data_commands(sub) -> None:
     from ucap.data.generate import GenerationConfig
 
@@ -282,6 +294,26 @@ def _add_data_commands(sub) -> None:
     _add_json(p)
     p.add_argument("--no-verify", action="store_true", help="skip recomputing checksums")
     p.set_defaults(func=cmd_data_info)
+
+    from ucap.data.minari import FORMATS
+
+    p = dsub.add_parser("export", help="write a dataset in a standard format (Minari)",
+                        description="Write a dataset or mix as a Minari dataset (HDF5) under the Minari root --out, "
+                                    "loadable with MINARI_DATASETS_PATH=OUT and minari.load_dataset(ID); the ucap "
+                                    "metadata travels along, so `ucap data import` restores the dataset.")
+    p.add_argument("--format", required=True, choices=FORMATS, help="the format to write")
+    p.add_argument("path", help="the dataset or mix")
+    _add_out(p, "Minari datasets root directory (what MINARI_DATASETS_PATH names)")
+    p.add_argument("--id", help="Minari dataset id (default: ucap/<level>/<dataset name>-v0)")
+    p.set_defaults(func=cmd_data_export)
+
+    p = dsub.add_parser("import", help="read a dataset back from a standard format (Minari)",
+                        description="Read a Minari dataset made by `ucap data export` into a ucap dataset (a mix "
+                                    "comes back as a plain dataset holding its episodes).")
+    p.add_argument("--format", required=True, choices=FORMATS, help="the format to read")
+    p.add_argument("source", help="the Minari dataset's directory, or its id under MINARI_DATASETS_PATH")
+    _add_out(p, "dataset path (NAME.zarr)")
+    p.set_defaults(func=cmd_data_import)
 
 
 def _add_run_flags(p) -> None:
