@@ -624,7 +624,7 @@ COMMANDS = {
     "agents": "list the embodiments and their legal actions",
     "levels": "list the levels",
     "expert": "run the shortest-path expert and report success and lengths",
-    "data": "expert datasets: generate, merge, mix, examples, info",
+    "data": "expert datasets: generate, merge, mix, examples, info, export, import",
     "train": "train models (planner, ivd, il)",
     "sample": "render a real start state and the planner's imagined next frames",
     "evaluate": "evaluate a method on the shared test layouts",
