@@ -181,7 +181,10 @@ class ILTrainConfig(LoopConfig):
                                   metavar="PATH")
     encoder: str = option("minilm", ENCODER_HELP)
     channels: int = option(64, "convolution width", minimum=1)
-    steps: int = 2000
+    # The validation loss rises after about 1,000 steps at the quick data size (memorised layouts).
+    steps: int = 1000
+    val_every: int = 500
+    ckpt_every: int = 500
     batch_size: int = 256
     lr: float = 1e-3
     warmup: int = 50

@@ -136,13 +136,16 @@ class IVDTrainConfig(LoopConfig):
     agent: str = option("all", "agent name or id, or 'all' (every agent in the data)")
     val_data: str | None = option(None, "validation dataset (none: every 20th episode of the agent is held out)",
                                   metavar="PATH")
-    channels: int = option(128, "convolution width", minimum=1)
+    channels: int = option(64, "convolution width", minimum=1)
     blocks: int = option(1, "residual blocks", minimum=1)
-    steps: int = 1500
+    # Validation accuracy 1.0000 for every agent on goto-distractor after 600 steps (README "IVDs and the harness").
+    steps: int = 600
     batch_size: int = 256
     lr: float = 2e-3
     warmup: int = 50
     log_every: int = 50
+    val_every: int = 300
+    ckpt_every: int = 300
 
 
 @torch.no_grad()

@@ -38,25 +38,19 @@ class ReproducePreset:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-EFFICIENT = {"codec": "field", "layout": "stacked", "noise_mean": 0.8, "goal_loss": 0.1}
-
 PRESETS = {
     "demo": ReproducePreset(
         data="demo", seeds=1, episodes=64, finetune_steps=150,
-        planner={**EFFICIENT, "steps": 1500, "val_every": 500, "ckpt_every": 500},
+        planner={"steps": 1500, "val_every": 500, "ckpt_every": 500},
         ivd={"steps": 300, "channels": 32, "val_every": 300, "ckpt_every": 300},
         il={"steps": 300, "channels": 32, "batch_size": 128, "val_every": 300, "ckpt_every": 300},
         nfe_grid=(3, 5, 10, 20)),
-    "quick": ReproducePreset(
-        data="quick", seeds=2, episodes=256, finetune_steps=1000,
-        planner={**EFFICIENT, "steps": 8000, "val_every": 1000, "ckpt_every": 1000},
-        ivd={"steps": 600, "channels": 64, "val_every": 300, "ckpt_every": 300},
-        il={"steps": 1000, "channels": 64, "val_every": 500, "ckpt_every": 500}),
+    # The trainers' own defaults (the measured best at this data size).
+    "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_steps=1000, planner={}, ivd={}, il={}),
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000,
         inference=INFERENCE_PRESETS["reference"],
-        planner={"preset": "reference", "codec": "raw", "layout": "time", "steps": 500_000, "val_every": 10_000,
-                 "ckpt_every": 10_000},
+        planner={"preset": "reference", "steps": 500_000, "val_every": 10_000, "ckpt_every": 10_000},
         ivd={"steps": 20_000, "channels": 128, "val_every": 2000, "ckpt_every": 2000},
         il={"steps": 100_000, "channels": 128, "val_every": 5000, "ckpt_every": 5000},
         nfe_grid=(5, 10, 20, 40, 79, 127)),

@@ -83,6 +83,10 @@ class TrainConfig(LoopConfig):
                          choices=PLANNER_PRESETS)
     encoder: str = option("minilm", ENCODER_HELP)
     val_batches: int = option(8, "batches of the validation loss", minimum=1)
+    # The quick scale's run (README "The `quick` table"): 8,000 steps, about 17 minutes on one core.
+    steps: int = 8000
+    val_every: int = 1000
+    ckpt_every: int = 1000
     ema: float = 0.999
 
 
