@@ -1,5 +1,11 @@
 import pytest
 
+
+def error_exit_code(line: str) -> int:
+    """The exit status of a ``ucap: error:`` line: 2 for a bad command line (argparse's line points at
+    ``--help``), 1 for an error while running."""
+    return 2 if line.rstrip().endswith("--help')") else 1
+
 from ucap.embodiments import PAPER_AGENTS
 
 

@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import pytest
+from conftest import error_exit_code
 
 
 def ucap(*args):
@@ -50,9 +51,9 @@ def test_levels_table():
 ])
 def test_bad_input_is_one_line_and_non_zero(args, needle):
     out = ucap(*args)
-    assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("ucap: error:") and needle in lines[0]
+    assert out.returncode == error_exit_code(lines[0])
 
 
 def test_a_closed_pipe_ends_quietly():

@@ -21,6 +21,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import error_exit_code
 
 from ucap.data.generate import GenerationConfig, generate, run_blocks
 from ucap.data.store import FORMAT_VERSION, open_dataset
@@ -52,10 +53,10 @@ def ucap_many(commands: list[list]) -> list[subprocess.CompletedProcess]:
 
 
 def assert_one_error_line(result, needle: str = "") -> str:
-    assert result.returncode == 2, (result.returncode, result.stderr)
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1, result.stderr
     assert lines[0].startswith("ucap: error:") and needle in lines[0], lines[0]
+    assert result.returncode == error_exit_code(lines[0]), (result.returncode, result.stderr)
     return lines[0]
 
 

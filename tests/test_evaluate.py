@@ -390,7 +390,7 @@ def test_evaluate_cli_expert_json(tmp_path):
     assert report["results"]["wsad"]["episodes"] == 20 and report["results"]["wsad"]["success_rate"] == 1.0
     bad = subprocess.run([sys.executable, "-m", "ucap.cli", "evaluate", "--level", "goto", "--oracle-planner"],
                          capture_output=True, text=True)
-    assert bad.returncode == 2 and bad.stderr.strip().startswith("ucap: error:") and "--ivd" in bad.stderr
+    assert bad.returncode == 1 and bad.stderr.strip().startswith("ucap: error:") and "--ivd" in bad.stderr
 
 
 def test_render_draws_an_episode_with_its_plans(ivd_data, tmp_path):

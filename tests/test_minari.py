@@ -13,6 +13,7 @@ from types import SimpleNamespace
 import minari
 import numpy as np
 import pytest
+from conftest import error_exit_code
 from gymnasium import spaces
 
 import ucap.data.minari as ucap_minari
@@ -286,6 +287,6 @@ def test_cli_export_and_import(data, tmp_path):
 ], ids=["unknown-format", "no-format", "missing-dataset", "import-not-minari"])
 def test_cli_bad_input_is_one_error_line(args, needle, data, tmp_path):
     code, out, err = run_main("data", *[a.format(wsad=data.wsad, tmp=tmp_path) for a in args])
-    assert code == 2 and out == ""
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("ucap: error:") and needle in lines[0], err
+    assert out == "" and len(lines) == 1 and lines[0].startswith("ucap: error:") and needle in lines[0], err
+    assert code == error_exit_code(lines[0])

@@ -2,7 +2,8 @@
 
 Every sub-command is a thin layer over the library: it parses arguments,
 calls one function, and prints a table (or JSON with ``--json``). Mistakes a
-user can make end in one ``ucap: error: ...`` line and exit status 2.
+user can make end in one ``ucap: error: ...`` line: exit status 2 for a bad
+command line (the line points at ``--help``), 1 for an error while running.
 """
 
 from __future__ import annotations
@@ -661,8 +662,9 @@ def _command_of(argv: list[str]) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one command. Exit status: 0 done, 2 an error (one ``ucap: error:`` line), 130 interrupted; a
-    closed output pipe (``ucap agents | head``) ends quietly."""
+    """Run one command. Exit status: 0 done, 1 an error while running, 2 a usage error (both one
+    ``ucap: error:`` line; a usage error ends with a pointer to ``--help``), 130 interrupted; a closed
+    output pipe (``ucap agents | head``) ends quietly."""
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(_command_of(argv)).parse_args(argv)
     try:
@@ -670,7 +672,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.flush()
     except UcapError as error:
         print(f"ucap: error: {error}", file=sys.stderr)
-        return 2
+        return 1
     except KeyboardInterrupt:
         print("ucap: interrupted", file=sys.stderr)
         return 130
