@@ -3,7 +3,7 @@
 A convolutional encoder of the grid, FiLM layers conditioned on the
 instruction embedding (the planner's encoder and cache), a global max pool
 and an MLP head. It works on any grid size (the reference hard-codes 8x8).
-Variants (REFERENCE.md section 7):
+Variants (the authors' code):
 
 * ``sa``: one policy per agent, over its own action space;
 * ``union``: one policy over all 19 primitives, with the agent given as input

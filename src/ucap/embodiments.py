@@ -227,7 +227,7 @@ def embodiment_table() -> str:
     return json.dumps([e.to_dict() for e in all_embodiments()])
 
 
-# The paper's agents, in the reference's action order (REFERENCE.md section 3).
+# The paper's agents, in the reference's action order (the authors' code).
 STANDARD = register_embodiment("standard", [0, 1, 2, 3, 4, 5, 6], id=0)
 NO_LEFT = register_embodiment("no_left", [1, 2, 3, 4, 5, 6], id=1)
 NO_RIGHT = register_embodiment("no_right", [0, 2, 3, 4, 5, 6], id=2)

@@ -18,7 +18,7 @@ only around it. Ties are broken by the agent's action order and then
 first-in-first-out, so the same layout always gives the same plan.
 
 The reference expert searches (x, y, direction) only and so cannot open doors
-for agents without ``forward``; this one can (REFERENCE.md section 5).
+for agents without ``forward``; this one can (the authors' code).
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 The same data and the same budget for IL and UCAP, so the comparison is fair:
 a finetuning run continues from a pooled model's weights on the target
-agent's training dataset for the preset's number of steps (REFERENCE.md
-section 7). For the planner the agent also needs its own IVD (trained on
+agent's training dataset for the preset's number of steps (the
+authors' code). For the planner the agent also needs its own IVD (trained on
 that same dataset, ``ucap train ivd``). A ``heads`` policy gains a new head
 for the agent (the other heads receive no gradient); a ``union`` policy uses
 the agent's slot of its agent input.

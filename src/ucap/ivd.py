@@ -1,6 +1,6 @@
 """Inverse dynamics models: which of *this agent's* actions turns grid ``s`` into grid ``s'``.
 
-One small network per agent, as in the reference (REFERENCE.md section 7):
+One small network per agent, as in the reference (the authors' code):
 the two frames stacked on channels, a 3x3 convolution, residual blocks, a
 global pool and a linear layer over the agent's legal actions; unlike the
 reference it also sees the frames' difference and the agent's pose as a

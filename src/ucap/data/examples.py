@@ -1,7 +1,7 @@
 """Example trajectories: each agent shows every one of its moves and turns once.
 
-For example-trajectory conditioning (paper section 2, REFERENCE.md section
-5) each agent gets trajectories from real layouts in which it executes each
+For example-trajectory conditioning (paper section 2, and the
+authors' code) each agent gets trajectories from real layouts in which it executes each
 of its legal movement and turn actions exactly once, in its own action
 order, and each of them has its full effect (no move is blocked). That makes
 ``1 + #moves-and-turns`` frames: 4, 3, 3, 6, 5, 10, 4, 7 for agents 0-7.

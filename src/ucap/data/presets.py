@@ -33,7 +33,7 @@ class LevelSizes:
 
 
 PRESETS: dict[str, dict[str, LevelSizes]] = {
-    # REFERENCE.md section 5: per agent / pooled (agents 0-5) = large.
+    # The paper's sizes: per agent / pooled (agents 0-5) = large.
     "paper": {"goto": LevelSizes(1_494, 8_964, 500), "goto-distractor": LevelSizes(90_000, 540_000, 5_000),
               "goto-distractor-large": LevelSizes(25_000, 150_000, 2_500)},
     # About 1/18 of the paper on goto-distractor (the prototype's 5,000 episodes per agent).

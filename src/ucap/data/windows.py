@@ -2,8 +2,8 @@
 
 A window is ``window`` consecutive frames of one episode starting at a
 uniformly drawn step ``t`` in ``0 .. T-1`` (so it holds at least one real
-transition); past the episode's end the last frame is repeated (REFERENCE.md
-section 6)::
+transition); past the episode's end the last frame is repeated (as in the
+authors' code)::
 
     episode frames   x0   x1   x2   x3   x4          (T = 4 actions)
     actions             a0   a1   a2   a3

@@ -2,7 +2,7 @@
 
 :class:`EmbodiedMixin` goes before a ``MiniGridEnv`` subclass in the bases.
 It replaces minigrid's 7-action ``step`` with the 19 primitives of
-:mod:`ucap.embodiments` (REFERENCE.md section 2) and the partial view with
+:mod:`ucap.embodiments` (the authors' code) and the partial view with
 the full symbolic grid:
 
 * the action space is always ``Discrete(19)``; an action outside the agent's

@@ -19,7 +19,7 @@ from ucap.experiments.graph import ID_AGENTS, Builder
 
 BARS = ["single-agent small", "single-agent large", "pooled, no conditioning", "pooled, agent id",
         "pooled, action space", "pooled, example trajectory"]
-#: The paper's positive-transfer numbers (REFERENCE.md section 8): small single-agent planners vs UCAP.
+#: The paper's positive-transfer numbers (the paper): small single-agent planners vs UCAP.
 PAPER_TRANSFER = {"single-agent small planners (agents 0-5)": 0.672, "pooled action-space planner (UCAP)": 0.892}
 
 

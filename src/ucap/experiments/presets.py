@@ -5,7 +5,7 @@
 * ``quick`` -- meaningful numbers on 2 CPU cores in 1 to 1.5 hours for its 2
   seeds (85 minutes measured, README "The `quick` table");
 * ``paper`` -- the reference's data sizes, training length and 4 seeds
-  (REFERENCE.md sections 5-8), with the reference-faithful planner; for GPUs.
+  (the paper and the authors' code), with the reference-faithful planner; for GPUs.
 
 ``demo`` and ``quick`` use the efficient planner (field codec, stacked 2D
 U-Net, grounding stage) and its inference (3-NFE DPM-Solver++, plans snapped

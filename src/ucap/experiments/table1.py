@@ -1,6 +1,6 @@
 """Table 1 of the paper: every method on in-distribution agents (0-5) and unseen agents (6-7).
 
-Rows and how each cell is measured, per seed (REFERENCE.md section 8):
+Rows and how each cell is measured, per seed (the paper):
 
 * IL-SA-Small / IL-SA-Large: each agent's own single-agent policy, trained on
   its ``<agent>-train`` (small) or ``<agent>-large`` dataset;

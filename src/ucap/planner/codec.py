@@ -4,7 +4,7 @@ Three codecs, one interface (``channels`` generated per frame,
 ``context_channels`` for the current frame, ``encode_target``,
 ``encode_context``, ``decode``):
 
-* ``raw`` (the reference, REFERENCE.md section 6): every cell's object, colour
+* ``raw`` (the reference, the authors' code): every cell's object, colour
   and state codes scaled as ``(x - 5) / 5``; the network generates the whole
   grid and decoding rounds codes. Walls and objects can drift, agents can
   vanish or multiply.

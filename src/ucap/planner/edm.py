@@ -18,7 +18,7 @@ the probability-flow ODE ``dx/dsigma = (x - D(x; sigma)) / sigma`` from
 A *denoiser* everywhere here is any callable ``denoiser(x, sigma, **cond)``
 with ``x`` of shape ``(B, ...)`` and ``sigma`` a tensor of shape ``(B,)``
 returning ``D(x; sigma)`` of the shape of ``x``; :class:`EDMPrecond` is one.
-Reference settings: REFERENCE.md section 6.
+Reference settings: those of the authors' code.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@
     [example trajectory frames prepended along time, for "example"]
 
 Frames go through a codec (:mod:`ucap.planner.codec`): ``raw`` normalises
-every cell's codes as ``(x - 5) / 5`` (REFERENCE.md section 6); ``agent``
+every cell's codes as ``(x - 5) / 5`` (the authors' code); ``agent``
 generates only what can change (the agent's pose, doors) and copies the
 layout from the current grid. Tensors are ``(B, C, T, X, Y)``; with the
 ``stacked`` layout the planned frames are stacked on channels of a 2D U-Net.
@@ -55,13 +55,13 @@ class PlannerPreset:
 
 
 #: The planner presets: ``default`` is sized for CPUs, ``reference`` is the paper's network (~6M
-#: parameters) and training (REFERENCE.md section 6: Adam lr 2e-5, batch 64, no EMA, raw codes, a 3D
+#: parameters) and training (the authors' code: Adam lr 2e-5, batch 64, no EMA, raw codes, a 3D
 #: U-Net; 500k-1M steps on a GPU), ``tiny`` is for tests.
 PLANNER_PRESETS = {
     # Attention only at the coarse level: at 8x8 it cost 3.5x the training time (benchmarks/bench_planner.py).
     "default": PlannerPreset(UNetConfig(channels=32, channel_mult=(2, 2), num_res_blocks=1, heads=4, emb_dim=128,
                                         attention_from_level=1)),
-    # The MEASUREMENTS.md prototype's widths (64/128).
+    # The widths of an early prototype (64/128).
     "wide": PlannerPreset(UNetConfig(channels=64, channel_mult=(1, 2), num_res_blocks=1, heads=4, emb_dim=128,
                                      attention_from_level=1)),
     "reference": PlannerPreset(

@@ -6,7 +6,7 @@ across time through temporal self-attention (with rotary position
 embeddings), and across the grid through spatial self-attention and the
 down/up-sampling path. A conditioning embedding ``emb`` (noise level +
 instruction + agent, built by the planner) is added inside every residual
-block, as in the reference (REFERENCE.md section 6).
+block, as in the reference (the authors' code).
 
 Odd grid sizes (the 19x19 maze) are padded up to a multiple of the total
 down-sampling factor and cropped back at the end.
