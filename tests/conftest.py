@@ -1,4 +1,21 @@
+import contextlib
+import io
+import subprocess
+
 import pytest
+
+
+def run_main(args) -> subprocess.CompletedProcess:
+    """``ucap ARGS`` through :func:`ucap.cli.main` in this process (much cheaper than a new interpreter)."""
+    from ucap.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main([str(a) for a in args])
+        except SystemExit as exit_:
+            code = exit_.code
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 
 def error_exit_code(line: str) -> int:

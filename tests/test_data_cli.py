@@ -6,7 +6,6 @@ Independent commands run concurrently to keep the module quick on 2 cores.
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import os
 import shutil
@@ -21,7 +20,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from conftest import error_exit_code
+from conftest import error_exit_code, run_main
 
 from ucap.data.generate import GenerationConfig, generate, run_blocks
 from ucap.data.store import FORMAT_VERSION, open_dataset
@@ -117,19 +116,6 @@ for _name in AFTER_PROGRESS_BAR:  # the same mistakes with --quiet: one line alr
 IN_SUBPROCESS = ("unknown-agent", "unknown-level", "negative-episodes", "shard-out-of-range",
                  "shard-not-i-of-n-quiet", "preset-with-agent", "mix-same-twice", "info-missing",
                  "generate-over-other-dataset-quiet")
-
-
-def run_main(args) -> subprocess.CompletedProcess:
-    """``ucap ARGS`` through :func:`ucap.cli.main` in this process (much cheaper than a new interpreter)."""
-    from ucap.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main([str(a) for a in args])
-        except SystemExit as exit_:
-            code = exit_.code
-    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,6 @@ clear error."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import subprocess
 import sys
@@ -14,6 +12,7 @@ import minari
 import numpy as np
 import pytest
 from conftest import error_exit_code
+from conftest import run_main as run_cli
 from gymnasium import spaces
 
 import ucap.data.minari as ucap_minari
@@ -255,16 +254,8 @@ def test_missing_minari_package_is_a_clear_error(data, tmp_path, monkeypatch):
 # --- the command line ----------------------------------------------------------------------------
 
 def run_main(*args) -> tuple[int, str, str]:
-    """``ucap ARGS`` through :func:`ucap.cli.main` in this process."""
-    from ucap.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main([str(a) for a in args])
-        except SystemExit as exit_:
-            code = exit_.code
-    return code, out.getvalue(), err.getvalue()
+    result = run_cli(args)
+    return result.returncode, result.stdout, result.stderr
 
 
 def test_cli_export_and_import(data, tmp_path):
