@@ -32,6 +32,9 @@ import sys
 import time
 from pathlib import Path
 
+from ucap.methods import InferenceConfig
+from ucap.options import add_options, default_of, explicit
+
 EFFICIENT = ["--preset", "default", "--codec", "field", "--layout", "stacked", "--noise-mean", "0.8", "--film",
              "--text", "bias", "--goal-loss", "0.1"]
 CONFIGS = {
@@ -92,9 +95,10 @@ def train_side_by_side(args, out: Path) -> tuple[dict[str, Path], dict[str, floa
 
 def evaluate(planner: Path, args, sampler: str, nfe: int | None, episodes: int, precision: str = "auto",
              snap: str = "none", execute: int = 3) -> dict:
+    # --inference reference first: its unset values (nfe, execute) stand for "none" where these are None
     cmd = _ucap() + ["evaluate", "--level", args.level, "--agent", args.agents, "--planner", str(planner),
-                     "--ivd", args.ivd, "--sampler", sampler, "--episodes", str(episodes), "--json", "--quiet",
-                     "--precision", precision, "--snap", snap, "--execute", str(execute)]
+                     "--ivd", args.ivd, "--inference", "reference", "--sampler", sampler, "--episodes", str(episodes),
+                     "--json", "--quiet", "--precision", precision, "--snap", snap, "--execute", str(execute)]
     if nfe:
         cmd += ["--nfe", str(nfe)]
     started = time.perf_counter()
@@ -111,7 +115,8 @@ def inference(name: str, args) -> dict:
     snapping, 3 actions per plan), with a fast sampler so that its curve is affordable."""
     if name == "reference":
         return {"sampler": args.reference_sampler, "nfe": args.reference_nfe, "snap": "none", "execute": 3}
-    return {"sampler": args.sampler, "nfe": args.nfe, "snap": args.snap, "execute": args.execute}
+    given = explicit(args, InferenceConfig)
+    return {k: given.get(k, default_of(InferenceConfig, k)) for k in ("sampler", "nfe", "snap", "execute")}
 
 
 def main() -> None:
@@ -131,10 +136,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=512, help="test episodes per agent (efficient config)")
     parser.add_argument("--reference-episodes", type=int, default=32,
                         help="test episodes per agent for the reference config (its network is 5x slower)")
-    parser.add_argument("--sampler", default="dpmpp_2m")
-    parser.add_argument("--nfe", type=int, default=3)
-    parser.add_argument("--snap", default="feasible", choices=["none", "project", "feasible"])
-    parser.add_argument("--execute", type=int, default=1, choices=[1, 2, 3])
+    add_options(parser, InferenceConfig, exclude=("precision", "examples", "device"))  # the efficient configs' inference
     parser.add_argument("--reference-sampler", default="dpmpp_2m")
     parser.add_argument("--reference-nfe", type=int, default=10)
     parser.add_argument("--nfe-grid", default="heun:9,heun:19,heun:39,heun:127,dpmpp_2m:3,dpmpp_2m:5,dpmpp_2m:10,"
@@ -212,8 +214,9 @@ def main() -> None:
                         precision="fp32")
         results["speed"] = {"efficient": fast, "reference": slow, "ratio": fast["episodes_per_s"] / slow["episodes_per_s"]}
         save()
-        print(f"\nevaluation speed ({args.speed_episodes} episodes per agent): efficient {args.sampler} {args.nfe} NFE "
-              f"(snap {args.snap}, execute {args.execute}) {fast['episodes_per_s']:.2f} episodes/s, "
+        how = inference("efficient", args)
+        print(f"\nevaluation speed ({args.speed_episodes} episodes per agent): efficient {how['sampler']} {how['nfe']} "
+              f"NFE (snap {how['snap']}, execute {how['execute']}) {fast['episodes_per_s']:.2f} episodes/s, "
               f"reference heun 127 NFE {slow['episodes_per_s']:.2f} episodes/s: x{results['speed']['ratio']:.1f}")
     print(f"\nwrote {results_path}")
 

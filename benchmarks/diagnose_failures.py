@@ -28,7 +28,8 @@ from ucap.data.seeds import split_seeds
 from ucap.embodiments import get_embodiment
 from ucap.envs import get_level, make_env
 from ucap.expert import shortest_plan
-from ucap.methods import INFERENCE_PRESETS, build_method
+from ucap.methods import INFERENCE_PRESETS, InferenceConfig, build_method
+from ucap.options import add_options, explicit
 
 OBJECT_TYPES = ("ball", "box", "key")
 
@@ -96,12 +97,12 @@ def main() -> None:
     parser.add_argument("--planner")
     parser.add_argument("--ivd")
     parser.add_argument("--policy")
-    parser.add_argument("--sampler", default="dpmpp_2m")
-    parser.add_argument("--nfe", type=int, default=10)
+    parser.add_argument("--inference", choices=tuple(INFERENCE_PRESETS), default="efficient")
+    add_options(parser, InferenceConfig)
     parser.add_argument("--episodes", type=int, default=256)
     args = parser.parse_args()
     method = build_method(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy,
-                          inference=INFERENCE_PRESETS["reference"].with_overrides(sampler=args.sampler, nfe=args.nfe))
+                          inference=INFERENCE_PRESETS[args.inference].with_overrides(**explicit(args, InferenceConfig)))
     for agent in args.agents.split(","):
         r = diagnose(args.level, agent, method.make, args.episodes)
         change = ", ".join(f"{k}: {v:.2f}" for k, v in r["step_distance_change"].items())

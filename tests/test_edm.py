@@ -319,7 +319,7 @@ def test_sample_is_reproducible_with_a_generator():
     torch.testing.assert_close(sample(D, latents, sampler="heun", num_steps=6), a)
     assert not a.requires_grad
     with pytest.raises(UcapError):
-        sample(D, (16, 2), nfe=10, num_steps=5)
+        sample(D, (16, 2), "heun", nfe=10, num_steps=5)
     with pytest.raises(UcapError):
         sample(D, (16, 2), sampler="ddpm")
 

@@ -196,7 +196,7 @@ def test_maze_grid_trains_and_plans(datasets, tmp_path):
     plan = planner.plan(obs["image"][None], [obs["mission"]], ["dir8"], sampler="euler", nfe=2)
     assert plan.shape == (1, 3, 19, 19, 3)
     with pytest.raises(UcapError, match="grids"):
-        planner.plan(np.zeros((1, 8, 8, 3), np.uint8), ["go to the red ball"], ["dir8"])
+        planner.plan(np.zeros((1, 8, 8, 3), np.uint8), ["go to the red ball"], ["dir8"], sampler="euler")
 
 
 def test_loading_a_planner_does_not_import_the_trainer():

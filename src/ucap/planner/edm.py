@@ -268,7 +268,7 @@ def steps_for_nfe(sampler: str, nfe_budget: int) -> int:
 def sample(
     denoiser: Denoiser,
     shape_or_latents: Sequence[int] | torch.Tensor,
-    sampler: str = "heun",
+    sampler: str,
     nfe: int | None = None,
     num_steps: int | None = None,
     generator: torch.Generator | None = None,

@@ -50,9 +50,10 @@ class Planner:
         return cls(denoiser.to(device), config, conditioner, ckpt["level"], device, precision)
 
     @torch.no_grad()
-    def plan(self, frames: np.ndarray, missions: list[str], agents, sampler: str = "heun",
-             nfe: int | None = None, num_steps: int | None = None, seed: int = 0) -> np.ndarray:
-        """``frames (B, X, Y, 3)`` uint8 -> planned ``(B, horizon, X, Y, 3)`` uint8."""
+    def plan(self, frames: np.ndarray, missions: list[str], agents, *, sampler: str, nfe: int | None = None,
+             num_steps: int | None = None, seed: int = 0) -> np.ndarray:
+        """``frames (B, X, Y, 3)`` uint8 -> planned ``(B, horizon, X, Y, 3)`` uint8. The sampler has no
+        default here: inference settings come from :class:`ucap.methods.InferenceConfig`."""
         frames = np.asarray(frames)
         if tuple(frames.shape[1:3]) != tuple(self.config.grid):
             raise UcapError(f"this planner is for {self.config.grid} grids, got {frames.shape[1:3]}")
