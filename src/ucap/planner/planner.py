@@ -63,5 +63,5 @@ class Planner:
         generator = torch.Generator(device=self.device).manual_seed(seed)
         with torch.autocast(self.device.type, dtype=self.amp, enabled=self.amp is not None):
             x = sample(self.denoiser, shape, sampler=sampler, nfe=nfe, num_steps=num_steps, generator=generator,
-                       device=self.device, **cond)
+                       config=self.config.edm, device=self.device, **cond)  # the noise levels it was trained with
         return codec.decode(x.float().cpu(), frames)
