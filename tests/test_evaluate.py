@@ -407,3 +407,23 @@ def test_render_draws_an_episode_with_its_plans(ivd_data, tmp_path):
     assert gif.n_frames == len(images) and gif.size == (images[0].shape[1], images[0].shape[0])
     # The plan shown beside the first real frame is the oracle's true next frame, not a blank.
     assert images[0][:, images[0].shape[1] // 4 + 8:].any()
+
+
+def test_val_and_test_evaluations_use_disjoint_layouts_of_their_own_split():
+    from ucap.envs import get_level
+
+    spec = get_level("goto-distractor")
+    starts = {}
+    for split in ("val", "test"):
+        report = evaluate(spec, ["standard"], ExpertController, "expert", episodes=6, split=split)
+        assert report["config"]["split"] == split and report["results"]["standard"]["success_rate"] == 1.0
+        env = make_env(spec)
+        starts[split] = set()
+        for seed in split_seeds(spec, split, 6):
+            obs, _ = env.reset(seed=seed)
+            start = layout_hash(obs["image"], obs["mission"])
+            starts[split].add(start)
+            assert split_of(start) == split
+    assert not starts["val"] & starts["test"]
+    with pytest.raises(UcapError, match="evaluation split"):
+        evaluate(spec, ["standard"], ExpertController, "expert", episodes=2, split="train")

@@ -22,7 +22,7 @@ COMMANDS = [
     (("train", "ivd"), IVDTrainConfig, {"--resume", "--quiet"}),
     (("train", "il"), ILTrainConfig, {"--resume", "--quiet"}),
     (("evaluate",), InferenceConfig, {"--level", "--agent", "--episodes", "--planner", "--ivd", "--policy", "--expert",
-                                      "--oracle-planner", "--inference", "--budget", "--seed", "--json", "--out",
+                                      "--oracle-planner", "--inference", "--budget", "--seed", "--split", "--json", "--out",
                                       "--quiet"}),
     (("render",), InferenceConfig, {"--level", "--agent", "--seed", "--out", "--planner", "--ivd", "--policy",
                                     "--expert", "--oracle-planner", "--inference", "--budget"}),

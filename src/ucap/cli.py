@@ -396,13 +396,13 @@ def cmd_evaluate(args) -> None:
     with tqdm(total=len(agents) * budget, desc=f"evaluate {method.name}", unit="step", disable=args.quiet,
               file=sys.stderr, dynamic_ncols=True) as bar:
         report = evaluate(args.level, agents, method.make, method.name, episodes=args.episodes, budget=budget,
-                          seed=args.seed, config=method.config, progress=bar.update)
+                          seed=args.seed, config=method.config, progress=bar.update, split=args.split)
     if args.out:
         write_report(report, args.out)
     if args.json:
         print(json.dumps(report, indent=2))
         return
-    print(f"\n{method.name} on {report['level']}: {args.episodes} test episodes per agent, budget {budget} steps")
+    print(f"\n{method.name} on {report['level']}: {args.episodes} {args.split} episodes per agent, budget {budget} steps")
     print(f"  {'agent':<13} {'success':>7} {'s.e.':>6} {'reward':>6} {'steps':>6}  plan valid/static/feasible/executed")
     for name, r in report["results"].items():
         diag = r.get("plan_diagnostics")
@@ -485,7 +485,11 @@ def _add_evaluate_command(sub) -> None:
     _add_agent(p, "all")
     _add_episodes(p, 512, "test episodes per agent")
     _add_method_options(p)
-    _add_seed(p, "root of the test seed stream")
+    _add_seed(p, "root of the evaluation seed stream")
+    from ucap.evaluate import EVAL_SPLITS
+    p.add_argument("--split", choices=EVAL_SPLITS, default="test",
+                   help="layouts to evaluate on: val for choosing options, budgets and NFE, test for the numbers "
+                        "you report (default: test)")
     _add_json(p, "print the report as JSON")
     _add_out(p, "also write the JSON report to this file", required=False)
     _add_quiet(p)

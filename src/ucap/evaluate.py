@@ -1,8 +1,9 @@
 """One evaluation harness for every method: same layouts, same budget, same metrics.
 
 For each agent, ``episodes`` environments are reset with the first seeds of
-the shared test stream (:func:`ucap.data.seeds.split_seeds`: layouts whose
-content hashes into the test split, so never seen in any training set) and
+the shared evaluation stream (:func:`ucap.data.seeds.split_seeds`: layouts
+whose content hashes into the test split, or into the val split for tuning,
+so never seen in any training set) and
 stepped together for at most ``budget`` steps (18 on the 8x8 levels, 102 in
 the maze: the reference's effective budgets). An environment that succeeds
 or times out stops stepping (the reference keeps stepping finished ones).
@@ -25,6 +26,7 @@ from ucap import __version__
 from ucap.data.seeds import split_seeds
 from ucap.embodiments import get_embodiment
 from ucap.envs import get_level, make_env
+from ucap.errors import UcapError
 
 
 def evaluate_agent(level, agent, controller, seeds: list[int], budget: int, progress=None) -> dict:
@@ -60,16 +62,24 @@ def evaluate_agent(level, agent, controller, seeds: list[int], budget: int, prog
     return result
 
 
+#: Layouts a method is evaluated on: ``val`` for every tuning decision, ``test`` for reported numbers.
+EVAL_SPLITS = ("val", "test")
+
+
 def evaluate(level, agents, make_controller, method: str, episodes: int = 512, budget: int | None = None,
-             seed: int = 0, config: dict | None = None, progress=None) -> dict:
+             seed: int = 0, config: dict | None = None, progress=None, split: str = "test") -> dict:
     """Evaluate a method on every agent; the JSON-ready report.
 
     ``make_controller()`` returns a fresh controller per agent (so plan
-    diagnostics are per agent).
+    diagnostics are per agent). ``split`` picks the layouts: ``test`` (what
+    tables report) or ``val`` (for choosing options, budgets and NFE without
+    looking at the test layouts); neither is ever in a training set.
     """
+    if split not in EVAL_SPLITS:
+        raise UcapError(f"unknown evaluation split {split!r}; choose from {', '.join(EVAL_SPLITS)}")
     spec = get_level(level)
     budget = budget or spec.eval_steps
-    seeds = split_seeds(spec, "test", episodes, root=seed)
+    seeds = split_seeds(spec, split, episodes, root=seed)
     started = time.perf_counter()
     results = {}
     for agent in agents:
@@ -82,7 +92,7 @@ def evaluate(level, agents, make_controller, method: str, episodes: int = 512, b
         "aggregate": {"agents": len(rates), "mean_success_rate": float(np.mean(rates)),
                       "stderr_over_agents": float(np.std(rates, ddof=1) / math.sqrt(len(rates))) if len(rates) > 1
                       else 0.0},
-        "config": {"episodes_per_agent": episodes, "budget": budget, "test_seed_root": seed,
+        "config": {"episodes_per_agent": episodes, "budget": budget, "split": split, "seed_root": seed,
                    "first_seeds": seeds[:3], "ucap_version": __version__, **(config or {})},
         "seconds": time.perf_counter() - started,
     }
