@@ -377,6 +377,49 @@ def test_ucap_path_runs_for_an_unseen_agent(ivd_data, tmp_path):
     assert image.shape == (2 * 8 * tile + gap, frames * 8 * tile + (frames - 1) * gap, 3) and mission
 
 
+def test_every_network_of_a_method_runs_on_the_inference_device(ivd_data, monkeypatch):
+    """IVDs and IL policies follow --device like the planner (a fake device: there is no GPU here)."""
+    from types import SimpleNamespace
+
+    from ucap import methods
+    from ucap.baselines import Policy
+
+    placed = []
+    monkeypatch.setattr(methods, "resolve_device", lambda name: f"<{name}>")
+    monkeypatch.setattr(IVD, "to", lambda self, device: placed.append(device) or self)
+    method = build_method("goto-distractor", oracle_planner=True, ivd=ivd_data["ivds"],
+                          inference=InferenceConfig(device="cuda:1"))
+    assert placed == ["<cuda:1>"] * len(PAPER_AGENTS) and method.config["device"] == "<cuda:1>"
+
+    class Loaded:  # what Policy.load gives
+        net = SimpleNamespace(config=SimpleNamespace(variant="union"))
+
+        def to(self, device):
+            placed.append(device)
+            return self
+
+    monkeypatch.setattr(Policy, "load", lambda path: Loaded())
+    placed.clear()
+    method = build_method("goto", policy="run", inference=InferenceConfig(device="cuda"))
+    assert placed == ["<cuda>"] and method.config["device"] == "<cuda>"
+
+
+def test_a_missing_gpu_is_one_clear_error(ivd_data, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(UcapError, match="--device cuda was requested but no CUDA GPU is available"):
+        build_method("goto-distractor", oracle_planner=True, ivd=ivd_data["ivds"],
+                     inference=InferenceConfig(device="cuda"))
+    with pytest.raises(UcapError, match="unknown device 'gpu'"):
+        build_method("goto-distractor", oracle_planner=True, ivd=ivd_data["ivds"],
+                     inference=InferenceConfig(device="gpu"))
+    assert build_method("goto", expert=True, inference=InferenceConfig(device="cuda")).name == "expert"  # no network
+    ivd = load_ivds(ivd_data["ivds"])[get_embodiment("wsad").id].to("cpu")  # on the CPU: numpy in, numpy out
+    env = make_env("goto-distractor", "wsad")
+    obs, _ = env.reset(seed=11)
+    after = env.step(expert_plan(env)[0])[0]["image"]
+    assert isinstance(ivd.predict(obs["image"][None], after[None]), np.ndarray)
+
+
 def test_evaluate_cli_expert_json(tmp_path):
     out = tmp_path / "report.json"
     result = subprocess.run([sys.executable, "-m", "ucap.cli", "evaluate", "--level", "goto", "--agent", "wsad,dir8",

@@ -121,3 +121,14 @@ def test_a_preset_with_a_wrong_field_fails_before_any_stage():
         check_preset(scale.with_overrides(planner={**scale.planner, "stpes": 3}))
     with pytest.raises(UcapError, match="unknown codec 'jpeg'"):
         check_preset(scale.with_overrides(ivd=scale.ivd, planner={**scale.planner, "codec": "jpeg"}))
+
+
+def test_finetune_has_a_device_and_a_missing_gpu_is_one_line(monkeypatch, capsys):
+    import torch
+
+    assert options_of(subparser(("finetune",)))["--device"].default == "auto"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    code = main(["finetune", "il", "--from", "nowhere", "--data", "d.zarr", "--agent", "wsad", "--out", "o",
+                 "--device", "cuda"])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "--device cuda was requested but no CUDA GPU is available" in lines[0]

@@ -2,6 +2,7 @@
 
 import csv
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -99,19 +100,110 @@ def test_cache_reuses_unchanged_stages_and_rebuilds_changed_ones(table1):
 
 
 def test_stage_keys_follow_config_and_inputs():
-    a = Stage("data", {"preset": "tiny"})
-    b = Stage("ivd", {"steps": 1}, {"data": a})
-    assert b.key == Stage("ivd", {"steps": 1}, {"data": Stage("data", {"preset": "tiny"})}).key
-    assert b.key != Stage("ivd", {"steps": 2}, {"data": a}).key
-    assert b.key != Stage("ivd", {"steps": 1}, {"data": Stage("data", {"preset": "demo"})}).key  # input changed
+    demo = get_preset("demo")
+    builder = Builder("goto-distractor", demo)
+    again = Builder("goto-distractor", demo)
+    assert builder.ivd("wsad").key == again.ivd("wsad").key
+    longer = Builder("goto-distractor", demo.with_overrides(ivd={**demo.ivd, "steps": 301}))
+    assert longer.ivd("wsad").key != builder.ivd("wsad").key
+    other_data = Builder("goto-distractor", demo.with_overrides(data="smoke"))
+    assert other_data.ivd("wsad").key != builder.ivd("wsad").key  # an input changed
+
+
+def _keys(**builder_args) -> dict[str, str]:
+    """Keys of one stage of each kind (and of both kinds of evaluation), from the demo scale."""
+    b = Builder("goto-distractor", builder_args.pop("preset", get_preset("demo")), **builder_args)
+    planner, il = b.planner(0), b.il(0, "union")
+    return {"data": b.data.key, "ivd": b.ivd("wsad").key, "planner": planner.key, "il": il.key,
+            "finetune planner": b.finetune(planner, "planner", "wsad").key,
+            "finetune il": b.finetune(il, "il", "wsad").key,
+            "evaluate ucap": b.evaluate(planner, ["wsad"]).key, "evaluate il": b.evaluate(il, ["wsad"]).key}
+
+
+def _changed(before: dict, after: dict) -> set[str]:
+    return {name for name in before if before[name] != after[name]}
+
+
+def test_stage_keys_hash_the_resolved_defaults(monkeypatch):
+    """Editing a config default or a dataset size rebuilds the stages it reaches, and only those."""
+    from ucap.data import presets as data_presets
+    from ucap.ivd import IVDTrainConfig
+
+    before = _keys()
+    monkeypatch.setitem(IVDTrainConfig.__init__.__kwdefaults__, "lr", 3e-3)  # not set by the demo scale
+    assert _changed(before, _keys()) == {"ivd", "evaluate ucap"}
+    monkeypatch.undo()
+    monkeypatch.setitem(TrainConfig.__init__.__kwdefaults__, "noise_mean", 0.5)
+    assert _changed(before, _keys()) == {"planner", "finetune planner", "evaluate ucap"}
+    monkeypatch.undo()
+    sizes = data_presets.PRESETS["demo"]["goto-distractor"]
+    monkeypatch.setitem(data_presets.PRESETS["demo"], "goto-distractor", replace(sizes, val=sizes.val + 1))
+    assert _changed(before, _keys()) == set(before)  # every stage reads the datasets
+    monkeypatch.undo()
+    assert _keys() == before
+
+
+def test_stage_keys_leave_out_where_and_how_verbosely_a_stage_runs():
+    demo = get_preset("demo")
+    keys = _keys(device="auto")
+    assert _keys(device="cuda") == _keys(device="cpu") == keys
+    quiet = demo.with_overrides(planner={**demo.planner, "log_every": 500}, ivd={**demo.ivd, "log_every": 7},
+                                il={**demo.il, "log_every": 3}, inference=InferenceConfig(device="cuda:1"))
+    assert _keys(preset=quiet) == keys
+    louder = demo.with_overrides(planner={**demo.planner, "val_every": 250})  # which weights best.pt keeps
+    assert _changed(keys, _keys(preset=louder)) == {"planner", "finetune planner", "evaluate ucap"}
+
+
+@pytest.mark.parametrize("module,changed", [
+    ("ivd.py", {"ivd", "evaluate ucap"}),
+    ("baselines.py", {"il", "finetune il", "evaluate il"}),
+    ("planner/unet.py", {"planner", "finetune planner", "evaluate ucap"}),
+    ("finetune.py", {"finetune planner", "finetune il"}),
+    ("methods.py", {"evaluate ucap", "evaluate il"}),
+    ("expert.py", {"data", "ivd", "planner", "il", "finetune planner", "finetune il", "evaluate ucap",
+                   "evaluate il"}),
+])
+def test_stage_keys_follow_the_code_each_kind_runs(monkeypatch, module, changed):
+    from ucap.experiments import stages
+
+    before = _keys()
+    digest = stages.source_digest
+    monkeypatch.setattr(stages, "source_digest", lambda name: "edited" if name == module else digest(name))
+    assert _changed(before, _keys()) == changed
+
+
+def test_stage_keys_are_the_same_in_another_process(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    code = ("from ucap.experiments.graph import Builder; from ucap.experiments.presets import get_preset; "
+            "b = Builder('goto-distractor', get_preset('demo'), device='cpu'); "
+            "print(b.evaluate(b.planner(0), ['wsad', 'dir8']).key)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
+                         env={**os.environ, "PYTHONHASHSEED": "12345"})
+    assert out.returncode == 0, out.stderr
+    b = Builder("goto-distractor", get_preset("demo"))
+    assert out.stdout.strip() == b.evaluate(b.planner(0), ["wsad", "dir8"]).key
+
+
+def test_a_stage_that_does_not_resolve_is_a_clear_error():
+    from ucap.errors import UcapError
+
+    with pytest.raises(UcapError, match="config of a planner stage does not resolve"):
+        Stage("planner", {"steps": 1}).key
+    with pytest.raises(UcapError, match="unknown stage kind"):
+        Stage("bake", {}).key
 
 
 def test_failed_stage_is_reported_and_not_marked_done(tmp_path):
-    bad = Stage("evaluate", {"level": "goto-distractor", "agents": ["standard"], "episodes": 2, "method": "il"},
-                {"model": Stage("il", {"missing": True})})
+    builder = Builder("goto-distractor", get_preset("demo").with_overrides(**TINY), device="cpu")
+    model = builder.il(0, "union")
+    builder.data.path(tmp_path).mkdir(parents=True)  # a "finished" data stage without its datasets
+    (builder.data.path(tmp_path) / "stage.json").write_text(json.dumps({"result": {}}))
     with pytest.raises(Exception, match="failed"):
-        run_pipeline([bad.inputs["model"]], tmp_path, LocalExecutor(1), report=lambda _: None)
-    assert not bad.inputs["model"].done(tmp_path)
+        run_pipeline([model], tmp_path, LocalExecutor(1), report=lambda _: None)
+    assert not model.done(tmp_path)
 
 
 class _Recording:
@@ -137,9 +229,9 @@ class _Recording:
 
 
 def test_ready_stages_are_submitted_longest_first(tmp_path):
-    data = Stage("data", {"preset": "tiny"})
-    stages = [Stage("evaluate", {"n": 1}, {"data": data}), Stage("il", {"n": 2}, {"data": data}),
-              Stage("planner", {"n": 3}, {"data": data}), Stage("evaluate", {"n": 4}, {"data": data})]
+    builder = Builder("goto-distractor", get_preset("demo"))
+    il = builder.il(0, "union")
+    stages = [builder.evaluate(il, ["wsad"]), il, builder.planner(0), builder.evaluate(il, ["dir8"])]
     executor = _Recording(tmp_path)
     run_pipeline(stages, tmp_path, executor, report=lambda _: None)
     assert executor.submitted == ["data", "planner", "il", "evaluate", "evaluate"]
@@ -154,3 +246,90 @@ def test_ray_executor_runs_stages_on_a_local_runtime(tmp_path):
     results = run_pipeline(stages, tmp_path, RayExecutor("local"), report=lambda _: None)
     assert all(s.done(tmp_path) for s in stages)
     assert all(0.0 <= results[s.key]["val_accuracy"] <= 1.0 for s in stages)
+
+
+def test_local_workers_each_get_their_own_gpu(monkeypatch):
+    """Worker k sees GPU k mod count (tested with a fake GPU count: no GPU here)."""
+    import multiprocessing
+    import os
+
+    import torch
+
+    from ucap.experiments import executor
+
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 3)
+    assert executor.visible_gpus() == ["0", "1", "2"]
+    assert [executor.gpu_of_worker(k, ["0", "1", "2"]) for k in range(5)] == ["0", "1", "2", "0", "1"]
+    assert executor.gpu_of_worker(1, ["0"]) is None  # one GPU: every worker shares it, nothing to set
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,6")  # GPUs already narrowed by the user: hand those out
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    assert executor.visible_gpus() == ["4", "6"]
+    counter, seen = multiprocessing.Value("i", 0), []
+    for _ in range(3):
+        executor._start_worker(counter, ["4", "6"])
+        seen.append(os.environ["CUDA_VISIBLE_DEVICES"])
+    assert seen == ["4", "6", "4"]
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,6")
+    assert executor.LocalExecutor(1).gpus == []  # a single worker keeps every GPU (cuda:N still works)
+    pool = executor.LocalExecutor(2)  # real spawned workers, given the (fake) GPUs by the parent
+    try:
+        assert pool.gpus == ["4", "6"]
+        got = {pool.pool.submit(os.getenv, "CUDA_VISIBLE_DEVICES").result() for _ in range(4)}
+    finally:
+        pool.close()
+    assert got and got <= {"4", "6"}
+
+
+class _FakeRay:
+    """Records the GPUs each task asks for; a cluster with ``gpus`` GPUs."""
+
+    def __init__(self, gpus: int):
+        self.gpus, self.asked = gpus, []
+
+    def is_initialized(self):
+        return True
+
+    def cluster_resources(self):
+        return {"CPU": 8.0, **({"GPU": float(self.gpus)} if self.gpus else {})}
+
+    def remote(self, **resources):
+        ray = self
+
+        class Task:
+            def options(self, num_gpus):
+                ray.asked.append(num_gpus)
+                return self
+
+            def remote(self, *args):
+                return args
+
+        return lambda function: Task()
+
+
+@pytest.mark.parametrize("device,cluster_gpus,asked", [
+    ("cuda", 2, [0, 1, 1]), ("auto", 2, [0, 1, 1]), ("auto", 0, [0, 0, 0]), ("cpu", 2, [0, 0, 0])])
+def test_ray_tasks_ask_for_a_gpu_when_their_stage_runs_on_cuda(monkeypatch, tmp_path, device, cluster_gpus, asked):
+    import sys
+
+    from ucap.experiments.executor import RayExecutor
+
+    ray = _FakeRay(cluster_gpus)
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    builder = Builder("goto-distractor", get_preset("demo"), device=device)
+    executor = RayExecutor("auto")
+    for stage in (builder.data, builder.planner(0), builder.evaluate(builder.il(0, "sa", agent="wsad"), ["wsad"])):
+        executor.submit(stage, tmp_path)
+    assert ray.asked == asked  # data stages never take a GPU
+
+
+def test_ray_refuses_cuda_on_a_cluster_without_gpus(monkeypatch, tmp_path):
+    import sys
+
+    from ucap.errors import UcapError
+    from ucap.experiments.executor import RayExecutor
+
+    monkeypatch.setitem(sys.modules, "ray", _FakeRay(0))
+    builder = Builder("goto-distractor", get_preset("demo"), device="cuda")
+    with pytest.raises(UcapError, match="has no GPU"):
+        RayExecutor("auto").submit(builder.ivd("wsad"), tmp_path)

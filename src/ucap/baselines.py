@@ -126,6 +126,13 @@ class Policy:
 
     def __init__(self, net: PolicyNet, text: MissionTable, level: str):
         self.net, self.text, self.level = net.eval(), text, level
+        self.device = torch.device("cpu")
+
+    def to(self, device) -> "Policy":
+        """Run the network on ``device``; :meth:`act` still takes and returns numpy arrays."""
+        self.device = torch.device(device)
+        self.net.to(self.device)
+        return self
 
     @classmethod
     def load(cls, path: str | Path) -> "Policy":
@@ -144,16 +151,17 @@ class Policy:
             raise UcapError(f"this sa policy is for another agent, not {emb.name!r}")
         if config.variant == "heads" and head not in config.agents:
             head = borrowed_head(config, emb)
-        frames_t = torch.as_tensor(np.asarray(frames))
-        agents = torch.full((len(frames),), emb.id)
-        feats = self.net.features(frames_t, torch.from_numpy(self.text.lookup(missions)), agents)
-        logits = self.net.logits(feats, head)
+        frames_t = torch.as_tensor(np.asarray(frames)).to(self.device)
+        agents = torch.full((len(frames),), emb.id, device=self.device)
+        text = torch.from_numpy(self.text.lookup(missions)).to(self.device)
+        logits = self.net.logits(self.net.features(frames_t, text, agents), head)
         if head == head_of(config, emb.id):
             logits, actions = legal_logits(config, logits, emb.id)
         else:  # a borrowed head: only the actions the agent also has
             actions = config.agents[head]
-            logits = logits.masked_fill(~torch.tensor([a in emb.actions for a in actions]), -torch.inf)
-        return np.asarray(actions)[logits.argmax(dim=1).numpy()]
+            shared = torch.tensor([a in emb.actions for a in actions], device=self.device)
+            logits = logits.masked_fill(~shared, -torch.inf)
+        return np.asarray(actions)[logits.argmax(dim=1).cpu().numpy()]
 
 
 def borrowed_head(config: PolicyConfig, emb) -> str:
@@ -216,15 +224,17 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
         load_weights(net, init["ema"], "--from", "policy", strict=False)
 
     def step_loss(model, batch, ds_missions):
-        frames = torch.as_tensor(batch["frames"][:, 0])
-        text_rows = torch.from_numpy(text.lookup([ds_missions[m] for m in batch["mission"].tolist()]))
-        outputs = model(frames, text_rows, torch.as_tensor(batch["agent"]))
+        device = next(model.parameters()).device  # the batch comes as numpy: onto the model's device
+        frames = torch.as_tensor(batch["frames"][:, 0]).to(device)
+        text_rows = torch.from_numpy(text.lookup([ds_missions[m] for m in batch["mission"].tolist()])).to(device)
+        outputs = model(frames, text_rows, torch.as_tensor(batch["agent"]).to(device))
         total = 0.0
         for a in np.unique(batch["agent"]).tolist():
-            pick = torch.as_tensor(batch["agent"] == a)
-            logits, actions = legal_logits(policy_config, outputs[head_of(policy_config, a)][pick], a)
+            pick = batch["agent"] == a
+            rows = outputs[head_of(policy_config, a)][torch.as_tensor(pick).to(device)]
+            logits, actions = legal_logits(policy_config, rows, a)
             local = {g: i for i, g in enumerate(actions)}
-            labels = torch.tensor([local[int(g)] for g in batch["actions"][pick.numpy(), 0]])
+            labels = torch.tensor([local[int(g)] for g in batch["actions"][pick, 0]], device=device)
             total = total + F.cross_entropy(logits.float(), labels, reduction="sum")
         return total / len(frames)
 

@@ -382,7 +382,7 @@ def cmd_finetune(args) -> None:
     from ucap.finetune import finetune
 
     print(finetune(args.kind, args.source, args.data, args.agent, args.out, steps=args.steps, preset=args.preset,
-                   progress=not args.quiet))
+                   progress=not args.quiet, device=args.device))
 
 
 def cmd_evaluate(args) -> None:
@@ -445,6 +445,9 @@ def _add_method_options(p) -> None:
 
 
 def _add_finetune_command(sub) -> None:
+    from ucap.options import default_of, field_metadata
+    from ucap.training import LoopConfig
+
     p = sub.add_parser("finetune", help=COMMANDS["finetune"],
                        description=(
                            "Finetune a pooled IL policy or planner on one (unseen) agent's own dataset, with the "
@@ -457,6 +460,9 @@ def _add_finetune_command(sub) -> None:
     _add_out(p, "run directory")
     p.add_argument("--steps", type=_positive, help="finetuning steps (default: the preset's)")
     _add_scale(p, "finetuning budget: the run scale's finetuning steps", default="quick")
+    device = default_of(LoopConfig, "device")
+    p.add_argument("--device", default=device,
+                   help=f"{field_metadata(LoopConfig, 'device')['help']} (default: {device})")
     _add_quiet(p)
     p.set_defaults(func=cmd_finetune)
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from ucap.embodiments import get_embodiment
 from ucap.errors import UcapError
-from ucap.training import load_checkpoint
+from ucap.training import load_checkpoint, resolve_device
 
 def _best(path: str | Path) -> Path:
     path = Path(path)
@@ -25,11 +25,13 @@ def _best(path: str | Path) -> Path:
 
 
 def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | Path, steps: int | None = None,
-             preset: str = "quick", progress: bool = True) -> Path:
+             preset: str = "quick", progress: bool = True, device: str = "auto") -> Path:
     """Continue training the model at ``source`` on ``agent``'s episodes of ``data`` into ``out``, for
-    ``steps`` (default: the run scale ``preset``'s finetuning steps, the same for IL and the planner)."""
+    ``steps`` (default: the run scale ``preset``'s finetuning steps, the same for IL and the planner), on
+    ``device`` (this machine's choice, not the device the source run was trained on)."""
     from ucap.experiments.presets import get_preset
 
+    resolve_device(device)  # a missing GPU fails before any data is read
     steps = steps or get_preset(preset).finetune_steps
     emb = get_embodiment(agent)
     from ucap.data import open_dataset
@@ -41,9 +43,10 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
         saved = json.loads(init["train_config"])
         if saved["variant"] == "sa" and saved.get("agent") not in (None, emb.name):
             raise UcapError("an sa policy has its own agent's action space: finetune a union or heads policy")
-        keep = {f.name for f in fields(ILTrainConfig)} - {"data", "out", "steps", "val_data", "agent", "warmup"}
+        keep = {f.name for f in fields(ILTrainConfig)} - {"data", "out", "steps", "val_data", "agent", "warmup",
+                                                          "device"}
         config = ILTrainConfig(**{k: v for k, v in saved.items() if k in keep}, data=str(data), out=str(out),
-                               steps=steps, agent=emb.name, warmup=0)
+                               steps=steps, agent=emb.name, warmup=0, device=device)
         return train_il(config, progress=progress, init=init)
     if kind == "planner":
         from ucap.planner.checkpoint import CHECKPOINT_FORMAT, saved_train_config
@@ -52,8 +55,8 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
             raise UcapError(f"finetune the planner on {emb.name}'s own dataset (this one has other agents too)")
         init = load_checkpoint(_best(source), CHECKPOINT_FORMAT)
         saved = saved_train_config(init)
-        keep = {f.name for f in fields(TrainConfig)} - {"data", "out", "steps", "val_data", "warmup"}
+        keep = {f.name for f in fields(TrainConfig)} - {"data", "out", "steps", "val_data", "warmup", "device"}
         config = TrainConfig(**{k: v for k, v in saved.items() if k in keep}, data=str(data), out=str(out),
-                             steps=steps, warmup=0)
+                             steps=steps, warmup=0, device=device)
         return train_planner(config, progress=progress, init=init)
     raise UcapError(f"unknown model kind {kind!r}: use il or planner")

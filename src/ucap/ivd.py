@@ -94,6 +94,13 @@ class IVD:
         self.net, self.embodiment, self.level = net.eval(), embodiment, level
         self.metrics = metrics or {}
         self._global = torch.tensor(net.config.actions)
+        self.device = torch.device("cpu")
+
+    def to(self, device) -> "IVD":
+        """Run the network on ``device``; :meth:`predict` still takes and returns numpy arrays."""
+        self.device = torch.device(device)
+        self.net.to(self.device)
+        return self
 
     @classmethod
     def load(cls, path: str | Path) -> "IVD":
@@ -110,8 +117,8 @@ class IVD:
     @torch.no_grad()
     def predict(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
         """Global primitive ids for transitions ``before -> after`` (uint8 ``(B, X, Y, 3)`` each)."""
-        x = normalize(np.stack([before, after], axis=1))
-        return self._global[self.net(x[:, :, 0], x[:, :, 1]).argmax(dim=1)].numpy()
+        x = normalize(torch.as_tensor(np.stack([before, after], axis=1)).to(self.device))  # uint8 over the bus
+        return self._global[self.net(x[:, :, 0], x[:, :, 1]).argmax(dim=1).cpu()].numpy()
 
 
 def load_ivds(path: str | Path) -> dict[int, IVD]:

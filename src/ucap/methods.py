@@ -293,8 +293,8 @@ def load_planner(path, inference: InferenceConfig):
 def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = False, oracle_planner: bool = False,
                  inference: InferenceConfig = InferenceConfig(), seed: int = 0) -> Method:
     """Exactly one method: ``planner`` + ``ivd`` (UCAP), ``oracle_planner`` + ``ivd``, ``policy`` (IL) or
-    ``expert``. ``ivd`` is one IVD directory or a list of them. The planner runs on ``inference.device``;
-    IVDs and policies stay on the CPU (small networks, batched over one step's envs)."""
+    ``expert``. ``ivd`` is one IVD directory or a list of them. Every network (planner, IVDs, policy) runs on
+    ``inference.device``; controllers still see numpy arrays."""
     from ucap.envs import get_level
 
     chosen = [m for m, v in (("planner", planner), ("expert", expert), ("oracle_planner", oracle_planner),
@@ -302,22 +302,23 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
     if len(chosen) != 1:
         raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --policy DIR "
                         "or --expert")
-    if policy:
-        from ucap.baselines import Policy
-        loaded = Policy.load(policy)
-        config = {"policy": str(policy), "variant": loaded.net.config.variant,
-                  "illegal_actions": "masked to the agent's legal actions"}
-        return Method("il-" + loaded.net.config.variant, lambda: PolicyController(loaded), config)
     if expert:
         return Method("expert", ExpertController, {})
+    device = resolve_device(inference.device)
+    if policy:
+        from ucap.baselines import Policy
+        loaded = Policy.load(policy).to(device)
+        config = {"policy": str(policy), "variant": loaded.net.config.variant,
+                  "illegal_actions": "masked to the agent's legal actions", "device": str(device)}
+        return Method("il-" + loaded.net.config.variant, lambda: PolicyController(loaded), config)
     if not ivd:
         raise UcapError("planning methods need --ivd DIR (see `ucap train ivd`)")
     from ucap.ivd import load_ivds
     paths = list(ivd) if isinstance(ivd, (list, tuple)) else [ivd]
     ivds = {}
     for path in paths:
-        ivds.update(load_ivds(path))
-    config = {"inference": inference.to_dict(),
+        ivds.update({agent: model.to(device) for agent, model in load_ivds(path).items()})
+    config = {"inference": inference.to_dict(), "device": str(device),
               "ivd": [str(p) for p in paths] if isinstance(ivd, (list, tuple)) else str(ivd)}
     if oracle_planner:
         name, source = "oracle-planner", oracle_frames()

@@ -27,11 +27,20 @@ if TYPE_CHECKING:
 
 
 def resolve_device(name: str) -> torch.device:
+    """``auto`` is cuda when a GPU is visible, else cpu; a GPU that is not there is one clear error."""
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise UcapError("--device cuda was requested but no CUDA GPU is available")
-    return torch.device(name)
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise UcapError(f"unknown device {name!r}; use auto, cpu, cuda or cuda:N") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            build = "a CPU build of torch" if torch.version.cuda is None else f"torch for CUDA {torch.version.cuda}"
+            raise UcapError(f"--device {name} was requested but no CUDA GPU is available ({build})")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise UcapError(f"--device {name}: only {torch.cuda.device_count()} CUDA GPU(s) are visible")
+    return device
 
 
 def cpu_has_fast_bf16() -> bool:

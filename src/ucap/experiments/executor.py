@@ -5,11 +5,18 @@ is submitted at once, and the next ones as soon as their inputs finish.
 Finished stages (``stage.json`` present) are skipped: that is the cache.
 
 * :class:`LocalExecutor` -- a pool of ``workers`` fresh processes (spawned, so
-  each has its own torch), each capped at ``cores // workers`` threads.
+  each has its own torch), each capped at ``cores // workers`` threads. On a
+  machine with several GPUs, worker ``k`` sees only GPU ``k mod count``
+  (``CUDA_VISIBLE_DEVICES``, set before its torch touches CUDA), so parallel
+  stages spread over the GPUs instead of all landing on the first.
 * :class:`RayExecutor` -- ``ray.remote`` tasks on the cluster at ``address``
   (``auto``, ``ray://host:10001``, or ``local`` for a runtime started here).
   Every node must see the output directory (a shared file system) and have
-  ucap installed. Install Ray with ``pip install 'ucap[ray]'``.
+  ucap installed. Install Ray with ``pip install 'ucap[ray]'``. A network
+  stage (one with a ``device``) asks Ray for one GPU when its device is cuda,
+  or ``auto`` on a cluster that has GPUs (:func:`gpus_for`); Ray then places
+  it on a GPU node and makes that GPU the task's ``cuda``. Data stages never
+  take a GPU.
 """
 
 from __future__ import annotations
@@ -25,11 +32,38 @@ from ucap.errors import UcapError
 from ucap.experiments.stages import Stage, closure, run_stage
 
 
+def visible_gpus() -> list[str]:
+    """This machine's GPUs as ``CUDA_VISIBLE_DEVICES`` names them (what a child process may be given)."""
+    import torch
+
+    count = torch.cuda.device_count()
+    listed = [d.strip() for d in os.environ.get("CUDA_VISIBLE_DEVICES", "").split(",") if d.strip()]
+    return listed[:count] if listed else [str(i) for i in range(count)]
+
+
+def gpu_of_worker(worker: int, gpus: list[str]) -> str | None:
+    """The GPU worker ``worker`` gets: ``gpus[worker mod count]``, or None (leave it be) with fewer than two."""
+    return gpus[worker % len(gpus)] if len(gpus) > 1 else None
+
+
+def _start_worker(counter, gpus: list[str]) -> None:
+    """First thing in each worker process, before any stage imports torch: take the next worker number's GPU."""
+    with counter.get_lock():
+        worker = counter.value
+        counter.value += 1
+    gpu = gpu_of_worker(worker, gpus)
+    if gpu is not None:
+        os.environ["CUDA_VISIBLE_DEVICES"] = gpu
+
+
 class LocalExecutor:
     def __init__(self, workers: int = 1, threads: int | None = None):
         self.workers = max(1, workers)
         self.threads = threads or max(1, (os.cpu_count() or 1) // self.workers)
-        self.pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+        self.gpus = visible_gpus() if self.workers > 1 else []  # one worker keeps every GPU (cuda:N works)
+        context = multiprocessing.get_context("spawn")
+        self.pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker,
+                                        initargs=(context.Value("i", 0), self.gpus))
 
     def submit(self, stage: Stage, root: Path):
         return self.pool.submit(run_stage, stage.kind, stage.config,
@@ -61,11 +95,13 @@ class RayExecutor:
             else:
                 ray.init(address=address, log_to_driver=False)
         self.threads = threads
+        self.cluster_gpus = ray.cluster_resources().get("GPU", 0)
         self.task = ray.remote(num_cpus=threads)(run_stage)
 
     def submit(self, stage: Stage, root: Path):
-        return self.task.remote(stage.kind, stage.config, {k: str(v.path(root)) for k, v in stage.inputs.items()},
-                                str(stage.path(root)), self.threads)
+        task = self.task.options(num_gpus=gpus_for(stage, self.cluster_gpus))
+        return task.remote(stage.kind, stage.config, {k: str(v.path(root)) for k, v in stage.inputs.items()},
+                           str(stage.path(root)), self.threads)
 
     def wait_any(self, futures: list):
         done, _ = self.ray.wait(futures, num_returns=1)
@@ -76,6 +112,21 @@ class RayExecutor:
 
     def close(self) -> None:
         pass
+
+
+def gpus_for(stage: Stage, cluster_gpus: float) -> int:
+    """GPUs a Ray task of ``stage`` asks for: one for a network stage on cuda, or on ``auto`` when the
+    cluster has GPUs (``auto`` means cuda wherever one is, and the driver cannot see the nodes' devices
+    otherwise); none for ``cpu`` and for stages without a device (datasets)."""
+    device = stage.config.get("device")
+    if device in (None, "cpu"):
+        return 0
+    if device == "auto":
+        return 1 if cluster_gpus else 0
+    if not cluster_gpus:
+        raise UcapError(f"stage {stage.label or stage.kind} asks for --device {device}, but the Ray cluster has "
+                        "no GPU (use --device auto or cpu)")
+    return 1
 
 
 def make_executor(ray: str | None = None, workers: int = 1):

@@ -18,54 +18,51 @@ OOD_AGENTS = [get_embodiment(a).name for a in OUT_OF_DISTRIBUTION]
 ALL_AGENTS = [get_embodiment(a).name for a in PAPER_AGENTS]
 
 
-def _recipe(inference) -> dict:
-    """The inference settings that make an evaluation's result: not the device, so a stage evaluated on one
-    machine is reused on another (where it runs is the executing machine's choice)."""
-    recipe = inference.to_dict()
-    del recipe["device"]
-    return recipe
-
-
 class Builder:
     """Stage factory for one level and preset. Every stage reads the datasets of one ``data`` stage
-    (generated with all cores: everything else waits for it)."""
+    (generated with all cores: everything else waits for it). Every network stage runs on ``device``
+    (``--device`` of ``ucap reproduce``), which is not part of any key."""
 
     def __init__(self, level: str, preset: ReproducePreset, device: str = "auto"):
         self.level, self.preset, self.device = level, preset, device
         self.data = Stage("data", {"preset": preset.data, "level": level, "seed": 0}, label=f"data ({preset.data})")
 
     def _train(self, fields: dict, seed: int) -> dict:
-        return {**fields, "seed": seed, "device": self.device}
+        return {**fields, "seed": seed}
 
     def ivd(self, agent: str) -> Stage:  # one IVD per agent, shared by every seed
-        return Stage("ivd", {"level": self.level, "agent": agent, "train": self._train(self.preset.ivd, 0)},
-                     {"data": self.data}, label=f"ivd {agent}")
+        return Stage("ivd", {"level": self.level, "agent": agent, "train": self._train(self.preset.ivd, 0),
+                             "device": self.device}, {"data": self.data}, label=f"ivd {agent}")
 
     def planner(self, seed: int, dataset: str = "pooled-train", val: str = "pooled-val",
                 conditioning: str = "action-space") -> Stage:
         train = self._train({**self.preset.planner, "conditioning": conditioning}, seed)
-        return Stage("planner", {"level": self.level, "dataset": dataset, "val": val, "train": train},
+        return Stage("planner", {"level": self.level, "dataset": dataset, "val": val, "train": train,
+                                 "device": self.device},
                      {"data": self.data}, label=f"planner {conditioning} on {dataset} (seed {seed})")
 
     def il(self, seed: int, variant: str, dataset: str = "pooled-train", val: str = "pooled-val",
            agent: str | None = None) -> Stage:
         train = self._train({**self.preset.il, "variant": variant, "agent": agent}, seed)
-        return Stage("il", {"level": self.level, "dataset": dataset, "val": val, "train": train},
+        return Stage("il", {"level": self.level, "dataset": dataset, "val": val, "train": train,
+                            "device": self.device},
                      {"data": self.data}, label=f"il-{variant} on {dataset} (seed {seed})")
 
     def finetune(self, model: Stage, kind: str, agent: str) -> Stage:
         return Stage("finetune", {"level": self.level, "model": kind, "agent": agent,
-                                  "steps": self.preset.finetune_steps},
+                                  "steps": self.preset.finetune_steps, "device": self.device},
                      {"model": model, "data": self.data}, label=f"finetune {model.label} on {agent}")
 
     def evaluate(self, model: Stage, agents: list[str], sampler: str | None = None, nfe: int | None = None,
                  examples: bool = False) -> Stage:
         ucap = model.kind == "planner" or model.config.get("model") == "planner"
         config = {"level": self.level, "agents": agents, "episodes": self.preset.episodes,
-                  "method": "ucap" if ucap else "il"}
+                  "method": "ucap" if ucap else "il", "device": self.device}
         inputs = {"model": model}
         if ucap:
             inference = replace(self.preset.inference, sampler=sampler, nfe=nfe) if sampler else self.preset.inference
-            config.update(inference=_recipe(inference), examples=examples)
+            settings = inference.to_dict()
+            del settings["device"]  # the stage's own device says where it runs
+            config.update(inference=settings, examples=examples)
             inputs.update({f"ivd:{a}": self.ivd(a) for a in agents}, data=self.data)
         return Stage("evaluate", config, inputs, label=f"evaluate {model.label} on {', '.join(agents)}")

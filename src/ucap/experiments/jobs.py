@@ -3,11 +3,20 @@
 Each job is ``job(config, inputs, out) -> result`` with ``inputs`` the stage
 directories of its input stages. Datasets live in the ``data`` stage as
 ``<data>/<level>/<name>.zarr`` (:func:`ucap.data.presets.build_preset`).
+
+A network stage's config has a ``device`` (where it runs, not part of its
+key). Each job builds its configs with the same function that gives its
+:data:`RECIPES` entry (the fully resolved configs its key hashes), and
+:data:`CODE` lists the source files whose code makes its result; see
+:mod:`ucap.experiments.stages` for the key rule.
 """
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
+
+from ucap.errors import UcapError
 
 
 def _dataset(inputs: dict[str, Path], level: str, name: str) -> str:
@@ -15,6 +24,98 @@ def _dataset(inputs: dict[str, Path], level: str, name: str) -> str:
 
     return str(dataset_path(inputs["data"], level, name))
 
+
+def _device(config: dict) -> str:
+    return config.get("device", "auto")
+
+
+# --- the configs each job builds (shared by the job and its recipe) ----------------------------
+
+def _data_recipe(config: dict, inputs: dict, out: Path) -> dict:
+    """Every dataset the preset builds, each :class:`GenerationConfig` resolved, and the preset's sizes."""
+    from ucap.data.presets import preset_jobs, preset_sizes
+
+    jobs = preset_jobs(config["preset"], config["level"], seed=config["seed"])
+    return {**config, "sizes": asdict(preset_sizes(config["preset"], config["level"])),
+            "datasets": {stem: job.to_dict() for stem, job in jobs.items()}}
+
+
+def _ivd_config(config: dict, inputs: dict, out: Path):
+    from ucap.ivd import IVDTrainConfig
+
+    level, agent = config["level"], config["agent"]
+    return IVDTrainConfig(data=_dataset(inputs, level, f"{agent}-train"), val_data=_dataset(inputs, level, f"{agent}-val"),
+                          out=str(out), agent=agent, **config["train"], device=_device(config))
+
+
+def _planner_config(config: dict, inputs: dict, out: Path):
+    from ucap.planner.train import TrainConfig, apply_preset
+
+    level, train = config["level"], config["train"]
+    extra = {"examples": _dataset(inputs, level, "examples")} if train.get("conditioning") == "example" else {}
+    cfg = TrainConfig(data=_dataset(inputs, level, config["dataset"]), val_data=_dataset(inputs, level, config["val"]),
+                      out=str(out), **train, **extra, device=_device(config))
+    return apply_preset(cfg, set(train) | {"device"})
+
+
+def _il_config(config: dict, inputs: dict, out: Path):
+    from ucap.baselines import ILTrainConfig
+
+    level = config["level"]
+    return ILTrainConfig(data=_dataset(inputs, level, config["dataset"]), val_data=_dataset(inputs, level, config["val"]),
+                         out=str(out), **config["train"], device=_device(config))
+
+
+def _inference(config: dict):
+    from ucap.methods import InferenceConfig
+
+    return InferenceConfig(**config.get("inference", {}), device=_device(config))
+
+
+def _evaluate_recipe(config: dict, inputs: dict, out: Path) -> dict:
+    return {**config, "inference": _inference(config).to_dict()} if config["method"] == "ucap" else dict(config)
+
+
+#: ``kind -> recipe(config, inputs, out)``: what a stage's key hashes besides its code and its inputs' keys.
+#: A finetuning run's training config is its source model's (that stage's key) with the steps and agent here.
+RECIPES = {
+    "data": _data_recipe,
+    "ivd": lambda config, inputs, out: _ivd_config(config, inputs, out).to_dict(),
+    "planner": lambda config, inputs, out: _planner_config(config, inputs, out).to_dict(),
+    "il": lambda config, inputs, out: _il_config(config, inputs, out).to_dict(),
+    "finetune": lambda config, inputs, out: dict(config),
+    "evaluate": _evaluate_recipe,
+}
+
+# --- the code each kind runs (files and folders under src/ucap) --------------------------------
+
+_BASE = ("embodiments.py", "grid.py")
+_TRAINING = (*_BASE, "training.py", "data/store.py", "data/windows.py")
+_EVALUATION = (*_BASE, "evaluate.py", "methods.py", "plans.py", "envs/", "expert.py", "data/seeds.py")
+_MODEL = {"ivd": (*_TRAINING, "ivd.py"), "planner": (*_TRAINING, "planner/", "text.py"),
+          "il": (*_TRAINING, "baselines.py", "text.py")}
+#: The source files whose code makes each kind of stage's result (a change to one rebuilds those stages).
+CODE = {
+    "data": (*_BASE, "envs/", "expert.py", "data/generate.py", "data/seeds.py", "data/store.py",
+             "data/examples.py", "data/presets.py"),
+    **_MODEL,
+    "finetune planner": ("finetune.py", *_MODEL["planner"]),
+    "finetune il": ("finetune.py", *_MODEL["il"]),
+    "evaluate ucap": (*_EVALUATION, "planner/", "ivd.py", "text.py", "training.py"),
+    "evaluate il": (*_EVALUATION, "baselines.py", "text.py", "training.py"),
+}
+
+
+def code_of(kind: str, config: dict) -> tuple[str, ...]:
+    """:data:`CODE` of a stage: finetuning and evaluation run the code of the model kind they read."""
+    variant = {"finetune": config.get("model"), "evaluate": config.get("method")}.get(kind)
+    name = f"{kind} {variant}" if variant else kind
+    if name not in CODE:
+        raise UcapError(f"no code is known for a {name} stage (ucap.experiments.jobs.CODE)")
+    return CODE[name]
+
+
+# --- the jobs ------------------------------------------------------------------------------------
 
 def data(config: dict, inputs: dict, out: Path) -> dict:
     from ucap.data.presets import build_preset
@@ -24,34 +125,23 @@ def data(config: dict, inputs: dict, out: Path) -> dict:
 
 
 def ivd(config: dict, inputs: dict, out: Path) -> dict:
-    from ucap.ivd import IVD, IVDTrainConfig, train_ivd
+    from ucap.ivd import IVD, train_ivd
 
-    level, agent = config["level"], config["agent"]
-    cfg = IVDTrainConfig(data=_dataset(inputs, level, f"{agent}-train"), val_data=_dataset(inputs, level, f"{agent}-val"),
-                         out=str(out), agent=agent, **config["train"])
-    path = train_ivd(cfg, agent, resume=True, progress=False)
+    path = train_ivd(_ivd_config(config, inputs, out), config["agent"], resume=True, progress=False)
     return {"val_accuracy": IVD.load(path).metrics.get("val_accuracy")}
 
 
 def planner(config: dict, inputs: dict, out: Path) -> dict:
-    from ucap.planner.train import TrainConfig, apply_preset, train_planner
+    from ucap.planner.train import train_planner
 
-    level = config["level"]
-    extra = {"examples": _dataset(inputs, level, "examples")} if config["train"].get(
-        "conditioning") == "example" else {}
-    cfg = TrainConfig(data=_dataset(inputs, level, config["dataset"]), val_data=_dataset(inputs, level, config["val"]),
-                      out=str(out), **config["train"], **extra)
-    train_planner(apply_preset(cfg, set(config["train"])), resume=True, progress=False)
+    train_planner(_planner_config(config, inputs, out), resume=True, progress=False)
     return {}
 
 
 def il(config: dict, inputs: dict, out: Path) -> dict:
-    from ucap.baselines import ILTrainConfig, train_il
+    from ucap.baselines import train_il
 
-    level = config["level"]
-    cfg = ILTrainConfig(data=_dataset(inputs, level, config["dataset"]), val_data=_dataset(inputs, level, config["val"]),
-                        out=str(out), **config["train"])
-    train_il(cfg, resume=True, progress=False)
+    train_il(_il_config(config, inputs, out), resume=True, progress=False)
     return {}
 
 
@@ -60,23 +150,23 @@ def finetune(config: dict, inputs: dict, out: Path) -> dict:
 
     agent = config["agent"]
     run(config["model"], inputs["model"], _dataset(inputs, config["level"], f"{agent}-train"), agent, out / "run",
-        steps=config["steps"], progress=False)
+        steps=config["steps"], progress=False, device=_device(config))
     return {}
 
 
 def evaluate(config: dict, inputs: dict, out: Path) -> dict:
     """Evaluate the ``model`` input (a planner with ``ivd:<agent>`` inputs, or an IL policy)."""
     from ucap.evaluate import evaluate as run, write_report
-    from ucap.methods import InferenceConfig, build_method
+    from ucap.methods import build_method
 
     model = inputs["model"] / "run" if (inputs["model"] / "run").exists() else inputs["model"]
     ivds = [path for name, path in sorted(inputs.items()) if name.startswith("ivd:")]
     if config["method"] == "ucap":
         examples = str(inputs["data"] / config["level"] / "examples.zarr") if config["examples"] else None
-        inference = InferenceConfig(**config["inference"]).with_overrides(examples=examples)
+        inference = _inference(config).with_overrides(examples=examples)
         method = build_method(config["level"], planner=model, ivd=ivds, inference=inference)
     else:
-        method = build_method(config["level"], policy=model)
+        method = build_method(config["level"], policy=model, inference=_inference(config))  # on its device
     report = run(config["level"], config["agents"], method.make, method.name, episodes=config["episodes"],
                  config={**method.config, "stage": str(out)})
     write_report(report, out / "report.json")

@@ -44,6 +44,9 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
     level = get_level(level).name
     scale = get_preset(preset).with_overrides(**{**(overrides or {}), **({"episodes": episodes} if episodes else {})})
     check_preset(scale)
+    if not ray:  # local stages run on this machine's devices: a missing GPU fails before any stage
+        from ucap.training import resolve_device
+        resolve_device(device)
     seeds = seeds or scale.seeds
     builder = Builder(level, scale, device=device)
     out = Path(out)

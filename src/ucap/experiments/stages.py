@@ -2,14 +2,38 @@
 
 A :class:`Stage` is one unit of work (build the datasets, train one IVD, train
 one planner, evaluate one model...) described by its ``kind``, a JSON-able
-``config`` and the stages it reads (``inputs``). Its **key** is a hash of
-all three, the inputs by *their* keys, so it names the exact recipe of its
-result. A stage lives in ``ROOT/stages/<kind>-<key>/`` and is done when that
-directory holds ``stage.json``, written last. Hence:
+``config`` (what its job reads) and the stages it reads (``inputs``). A stage
+lives in ``ROOT/stages/<kind>-<key>/`` and is done when that directory holds
+``stage.json``, written last.
+
+**The key** names the exact recipe of a stage's result. It hashes:
+
+* the **fully resolved configs** its job builds (:data:`ucap.experiments.jobs.RECIPES`):
+  the ``TrainConfig`` after ``apply_preset``, the ``IVDTrainConfig``, the
+  ``ILTrainConfig``, the ``InferenceConfig``, every ``GenerationConfig`` and
+  the dataset sizes of a data stage, with every default filled in, so editing
+  a default rebuilds the stages it reaches; paths are placeholders
+  (``<data>/goto/pooled-train.zarr``, ``<out>``);
+* a **code fingerprint**: the package version and a hash of the source files
+  the kind runs (:data:`ucap.experiments.jobs.CODE`), so editing the trainer
+  rebuilds the trained models and not the datasets;
+* the keys of its inputs.
+
+**The rule for settings**: a setting enters the key when it changes what the
+stage computes, and stays out when it only says where the stage runs or how
+much it reports (:data:`RUNTIME`: ``device``, ``log_every``, ``workers``). A
+CPU and a GPU run the same computation, up to floating-point rounding, so
+``auto``, ``cpu`` and ``cuda`` (or another machine) reuse the same stages; a
+device would enter the key of a stage whose output it changed otherwise, and
+none does today. ``precision`` is in the key as requested (``auto`` too, which
+picks bf16 or fp32 per machine as ``auto`` picks the device); ``val_every``
+and ``ckpt_every`` are, since they decide which weights ``best.pt`` keeps.
+The JSON is dumped with sorted keys and no absolute path, so a key is the
+same in every process and on every machine. Hence:
 
 * running a pipeline again reuses every finished stage;
-* changing one setting changes that stage's key and the keys of everything
-  downstream of it, which are rebuilt; nothing else is;
+* changing one setting or one module changes the keys of the stages it reaches
+  and of everything downstream of them, which are rebuilt; nothing else is;
 * a stage whose inputs changed is never reused, because its key changed.
 
 An interrupted stage has no ``stage.json``: training stages resume from their
@@ -24,9 +48,67 @@ import os
 import shutil
 import time
 from dataclasses import dataclass, field
+from functools import cached_property, lru_cache
 from pathlib import Path
 
+import ucap
 from ucap.errors import UcapError
+from ucap.experiments.jobs import RECIPES, code_of
+
+#: Settings that do not change a stage's result: never part of a key.
+RUNTIME = frozenset({"device", "log_every", "workers"})
+#: Recipe fields that hold paths (written with forward slashes, whatever the OS).
+PATHS = frozenset({"data", "val_data", "out", "examples"})
+PACKAGE = Path(ucap.__file__).parent
+
+
+@lru_cache(maxsize=None)
+def source_digest(relative: str) -> str:
+    """sha256 of one source file under the package (line endings normalised: the same on every OS)."""
+    return hashlib.sha256((PACKAGE / relative).read_bytes().replace(b"\r\n", b"\n")).hexdigest()
+
+
+@lru_cache(maxsize=None)
+def source_files(entries: tuple[str, ...]) -> tuple[str, ...]:
+    """The ``.py`` files of ``entries`` (files, or folders ending in ``/``), sorted, relative to the package."""
+    files = set()
+    for entry in entries:
+        if entry.endswith("/"):
+            files.update(p.relative_to(PACKAGE).as_posix() for p in (PACKAGE / entry).rglob("*.py"))
+        elif (PACKAGE / entry).is_file():
+            files.add(entry)
+        else:
+            raise UcapError(f"the code of a stage kind names {entry}, which is not in the ucap package")
+    return tuple(sorted(files))
+
+
+def code_fingerprint(entries: tuple[str, ...]) -> str:
+    """The package version and the content of the source files ``entries`` name."""
+    digest = hashlib.sha256(ucap.__version__.encode())
+    for name in source_files(tuple(entries)):
+        digest.update(f"{name}:{source_digest(name)}\n".encode())
+    return digest.hexdigest()[:16]
+
+
+def _result_settings(value):
+    """``value`` without the :data:`RUNTIME` settings, at any depth, and with portable paths."""
+    if isinstance(value, dict):
+        return {k: (Path(v).as_posix() if k in PATHS and isinstance(v, str) else _result_settings(v))
+                for k, v in value.items() if k not in RUNTIME}
+    if isinstance(value, (list, tuple)):
+        return [_result_settings(v) for v in value]
+    return value
+
+
+def recipe(kind: str, config: dict, inputs) -> dict:
+    """The resolved configs a stage's job builds, minus :data:`RUNTIME`, with placeholder paths."""
+    if kind not in RECIPES:
+        raise UcapError(f"unknown stage kind {kind!r}")
+    try:
+        resolved = RECIPES[kind](config, {name: Path(f"<{name}>") for name in inputs}, Path("<out>"))
+    except (KeyError, TypeError) as error:
+        raise UcapError(f"the config of a {kind} stage does not resolve ({type(error).__name__}: {error})") from None
+    return _result_settings(resolved)
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,11 +118,13 @@ class Stage:
     inputs: dict[str, "Stage"] = field(default_factory=dict)
     label: str = ""  # for progress messages only (not part of the key)
 
-    @property
+    @cached_property
     def key(self) -> str:
-        recipe = {"kind": self.kind, "config": self.config,
-                  "inputs": {name: stage.key for name, stage in sorted(self.inputs.items())}}
-        return hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
+        """See the module docstring (computed once: a stage's config and inputs do not change)."""
+        content = {"kind": self.kind, "recipe": recipe(self.kind, self.config, self.inputs),
+                   "code": code_fingerprint(code_of(self.kind, self.config)),
+                   "inputs": {name: stage.key for name, stage in sorted(self.inputs.items())}}
+        return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 
     def path(self, root: str | Path) -> Path:
         return Path(root) / "stages" / f"{self.kind}-{self.key}"
