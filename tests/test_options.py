@@ -131,4 +131,4 @@ def test_finetune_has_a_device_and_a_missing_gpu_is_one_line(monkeypatch, capsys
     code = main(["finetune", "il", "--from", "nowhere", "--data", "d.zarr", "--agent", "wsad", "--out", "o",
                  "--device", "cuda"])
     lines = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(lines) == 1 and "--device cuda was requested but no CUDA GPU is available" in lines[0]
+    assert code == 1 and len(lines) == 1 and "--device cuda was requested but no CUDA GPU is available" in lines[0]
