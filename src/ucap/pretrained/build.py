@@ -1,0 +1,93 @@
+"""Build a pretrained set: train it through the ``quick`` reproduction stages, then ship its weights.
+
+The models are the stages ``ucap reproduce table1 --preset quick`` trains
+(:class:`ucap.experiments.graph.Builder`), so the same ``--work`` directory is
+that pipeline's stage cache both ways: the data, the pooled action-space
+planner (seed 0), one IVD per paper agent and the IL-CA-Union policy (seed 0).
+Each run's ``best.pt`` is then cut to what inference reads (the EMA weights
+and the metadata, no optimiser state) in fp16, and the manifest records every
+file's SHA-256 and the stages it came from.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+import torch
+
+from ucap.errors import UcapError
+from ucap.pretrained import MANIFEST, sha256
+from ucap.training import load_checkpoint
+
+#: The checkpoint format of each part of a set.
+FORMATS = {"planner": "ucap-planner", "ivd": "ucap-ivd", "policy": "ucap-il"}
+LIMIT = 10_000_000  # bytes: what a set may add to the package
+DTYPE = torch.float16  # not bf16: fp16 keeps 3 more mantissa bits, and numpy (the text vectors) reads it
+
+
+def stages(level: str, preset: str = "quick") -> dict:
+    """The stages a set needs, by the file each one becomes."""
+    from ucap.experiments.graph import ALL_AGENTS, Builder
+    from ucap.experiments.presets import get_preset
+
+    builder = Builder(level, get_preset(preset))
+    return {"planner/best.pt": builder.planner(0), "policy/best.pt": builder.il(0, "union"),
+            **{f"ivd/{agent}/best.pt": builder.ivd(agent) for agent in ALL_AGENTS}}
+
+
+def half(tensors: dict) -> dict:
+    """Floating tensors to fp16 (integer buffers as they are); a value fp16 cannot hold is an error."""
+    out = {}
+    for key, t in tensors.items():
+        if t.is_floating_point():
+            t = t.to(DTYPE)
+            if not torch.isfinite(t).all():
+                raise UcapError(f"{key} does not fit in fp16")
+        out[key] = t
+    return out
+
+
+def convert(source: Path, target: Path, kind: str) -> None:
+    """A run's ``best.pt`` -> the shipped file: the same payload (so the loaders read it unchanged) in fp16."""
+    ckpt = load_checkpoint(source, FORMATS[kind])
+    ckpt["ema"] = half(ckpt["ema"])
+    if "text" in ckpt:
+        ckpt["text"] = ckpt["text"].to(DTYPE)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(ckpt, target)
+
+
+def build(level: str, out: str | Path, work: str | Path, preset: str = "quick", workers: int = 2,
+          report=print) -> Path:
+    """Train (or reuse from ``work``) the stages of the set, convert them into ``out``; the manifest."""
+    from ucap.envs import get_level
+    from ucap.experiments.executor import make_executor, run_pipeline
+
+    level = get_level(level).name
+    out, work = Path(out), Path(work)
+    parts = stages(level, preset)
+    started = time.perf_counter()
+    run_pipeline(list(parts.values()), work, make_executor(None, workers), report=report)
+    trained = time.perf_counter() - started
+    if out.exists():
+        shutil.rmtree(out)
+    files = {}
+    for file, stage in parts.items():
+        kind = file.split("/")[0]
+        convert(stage.path(work) / "best.pt", out / file, kind)
+        files[file] = {"sha256": sha256(out / file), "bytes": (out / file).stat().st_size,
+                       "stage": f"{stage.kind}-{stage.key}"}
+    record = {"name": level, "level": level, "preset": preset, "dtype": str(DTYPE).replace("torch.", ""),
+              "built": time.strftime("%Y-%m-%d %H:%M:%S"), "train_seconds": round(trained),
+              "total_bytes": sum(f["bytes"] for f in files.values()),
+              "command": f"python -m ucap.pretrained build --level {level} --preset {preset} --out {out} "
+                         f"--work {work} --workers {workers}",
+              "files": files}
+    if record["total_bytes"] > LIMIT:
+        raise UcapError(f"the set is {record['total_bytes'] / 1e6:.1f} MB, over the {LIMIT / 1e6:.0f} MB a package ships")
+    (out / MANIFEST).write_text(json.dumps(record, indent=2) + "\n")
+    report(f"{len(files)} files, {record['total_bytes'] / 1e6:.2f} MB in {out}")
+    return out / MANIFEST
