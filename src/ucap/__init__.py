@@ -2,6 +2,8 @@
 
 Importing ucap registers its gymnasium environments under the ``ucap/``
 namespace (``gymnasium.make("ucap/GoToDistractor-v0", agent="dir8")``).
+``ucap.load_agent`` (:mod:`ucap.agent`) is imported on first use, so
+``import ucap`` does not import torch.
 """
 
 from importlib.metadata import PackageNotFoundError, version
@@ -27,6 +29,15 @@ __all__ = [
     "all_embodiments",
     "get_embodiment",
     "get_level",
+    "load_agent",
     "make_env",
     "register_embodiment",
 ]
+
+
+def __getattr__(name: str):
+    if name == "load_agent":  # lazily: it needs torch
+        from ucap.agent import load_agent
+
+        return load_agent
+    raise AttributeError(f"module 'ucap' has no attribute {name!r}")

@@ -34,6 +34,7 @@ from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
 from ucap.errors import UcapError
 from ucap.grid import agent_pose, normalize
 from ucap.options import option
+from ucap.pretrained import resolve
 from ucap.text import ENCODER_HELP, MissionTable
 from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
 
@@ -129,7 +130,8 @@ class Policy:
 
     @classmethod
     def load(cls, path: str | Path) -> "Policy":
-        path = Path(path)
+        """From a run directory (its ``best.pt``), a checkpoint file or ``pretrained:<name>``."""
+        path = Path(resolve(path, "policy"))
         ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path, CHECKPOINT_FORMAT)
         net = PolicyNet(PolicyConfig.from_dict(json.loads(ckpt["policy_config"])))
         load_weights(net, ckpt["ema"], path, "policy config")

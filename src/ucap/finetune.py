@@ -17,10 +17,11 @@ from pathlib import Path
 
 from ucap.embodiments import get_embodiment
 from ucap.errors import UcapError
+from ucap.pretrained import resolve
 from ucap.training import load_checkpoint
 
-def _best(path: str | Path) -> Path:
-    path = Path(path)
+def _best(path: str | Path, kind: str) -> Path:
+    path = Path(resolve(path, kind))  # pretrained:<name> too
     return path / "best.pt" if path.is_dir() else path
 
 
@@ -37,7 +38,7 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
         raise UcapError(f"{data} has no episodes of agent {emb.name!r}; finetune on the agent's own dataset")
     if kind == "il":
         from ucap.baselines import CHECKPOINT_FORMAT, ILTrainConfig, train_il
-        init = load_checkpoint(_best(source), CHECKPOINT_FORMAT)
+        init = load_checkpoint(_best(source, "policy"), CHECKPOINT_FORMAT)
         saved = json.loads(init["train_config"])
         if saved["variant"] == "sa" and saved.get("agent") not in (None, emb.name):
             raise UcapError("an sa policy has its own agent's action space: finetune a union or heads policy")
@@ -50,7 +51,7 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
         from ucap.planner.train import TrainConfig, train_planner
         if set(open_dataset(data).agents.tolist()) != {emb.id}:
             raise UcapError(f"finetune the planner on {emb.name}'s own dataset (this one has other agents too)")
-        init = load_checkpoint(_best(source), CHECKPOINT_FORMAT)
+        init = load_checkpoint(_best(source, "planner"), CHECKPOINT_FORMAT)
         saved = saved_train_config(init)
         keep = {f.name for f in fields(TrainConfig)} - {"data", "out", "steps", "val_data", "warmup"}
         config = TrainConfig(**{k: v for k, v in saved.items() if k in keep}, data=str(data), out=str(out),

@@ -31,6 +31,7 @@ from ucap.embodiments import Embodiment, get_embodiment
 from ucap.errors import UcapError
 from ucap.grid import agent_pose_normalized, normalize
 from ucap.options import option
+from ucap.pretrained import resolve
 from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
 
 CHECKPOINT_FORMAT = "ucap-ivd"
@@ -115,8 +116,8 @@ class IVD:
 
 
 def load_ivds(path: str | Path) -> dict[int, IVD]:
-    """IVDs by agent id: ``path`` is one IVD run, or a directory of per-agent runs."""
-    path = Path(path)
+    """IVDs by agent id: ``path`` is one IVD run, a directory of per-agent runs or ``pretrained:<name>``."""
+    path = Path(resolve(path, "ivd"))
     if (path / "best.pt").exists() or path.is_file():
         ivd = IVD.load(path)
         return {ivd.embodiment.id: ivd}

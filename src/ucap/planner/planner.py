@@ -18,6 +18,7 @@ from ucap.planner.checkpoint import load_checkpoint, saved_planner_config, saved
 from ucap.planner.conditioning import Conditioner, load_examples
 from ucap.planner.edm import sample
 from ucap.planner.model import PlannerConfig, build_denoiser, get_codec
+from ucap.pretrained import resolve
 from ucap.text import MissionTable
 from ucap.training import autocast_dtype, load_weights
 
@@ -33,8 +34,8 @@ class Planner:
     @classmethod
     def load(cls, path: str | Path, examples: str | None = None, device: str = "cpu",
              precision: str = "auto") -> "Planner":
-        """From a run directory (its ``best.pt``) or a checkpoint file."""
-        path = Path(path)
+        """From a run directory (its ``best.pt``), a checkpoint file or ``pretrained:<name>``."""
+        path = Path(resolve(path, "planner"))
         ckpt = load_checkpoint(path / "best.pt" if path.is_dir() else path)
         config = saved_planner_config(ckpt)
         denoiser = load_weights(build_denoiser(config), ckpt["ema"], path, "planner config")

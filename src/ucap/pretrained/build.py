@@ -60,34 +60,45 @@ def convert(source: Path, target: Path, kind: str) -> None:
     torch.save(ckpt, target)
 
 
+def write_set(runs: dict[str, Path], out: str | Path, **record) -> Path:
+    """Convert each run (shipped file -> its run directory) into ``out`` and write the manifest, with
+    ``record`` (how the set was built) in it; the manifest's path."""
+    out = Path(out)
+    if out.exists():
+        shutil.rmtree(out)
+    files = {}
+    for file, run in runs.items():
+        convert(Path(run) / "best.pt", out / file, file.split("/")[0])
+        files[file] = {"sha256": sha256(out / file), "bytes": (out / file).stat().st_size}
+    total = sum(f["bytes"] for f in files.values())
+    if total > LIMIT:
+        raise UcapError(f"the set is {total / 1e6:.1f} MB, over the {LIMIT / 1e6:.0f} MB a package ships")
+    manifest = {"name": out.name, **record, "dtype": str(DTYPE).replace("torch.", ""), "total_bytes": total,
+                "files": files}
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return out / MANIFEST
+
+
 def build(level: str, out: str | Path, work: str | Path, preset: str = "quick", workers: int = 2,
           report=print) -> Path:
-    """Train (or reuse from ``work``) the stages of the set, convert them into ``out``; the manifest."""
+    """Train (or reuse from ``work``) the stages of the set, convert them into ``out``; the manifest's path."""
     from ucap.envs import get_level
     from ucap.experiments.executor import make_executor, run_pipeline
 
     level = get_level(level).name
-    out, work = Path(out), Path(work)
     parts = stages(level, preset)
-    started = time.perf_counter()
     run_pipeline(list(parts.values()), work, make_executor(None, workers), report=report)
-    trained = time.perf_counter() - started
-    if out.exists():
-        shutil.rmtree(out)
-    files = {}
-    for file, stage in parts.items():
-        kind = file.split("/")[0]
-        convert(stage.path(work) / "best.pt", out / file, kind)
-        files[file] = {"sha256": sha256(out / file), "bytes": (out / file).stat().st_size,
-                       "stage": f"{stage.kind}-{stage.key}"}
-    record = {"name": level, "level": level, "preset": preset, "dtype": str(DTYPE).replace("torch.", ""),
-              "built": time.strftime("%Y-%m-%d %H:%M:%S"), "train_seconds": round(trained),
-              "total_bytes": sum(f["bytes"] for f in files.values()),
-              "command": f"python -m ucap.pretrained build --level {level} --preset {preset} --out {out} "
-                         f"--work {work} --workers {workers}",
-              "files": files}
-    if record["total_bytes"] > LIMIT:
-        raise UcapError(f"the set is {record['total_bytes'] / 1e6:.1f} MB, over the {LIMIT / 1e6:.0f} MB a package ships")
-    (out / MANIFEST).write_text(json.dumps(record, indent=2) + "\n")
-    report(f"{len(files)} files, {record['total_bytes'] / 1e6:.2f} MB in {out}")
-    return out / MANIFEST
+    data = next(iter(parts.values())).inputs["data"]
+
+    def origin(stage) -> dict:  # which cached stage a file came from, and what it cost
+        seconds = json.loads((stage.path(work) / "stage.json").read_text())["seconds"]
+        return {"stage": f"{stage.kind}-{stage.key}", "seconds": round(seconds)}
+
+    manifest = write_set(
+        {file: stage.path(work) for file, stage in parts.items()}, out, level=level, preset=preset,
+        built=time.strftime("%Y-%m-%d %H:%M:%S"),
+        stages={"data": origin(data), **{file: origin(stage) for file, stage in parts.items()}},
+        command=f"python -m ucap.pretrained build --level {level} --preset {preset} --out {out} --work {work} "
+                f"--workers {workers}")
+    report(f"{len(parts)} files, {json.loads(manifest.read_text())['total_bytes'] / 1e6:.2f} MB in {out}")
+    return manifest
