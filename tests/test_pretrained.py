@@ -5,7 +5,6 @@ import subprocess
 import sys
 
 import gymnasium
-import numpy as np
 import pytest
 import torch
 

@@ -77,7 +77,7 @@ class Agent:
 
 def _level_of(planner) -> str:
     """The level a planner was trained on (from its manifest or checkpoint), so callers need not say it."""
-    from ucap.pretrained import is_pretrained, manifest, PREFIX
+    from ucap.pretrained import PREFIX, is_pretrained, manifest
 
     if is_pretrained(planner):
         return manifest(planner[len(PREFIX):])["level"]
