@@ -434,9 +434,10 @@ def _add_inference_options(p, exclude: tuple[str, ...] = ()) -> None:
 
 
 def _add_method_options(p) -> None:
-    p.add_argument("--planner", help="planner run directory (UCAP)")
-    p.add_argument("--ivd", help="IVD directory (from `ucap train ivd --agent all`)")
-    p.add_argument("--policy", help="imitation-learning policy run directory (from `ucap train il`)")
+    p.add_argument("--planner", help="planner run directory (UCAP), or pretrained:goto-distractor")
+    p.add_argument("--ivd", help="IVD directory (from `ucap train ivd --agent all`), or pretrained:goto-distractor")
+    p.add_argument("--policy", help="imitation-learning policy run directory (from `ucap train il`), or "
+                                    "pretrained:goto-distractor")
     p.add_argument("--expert", action="store_true", help="the shortest-path expert")
     p.add_argument("--oracle-planner", action="store_true",
                    help="plan with the expert's true next frames (validates the IVDs and the harness)")
