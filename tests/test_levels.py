@@ -23,6 +23,22 @@ def test_check_env(level, agent):
     env.close()
 
 
+@pytest.mark.parametrize("agent", [*PAPER_AGENTS, 8])
+def test_info_carries_the_legal_action_mask(agent):
+    from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
+
+    env = gymnasium.make("ucap/GoToDistractor-v0", agent=agent)
+    _, info = env.reset(seed=0)
+    legal = set(get_embodiment(agent).actions)
+    expected = np.array([int(a in legal) for a in range(NUM_PRIMITIVES)], dtype=np.int8)
+    assert info["action_mask"].dtype == np.int8 and np.array_equal(info["action_mask"], expected)
+    for action in (0, 9, 13):  # legal or not, every step reports the same mask
+        *_, info = env.step(action)
+        assert np.array_equal(info["action_mask"], expected) and info["legal"] == (action in legal)
+    info["action_mask"][:] = 0  # a copy: changing it changes nothing in the env
+    assert np.array_equal(env.step(6)[-1]["action_mask"], expected)
+
+
 @pytest.mark.parametrize("level,size,max_steps", [("goto", 8, 64), ("goto-distractor", 8, 64),
                                                   ("goto-distractor-large", 19, 441)])
 def test_level_geometry(level, size, max_steps):

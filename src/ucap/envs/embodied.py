@@ -7,6 +7,8 @@ the full symbolic grid:
 
 * the action space is always ``Discrete(19)``; an action outside the agent's
   embodiment is a no-op that still counts a step (``info["legal"]`` says so);
+  ``info["action_mask"]`` of ``reset`` and every ``step`` is the agent's legal
+  actions as int8 over the 19 primitives (Gymnasium's masking convention);
 * a move checks only its destination cell: it happens when the cell is empty
   or ``can_overlap()`` (an open door), so diagonal moves can cut corners
   between two walls, as in the reference;
@@ -45,12 +47,14 @@ class EmbodiedMixin:
             "mission": self.observation_space["mission"],
         })
         self._grid_code: np.ndarray | None = None
+        self._action_mask = self.embodiment.action_vector().astype(np.int8)
 
     # --- gymnasium API -------------------------------------------------------
 
     def reset(self, *, seed=None, options=None):
         self._grid_code = None
-        return super().reset(seed=seed, options=options)
+        obs, info = super().reset(seed=seed, options=options)
+        return obs, {**info, "action_mask": self._action_mask.copy()}
 
     def step(self, action):
         action = operator.index(action)  # ints and numpy ints; not floats or strings
@@ -62,7 +66,7 @@ class EmbodiedMixin:
             self.apply_primitive(PRIMITIVES[action])
         reward, terminated = self._task_status(action)
         truncated = self.step_count >= self.max_steps
-        info = {"legal": legal, "success": bool(terminated and reward > 0)}
+        info = {"legal": legal, "success": bool(terminated and reward > 0), "action_mask": self._action_mask.copy()}
         return self.gen_obs(), float(reward), bool(terminated), bool(truncated), info
 
     def gen_obs(self):
