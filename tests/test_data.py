@@ -246,7 +246,7 @@ def test_no_layout_repeats_within_a_dataset(data):
 def test_assembly_drops_layouts_repeated_across_blocks(data):
     """On goto, blocks repeat each other's layouts; the dataset keeps first occurrences only."""
     config, fp = data.goto_config, data.goto_config.block_fingerprint()
-    blocks = [Block.load(block_path(data.goto_parts, b), fp) for b in range(config.num_blocks)]
+    blocks = [Block.load(block_path(data.goto_parts, b), fp, b) for b in range(config.num_blocks)]
     assert all(b is not None for b in blocks)
     expected, seen, repeats = [], set(), 0
     for b, block in enumerate(blocks):

@@ -157,7 +157,7 @@ def test_feasible_snap_and_execute_one_action_per_plan():
     assert r["success_rate"] == 1.0 and r["plan_diagnostics"]["feasible_rate"] == 1.0
     steps = r["mean_steps_to_success"] * 8
     assert calls["n"] == steps  # one plan per executed action
-    with pytest.raises(UcapError, match="--execute"):
+    with pytest.raises(UcapError, match="execute must be <= 3"):  # InferenceConfig checks its bounds
         PlanningController("x", source, ivds, InferenceConfig(execute=4))
     with pytest.raises(UcapError, match="unknown snap"):
         InferenceConfig(snap="nearest")

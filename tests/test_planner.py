@@ -124,7 +124,7 @@ def test_resume_refuses_another_conditioning_and_a_fresh_run_refuses_an_existing
 
 def test_grounding_stage_must_match_the_run_being_continued(datasets, tmp_path):
     run = train_planner(_config(datasets, tmp_path / "plain", goal_loss=0.0, steps=4), progress=False)
-    with pytest.raises(UcapError, match="goal_loss"):  # resuming with the (new) default grounding stage
+    with pytest.raises(UcapError, match="--goal-loss"):  # resuming with the (new) default grounding stage
         train_planner(_config(datasets, tmp_path / "plain", steps=8), resume=True, progress=False)
     init = load_checkpoint(run / "last.pt")
     with pytest.raises(UcapError, match="no grounding stage"):  # continuing it elsewhere (finetuning) likewise

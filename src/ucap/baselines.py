@@ -251,7 +251,7 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
 
     run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=net, loss=loss, batches=batches, validate=validate,
               desc=f"train il {config.variant}", meta={
-                  "level": data.level, "grid": list(data.grid), "policy_config": json.dumps(asdict(policy_config)),
+                  **training.meta, "policy_config": json.dumps(asdict(policy_config)),
                   "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(text.vectors),
                   "encoder": config.encoder})
     return fit(run, config, state=training.state, progress=progress, stop_at=stop_at)

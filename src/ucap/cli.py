@@ -187,7 +187,7 @@ def cmd_data_generate(args) -> None:
     if "agent" not in given or "episodes" not in given:
         raise UcapError("give --agent and --episodes (or --preset)")
     config = GenerationConfig(**given)
-    total = sum(config.generated(b) for b in range(config.num_blocks))
+    total = config.total_generated
     progress = _Progress(args.quiet, f"{config.level}/{config.agent}/{config.split}")
     progress.start(f"{config.level}/{config.agent}/{config.split}", total)
     try:
@@ -357,11 +357,24 @@ def _inference(args):
     return get_inference(args.inference).with_overrides(**explicit(args, InferenceConfig))
 
 
+def _check_out(path: str, suffix: str | None = None) -> None:
+    """Refuse an --out that cannot be written (or, with ``suffix``, is not of the format written) before any
+    work, rather than fail after it."""
+    from pathlib import Path
+
+    from ucap.locks import check_output
+
+    if suffix is not None and Path(path).suffix.lower() != suffix:
+        raise UcapError(f"--out {path}: this command writes a {suffix[1:].upper()} image; name the file *{suffix}")
+    check_output(path)
+
+
 def cmd_sample(args) -> None:
     from ucap.embodiments import get_embodiment
     from ucap.methods import load_planner
     from ucap.render import sample_figure, save_png
 
+    _check_out(args.out, ".png")
     inference = _inference(args)
     planner = load_planner(args.planner, inference)
     agent = get_embodiment(args.agent)
@@ -391,6 +404,8 @@ def cmd_evaluate(args) -> None:
     from ucap.evaluate import evaluate, write_report
 
     agents = parse_agents(args.agent)
+    if args.out:
+        _check_out(args.out)
     method = _method(args)
     budget = args.budget or get_level(args.level).eval_steps
     with tqdm(total=len(agents) * budget, desc=f"evaluate {method.name}", unit="step", disable=args.quiet,
@@ -417,6 +432,7 @@ def cmd_render(args) -> None:
     from ucap.embodiments import get_embodiment
     from ucap.render import render_episode, save_gif
 
+    _check_out(args.out, ".gif")
     method = _method(args)
     images, success = render_episode(args.level, get_embodiment(args.agent), args.seed, method.make(), args.budget)
     print(save_gif(images, args.out))
@@ -664,7 +680,8 @@ def _command_of(argv: list[str]) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     """Run one command. Exit status: 0 done, 1 an error while running, 2 a usage error (both one
     ``ucap: error:`` line; a usage error ends with a pointer to ``--help``), 130 interrupted; a closed
-    output pipe (``ucap agents | head``) ends quietly."""
+    output pipe (``ucap agents | head``) ends quietly. A file-system error that no check caught (a full
+    disk, a permission) is one line too, as a last resort."""
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(_command_of(argv)).parse_args(argv)
     try:
@@ -680,6 +697,10 @@ def main(argv: list[str] | None = None) -> int:
         import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
         return 0
+    except OSError as error:
+        where = f": {error.filename}" if error.filename else ""
+        print(f"ucap: error: {error.strerror or error}{where}", file=sys.stderr)
+        return 1
     return 0
 
 

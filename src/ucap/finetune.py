@@ -24,6 +24,14 @@ def _best(path: str | Path) -> Path:
     return path / "best.pt" if path.is_dir() else path
 
 
+def _same_level(init: dict, source, dataset) -> dict:
+    """A model finetunes on data of its own level (another level's layouts, often another grid)."""
+    if init["level"] != dataset.level:
+        raise UcapError(f"--from {source} was trained on {init['level']}, the data {dataset.path} is of "
+                        f"{dataset.level}; finetune on the agent's dataset of the model's level")
+    return init
+
+
 def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | Path, steps: int | None = None,
              preset: str = "quick", progress: bool = True) -> Path:
     """Continue training the model at ``source`` on ``agent``'s episodes of ``data`` into ``out``, for
@@ -33,11 +41,12 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     steps = steps or get_preset(preset).finetune_steps
     emb = get_embodiment(agent)
     from ucap.data import open_dataset
-    if emb.id not in set(open_dataset(data).agents.tolist()):
+    dataset = open_dataset(data)
+    if emb.id not in set(dataset.agents.tolist()):
         raise UcapError(f"{data} has no episodes of agent {emb.name!r}; finetune on the agent's own dataset")
     if kind == "il":
         from ucap.baselines import CHECKPOINT_FORMAT, ILTrainConfig, train_il
-        init = load_checkpoint(_best(source), CHECKPOINT_FORMAT)
+        init = _same_level(load_checkpoint(_best(source), CHECKPOINT_FORMAT), source, dataset)
         saved = json.loads(init["train_config"])
         if saved["variant"] == "sa" and saved.get("agent") not in (None, emb.name):
             raise UcapError("an sa policy has its own agent's action space: finetune a union or heads policy")
@@ -48,9 +57,9 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     if kind == "planner":
         from ucap.planner.checkpoint import CHECKPOINT_FORMAT, saved_train_config
         from ucap.planner.train import TrainConfig, train_planner
-        if set(open_dataset(data).agents.tolist()) != {emb.id}:
+        if set(dataset.agents.tolist()) != {emb.id}:
             raise UcapError(f"finetune the planner on {emb.name}'s own dataset (this one has other agents too)")
-        init = load_checkpoint(_best(source), CHECKPOINT_FORMAT)
+        init = _same_level(load_checkpoint(_best(source), CHECKPOINT_FORMAT), source, dataset)
         saved = saved_train_config(init)
         keep = {f.name for f in fields(TrainConfig)} - {"data", "out", "steps", "val_data", "warmup"}
         config = TrainConfig(**{k: v for k, v in saved.items() if k in keep}, data=str(data), out=str(out),

@@ -170,8 +170,7 @@ def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: boo
               stop_at: int | None = None) -> Path:
     """Train one agent's IVD into ``config.out``."""
     emb = get_embodiment(agent)
-    training = open_run(config, CHECKPOINT_FORMAT, agents=[emb], resume=resume,
-                        same={"agent": emb.name, "channels": config.channels, "blocks": config.blocks})
+    training = open_run(config, CHECKPOINT_FORMAT, agents=[emb], resume=resume, same={"agent": emb.name})
     data = training.data
     ivd_config = IVDConfig(agent=emb.name, actions=emb.actions, grid=tuple(data.grid), channels=config.channels,
                            blocks=config.blocks)
@@ -198,7 +197,7 @@ def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: boo
     torch.manual_seed(config.seed)
     run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=IVDNet(ivd_config), loss=loss, batches=batches,
               validate=validate, desc=f"train ivd {emb.name}", meta={
-                  "level": data.level, "grid": list(data.grid), "agent": emb.name,
+                  **training.meta, "agent": emb.name,
                   "ivd_config": json.dumps(asdict(ivd_config)), "train_config": json.dumps(config.to_dict())})
     return fit(run, config, state=training.state, progress=progress, stop_at=stop_at)
 
@@ -209,7 +208,9 @@ def train_ivds(config: IVDTrainConfig, resume: bool = False, progress: bool = Tr
         return {get_embodiment(config.agent).name: train_ivd(config, config.agent, resume, progress)}
     data = open_dataset(config.data)
     runs = {}
-    for agent_id in sorted(set(data.agents.tolist())):
+    for k, agent_id in enumerate(sorted(set(data.agents.tolist()))):
         name = get_embodiment(agent_id).name
-        runs[name] = train_ivd(replace(config, out=str(Path(config.out) / name)), agent_id, resume, progress)
+        once = config.verify and k == 0  # the same datasets for every agent: their checksums are checked once
+        runs[name] = train_ivd(replace(config, out=str(Path(config.out) / name), verify=once), agent_id, resume,
+                               progress)
     return runs

@@ -57,7 +57,7 @@ class InferenceConfig:
                                    "agent reaches one legal action at a time (uses the agent's action semantics)",
                        choices=SNAPS)
     execute: int | None = option(1, "planned actions run open loop before replanning (none: the whole plan, "
-                                    "the reference)", minimum=1)
+                                    "the reference)", minimum=1, maximum=HORIZON)
     precision: str = option("auto", "planner network evaluations: auto = bf16 where the hardware is fast",
                             choices=PRECISIONS)
     examples: str | None = option(None, "example trajectories for an example-conditioned planner "
@@ -290,6 +290,13 @@ def load_planner(path, inference: InferenceConfig):
                         precision=inference.precision)
 
 
+def _check_level(what: str, path, trained_on: str, level: str) -> None:
+    """Every model is used on the level it was trained on (another level has other layouts, often another
+    grid)."""
+    if trained_on != level:
+        raise UcapError(f"{what} ({path}) was trained on {trained_on}, not {level}")
+
+
 def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = False, oracle_planner: bool = False,
                  inference: InferenceConfig = InferenceConfig(), seed: int = 0) -> Method:
     """Exactly one method: ``planner`` + ``ivd`` (UCAP), ``oracle_planner`` + ``ivd``, ``policy`` (IL) or
@@ -302,9 +309,11 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
     if len(chosen) != 1:
         raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --policy DIR "
                         "or --expert")
+    level = get_level(level).name
     if policy:
         from ucap.baselines import Policy
         loaded = Policy.load(policy)
+        _check_level("the policy", policy, loaded.level, level)
         config = {"policy": str(policy), "variant": loaded.net.config.variant,
                   "illegal_actions": "masked to the agent's legal actions"}
         return Method("il-" + loaded.net.config.variant, lambda: PolicyController(loaded), config)
@@ -316,15 +325,16 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
     paths = list(ivd) if isinstance(ivd, (list, tuple)) else [ivd]
     ivds = {}
     for path in paths:
-        ivds.update(load_ivds(path))
+        for agent_id, one in load_ivds(path).items():
+            _check_level(f"the IVD of {one.embodiment.name}", path, one.level, level)
+            ivds[agent_id] = one
     config = {"inference": inference.to_dict(),
               "ivd": [str(p) for p in paths] if isinstance(ivd, (list, tuple)) else str(ivd)}
     if oracle_planner:
         name, source = "oracle-planner", oracle_frames()
     else:
         loaded = load_planner(planner, inference)
-        if loaded.level != get_level(level).name:
-            raise UcapError(f"the planner was trained on {loaded.level}, not {level}")
+        _check_level("the planner", planner, loaded.level, level)
         name, source = "ucap", planner_frames(loaded, inference, seed)
         config.update(planner=str(planner), conditioning=loaded.config.conditioning, codec=loaded.config.codec,
                       precision=str(loaded.amp).replace("torch.", "") if loaded.amp else "float32",

@@ -27,16 +27,17 @@ MISSING = dataclasses.MISSING
 
 
 def option(default=MISSING, help: str = "", *, choices: Iterable | None = None, minimum: float | None = None,
-           maximum: float | None = None, default_factory=MISSING, metavar: str | None = None,
-           cli: bool = True):
+           maximum: float | None = None, above: float | None = None, below: float | None = None,
+           default_factory=MISSING, metavar: str | None = None, cli: bool = True):
     """A dataclass field that is also a command-line option.
 
     ``choices`` is the module constant of allowed values (a tuple or the keys
-    of a dict); ``minimum``/``maximum`` bound numbers (inclusive); ``cli=False``
-    keeps a documented field off the command line.
+    of a dict); ``minimum``/``maximum`` bound numbers (inclusive),
+    ``above``/``below`` exclusively (a learning rate above 0, a decay below 1);
+    ``cli=False`` keeps a documented field off the command line.
     """
     metadata = {"help": help, "choices": tuple(choices) if choices is not None else None, "minimum": minimum,
-                "maximum": maximum, "metavar": metavar, "cli": cli}
+                "maximum": maximum, "above": above, "below": below, "metavar": metavar, "cli": cli}
     if default_factory is not MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=metadata)
     return dataclasses.field(default=default, metadata=metadata)
@@ -76,8 +77,22 @@ def _base_type(config_class, f: dataclasses.Field):
     return hint
 
 
-def number(kind, minimum: float | None = None, maximum: float | None = None, name: str | None = None):
-    """An argparse type: a finite ``kind`` (int or float) within ``[minimum, maximum]``."""
+def out_of_bounds(value, minimum=None, maximum=None, above=None, below=None) -> str | None:
+    """The bound ``value`` breaks (``">= 0"``, ``"< 1"``...), or None when it is within them all."""
+    if minimum is not None and value < minimum:
+        return f">= {minimum:g}"
+    if maximum is not None and value > maximum:
+        return f"<= {maximum:g}"
+    if above is not None and value <= above:
+        return f"> {above:g}"
+    if below is not None and value >= below:
+        return f"< {below:g}"
+    return None
+
+
+def number(kind, minimum: float | None = None, maximum: float | None = None, name: str | None = None,
+           above: float | None = None, below: float | None = None):
+    """An argparse type: a finite ``kind`` (int or float) within the bounds (see :func:`option`)."""
     def parse(text: str):
         try:
             value = kind(text)
@@ -86,10 +101,9 @@ def number(kind, minimum: float | None = None, maximum: float | None = None, nam
             raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
         if isinstance(value, float) and not math.isfinite(value):
             raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-        if minimum is not None and value < minimum:
-            raise argparse.ArgumentTypeError(f"expected a number >= {minimum:g}, got {value:g}")
-        if maximum is not None and value > maximum:
-            raise argparse.ArgumentTypeError(f"expected a number <= {maximum:g}, got {value:g}")
+        broken = out_of_bounds(value, minimum, maximum, above, below)
+        if broken:
+            raise argparse.ArgumentTypeError(f"expected a number {broken}, got {value:g}")
         return value
     parse.__name__ = name or kind.__name__
     return parse
@@ -142,7 +156,8 @@ def add_options(parser: argparse.ArgumentParser, config_class, *, exclude: Itera
         if kind is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
         elif kind in (int, float):
-            kwargs["type"] = number(kind, meta["minimum"], meta["maximum"])
+            kwargs["type"] = number(kind, meta["minimum"], meta["maximum"], above=meta["above"],
+                                    below=meta["below"])
         elif typing.get_origin(kind) is tuple:
             kwargs["type"] = _number_list("list", meta["minimum"])
         if meta["choices"] is not None:
@@ -186,8 +201,8 @@ def validate(config) -> None:
         for v in values:
             if not isinstance(v, (int, float)) or isinstance(v, bool):
                 continue
-            if not math.isfinite(v) or (meta["minimum"] is not None and v < meta["minimum"]) or (
-                    meta["maximum"] is not None and v > meta["maximum"]):
-                bounds = [f">= {meta['minimum']:g}" if meta["minimum"] is not None else "",
-                          f"<= {meta['maximum']:g}" if meta["maximum"] is not None else ""]
-                raise UcapError(f"{f.name} must be a finite number {' and '.join(b for b in bounds if b)}, got {v!r}")
+            if not math.isfinite(v):
+                raise UcapError(f"{f.name} must be a finite number, got {v!r}")
+            broken = out_of_bounds(v, meta["minimum"], meta["maximum"], meta["above"], meta["below"])
+            if broken:
+                raise UcapError(f"{f.name} must be {broken}, got {v!r}")

@@ -380,11 +380,15 @@ class EmbeddingCache:
             raise UcapError("EmbeddingCache.save needs a path (none was given at creation)")
         if path.exists():
             self._merge_file(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         texts = list(self._rows)
         vectors = (np.stack([self._rows[t] for t in texts]) if texts
                    else np.zeros((0, self.encoder.dim), np.float32))
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        except OSError as error:
+            raise UcapError(f"cannot write the text-embedding cache in {path.parent} ({error.strerror}); set "
+                            f"{CACHE_DIR_ENV} to a writable directory") from None
         try:
             with os.fdopen(fd, "wb") as f:
                 np.savez(f, format=np.array(CACHE_FORMAT), version=np.array(CACHE_FORMAT_VERSION),

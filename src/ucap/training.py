@@ -2,8 +2,10 @@
 
 The planner, the IVDs and the imitation-learning baselines all train through
 these, so they log, checkpoint, resume and fail in the same way: each opens
-its run with :func:`open_run` (data, held-out episodes, rank shard, resume)
-and trains it with :func:`fit`.
+its run with :func:`open_run` (checks, data, held-out episodes, rank shard,
+resume) and trains it with :func:`fit` (under the run directory's lock). A
+resumed run must keep every setting that decides its result
+(:data:`RESUME_MAY_CHANGE` lists the others).
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
+import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -20,18 +24,25 @@ import torch
 import torch.distributed as dist
 
 from ucap.errors import UcapError
-from ucap.options import option
+from ucap.locks import check_output, output_lock, refuse_if_locked
+from ucap.options import default_of, flag_name, option, validate
 
 if TYPE_CHECKING:
     from ucap.data.store import Dataset
 
 
 def resolve_device(name: str) -> torch.device:
+    """``auto``, ``cpu``, ``cuda`` or ``cuda:N`` as a torch device that exists here."""
+    if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", name):
+        raise UcapError(f"unknown device {name!r}; use auto, cpu, cuda or cuda:N")
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise UcapError("--device cuda was requested but no CUDA GPU is available")
-    return torch.device(name)
+    device = torch.device(name)
+    if device.index is not None and device.index >= torch.cuda.device_count():
+        raise UcapError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA GPU(s)")
+    return device
 
 
 def cpu_has_fast_bf16() -> bool:
@@ -122,16 +133,18 @@ def lr_factor(step: int, steps: int, warmup: int, schedule: str) -> float:
 
 
 class Logger:
-    """JSONL and TensorBoard logs (rank 0 only)."""
+    """JSONL and TensorBoard logs (rank 0 only) from step ``start`` on: what an earlier call logged after
+    the checkpoint being resumed is dropped, so no step is logged twice."""
 
-    def __init__(self, out: Path, enabled: bool):
+    def __init__(self, out: Path, enabled: bool, start: int = 0):
         self.enabled, self.jsonl, self.tb = enabled, None, None
         if not enabled:
             return
+        _truncate_log(out / "log.jsonl", start)
         self.jsonl = open(out / "log.jsonl", "a")
         try:
             from torch.utils.tensorboard import SummaryWriter
-            self.tb = SummaryWriter(str(out / "tb"))
+            self.tb = SummaryWriter(str(out / "tb"), purge_step=start + 1)
         except ImportError:  # tensorboard not installed: JSONL only
             self.tb = None
 
@@ -152,6 +165,42 @@ class Logger:
             self.tb.close()
 
 
+def _truncate_log(path: Path, step: int) -> None:
+    """Keep the log lines up to ``step`` (a line cut off by a kill is dropped too)."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(record, dict) and record.get("step", 0) <= step:
+            kept.append(line + "\n")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(kept))
+    os.replace(tmp, path)
+
+
+def _write_run_config(out: Path, record: dict, start: int) -> None:
+    """``config.json``: the settings the run started with; a resumed run (``start`` > 0) keeps them and
+    appends the settings it changed, so the file never claims the whole run used the new ones."""
+    path, record = out / "config.json", json.loads(json.dumps(record, default=str))
+    if start and path.exists():
+        try:
+            saved = json.loads(path.read_text())
+        except ValueError:
+            saved = None
+        if isinstance(saved, dict) and isinstance(saved.get("train"), dict):
+            changed = {k: v for k, v in record["train"].items() if saved["train"].get(k) != v}
+            saved.setdefault("resumed", []).append({
+                "step": start, "train": changed, **{k: record[k] for k in ("world_size", "precision", "device")}})
+            record = saved
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    os.replace(tmp, path)
+
+
 # --- the loop -------------------------------------------------------------------------------
 
 @dataclass(kw_only=True)
@@ -160,12 +209,12 @@ class LoopConfig:
 
     steps: int = option(2000, "total optimisation steps of the run (--resume continues to this step)", minimum=1)
     batch_size: int = option(64, "samples per optimisation step", minimum=1)
-    lr: float = option(1e-3, "peak learning rate (AdamW)", minimum=0)
+    lr: float = option(1e-3, "peak learning rate (AdamW)", above=0)
     warmup: int = option(100, "steps of linear learning-rate warm-up", minimum=0)
     schedule: str = option("cosine", "learning-rate schedule after warm-up: cosine decay to 5%, or constant",
                            choices=SCHEDULES)
     weight_decay: float = option(0.0, "AdamW weight decay", minimum=0)
-    ema: float = option(0.0, "EMA decay of the evaluation weights (0 = no EMA)", minimum=0, maximum=1)
+    ema: float = option(0.0, "EMA decay of the evaluation weights (0 = no EMA)", minimum=0, below=1)
     grad_clip: float = option(1.0, "gradient norm clip (0 = off)", minimum=0)
     precision: str = option("auto", "auto: bf16 autocast where the CPU/GPU runs it fast, else fp32",
                             choices=PRECISIONS)
@@ -177,11 +226,12 @@ class LoopConfig:
     check_replicas: bool = option(False, "each process writes a digest of its final weights (checks that DDP "
                                          "replicas agree)")
     max_minutes: float | None = option(None, "stop (with a checkpoint) after this many minutes of training in "
-                                             "this call", minimum=0)
+                                             "this call (each --resume call counts its own minutes)", above=0)
     snapshot_minutes: tuple[float, ...] = option(
         (), "comma list of training minutes at which to also save the sampling weights as "
             "OUT/snapshot-<m>min.pt (learning curves), e.g. 5,10,20,30; a run that finishes earlier writes the "
             "rest with its final weights", minimum=0)
+    verify: bool = option(True, "recompute the datasets' checksums once before training (--no-verify skips it)")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -225,8 +275,28 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
     """The shared training loop: AdamW with warm-up and schedule, autocast, clipping, EMA,
     logging, validation, atomic checkpoints, resume, DDP and a NaN guard.
 
-    ``config`` is a :class:`LoopConfig`; ``state`` is the ``last.pt`` payload to resume from.
+    ``config`` is a :class:`LoopConfig`; ``state`` is the ``last.pt`` payload to resume from. The
+    run directory's lock is held throughout (rank 0 writes it); a call that fails before the run's
+    first checkpoint removes the directory it created, so no half-run without ``last.pt`` is left.
     """
+    if rank_and_world()[0] != 0:
+        return _train(run, config, state, progress, stop_at)
+    out = run.out
+    with output_lock(out):
+        if state is None and (out / "last.pt").exists():
+            raise UcapError(f"{out} already holds a run (another process wrote it meanwhile); use --resume to "
+                            "continue it or choose another --out")
+        created = not out.exists()
+        try:
+            return _train(run, config, state, progress, stop_at)
+        except BaseException:
+            if created and not (out / "last.pt").exists():
+                shutil.rmtree(out, ignore_errors=True)
+            raise
+
+
+def _train(run: Run, config: LoopConfig, state: dict | None, progress: bool, stop_at: int | None) -> Path:
+    """:func:`fit`'s loop."""
     import copy
     import hashlib
     import time
@@ -249,12 +319,12 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
     out = run.out
     if ddp.main:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps({
+        _write_run_config(out, {
             **{k: v for k, v in run.meta.items() if isinstance(v, (str, int, float, dict, list))},
             "train": config.to_dict(), "parameters": sum(p.numel() for p in model.parameters()),
             "world_size": ddp.world, "precision": str(amp).replace("torch.", "") if amp else "float32",
-            "device": str(device)}, indent=2, default=str))
-    logger = Logger(out, enabled=ddp.main)
+            "device": str(device)}, start)
+    logger = Logger(out, enabled=ddp.main, start=start)
     end = config.steps if stop_at is None else min(stop_at, config.steps)
     bar = tqdm(total=config.steps, initial=start, desc=run.desc, unit="step", dynamic_ncols=True,
                disable=not (progress and ddp.main), mininterval=1.0)
@@ -274,7 +344,7 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
             save_checkpoint(out / "best.pt", {**meta, "ema": ema.state_dict(), "metrics": metrics or {}})
 
     batches = run.batches(start)
-    started, losses = time.perf_counter(), []
+    started, losses, shown = time.perf_counter(), [], {}  # shown: the bar's figures, as last logged
     snapshots = sorted(config.snapshot_minutes)
     for step in range(start, end):
         batch = next(batches)
@@ -293,7 +363,7 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
         optimizer.step()
         with torch.no_grad():
-            decay = min(max(config.ema, 0.0), (1 + step) / (10 + step))  # EMA warm-up: early weights fade fast
+            decay = min(config.ema, (1 + step) / (10 + step))  # EMA warm-up: early weights fade fast
             for p_ema, p in zip(ema.parameters(), model.parameters()):
                 p_ema.lerp_(p, 1.0 - decay)
             for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. batch-norm statistics
@@ -304,15 +374,16 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
         if done % config.log_every == 0 or done == config.steps:
             record = {"step": done, "loss": float(np.mean(losses)), "lr": optimizer.param_groups[0]["lr"],
                       "steps_per_s": (done - start) / (time.perf_counter() - started)}
-            bar.set_postfix(loss=f"{record['loss']:.4f}", refresh=False)
+            shown["loss"] = f"{record['loss']:.4f}"
+            bar.set_postfix(shown, refresh=False)
             logger.log(record)
             losses = []
         metrics = None
         if run.validate is not None and ddp.main and (done % config.val_every == 0 or done == config.steps):
             metrics = run.validate(ema, amp)
             logger.log({"step": done, **metrics})
-            bar.set_postfix(loss=f"{np.mean(losses) if losses else float('nan'):.4f}",
-                            **{k: f"{v:.4f}" for k, v in metrics.items()}, refresh=False)
+            shown.update({k: f"{v:.4f}" for k, v in metrics.items()})
+            bar.set_postfix(shown, refresh=False)
         minutes = (time.perf_counter() - started) / 60
         out_of_time = config.max_minutes is not None and minutes >= config.max_minutes
         if ddp.world > 1 and config.max_minutes is not None:  # every rank stops at the same step
@@ -372,6 +443,7 @@ class TrainingData:
     agents: list[int]          # the ids of the agents trained on
     rank: int = 0              # this process under torchrun (part of its data order seed)
     state: dict | None = None  # ``last.pt`` of the run being resumed
+    meta: dict | None = None   # what every checkpoint records of the data: level, grid, content hashes
 
     @property
     def missions(self) -> list[str]:
@@ -383,6 +455,12 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
              defaults: dict | None = None) -> TrainingData:
     """Open a run of checkpoint ``kind`` for ``config`` (its ``data``, ``val_data`` and ``out``).
 
+    First, before any long work: ``config``'s bounds and choices
+    (:func:`ucap.options.validate`, so library calls are checked as the CLI
+    is), its device, that ``out`` can be written and that no other process
+    is writing it; then, unless ``config.verify`` is off, the checksums of
+    every dataset it reads, once.
+
     Training episodes are those of ``agents`` (ids or names; default: every
     agent of the data), and validation episodes those of the same agents in
     ``val_data``, which must be of the same level and grid. Without
@@ -392,20 +470,31 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
     each rank then trains on its own shard of the rest (``[rank::world]``).
 
     ``out`` holding a run is an error unless ``resume``; then its ``last.pt``
-    is loaded, and its grid and the settings in ``same`` (key -> requested
-    value) must be what this call asks for: the saved value of a key is the
-    checkpoint's own (grid, agent) or else its train config's, with
-    ``defaults`` for settings the run predates.
+    is loaded and must go on as it started (:func:`check_resumed`): ``same``
+    holds what the trainer records outside its config (key -> requested
+    value, compared with the checkpoint's own), ``defaults`` the settings of
+    runs saved before an option existed.
     """
     from ucap.data.store import open_dataset  # here: the CLI imports this module at start-up
     from ucap.embodiments import get_embodiment
 
+    validate(config)
+    resolve_device(config.device)
+    out, (rank, world) = Path(config.out), rank_and_world()
+    check_output(out, directory=True)
+    if rank == 0:  # the process that writes the run and holds its lock (the others may already see it)
+        refuse_if_locked(out)
     data = open_dataset(config.data)
     val = open_dataset(config.val_data) if config.val_data else None
     if val is not None and val.level != data.level:
         raise UcapError(f"validation data is from {val.level}, training data from {data.level}")
     if val is not None and tuple(val.grid) != tuple(data.grid):
         raise UcapError(f"validation data has {tuple(val.grid)} grids, training data {tuple(data.grid)}")
+    if config.verify:
+        problems = data.verify() + (val.verify() if val is not None else [])
+        if problems:
+            raise UcapError(f"{'; '.join(problems)}: the dataset is corrupted; regenerate it (or train on it "
+                            "anyway with --no-verify)")
     if agents is None:
         ids, whose = sorted(set(data.agents.tolist())), "the training agents"
     else:
@@ -414,32 +503,58 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
     selected = np.flatnonzero(np.isin(data.agents, ids))
     if not len(selected):
         raise UcapError(f"the dataset has no episodes of {whose}")
-    if val is None:
+    held_out = val is None
+    if held_out:
         val, val_episodes = data, selected[::20]
         selected = np.setdiff1d(selected, val_episodes)
     else:
         val_episodes = np.flatnonzero(np.isin(val.agents, ids))
         if not len(val_episodes):
             raise UcapError(f"the validation dataset has no episodes of {whose}")
-    rank, world = rank_and_world()
+    meta = {"data_hash": data.content_hash, "val_data_hash": None if held_out else val.content_hash,
+            "level": data.level, "grid": list(data.grid)}
 
-    out, state = Path(config.out), None
+    state = None
     if (out / "last.pt").exists():
         if not resume:
             raise UcapError(f"{out} already holds a run; use --resume to continue it or choose another --out")
         state = load_checkpoint(out / "last.pt", kind)
-        check_resumed(state, out, {"grid": list(data.grid), **(same or {})}, defaults)
+        if config.steps < state["step"]:
+            raise UcapError(f"--resume: the run in {out} is at step {state['step']}, past --steps {config.steps}")
+        check_resumed(state, out, config, {**meta, **(same or {})}, defaults)
     return TrainingData(out=out, data=data, episodes=selected[rank::world], val=val, val_episodes=val_episodes,
-                        agents=ids, rank=rank, state=state)
+                        agents=ids, rank=rank, state=state, meta=meta)
 
 
-def check_resumed(state: dict, out: Path, same: dict, defaults: dict | None = None) -> None:
-    """A resumed run must go on as it started: each saved setting must equal the requested one."""
-    saved = {**(defaults or {}), **json.loads(state["train_config"]),
-             **{k: state[k] for k in ("grid", "agent") if k in state}}
+#: The settings a resumed run may change, because they change neither the weights it trains nor the
+#: score that picks ``best.pt``: its length (``steps`` extends it), time budgets, how often it logs,
+#: validates and checkpoints, where it runs and what it checks. Every other field of a run's config,
+#: ``data``, ``lr`` and ``precision`` included, must be as the run started.
+RESUME_MAY_CHANGE = frozenset({"out", "steps", "max_minutes", "snapshot_minutes", "log_every", "val_every",
+                               "ckpt_every", "device", "check_replicas", "verify"})
+
+
+def check_resumed(state: dict, out: Path, config, same: dict, defaults: dict | None = None) -> None:
+    """A resumed run must go on as it started: every field of ``config`` outside
+    :data:`RESUME_MAY_CHANGE` must equal the run's saved one (its default, or ``defaults``', for a field
+    the run predates), and each value in ``same`` the checkpoint's own where it has one. The datasets
+    are compared by content where the run recorded it, so they may have moved."""
+    saved = {**(defaults or {}), **json.loads(state["train_config"])}
+    by_content = "data_hash" in state
+    for key, wanted in json.loads(json.dumps(config.to_dict())).items():
+        if key in RESUME_MAY_CHANGE or (by_content and key in ("data", "val_data")):
+            continue
+        before = saved.get(key, default_of(type(config), key))
+        if before != wanted:
+            raise UcapError(f"--resume: the run in {out} was started with {flag_name(key)} {before}, not "
+                            f"{wanted}; resume with the run's settings or choose another --out")
     for key, wanted in same.items():
-        if saved.get(key) != wanted:
-            raise UcapError(f"--resume: the run in {out} has {key}={saved.get(key)!r}, not {wanted!r}")
+        if key in state and state[key] != wanted:
+            if key in ("data_hash", "val_data_hash"):
+                field = key.removesuffix("_hash")
+                raise UcapError(f"--resume: {flag_name(field)} {getattr(config, field) or 'none'} is not the dataset "
+                                f"the run in {out} was started with (another content)")
+            raise UcapError(f"--resume: the run in {out} has {key} {state[key]!r}, not {wanted!r}")
 
 
 def load_weights(model: torch.nn.Module, weights: dict, source, what: str, strict: bool = True) -> torch.nn.Module:

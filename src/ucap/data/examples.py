@@ -22,6 +22,7 @@ from ucap.data.store import DatasetWriter
 from ucap.embodiments import PRIMITIVES, get_embodiment, move_offset
 from ucap.envs import get_level, make_env
 from ucap.errors import UcapError
+from ucap.locks import output_lock
 
 MAX_CANDIDATES = 100_000
 
@@ -105,11 +106,12 @@ def generate_examples(level, agents, out: str | Path, per_agent: int = 1, seed: 
     spec = get_level(level)
     if per_agent < 1:
         raise UcapError(f"--per-agent must be >= 1, got {per_agent}")
-    episodes = [e for agent in agents for e in example_episodes(spec, agent, per_agent, seed)]
-    return write_episodes(episodes, out, spec.name, {
-        "split": "examples", "command": command,
-        "config": {"level": spec.name, "agents": [get_embodiment(a).name for a in agents],
-                   "per_agent": per_agent, "seed": seed}})
+    with output_lock(out):
+        episodes = [e for agent in agents for e in example_episodes(spec, agent, per_agent, seed)]
+        return write_episodes(episodes, out, spec.name, {
+            "split": "examples", "command": command,
+            "config": {"level": spec.name, "agents": [get_embodiment(a).name for a in agents],
+                       "per_agent": per_agent, "seed": seed}})
 
 
 def pad_front(frames: np.ndarray, length: int = 10) -> np.ndarray:

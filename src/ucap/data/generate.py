@@ -18,6 +18,13 @@ walks the blocks in order, drops layouts already seen in an earlier block
 ``--shard i/n`` computes only the blocks ``j`` with ``j % n == i`` into a
 shard directory; ``ucap data merge`` assembles the shards into the dataset a
 single machine would have made.
+
+A block file records its config's fingerprint and its own index, so a file
+from another config or another block is redone, never reused. A request that
+cannot fit is refused before it starts (:func:`check_resources`), and a block
+that keeps finding no acceptable layout gives up (:data:`MAX_REJECTED`)
+instead of searching forever. Every output is written under its lock
+(:mod:`ucap.locks`): a second writer is refused.
 """
 
 from __future__ import annotations
@@ -40,12 +47,16 @@ from ucap.embodiments import get_embodiment
 from ucap.envs import get_level, make_env
 from ucap.errors import UcapError
 from ucap.expert import expert_plan
+from ucap.locks import output_lock
 from ucap.options import option
 
 #: Bump when anything that changes generated episodes changes (env, expert, seeds).
 GENERATOR_VERSION = 1
 #: Extra episodes per block, to replace layouts that repeat an earlier block.
 SPARE_FRACTION = 0.02
+#: A block gives up once it has rejected more layouts of its split than this plus 100 per accepted one
+#: (``ucap expert`` allows 1,000 + 100 per episode): a --min-length that no layout reaches must not hang.
+MAX_REJECTED = 1000
 
 
 def default_block_size(level: str) -> int:
@@ -91,6 +102,12 @@ class GenerationConfig:
         return q + max(2, math.ceil(SPARE_FRACTION * q))
 
     @property
+    def total_generated(self) -> int:
+        """Episodes generated for all blocks (what a progress bar counts), without a loop over blocks."""
+        full, last = divmod(self.episodes, self.block_size)
+        return full * self.generated(0) + (self.generated(full) if last else 0)
+
+    @property
     def stream(self) -> str:
         return f"{self.level}/{self.agent}"
 
@@ -120,23 +137,24 @@ class Block:
     missions: list[str] = field(default_factory=list)
     candidates: int = 0      # seeds tried
 
-    def save(self, path: Path, fingerprint: str) -> None:
+    def save(self, path: Path, fingerprint: str, index: int) -> None:
         tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
         with open(tmp, "wb") as f:
             np.savez(f, frames=self.frames, directions=self.directions, actions=self.actions,
                      rewards=self.rewards, lengths=self.lengths, seeds=self.seeds, hashes=self.hashes,
                      missions=np.array(self.missions, dtype=str), candidates=np.array(self.candidates),
-                     fingerprint=np.array(fingerprint))
+                     fingerprint=np.array(fingerprint), block=np.array(index))
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
 
     @classmethod
-    def load(cls, path: Path, fingerprint: str) -> "Block | None":
-        """A finished block, or None when missing, damaged or made by another config."""
+    def load(cls, path: Path, fingerprint: str, index: int) -> "Block | None":
+        """Finished block ``index``, or None when missing, damaged, made by another config or another
+        block's file (a file renamed or copied over it)."""
         try:
             with np.load(path, allow_pickle=False) as z:
-                if str(z["fingerprint"]) != fingerprint:
+                if not _is_block(z, fingerprint, index):
                     return None
                 return cls(z["frames"], z["directions"], z["actions"], z["rewards"], z["lengths"],
                            z["seeds"], z["hashes"], [str(m) for m in z["missions"]], int(z["candidates"]))
@@ -159,13 +177,20 @@ def generate_block(config: GenerationConfig, block: int, count: int | None = Non
     env = make_env(config.level, config.agent)
     frames, directions, actions, rewards = [], [], [], []
     lengths, seeds, hashes, missions, seen = [], [], [], [], set()
-    index = 0
+    index = tried = 0
     while len(lengths) < count:
+        if tried - len(lengths) > MAX_REJECTED + 100 * len(lengths):
+            raise UcapError(f"only {len(lengths)} of {tried} layouts of the {config.split} split (block {block}) "
+                            f"were new and had a plan of at least {config.min_length} actions for {config.agent} "
+                            f"on {config.level}; lower --min-length")
         seed = candidate_seed(config.seed, config.stream, block, index)
         index += 1
         obs, _ = env.reset(seed=seed)
         h = layout_hash(obs["image"], obs["mission"])
-        if split_of(h) != config.split or h in seen:
+        if split_of(h) != config.split:
+            continue
+        tried += 1
+        if h in seen:
             continue
         plan = expert_plan(env)
         if plan is None or len(plan) < config.min_length:
@@ -211,7 +236,7 @@ def _progress_in_worker(n: int) -> None:
 
 def _block_job(args) -> int:
     config, block, path, fingerprint = args
-    generate_block(config, block, progress=_progress_in_worker).save(Path(path), fingerprint)
+    generate_block(config, block, progress=_progress_in_worker).save(Path(path), fingerprint, block)
     return block
 
 
@@ -228,7 +253,7 @@ def run_blocks(config: GenerationConfig, parts: Path, blocks: list[int], workers
     fingerprint = config.block_fingerprint()
     todo = []
     for b in blocks:
-        if Block.load(block_path(parts, b), fingerprint) is None:
+        if Block.load(block_path(parts, b), fingerprint, b) is None:
             todo.append(b)
         elif progress is not None:
             progress(config.generated(b))
@@ -237,31 +262,36 @@ def run_blocks(config: GenerationConfig, parts: Path, blocks: list[int], workers
     jobs = [(config, b, str(block_path(parts, b)), fingerprint) for b in todo]
     if workers <= 1 or len(todo) == 1:
         for config_, b, path, fp in jobs:
-            generate_block(config_, b, progress=progress).save(Path(path), fp)
+            generate_block(config_, b, progress=progress).save(Path(path), fp, b)
         return
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     counter = ctx.Value("q", 0)
     with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(counter,)) as pool:
-        result = pool.map_async(_block_job, jobs, chunksize=1)
+        results = [pool.apply_async(_block_job, (job,)) for job in jobs]
         reported = 0
-        while not result.ready():
-            result.wait(0.2)
+        while results:
+            results[0].wait(0.2)
+            for result in [r for r in results if r.ready()]:
+                result.get()  # re-raise a worker's error at once (leaving the pool stops the others)
+                results.remove(result)
             if progress is not None and counter.value > reported:
                 progress(counter.value - reported)
                 reported = counter.value
-        result.get()  # re-raise a worker's error
-        if progress is not None and counter.value > reported:
-            progress(counter.value - reported)
 
 
 # --- assembly ------------------------------------------------------------------
 
-def _block_hashes(path: Path, fingerprint: str) -> np.ndarray | None:
-    """A finished block's layout hashes (reads only that member of the file)."""
+def _is_block(z, fingerprint: str, index: int) -> bool:
+    """A block file of this config (fingerprint) and of this block (index)."""
+    return str(z["fingerprint"]) == fingerprint and int(z["block"]) == index
+
+
+def _block_hashes(path: Path, fingerprint: str, index: int) -> np.ndarray | None:
+    """Finished block ``index``'s layout hashes (reads only those members of the file)."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            return z["hashes"] if str(z["fingerprint"]) == fingerprint else None
-    except Exception:  # missing, truncated (BadZipFile), or damaged
+            return z["hashes"] if _is_block(z, fingerprint, index) else None
+    except Exception:  # missing, truncated (BadZipFile), damaged, or a file of before block indices
         return None
 
 
@@ -271,12 +301,12 @@ def _select(config: GenerationConfig, paths: dict[int, Path]) -> list[tuple[int,
     seen: set[int] = set()
     chosen = []
     for b in range(config.num_blocks):
-        hashes = _block_hashes(paths[b], fingerprint)
+        hashes = _block_hashes(paths[b], fingerprint, b)
         keep, i = [], 0
         while len(keep) < config.quota(b):
             if i == len(hashes):  # rare: more repeats than spares; extend the block (prefix-stable)
-                generate_block(config, b, count=2 * len(hashes)).save(paths[b], fingerprint)
-                hashes = _block_hashes(paths[b], fingerprint)
+                generate_block(config, b, count=2 * len(hashes)).save(paths[b], fingerprint, b)
+                hashes = _block_hashes(paths[b], fingerprint, b)
             h = int(hashes[i])
             if h not in seen:
                 keep.append(i)
@@ -291,7 +321,8 @@ def assemble(config: GenerationConfig, parts_dirs: list[Path], out: Path, attrs:
     fingerprint = config.block_fingerprint()
     paths = {}
     for b in range(config.num_blocks):
-        found = [block_path(d, b) for d in parts_dirs if _block_hashes(block_path(d, b), fingerprint) is not None]
+        found = [block_path(d, b) for d in parts_dirs
+                 if _block_hashes(block_path(d, b), fingerprint, b) is not None]
         if not found:
             raise UcapError(f"block {b} of {config.num_blocks} is missing from {', '.join(map(str, parts_dirs))}"
                             " (a shard is missing or unfinished)")
@@ -317,7 +348,7 @@ def assemble(config: GenerationConfig, parts_dirs: list[Path], out: Path, attrs:
     })
     try:
         for b, keep in chosen:
-            block = Block.load(paths[b], fingerprint)
+            block = Block.load(paths[b], fingerprint, b)
             slices = list(block.episode_slices())
             frame_idx = np.concatenate([np.arange(slices[i][0].start, slices[i][0].stop) for i in keep])
             action_idx = np.concatenate([np.arange(slices[i][1].start, slices[i][1].stop) for i in keep])
@@ -361,36 +392,99 @@ def _existing_config(out: Path) -> dict | None:
         return None
 
 
+def _available_memory() -> int | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if n < 1000:
+            break
+        n /= 1000
+    return f"{n:.3g} {unit}"
+
+
+def check_resources(config: GenerationConfig, out: Path, workers: int, blocks: int | None = None) -> None:
+    """Refuse a generation that cannot fit before it starts, instead of filling the memory or the disk.
+
+    What is compared is a lower bound of the need (every episode as short as ``min_length`` allows): the
+    block files (uncompressed, all kept until assembly) against the free disk where ``out`` goes, and the
+    blocks being generated at once plus the assembly's tables (some 64 bytes per episode) against the
+    available memory. ``blocks``: how many blocks this call makes (a shard's share; default all).
+    """
+    env = make_env(config.level)
+    frame_bytes = env.width * env.height * 3
+    episode_bytes = (max(config.min_length, 1) + 1) * frame_bytes
+    blocks = config.num_blocks if blocks is None else blocks
+    disk = min(blocks * config.block_size, config.episodes) * episode_bytes
+    memory = min(workers, blocks) * config.generated(0) * episode_bytes + config.episodes * 64
+    where = Path(os.path.abspath(out)).parent
+    while not where.exists():
+        where = where.parent
+    free = shutil.disk_usage(where).free
+    if disk > free:
+        raise UcapError(f"{config.episodes} episodes need at least {_size(disk)} of disk for their blocks, "
+                        f"{where} has {_size(free)} free; lower --episodes")
+    available = _available_memory()
+    if available is not None and memory > available:
+        raise UcapError(f"{config.episodes} episodes in blocks of {config.block_size} need at least "
+                        f"{_size(memory)} of memory, {_size(available)} is available; lower --episodes, "
+                        "--block-size or --workers")
+
+
+def _remove_if_empty(parts: Path) -> None:
+    """A failed generation leaves no parts directory that holds no finished block."""
+    if parts.is_dir() and all(p.name.endswith(".tmp") for p in parts.iterdir()):
+        shutil.rmtree(parts)
+
+
 def generate(config: GenerationConfig, out: str | Path, workers: int | None = None,
              shard: str | None = None, command: str = "",
              progress: Callable[[int], None] | None = None) -> Path:
-    """Generate (or finish generating) a dataset, or one shard of it."""
+    """Generate (or finish generating) a dataset, or one shard of it, holding the lock of ``out``."""
     out = Path(out)
     workers = workers or os.cpu_count() or 1
     i, n = parse_shard(shard)
-    if n > 1:  # a shard: its blocks plus a manifest, written last
-        blocks = [b for b in range(config.num_blocks) if b % n == i]
-        run_blocks(config, out, blocks, workers, progress)
-        manifest = {"kind": "ucap-shard", "shard": [i, n], "config": config.to_dict(), "blocks": blocks,
-                    "fingerprint": config.block_fingerprint(), "command": command}
-        tmp = out / "shard.json.tmp"
-        tmp.write_text(json.dumps(manifest, indent=2))
-        os.replace(tmp, out / "shard.json")
-        return out
-    parts = out.with_name(out.name + ".parts")
-    if out.exists():
-        existing = _existing_config(out)
-        if existing == config.to_dict():
-            shutil.rmtree(parts, ignore_errors=True)  # left over if killed right after assembly
-            if progress is not None:
-                progress(sum(config.generated(b) for b in range(config.num_blocks)))
-            return out  # already complete
-        what = "was made with different settings" if existing is not None else "is not a complete dataset"
-        raise UcapError(f"{out} already exists and {what}; remove it or choose another --out")
-    run_blocks(config, parts, list(range(config.num_blocks)), workers, progress)
-    path = assemble(config, [parts], out, {"command": command})
-    shutil.rmtree(parts)
-    return path
+    with output_lock(out):
+        if n > 1:  # a shard: its blocks plus a manifest, written last
+            check_resources(config, out, workers, blocks=len(range(i, config.num_blocks, n)))
+            blocks = list(range(i, config.num_blocks, n))
+            try:
+                run_blocks(config, out, blocks, workers, progress)
+            except BaseException:
+                _remove_if_empty(out)
+                raise
+            manifest = {"kind": "ucap-shard", "shard": [i, n], "config": config.to_dict(), "blocks": blocks,
+                        "fingerprint": config.block_fingerprint(), "command": command}
+            tmp = out / "shard.json.tmp"
+            tmp.write_text(json.dumps(manifest, indent=2))
+            os.replace(tmp, out / "shard.json")
+            return out
+        parts = out.with_name(out.name + ".parts")
+        if out.exists():
+            existing = _existing_config(out)
+            if existing == config.to_dict():
+                shutil.rmtree(parts, ignore_errors=True)  # left over if killed right after assembly
+                if progress is not None:
+                    progress(config.total_generated)
+                return out  # already complete
+            what = "was made with different settings" if existing is not None else "is not a complete dataset"
+            raise UcapError(f"{out} already exists and {what}; remove it or choose another --out")
+        check_resources(config, out, workers)
+        try:
+            run_blocks(config, parts, list(range(config.num_blocks)), workers, progress)
+        except BaseException:
+            _remove_if_empty(parts)
+            raise
+        path = assemble(config, [parts], out, {"command": command})
+        shutil.rmtree(parts)
+        return path
 
 
 def merge(shard_dirs: list[str | Path], out: str | Path, command: str = "") -> Path:
@@ -410,7 +504,8 @@ def merge(shard_dirs: list[str | Path], out: str | Path, command: str = "") -> P
     if len(n) != 1 or present != set(range(n.pop())):
         raise UcapError(f"shards {sorted(present)} do not form a complete set of {manifests[0]['shard'][1]}")
     out = Path(out)
-    if out.exists():
-        raise UcapError(f"{out} already exists; remove it or choose another --out")
-    command = command or manifests[0].get("command", "")
-    return assemble(config, [Path(d) for d in shard_dirs], out, {"command": command})
+    with output_lock(out):
+        if out.exists():
+            raise UcapError(f"{out} already exists; remove it or choose another --out")
+        command = command or manifests[0].get("command", "")
+        return assemble(config, [Path(d) for d in shard_dirs], out, {"command": command})

@@ -22,6 +22,7 @@ from ucap.data.store import open_dataset, write_mix
 from ucap.embodiments import IN_DISTRIBUTION, PAPER_AGENTS, get_embodiment
 from ucap.envs import get_level
 from ucap.errors import UcapError
+from ucap.locks import check_output
 
 
 @dataclass(frozen=True)
@@ -79,13 +80,13 @@ def build_preset(preset: str, level: str, out: str | Path, workers: int | None =
     """Generate (or finish) every dataset of a preset for one level, then the mixes and examples
     (``settings``: see :func:`preset_jobs`)."""
     level = get_level(level).name
-    root = Path(out) / level
+    root = check_output(Path(out) / level, directory=True)
     root.mkdir(parents=True, exist_ok=True)
     paths = {}
     jobs = preset_jobs(preset, level, **settings)
     for stem, config in jobs.items():
         if on_start is not None:
-            on_start(stem, sum(config.generated(b) for b in range(config.num_blocks)))
+            on_start(stem, config.total_generated)
         paths[stem] = generate(config, dataset_path(out, level, stem), workers=workers, command=command,
                                progress=progress)
     for split in ("train", "val"):

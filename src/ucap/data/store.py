@@ -50,6 +50,7 @@ from ucap import __version__
 from ucap.embodiments import DIR_VECTORS, embodiment_table
 from ucap.errors import UcapError
 from ucap.grid import AGENT
+from ucap.locks import output_lock
 
 FORMAT = "ucap-episodes"
 FORMAT_VERSION = 1
@@ -185,6 +186,14 @@ class _Source:
         source.check_structure()
         return source
 
+    def read(self, name: str, start: int, stop: int | None) -> np.ndarray:
+        """Rows ``start:stop`` of array ``name``; an undecodable chunk is one clear error naming both."""
+        try:
+            return self.group[name][start:stop]
+        except Exception as error:  # blosc, zarr or the file system: a damaged chunk
+            raise UcapError(f"{self.path} is corrupted: array {name!r} cannot be read ({type(error).__name__}: "
+                            f"{error}); regenerate it") from None
+
     def check_structure(self) -> None:
         """Cheap consistency checks: shapes agree and every chunk file exists."""
         g, t = self.group, self.tables
@@ -285,12 +294,11 @@ class Dataset:
         j = int(self.local_index[i])
         start, length = int(source.tables["episode_frame_start"][j]), int(source.tables["episode_length"][j])
         action_start = start - j
-        g = source.group
         return {
-            "frames": g["frames"][start:start + length + 1],
-            "directions": g["directions"][start:start + length + 1],
-            "actions": g["actions"][action_start:action_start + length],
-            "rewards": g["rewards"][action_start:action_start + length],
+            "frames": source.read("frames", start, start + length + 1),
+            "directions": source.read("directions", start, start + length + 1),
+            "actions": source.read("actions", action_start, action_start + length),
+            "rewards": source.read("rewards", action_start, action_start + length),
             "mission": self.missions[self.mission_ids[i]],
             "level": self.level,
             "agent": int(self.agents[i]),
@@ -309,13 +317,13 @@ class Dataset:
         for source in self.sources:
             starts = source.tables["episode_frame_start"].astype(np.int64)
             last = starts + source.tables["episode_length"].astype(np.int64)
-            frames, dirs = source.group["frames"], source.group["directions"][:]
+            num_frames, dirs = source.group["frames"].shape[0], source.read("directions", 0, None)
             cells = np.empty(len(last), dtype=np.int64)
-            for lo in range(0, int(frames.shape[0]), block):
+            for lo in range(0, int(num_frames), block):
                 hit = np.flatnonzero((last >= lo) & (last < lo + block))
                 if len(hit) == 0:
                     continue
-                chunk = frames[lo:min(lo + block, frames.shape[0])]
+                chunk = source.read("frames", lo, min(lo + block, num_frames))
                 agent = chunk[last[hit] - lo, ..., 0] == AGENT
                 flat = agent.reshape(len(hit), -1).argmax(1)
                 x, y = flat // height, flat % height
@@ -394,6 +402,13 @@ def write_mix(paths: list[str | Path], out: str | Path, command: str = "") -> Pa
         raise UcapError("the same dataset is listed twice")
     if out.resolve() in resolved or any(out.resolve() in p.parents for p in resolved):
         raise UcapError(f"--out {out} would overwrite one of the datasets being mixed")
+    with output_lock(out):
+        return _write_mix(datasets, sources, levels.pop(), splits, out, command)
+
+
+def _write_mix(datasets: list[Dataset], sources: list[_Source], level: str, splits: set, out: Path,
+               command: str) -> Path:
+    """The mix, written while holding the lock of ``out``."""
     if out.exists():
         try:
             existing_kind = open_dataset(out).kind
@@ -411,7 +426,7 @@ def write_mix(paths: list[str | Path], out: str | Path, command: str = "") -> Pa
     for a in agents.tolist():
         counts[a] = counts.get(a, 0) + 1
     group.attrs.update({
-        "format": FORMAT, "format_version": FORMAT_VERSION, "kind": "mix", "level": levels.pop(),
+        "format": FORMAT, "format_version": FORMAT_VERSION, "kind": "mix", "level": level,
         "split": splits.pop() if len(splits) == 1 else "mixed",
         "sources": [{"path": os.path.relpath(s.path.resolve(), out.resolve()),
                      "content_hash": s.attrs["content_hash"], "episodes": s.attrs["num_episodes"]}

@@ -83,14 +83,13 @@ class WindowLoader:
 
     def _windows_of_group(self, group: _Group) -> dict:
         ds, source = self.dataset, self.dataset.sources[group.source]
-        g = source.group
-        frames = g["frames"][group.frame_lo:group.frame_hi]
-        directions = g["directions"][group.frame_lo:group.frame_hi]
+        frames = source.read("frames", group.frame_lo, group.frame_hi)
+        directions = source.read("directions", group.frame_lo, group.frame_hi)
         local = ds.local_index[group.episodes]
         first_local = int(local[0])
         action_lo = group.frame_lo - first_local  # episodes are consecutive: actions are too
         action_hi = group.frame_hi - int(local[-1]) - 1
-        actions = g["actions"][action_lo:action_hi].astype(np.int16)
+        actions = source.read("actions", action_lo, action_hi).astype(np.int16)
         starts = source.tables["episode_frame_start"][local] - group.frame_lo
         lengths = source.tables["episode_length"][local].astype(np.int64)
         episodes = group.episodes

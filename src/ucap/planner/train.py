@@ -90,10 +90,6 @@ class TrainConfig(LoopConfig):
     ema: float = 0.999
 
 
-#: Settings a resumed run must keep (the rest of its config may change, e.g. --steps).
-RESUME_KEYS = ("conditioning", "preset", "batch_size", "seed", "encoder", "codec", "layout", "text", "goal_loss")
-
-
 def apply_preset(config: TrainConfig, explicit: set[str]) -> TrainConfig:
     """Fill every field the user did not set explicitly from the preset."""
     if config.preset not in PLANNER_PRESETS:
@@ -132,8 +128,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     interruption would (the run is still ``config.steps`` long). ``init`` (a
     planner checkpoint) starts from its EMA weights and network: finetuning.
     """
-    training = open_run(config, CHECKPOINT_FORMAT, resume=resume, defaults=OLD_RUN_DEFAULTS,
-                        same={key: getattr(config, key) for key in RESUME_KEYS})
+    training = open_run(config, CHECKPOINT_FORMAT, resume=resume, defaults=OLD_RUN_DEFAULTS)
     data, episodes, val, val_episodes = training.data, training.episodes, training.val, training.val_episodes
     rank, state = training.rank, training.state
     net_config = replace(PLANNER_PRESETS[config.preset].unet, scale_shift=config.film)
@@ -190,7 +185,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
         load_weights(model, init["ema"], "--from", "planner config")
     run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=model, loss=loss, batches=batches,
               validate=validate, desc="train planner", meta={
-                  "level": data.level, "grid": list(data.grid), "planner": planner_config.to_dict(),
+                  **training.meta, "planner": planner_config.to_dict(),
                   "planner_config": json.dumps(planner_config.to_dict()),
                   "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(texts.vectors),
                   "encoder": config.encoder})
