@@ -49,6 +49,7 @@ from ucap.data.store import FORMAT, FORMAT_VERSION, Dataset, DatasetWriter, open
 from ucap.embodiments import NUM_PRIMITIVES, embodiment_table, get_embodiment
 from ucap.envs import get_level
 from ucap.errors import UcapError
+from ucap.locks import check_output, output_lock
 
 #: The formats ``ucap data export/import --format`` knows.
 FORMATS = ("minari",)
@@ -336,7 +337,7 @@ def import_minari(source: str | Path, out_path: str | Path) -> Path:
     dataset's attributes come back as they were; a mix comes back as a plain
     dataset holding its episodes.
     """
-    out = Path(out_path)
+    out = check_output(out_path)
     md = _open_minari(source)
     grid = _check_spaces(md, source)
     meta = _ucap_meta(md, source)
@@ -359,14 +360,17 @@ def import_minari(source: str | Path, out_path: str | Path) -> Path:
     attrs["imported_from"] = {"format": "minari", "dataset_id": md.id, "path": str(md.storage.data_path),
                               "kind": meta["kind"], "content_hash": meta["content_hash"],
                               "minari_version": md.minari_version}
-    writer = DatasetWriter(out, num_episodes=num_episodes, num_frames=num_frames, grid=grid, attrs=attrs)
-    try:
-        with _minari_errors(f"{source} is not a readable Minari dataset"):
-            _copy_episodes(md, episode_meta, mission_id, writer, source)
-        return writer.close()
-    except BaseException:
-        writer.abort()
-        raise
+    with output_lock(out):  # one writer per output, as every other dataset writer
+        if out.exists():
+            raise UcapError(f"{out} already exists; remove it or choose another --out")
+        writer = DatasetWriter(out, num_episodes=num_episodes, num_frames=num_frames, grid=grid, attrs=attrs)
+        try:
+            with _minari_errors(f"{source} is not a readable Minari dataset"):
+                _copy_episodes(md, episode_meta, mission_id, writer, source)
+            return writer.close()
+        except BaseException:
+            writer.abort()
+            raise
 
 
 def _copy_episodes(md, episode_meta: list[dict], mission_id: dict, writer: DatasetWriter, source) -> None:
