@@ -191,6 +191,8 @@ CASES = {
     "render-out-not-gif": Case(["render", "--level", "goto", "--expert", "--out", "{cases}/episode.png"], "GIF"),
     "sample-out-under-a-file": Case(["sample", "--planner", "{planner_run}", "--out", "{file}/plan.png"],
                                     "is a file"),
+    "reproduce-ray-bogus-address": Case(["reproduce", "table1", "--preset", "demo", "--out", "{out}", "--ray",
+                                         "bogus://x"], "cannot connect to a Ray cluster"),
 }
 
 

@@ -206,3 +206,31 @@ def test_kill_9_at_random_moments_of_training_then_resume(tmp_path, monkeypatch)
     steps = [json.loads(line)["step"] for line in (run / "log.jsonl").read_text().splitlines()
              if "loss" in json.loads(line)]
     assert steps == list(range(2, 61, 2))
+
+
+def test_a_pipeline_stage_is_locked_and_its_trainer_may_lock_the_same_directory(tmp_path):
+    from ucap.experiments.stages import run_stage
+
+    stage = tmp_path / "stages" / "il-1"
+    holding, release = threading.Event(), threading.Event()
+
+    def other_pipeline():  # another pipeline (here: another thread) is running this stage
+        with output_lock(stage):
+            holding.set()
+            release.wait(120)
+
+    thread = threading.Thread(target=other_pipeline)
+    thread.start()
+    assert holding.wait(120)
+    try:
+        with pytest.raises(UcapError, match=REFUSED):
+            run_stage("il", {"level": "goto", "dataset": "x", "val": "x", "train": {}}, {"data": str(tmp_path)},
+                      str(stage))
+    finally:
+        release.set()
+        thread.join()
+    with output_lock(stage):  # the thread that holds it (a stage) may take it again (its trainer)
+        with output_lock(stage):
+            assert lock_path(stage).exists()
+        assert lock_path(stage).exists()
+    assert not lock_path(stage).exists()

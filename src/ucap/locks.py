@@ -12,7 +12,9 @@ cannot be checked), the user removes it.
 
 The lock sits next to the output, not inside it, because datasets are
 written elsewhere and renamed into place, and a failed run's directory is
-removed while its lock is still held.
+removed while its lock is still held. A thread that holds a lock may take it
+again (a pipeline stage's directory is locked around the trainer that locks
+the same run directory); any other thread or process is refused.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import json
 import os
 import socket
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -29,6 +32,8 @@ from pathlib import Path
 
 from ucap.errors import UcapError
 
+#: Locks this thread holds, with how many times it holds each (re-entrant within one thread only).
+_held = threading.local()
 #: How old a takeover marker must be before it counts as abandoned (a takeover takes microseconds).
 _ABANDONED_TAKEOVER_S = 60
 
@@ -150,11 +155,21 @@ def output_lock(out: str | Path) -> Iterator[Path]:
     """
     out = check_output(out)
     path = lock_path(out)
+    held = _held.__dict__.setdefault("depth", {})
+    if path in held:  # this thread holds it already
+        held[path] += 1
+        try:
+            yield out
+        finally:
+            held[path] -= 1
+        return
     out.parent.mkdir(parents=True, exist_ok=True)
     token = _acquire(out, path)
+    held[path] = 1
     try:
         yield out
     finally:
+        del held[path]
         if (_read(path) or {}).get("token") == token:
             path.unlink()
 
@@ -162,6 +177,8 @@ def output_lock(out: str | Path) -> Iterator[Path]:
 def refuse_if_locked(out: str | Path) -> None:
     """Fail now, before any long setup, when a live process holds ``out``'s lock."""
     path = lock_path(out)
+    if path in _held.__dict__.get("depth", {}):
+        return
     held = _read(path)
     if held is not None and not _stale(held):
         raise _refusal(Path(os.path.abspath(out)), path, held)

@@ -90,10 +90,15 @@ class RayExecutor:
             raise UcapError("--ray needs Ray: pip install 'ucap[ray]'") from None
         self.ray = ray
         if not ray.is_initialized():
-            if address == "local":
-                ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
-            else:
-                ray.init(address=address, log_to_driver=False)
+            try:
+                if address == "local":
+                    ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
+                else:
+                    ray.init(address=address, log_to_driver=False)
+            except (ConnectionError, RuntimeError, ValueError) as error:  # a bad or unreachable address
+                reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+                raise UcapError(f"--ray {address}: cannot connect to a Ray cluster ({reason}); use 'auto', "
+                                "'ray://host:10001' or 'local'") from None
         self.threads = threads
         self.cluster_gpus = ray.cluster_resources().get("GPU", 0)
         self.task = ray.remote(num_cpus=threads)(run_stage)

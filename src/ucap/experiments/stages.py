@@ -150,17 +150,20 @@ def run_stage(kind: str, config: dict, inputs: dict[str, str], out: str, threads
 
     if kind not in JOBS:
         raise UcapError(f"unknown stage kind {kind!r}")
+    from ucap.locks import output_lock
+
     out_path = Path(out)
-    if out_path.exists() and kind not in RESUMABLE:
-        shutil.rmtree(out_path)  # a half-done non-resumable stage starts again
-    out_path.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
-    result = JOBS[kind](config, {k: Path(v) for k, v in inputs.items()}, out_path) or {}
-    record = {"kind": kind, "config": config, "inputs": inputs, "result": result,
-              "seconds": time.perf_counter() - started, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
-    tmp = out_path / "stage.json.tmp"
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, out_path / "stage.json")
+    with output_lock(out_path):  # two pipelines sharing one --out never run the same stage at once
+        if out_path.exists() and kind not in RESUMABLE:
+            shutil.rmtree(out_path)  # a half-done non-resumable stage starts again
+        out_path.mkdir(parents=True, exist_ok=True)
+        started = time.perf_counter()
+        result = JOBS[kind](config, {k: Path(v) for k, v in inputs.items()}, out_path) or {}
+        record = {"kind": kind, "config": config, "inputs": inputs, "result": result,
+                  "seconds": time.perf_counter() - started, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+        tmp = out_path / "stage.json.tmp"
+        tmp.write_text(json.dumps(record, indent=2))
+        os.replace(tmp, out_path / "stage.json")
     return result
 
 
