@@ -393,6 +393,7 @@ def test_every_network_of_a_method_runs_on_the_inference_device(ivd_data, monkey
 
     class Loaded:  # what Policy.load gives
         net = SimpleNamespace(config=SimpleNamespace(variant="union"))
+        level = "goto"
 
         def to(self, device):
             placed.append(device)
