@@ -290,17 +290,17 @@ def load_planner(path, inference: InferenceConfig):
                         precision=inference.precision)
 
 
-def _check_level(what: str, path, trained_on: str, level: str) -> None:
+def _check_level(what: str, path, trained_on: str, level: str | None) -> None:
     """Every model is used on the level it was trained on (another level has other layouts, often another
-    grid)."""
-    if trained_on != level:
+    grid); ``None``: the caller drives its own envs (:func:`ucap.load_agent`)."""
+    if level is not None and trained_on != level:
         raise UcapError(f"{what} ({path}) was trained on {trained_on}, not {level}")
 
 
 def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = False, oracle_planner: bool = False,
                  inference: InferenceConfig = InferenceConfig(), seed: int = 0) -> Method:
     """Exactly one method: ``planner`` + ``ivd`` (UCAP), ``oracle_planner`` + ``ivd``, ``policy`` (IL) or
-    ``expert``. ``ivd`` is one IVD directory or a list of them. Every network (planner, IVDs, policy) runs on
+    ``expert``, for ``level`` (every model must have been trained on it; ``None`` skips that check). ``ivd`` is one IVD directory or a list of them. Every network (planner, IVDs, policy) runs on
     ``inference.device``; controllers still see numpy arrays."""
     from ucap.envs import get_level
 
@@ -309,7 +309,7 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
     if len(chosen) != 1:
         raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --policy DIR "
                         "or --expert")
-    level = get_level(level).name
+    level = get_level(level).name if level is not None else None
     if expert:
         return Method("expert", ExpertController, {})
     device = resolve_device(inference.device)
