@@ -16,6 +16,8 @@ import json
 import math
 import shutil
 import socket
+import subprocess
+import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -191,8 +193,6 @@ CASES = {
     "render-out-not-gif": Case(["render", "--level", "goto", "--expert", "--out", "{cases}/episode.png"], "GIF"),
     "sample-out-under-a-file": Case(["sample", "--planner", "{planner_run}", "--out", "{file}/plan.png"],
                                     "is a file"),
-    "reproduce-ray-bogus-address": Case(["reproduce", "table1", "--preset", "demo", "--out", "{out}", "--ray",
-                                         "bogus://x"], "cannot connect to a Ray cluster"),
 }
 
 
@@ -391,3 +391,15 @@ def test_a_resume_refuses_weights_of_a_dataset_moved_and_changed(world, tmp_path
     with pytest.raises(UcapError, match="not the dataset"):
         train_il(replace(config, steps=4), resume=True, progress=False)
     assert load_checkpoint(copy / "last.pt", "ucap-il")["step"] == 3
+
+
+def test_a_bad_ray_address_is_one_line(tmp_path):
+    """In a process of its own: ray.init installs signal handlers in the process that calls it, which
+    forked data-generation workers of a later test would inherit."""
+    pytest.importorskip("ray")
+    result = subprocess.run([sys.executable, "-m", "ucap.cli", "reproduce", "table1", "--preset", "demo", "--out",
+                             str(tmp_path / "out"), "--ray", "bogus://x"], capture_output=True, text=True,
+                            timeout=300)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot connect to a Ray cluster" in lines[0], result.stderr[-2000:]
+    assert result.returncode == error_exit_code(lines[0]) == 1
