@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import types
 import typing
 from collections.abc import Iterable
 
@@ -72,7 +73,7 @@ def _base_type(config_class, f: dataclasses.Field):
     """The field's value type, without ``| None``."""
     hint = typing.get_type_hints(config_class)[f.name]
     args = [a for a in typing.get_args(hint) if a is not type(None)]
-    if typing.get_origin(hint) in (typing.Union, getattr(__import__("types"), "UnionType", None)) and len(args) == 1:
+    if typing.get_origin(hint) in (typing.Union, types.UnionType) and len(args) == 1:
         hint = args[0]
     return hint
 
@@ -121,12 +122,13 @@ def _number_list(name: str, minimum):
     return parse
 
 
+def _default(f: dataclasses.Field):
+    return f.default_factory() if f.default_factory is not MISSING else f.default
+
+
 def default_text(f: dataclasses.Field) -> str:
-    if f.default is not MISSING:
-        value = f.default
-    elif f.default_factory is not MISSING:
-        value = f.default_factory()
-    else:
+    value = _default(f)
+    if value is MISSING:
         return "required"
     if value is None:
         return "none"
@@ -182,8 +184,7 @@ def explicit(args: argparse.Namespace, config_class, exclude: Iterable[str] = ()
 
 def default_of(config_class, name: str):
     """The default of field ``name`` of ``config_class`` (so callers never restate it)."""
-    f = config_class.__dataclass_fields__[name]
-    return f.default_factory() if f.default_factory is not MISSING else f.default
+    return _default(config_class.__dataclass_fields__[name])
 
 
 def validate(config) -> None:

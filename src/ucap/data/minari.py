@@ -341,8 +341,6 @@ def import_minari(source: str | Path, out_path: str | Path) -> Path:
     md = _open_minari(source)
     grid = _check_spaces(md, source)
     meta = _ucap_meta(md, source)
-    if out.exists():
-        raise UcapError(f"{out} already exists; remove it or choose another --out")
     attrs = dict(meta["attrs"])
     if tuple(attrs["grid"]) != grid:
         raise UcapError(f"{source}: images are {grid[0]}x{grid[1]} but the ucap metadata says {attrs['grid']}")
