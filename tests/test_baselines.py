@@ -1,5 +1,7 @@
 """Imitation-learning baselines: every variant learns, routes agents to their own actions, evaluates."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -35,8 +37,12 @@ def _config(datasets, out, **kw):
 @pytest.fixture(scope="module")
 def trained(data, tmp_path_factory):
     root = tmp_path_factory.mktemp("il-runs")
-    return {v: train_il(_config(data, root / v, variant=v), progress=False) for v in ("union", "heads")} | {
-        "sa": train_il(_config(data, root / "sa", variant="sa", data=str(data["paths"]["wsad"])), progress=False)}
+    return {v: train_il(_config(data, root / v, variant=v, goal_loss=0.0), progress=False)
+            for v in ("union", "heads")} | {
+        "grounded": train_il(_config(data, root / "grounded", variant="union", goal_loss=0.5,
+                                     augment="colors+types"), progress=False)} | {
+        "sa": train_il(_config(data, root / "sa", variant="sa", data=str(data["paths"]["wsad"]), goal_loss=0.0),
+                       progress=False)}
 
 
 class _Random:
@@ -108,6 +114,22 @@ def test_il_resume_and_errors(data, tmp_path):
         train_il(_config(data, tmp_path / "sa", variant="sa"), progress=False)
 
 
+def test_the_grounding_stage_finds_the_instructions_object(trained, data):
+    """Trained on the cell the expert went to, with relabelled colours and types, its goal map's argmax is
+    that cell in most final frames (chance: about 1 in 4 objects)."""
+    policy = Policy.load(trained["grounded"])
+    assert policy.net.config.grounding and not Policy.load(trained["union"]).net.config.grounding
+    ds = open_dataset(data["pooled"])
+    episodes = [ds.episode(i) for i in range(0, ds.num_episodes, 8)]
+    frames = np.stack([e["frames"][-1] for e in episodes])
+    goals = ds.final_front_cells()[::8]
+    text = torch.from_numpy(policy.text.lookup([e["mission"] for e in episodes]))
+    with torch.no_grad():
+        policy.net.features(torch.from_numpy(frames), text, torch.tensor([e["agent"] for e in episodes]))
+    hits = (policy.net.goal_logits.flatten(1).argmax(1).numpy() == goals).mean()
+    assert hits > 0.6, hits
+
+
 def test_il_refuses_validation_data_of_another_level(data, tmp_path):
     other = generate(GenerationConfig("goto", "standard", 4, split="val", block_size=4), tmp_path / "goto.zarr",
                      workers=1)
@@ -126,12 +148,13 @@ def test_policy_load_refuses_weights_that_do_not_fit_its_config(trained, tmp_pat
         Policy.load(tmp_path / "wider.pt")
 
 
-def test_finetuning_a_heads_policy_adds_only_the_new_agents_head(trained, tmp_path):
+def test_finetuning_a_heads_policy_without_replay_adds_only_the_new_agents_head(trained, tmp_path):
     from ucap.finetune import finetune
 
     lr_data = generate(GenerationConfig("goto-distractor", "left_right", 120, block_size=120),
                        tmp_path / "left_right.zarr", workers=1)
-    out = finetune("il", trained["heads"], lr_data, "left_right", tmp_path / "ft", steps=40, progress=False)
+    out = finetune("il", trained["heads"], lr_data, "left_right", tmp_path / "ft", steps=40, progress=False,
+                   replay=None)
     before = load_checkpoint(trained["heads"] / "best.pt", "ucap-il")["ema"]
     after = load_checkpoint(out / "best.pt", "ucap-il")["ema"]
     new = str(get_embodiment("left_right").id)
@@ -147,6 +170,26 @@ def test_finetuning_a_heads_policy_adds_only_the_new_agents_head(trained, tmp_pa
         finetune("il", trained["heads"], lr_data, "wsad", tmp_path / "ft2", steps=2, progress=False)
 
 
+def test_finetuning_with_replay_trains_on_the_source_data_and_the_new_agent(trained, data, tmp_path):
+    from ucap.data import open_dataset
+    from ucap.finetune import finetune
+
+    lr_data = generate(GenerationConfig("goto-distractor", "left_right", 60, block_size=60),
+                       tmp_path / "left_right.zarr", workers=1)
+    out = finetune("il", trained["heads"], lr_data, "left_right", tmp_path / "ft", steps=20, progress=False)
+    mix = open_dataset(tmp_path / "ft-replay.zarr")  # the source run's own training data, replayed
+    assert set(mix.agents.tolist()) == set(open_dataset(data["pooled"]).agents.tolist()) | {
+        get_embodiment("left_right").id}
+    before = load_checkpoint(trained["heads"] / "best.pt", "ucap-il")["ema"]
+    after = load_checkpoint(out / "best.pt", "ucap-il")["ema"]
+    assert not torch.equal(before["heads.0.weight"], after["heads.0.weight"])  # the replayed agents train too
+    config = json.loads(load_checkpoint(out / "last.pt", "ucap-il")["train_config"])
+    assert (config["focus"], config["focus_fraction"]) == ("left_right", 0.5)
+    with pytest.raises(UcapError, match="no agent other than"):
+        finetune("il", trained["heads"], lr_data, "left_right", tmp_path / "ft2", steps=2, progress=False,
+                 replay=lr_data)
+
+
 def test_finetuning_a_planner(data, tmp_path):
     from ucap.finetune import finetune
     from ucap.planner.checkpoint import load_checkpoint as load_planner
@@ -159,8 +202,11 @@ def test_finetuning_a_planner(data, tmp_path):
     a, b = load_planner(pooled / "best.pt"), load_planner(out / "best.pt")
     assert a["planner_config"] == b["planner_config"]
     assert any(not torch.equal(a["ema"][k], b["ema"][k]) for k in a["ema"])
-    with pytest.raises(UcapError, match="own dataset"):
-        finetune("planner", pooled, data["pooled"], "wsad", tmp_path / "pft2", steps=2, progress=False)
+    with pytest.raises(UcapError, match="own dataset"):  # without replay: the agent's data alone
+        finetune("planner", pooled, data["pooled"], "wsad", tmp_path / "pft2", steps=2, progress=False, replay=None)
+    # with replay, a training agent's own dataset is already in the replayed data: the run focuses on it there
+    config = json.loads(load_planner(out / "last.pt")["train_config"])
+    assert (config["data"], config["focus"]) == (str(data["pooled"]), "wsad")
 
 
 def test_policy_works_on_the_maze_grid():

@@ -31,8 +31,10 @@ from torch import nn
 
 from ucap.data.windows import WindowLoader
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
+from ucap.augment import AUGMENT_HELP, AUGMENTATIONS, TaskPermutation
 from ucap.errors import UcapError
 from ucap.grid import agent_pose, normalize
+from ucap.grounding import CellGrounding, grounding_loss, heat_plane
 from ucap.options import option
 from ucap.pretrained import resolve
 from ucap.text import ENCODER_HELP, MissionTable
@@ -51,6 +53,7 @@ class PolicyConfig:
     agents: dict[str, tuple[int, ...]] = field(default_factory=dict)  # agent id (str) -> its actions
     channels: int = 64
     film_layers: int = 2
+    grounding: bool = False  # a grounding stage (ucap.grounding) whose goal map is one more input plane
 
     @classmethod
     def from_dict(cls, d: dict) -> "PolicyConfig":
@@ -82,7 +85,10 @@ class PolicyNet(nn.Module):
         self.config = config
         c = config.channels
         cond_dim = config.text_dim + (AGENT_SLOTS if config.variant == "union" else 0)
-        self.stem = nn.Sequential(nn.Conv2d(7, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU(),
+        if config.grounding:
+            self.grounding = CellGrounding(config.text_dim)
+        self.goal_logits: torch.Tensor | None = None  # (B, X, Y) of the last forward, for the auxiliary loss
+        self.stem = nn.Sequential(nn.Conv2d(7 + int(config.grounding), c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU(),
                                   nn.Conv2d(c, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU())
         self.films = nn.ModuleList([_FiLM(c, cond_dim) for _ in range(config.film_layers)])
         self.trunk = nn.Sequential(nn.Linear(c, c), nn.ReLU())
@@ -92,8 +98,11 @@ class PolicyNet(nn.Module):
             self.heads = nn.ModuleDict({k: nn.Linear(c, len(v)) for k, v in config.agents.items()})
 
     def features(self, frames: torch.Tensor, text: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
-        x = normalize(frames[:, None])[:, :, 0]                     # (B, 3, X, Y)
-        h = self.stem(torch.cat([x, agent_pose(frames)], dim=1))
+        planes = [normalize(frames[:, None])[:, :, 0], agent_pose(frames)]  # (B, 3 + 4, X, Y)
+        if self.config.grounding:
+            self.goal_logits = self.grounding(frames, text)
+            planes.append(heat_plane(self.goal_logits))
+        h = self.stem(torch.cat(planes, dim=1))
         cond = text
         if self.config.variant == "union":
             cond = torch.cat([text, F.one_hot(agents.long(), AGENT_SLOTS).float()], dim=1)
@@ -190,11 +199,18 @@ class ILTrainConfig(LoopConfig):
     val_data: str | None = option(None, "validation dataset (none: every 20th episode is held out)",
                                   metavar="PATH")
     encoder: str = option("minilm", ENCODER_HELP)
-    channels: int = option(64, "convolution width", minimum=1)
-    # The validation loss rises after about 1,000 steps at the quick data size (memorised layouts).
-    steps: int = 1000
-    val_every: int = 500
-    ckpt_every: int = 500
+    # Measured on validation layouts (README "IL baselines engineered like the planner"): the grounding
+    # stage takes IL-SA-Large from 0.68 to 0.98; 32 channels train 2x faster than 64 and lose nothing.
+    channels: int = option(32, "convolution width", minimum=1)
+    goal_loss: float = option(0.1, "weight of the grounding stage: a map of the instruction's object that feeds "
+                                   "the policy, trained on the cell the expert went to (0: no grounding stage, "
+                                   "the paper's network)", minimum=0)
+    augment: str = option("colors+types", AUGMENT_HELP, choices=AUGMENTATIONS)
+    # Each run trains to a validation plateau (patience), with a cap.
+    steps: int = 4000
+    val_every: int = 250
+    ckpt_every: int = 250
+    patience: int | None = 4
     batch_size: int = 256
     lr: float = 1e-3
     warmup: int = 50
@@ -210,25 +226,32 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
     data, val, present = training.data, training.val, training.agents
     if config.variant == "sa" and len(present) > 1:
         raise UcapError("an sa policy is for one agent: pass --agent (the data has several)")
-    missions = training.missions
+    relabel = TaskPermutation(config.augment, list(data.missions))
+    missions = list(dict.fromkeys([*training.missions, *relabel.vocabulary()]))
     text = MissionTable(config.encoder, missions)
     agents_table = {str(a): get_embodiment(a).actions for a in present}
     if init is not None:
         base = PolicyConfig.from_dict(json.loads(init["policy_config"]))
         agents_table = {**base.agents, **agents_table}
     policy_config = PolicyConfig(variant=config.variant, grid=tuple(data.grid), text_dim=text.dim,
-                                 agents=agents_table, channels=config.channels)
+                                 agents=agents_table, channels=config.channels, grounding=config.goal_loss > 0)
     if training.state is not None:
         policy_config = PolicyConfig.from_dict(json.loads(training.state["policy_config"]))
+    if config.goal_loss > 0 and not policy_config.grounding:
+        raise UcapError("--goal-loss: the policy being continued has no grounding stage; use --goal-loss 0")
+    goals = {id(ds): torch.from_numpy(ds.final_front_cells()) for ds in (data, val)} if config.goal_loss else {}
     torch.manual_seed(config.seed)  # the initial weights depend on the seed only
     net = PolicyNet(policy_config)
     if init is not None and training.state is None:  # a new head (finetuning) starts untrained
         load_weights(net, init["ema"], "--from", "policy", strict=False)
 
-    def step_loss(model, batch, ds_missions):
+    def step_loss(model, batch, ds, rng=None):
         device = next(model.parameters()).device  # the batch comes as numpy: onto the model's device
-        frames = torch.as_tensor(batch["frames"][:, 0]).to(device)
-        text_rows = torch.from_numpy(text.lookup([ds_missions[m] for m in batch["mission"].tolist()])).to(device)
+        frames, words = batch["frames"][:, 0], [ds.missions[m] for m in batch["mission"].tolist()]
+        if rng is not None and config.augment != "none":
+            frames, words = relabel(frames, batch["mission"], rng)
+        frames = torch.as_tensor(frames).to(device)
+        text_rows = torch.from_numpy(text.lookup(words)).to(device)
         outputs = model(frames, text_rows, torch.as_tensor(batch["agent"]).to(device))
         total = 0.0
         for a in np.unique(batch["agent"]).tolist():
@@ -238,28 +261,34 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
             local = {g: i for i, g in enumerate(actions)}
             labels = torch.tensor([local[int(g)] for g in batch["actions"][pick, 0]], device=device)
             total = total + F.cross_entropy(logits.float(), labels, reduction="sum")
-        return total / len(frames)
+        goal_loss = torch.zeros(())
+        if goals:  # the goal map of the same forward pass
+            goal = goals[id(ds)][torch.as_tensor(batch["episode"], dtype=torch.long)]
+            goal_loss = grounding_loss(getattr(model, "module", model).goal_logits, goal)
+        return total / len(frames), goal_loss
 
     def loss(model, batch, rng, gen):
-        return step_loss(model, batch, data.missions)
+        action_loss, goal_loss = step_loss(model, batch, data, rng)
+        return action_loss + config.goal_loss * goal_loss
 
     def batches(start_step):
-        return resumable_batches(lambda epoch: WindowLoader(data, batch_size=config.batch_size, window=2,
-                                                            episodes=training.episodes, every_start=True,
-                                                            seed=[config.seed, training.rank, epoch]), start_step)
+        return resumable_batches(lambda epoch: training.loader(config.batch_size, [config.seed, training.rank, epoch],
+                                                               window=2, every_start=True), start_step)
 
     @torch.no_grad()
     def validate(model, amp):
         model.eval()
-        losses = []
+        losses, goal_losses = [], []
         for k, batch in enumerate(WindowLoader(val, batch_size=config.batch_size, window=2,
                                                episodes=training.val_episodes,
                                                every_start=True, seed=0, drop_last=False)):
             if k >= config.val_batches:
                 break
-            losses.append(float(step_loss(model, batch, val.missions)))
+            action_loss, goal_loss = step_loss(model, batch, val)
+            losses.append(float(action_loss))
+            goal_losses.append(float(goal_loss))
         model.train()
-        return {"val_loss": float(np.mean(losses))}
+        return {"val_loss": float(np.mean(losses)), "val_goal_loss": float(np.mean(goal_losses))}
 
     run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=net, loss=loss, batches=batches, validate=validate,
               desc=f"train il {config.variant}", meta={

@@ -28,6 +28,7 @@ class _Parser(argparse.ArgumentParser):
 
 _non_negative = number(int, 0)
 _positive = number(int, 1)
+_fraction = number(float, above=0, below=1)
 
 
 # --- arguments shared by several commands: each name, help and default is written here once ----------
@@ -395,8 +396,10 @@ def _method(args):
 def cmd_finetune(args) -> None:
     from ucap.finetune import finetune
 
+    replay = None if args.replay == "none" else args.replay
     print(finetune(args.kind, args.source, args.data, args.agent, args.out, steps=args.steps, preset=args.preset,
-                   progress=not args.quiet, device=args.device))
+                   progress=not args.quiet, device=args.device, replay=replay, replay_fraction=args.replay_fraction,
+                   lr=args.lr))
 
 
 def cmd_evaluate(args) -> None:
@@ -463,6 +466,7 @@ def _add_method_options(p) -> None:
 
 
 def _add_finetune_command(sub) -> None:
+    from ucap.finetune import REPLAY_FRACTION, REPLAY_SOURCE
     from ucap.options import default_of, field_metadata
     from ucap.training import LoopConfig
 
@@ -478,6 +482,14 @@ def _add_finetune_command(sub) -> None:
     _add_out(p, "run directory")
     p.add_argument("--steps", type=_positive, help="finetuning steps (default: the preset's)")
     _add_scale(p, "finetuning budget: the run scale's finetuning steps", default="quick")
+    p.add_argument("--replay", default=REPLAY_SOURCE, metavar="PATH|source|none",
+                   help="data replayed in every batch so the model keeps what it knew: source = the data the "
+                        "model was trained on (its run's --data), a dataset path, or none (the agent's data "
+                        f"alone, the paper's protocol) (default: {REPLAY_SOURCE})")
+    p.add_argument("--replay-fraction", type=_fraction, default=REPLAY_FRACTION,
+                   help=f"share of each batch from the replayed data (default: {REPLAY_FRACTION})")
+    p.add_argument("--lr", type=number(float, above=0), default=None,
+                   help="peak learning rate (default: the pooled run's)")
     device = default_of(LoopConfig, "device")
     p.add_argument("--device", default=device,
                    help=f"{field_metadata(LoopConfig, 'device')['help']} (default: {device})")

@@ -2,11 +2,19 @@
 
 The same data and the same budget for IL and UCAP, so the comparison is fair:
 a finetuning run continues from a pooled model's weights on the target
-agent's training dataset for the preset's number of steps (the
-authors' code). For the planner the agent also needs its own IVD (trained on
-that same dataset, ``ucap train ivd``). A ``heads`` policy gains a new head
-for the agent (the other heads receive no gradient); a ``union`` policy uses
-the agent's slot of its agent input.
+agent's training dataset for the preset's number of steps. For the planner
+the agent also needs its own IVD (trained on that same dataset, ``ucap train
+ivd``). A ``heads`` policy gains a new head for the agent; a ``union`` policy
+uses the agent's slot of its agent input.
+
+**Replay** (the default): every batch takes ``replay_fraction`` of its windows
+from the data the model was trained on and the rest from the new agent's, so
+the model keeps what it knew (finetuning on the new agent alone, the authors'
+protocol and ``replay=None`` here, made the pooled models forget the training
+agents: down to 0.11-0.55 from 0.51-0.89 in the quick Table 1). The two
+datasets are mixed without copying frames, next to the run
+(``OUT-replay.zarr``); validation holds out every 20th episode of the mix, so
+``best.pt`` is chosen on both.
 """
 
 from __future__ import annotations
@@ -33,11 +41,19 @@ def _same_level(init: dict, source, dataset) -> dict:
     return init
 
 
+REPLAY_SOURCE = "source"  # replay the data the source model was trained on (its run's recorded --data)
+REPLAY_FRACTION = 0.5
+
+
 def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | Path, steps: int | None = None,
-             preset: str = "quick", progress: bool = True, device: str = "auto") -> Path:
+             preset: str = "quick", progress: bool = True, device: str = "auto",
+             replay: str | Path | None = REPLAY_SOURCE, replay_fraction: float = REPLAY_FRACTION,
+             lr: float | None = None) -> Path:
     """Continue training the model at ``source`` on ``agent``'s episodes of ``data`` into ``out``, for
     ``steps`` (default: the run scale ``preset``'s finetuning steps, the same for IL and the planner), on
-    ``device`` (this machine's choice, not the device the source run was trained on)."""
+    ``device`` (this machine's choice, not the device the source run was trained on), replaying
+    ``replay`` (a dataset, the source's own training data, or None) as ``replay_fraction`` of each batch,
+    at peak learning rate ``lr`` (default: the source run's)."""
     from ucap.experiments.presets import get_preset
 
     resolve_device(device)  # a missing GPU fails before any data is read
@@ -47,26 +63,50 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     dataset = open_dataset(data)
     if emb.id not in set(dataset.agents.tolist()):
         raise UcapError(f"{data} has no episodes of agent {emb.name!r}; finetune on the agent's own dataset")
+    if kind not in ("il", "planner"):
+        raise UcapError(f"unknown model kind {kind!r}: use il or planner")
     if kind == "il":
-        from ucap.baselines import CHECKPOINT_FORMAT, ILTrainConfig, train_il
+        from ucap.baselines import CHECKPOINT_FORMAT, ILTrainConfig as Config, train_il as train
         init = _same_level(load_checkpoint(_best(source, "policy"), CHECKPOINT_FORMAT), source, dataset)
         saved = json.loads(init["train_config"])
         if saved["variant"] == "sa" and saved.get("agent") not in (None, emb.name):
             raise UcapError("an sa policy has its own agent's action space: finetune a union or heads policy")
-        keep = {f.name for f in fields(ILTrainConfig)} - {"data", "out", "steps", "val_data", "agent", "warmup",
-                                                          "device"}
-        config = ILTrainConfig(**{k: v for k, v in saved.items() if k in keep}, data=str(data), out=str(out),
-                               steps=steps, agent=emb.name, warmup=0, device=device)
-        return train_il(config, progress=progress, init=init)
-    if kind == "planner":
+    else:
         from ucap.planner.checkpoint import CHECKPOINT_FORMAT, saved_train_config
-        from ucap.planner.train import TrainConfig, train_planner
-        if set(dataset.agents.tolist()) != {emb.id}:
-            raise UcapError(f"finetune the planner on {emb.name}'s own dataset (this one has other agents too)")
+        from ucap.planner.train import TrainConfig as Config, train_planner as train
         init = _same_level(load_checkpoint(_best(source, "planner"), CHECKPOINT_FORMAT), source, dataset)
         saved = saved_train_config(init)
-        keep = {f.name for f in fields(TrainConfig)} - {"data", "out", "steps", "val_data", "warmup", "device"}
-        config = TrainConfig(**{k: v for k, v in saved.items() if k in keep}, data=str(data), out=str(out),
-                             steps=steps, warmup=0, device=device)
-        return train_planner(config, progress=progress, init=init)
-    raise UcapError(f"unknown model kind {kind!r}: use il or planner")
+    if replay is None and kind == "planner" and set(dataset.agents.tolist()) != {emb.id}:
+        raise UcapError(f"finetune the planner on {emb.name}'s own dataset (this one has other agents too)")
+    keep = {f.name for f in fields(Config)} - {"data", "out", "steps", "val_data", "agent", "warmup", "device",
+                                               "focus", "focus_fraction"}
+    settings = {k: v for k, v in saved.items() if k in keep}
+    if replay is not None:
+        replayed = saved["data"] if replay == REPLAY_SOURCE else replay
+        settings.update(data=str(_replay_mix(data, replayed, Path(out))), focus=emb.name,
+                        focus_fraction=1 - replay_fraction)
+    else:
+        settings.update(data=str(data), **({"agent": emb.name} if kind == "il" else {}))
+    if lr is not None:
+        settings["lr"] = lr
+    config = Config(**settings, out=str(out), steps=steps, warmup=0, device=device)
+    return train(config, progress=progress, init=init)
+
+
+def _replay_mix(data: str | Path, replayed: str | Path, out: Path) -> Path:
+    """The new agent's data and the replayed data as one mix beside ``out`` (no frames copied)."""
+    from ucap.data import open_dataset
+    from ucap.data.store import write_mix
+
+    try:
+        replay_set = open_dataset(replayed)
+    except UcapError as error:
+        raise UcapError(f"replay data: {error} (pass --replay PATH, or --replay none to finetune on the "
+                        "agent's data alone)") from None
+    dataset = open_dataset(data)
+    if set(replay_set.agents.tolist()) <= set(dataset.agents.tolist()):
+        raise UcapError(f"the replay data {replayed} has no agent other than the finetuning data's")
+    mine = {source.path.resolve() for source in dataset.sources}
+    if mine <= {source.path.resolve() for source in replay_set.sources}:
+        return Path(replayed)  # a training agent's own data is in the replay already: focus on it there
+    return write_mix([data, replayed], out.with_name(out.name + "-replay.zarr"))

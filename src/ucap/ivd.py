@@ -194,9 +194,8 @@ def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: boo
         return F.cross_entropy(model(before.to(gen.device), after.to(gen.device)).float(), labels)
 
     def batches(start_step):
-        return resumable_batches(lambda epoch: WindowLoader(data, batch_size=config.batch_size, window=2,
-                                                            episodes=training.episodes, every_start=True,
-                                                            seed=[config.seed, epoch]), start_step)
+        return resumable_batches(lambda epoch: training.loader(config.batch_size, [config.seed, epoch], window=2,
+                                                               every_start=True), start_step)
 
     def validate(model, amp):
         acc, ce = accuracy(model, training.val, training.val_episodes)

@@ -50,7 +50,8 @@ class InferenceConfig:
     """How a planning method turns a planner and IVDs into actions."""
 
     sampler: str = option("dpmpp_2m", "diffusion sampler of each plan", choices=SAMPLERS)
-    nfe: int | None = option(3, "network evaluations per plan (none: the sampler's default steps, heun 64 = "
+    # 10 against 3: +0.04-0.05 success on validation layouts (agents 0-5, two seed roots), 3x the network time.
+    nfe: int | None = option(10, "network evaluations per plan (none: the sampler's default steps, heun 64 = "
                                 "127 NFE)", minimum=1)
     snap: str = option("feasible", "none: round the planned codes; project: snap each planned frame to the "
                                    "nearest valid grid; feasible: snap the plan to the nearest chain of states the "
@@ -74,7 +75,8 @@ class InferenceConfig:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-#: ``efficient``: the measured best (3-NFE DPM-Solver++, feasible snapping, replanning after every action);
+#: ``efficient``: the measured best on validation layouts (10-NFE DPM-Solver++, feasible snapping, replanning
+#: after every action);
 #: ``reference``: the paper's protocol (64 Heun steps = 127 NFE, rounded codes, the whole 3-action plan run).
 INFERENCE_PRESETS = {
     "efficient": InferenceConfig(),

@@ -102,6 +102,19 @@ def save_checkpoint(path: Path, payload: dict) -> None:
 CHECKPOINT_VERSION = 1
 
 
+def run_budget(out: str | Path, kind: str) -> dict:
+    """What a finished run cost: steps, samples seen, CPU-minutes (every thread), the step of its best
+    validation checkpoint (below ``steps``: the validation loss had reached a plateau), and the
+    CPU-minutes at each step snapshot (file name -> minutes)."""
+    out = Path(out)
+    last, best = load_checkpoint(out / "last.pt", kind), load_checkpoint(out / "best.pt", kind)
+    steps, batch = int(last["step"]), json.loads(last["train_config"])["batch_size"]
+    minutes = lambda ckpt: round(float(ckpt.get("cpu_seconds", float("nan"))) / 60, 3)  # noqa: E731
+    snapshots = {path.name: minutes(load_checkpoint(path, kind)) for path in sorted(out.glob("snapshot-step*.pt"))}
+    return {"steps": steps, "samples": steps * batch, "best_step": int(best["step"]), "cpu_minutes": minutes(last),
+            "snapshots": snapshots}
+
+
 def load_checkpoint(path: str | Path, kind: str) -> dict:
     """Load a checkpoint of ``kind`` (e.g. ``ucap-planner``) without executing code from it.
 
@@ -233,7 +246,17 @@ class LoopConfig:
         (), "comma list of training minutes at which to also save the sampling weights as "
             "OUT/snapshot-<m>min.pt (learning curves), e.g. 5,10,20,30; a run that finishes earlier writes the "
             "rest with its final weights", minimum=0)
+    snapshot_steps: tuple[int, ...] = option(
+        (), "comma list of steps at which to also save the sampling weights as OUT/snapshot-step<k>.pt, with "
+            "the CPU time spent so far (learning curves against CPU-minutes that do not depend on timing)",
+        minimum=1)
     verify: bool = option(True, "recompute the datasets' checksums once before training (--no-verify skips it)")
+    patience: int | None = option(None, "stop once the validation loss has not improved for this many "
+                                        "validations in a row (a plateau: the run is finished; none: every step)",
+                                  minimum=1)
+    focus: str | None = option(None, "an agent whose episodes make up --focus-fraction of every batch, the rest "
+                                     "coming from the other agents of the data (finetuning with replay)")
+    focus_fraction: float = option(0.5, "share of each batch from the --focus agent's episodes", above=0, below=1)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -310,12 +333,21 @@ def _train(run: Run, config: LoopConfig, state: dict | None, progress: bool, sto
     model = run.model.to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    start, best = 0, float("inf")
+    start, best, cpu_before = 0, float("inf"), 0.0
     if state is not None:
         model.load_state_dict(state["model"])
         ema.load_state_dict(state["ema"])
         optimizer.load_state_dict(state["optimizer"])
         start, best = int(state["step"]), float(state["best"])
+        cpu_before = float(state.get("cpu_seconds", 0.0))
+    stale = int(state.get("stale", 0)) if state is not None else 0  # validations since the best one
+    best_validated = best
+    cpu_started = time.process_time()
+
+    def cpu_seconds() -> float:
+        """CPU time of this process (every thread) spent on the run, over all its calls: its budget."""
+        return cpu_before + time.process_time() - cpu_started
+
     trained = torch.nn.parallel.DistributedDataParallel(model) if ddp.world > 1 else model
     amp = autocast_dtype(config.precision, device)
     out = run.out
@@ -328,6 +360,9 @@ def _train(run: Run, config: LoopConfig, state: dict | None, progress: bool, sto
             "device": str(device)}, start)
     logger = Logger(out, enabled=ddp.main, start=start)
     end = config.steps if stop_at is None else min(stop_at, config.steps)
+    plateau = bool(state is not None and state.get("plateau"))
+    if plateau:  # stopped at a plateau: finished, whatever --steps says now
+        end = start
     bar = tqdm(total=config.steps, initial=start, desc=run.desc, unit="step", dynamic_ncols=True,
                disable=not (progress and ddp.main), mininterval=1.0)
 
@@ -335,19 +370,22 @@ def _train(run: Run, config: LoopConfig, state: dict | None, progress: bool, sto
         nonlocal best
         if not ddp.main:
             return
-        meta = {"format": run.kind, "version": CHECKPOINT_VERSION, **run.meta, "step": step}
+        meta = {"format": run.kind, "version": CHECKPOINT_VERSION, **run.meta, "step": step,
+                "cpu_seconds": cpu_seconds()}
         score = metrics.get(run.best) if metrics else None
         improved = score is not None and score <= best
         if improved:
             best = score
         save_checkpoint(out / "last.pt", {**meta, "model": model.state_dict(), "ema": ema.state_dict(),
-                                          "optimizer": optimizer.state_dict(), "best": best})
+                                          "optimizer": optimizer.state_dict(), "best": best, "stale": stale,
+                                          "plateau": plateau})
         if improved or not (out / "best.pt").exists():
             save_checkpoint(out / "best.pt", {**meta, "ema": ema.state_dict(), "metrics": metrics or {}})
 
     batches = run.batches(start)
     started, losses, shown = time.perf_counter(), [], {}  # shown: the bar's figures, as last logged
     snapshots = sorted(config.snapshot_minutes)
+    step_snapshots = {k for k in config.snapshot_steps if k > start}
     for step in range(start, end):
         batch = next(batches)
         seed = step_seed(config.seed, ddp.rank, step)
@@ -375,7 +413,7 @@ def _train(run: Run, config: LoopConfig, state: dict | None, progress: bool, sto
         bar.update(1)
         if done % config.log_every == 0 or done == config.steps:
             record = {"step": done, "loss": float(np.mean(losses)), "lr": optimizer.param_groups[0]["lr"],
-                      "steps_per_s": (done - start) / (time.perf_counter() - started)}
+                      "steps_per_s": (done - start) / (time.perf_counter() - started), "cpu_s": cpu_seconds()}
             shown["loss"] = f"{record['loss']:.4f}"
             bar.set_postfix(shown, refresh=False)
             logger.log(record)
@@ -386,23 +424,35 @@ def _train(run: Run, config: LoopConfig, state: dict | None, progress: bool, sto
             logger.log({"step": done, **metrics})
             shown.update({k: f"{v:.4f}" for k, v in metrics.items()})
             bar.set_postfix(shown, refresh=False)
+            score = metrics.get(run.best)
+            if score is not None and score <= best_validated:
+                best_validated, stale = score, 0
+            else:
+                stale += 1
+            plateau = config.patience is not None and stale >= config.patience
         minutes = (time.perf_counter() - started) / 60
         out_of_time = config.max_minutes is not None and minutes >= config.max_minutes
-        if ddp.world > 1 and config.max_minutes is not None:  # every rank stops at the same step
-            flag = torch.tensor(float(out_of_time), device=device)
-            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-            out_of_time = bool(flag.item())
-        finished = done == config.steps  # a finished run is its own snapshot for every later time
+        if ddp.world > 1 and (config.max_minutes is not None or config.patience is not None):
+            flags = torch.tensor([float(out_of_time), float(plateau)], device=device)  # every rank stops at once
+            dist.all_reduce(flags, op=dist.ReduceOp.MAX)
+            out_of_time, plateau = bool(flags[0].item()), bool(flags[1].item())
+        finished = done == config.steps or plateau  # a finished run is its own snapshot for every later time
         while snapshots and (minutes >= snapshots[0] or finished) and ddp.main:
             save_checkpoint(out / f"snapshot-{snapshots[0]:g}min.pt", {
                 "format": run.kind, "version": CHECKPOINT_VERSION, **run.meta, "step": done,
                 "minutes": minutes, "ema": ema.state_dict(), "metrics": metrics or {}})
             snapshots.pop(0)
-        if done % config.ckpt_every == 0 or done == end or out_of_time:
+        for k in sorted(k for k in step_snapshots if k <= done or finished):
+            if ddp.main:
+                save_checkpoint(out / f"snapshot-step{k}.pt", {
+                    "format": run.kind, "version": CHECKPOINT_VERSION, **run.meta, "step": done,
+                    "cpu_seconds": cpu_seconds(), "ema": ema.state_dict(), "metrics": metrics or {}})
+            step_snapshots.discard(k)
+        if done % config.ckpt_every == 0 or done == end or out_of_time or plateau:
             checkpoint(done, metrics)
             if ddp.world > 1:
                 dist.barrier()
-        if out_of_time:
+        if out_of_time or plateau:
             break
     bar.close()
     logger.close()
@@ -443,9 +493,21 @@ class TrainingData:
     val: Dataset               # ``data`` itself when episodes were held out
     val_episodes: np.ndarray   # the episodes of ``val`` to validate on
     agents: list[int]          # the ids of the agents trained on
+    focus: np.ndarray | None = None  # of ``episodes``, those of the ``focus`` agent (None: no focus)
+    focus_fraction: float = 0.5
     rank: int = 0              # this process under torchrun (part of its data order seed)
     state: dict | None = None  # ``last.pt`` of the run being resumed
     meta: dict | None = None   # what every checkpoint records of the data: level, grid, content hashes
+
+    def loader(self, batch_size: int, seed, **options):
+        """One epoch's training windows (:class:`WindowLoader` ``options``): of every training episode,
+        or, with a focus agent, batches whose :attr:`focus_fraction` comes from its episodes."""
+        from ucap.data.windows import FocusLoader, WindowLoader
+
+        if self.focus is None:
+            return WindowLoader(self.data, batch_size=batch_size, episodes=self.episodes, seed=seed, **options)
+        others = np.setdiff1d(self.episodes, self.focus)
+        return FocusLoader(self.data, batch_size, self.focus, others, self.focus_fraction, seed, **options)
 
     @property
     def missions(self) -> list[str]:
@@ -524,16 +586,24 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
         if config.steps < state["step"]:
             raise UcapError(f"--resume: the run in {out} is at step {state['step']}, past --steps {config.steps}")
         check_resumed(state, out, config, {**meta, **(same or {})}, defaults)
-    return TrainingData(out=out, data=data, episodes=selected[rank::world], val=val, val_episodes=val_episodes,
-                        agents=ids, rank=rank, state=state, meta=meta)
+    episodes, focus = selected[rank::world], None
+    if config.focus is not None:
+        focus_id = get_embodiment(config.focus).id
+        focus = episodes[data.agents[episodes] == focus_id]
+        if not len(focus) or len(focus) == len(episodes):
+            raise UcapError(f"--focus {config.focus}: the training data needs episodes of that agent and of "
+                            "others (replay)")
+    return TrainingData(out=out, data=data, episodes=episodes, val=val, val_episodes=val_episodes,
+                        agents=ids, focus=focus, focus_fraction=config.focus_fraction, rank=rank, state=state,
+                        meta=meta)
 
 
 #: The settings a resumed run may change, because they change neither the weights it trains nor the
 #: score that picks ``best.pt``: its length (``steps`` extends it), time budgets, how often it logs,
 #: validates and checkpoints, where it runs and what it checks. Every other field of a run's config,
 #: ``data``, ``lr`` and ``precision`` included, must be as the run started.
-RESUME_MAY_CHANGE = frozenset({"out", "steps", "max_minutes", "snapshot_minutes", "log_every", "val_every",
-                               "ckpt_every", "device", "check_replicas", "verify"})
+RESUME_MAY_CHANGE = frozenset({"out", "steps", "max_minutes", "snapshot_minutes", "snapshot_steps", "log_every",
+                               "val_every", "ckpt_every", "device", "check_replicas", "verify"})
 
 
 def check_resumed(state: dict, out: Path, config, same: dict, defaults: dict | None = None) -> None:

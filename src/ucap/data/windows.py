@@ -133,3 +133,32 @@ class WindowLoader:
             size = len(rest)
         if size and not self.drop_last:
             yield pending[0]
+
+
+class FocusLoader:
+    """Batches of :class:`WindowLoader` windows, ``fraction`` of each from the ``focus`` episodes and the
+    rest from ``others``: an epoch is one pass over the focus episodes, the others cycle (replay).
+
+    Finetuning on a new agent with replay of the data a model was trained on keeps what it knew; the
+    fraction decides how fast the new agent is learned, whatever the sizes of the two sets.
+    """
+
+    def __init__(self, dataset: Dataset, batch_size: int, focus: np.ndarray, others: np.ndarray,
+                 fraction: float, seed, **options):
+        n = min(batch_size - 1, max(1, round(batch_size * fraction)))
+        seed = list(np.atleast_1d(seed))
+        self.focus = WindowLoader(dataset, n, episodes=focus, seed=[*seed, 0], **options)
+        self.others = WindowLoader(dataset, batch_size - n, episodes=others, seed=[*seed, 1], **options)
+
+    def __len__(self) -> int:
+        return len(self.focus)
+
+    def __iter__(self) -> Iterator[dict]:
+        replay = iter(self.others)
+        for batch in self.focus:
+            try:
+                extra = next(replay)
+            except StopIteration:
+                replay = iter(self.others)
+                extra = next(replay)
+            yield {key: np.concatenate([batch[key], extra[key]]) for key in batch}

@@ -42,8 +42,9 @@ class Builder:
                      {"data": self.data}, label=f"planner {conditioning} on {dataset} (seed {seed})")
 
     def il(self, seed: int, variant: str, dataset: str = "pooled-train", val: str = "pooled-val",
-           agent: str | None = None) -> Stage:
-        train = self._train({**self.preset.il, "variant": variant, "agent": agent}, seed)
+           agent: str | None = None, **settings) -> Stage:
+        """An IL policy; ``settings`` are ILTrainConfig fields over the preset's (a row's own design)."""
+        train = self._train({**self.preset.il, "variant": variant, "agent": agent, **settings}, seed)
         return Stage("il", {"level": self.level, "dataset": dataset, "val": val, "train": train,
                             "device": self.device},
                      {"data": self.data}, label=f"il-{variant} on {dataset} (seed {seed})")
@@ -54,15 +55,21 @@ class Builder:
                      {"model": model, "data": self.data}, label=f"finetune {model.label} on {agent}")
 
     def evaluate(self, model: Stage, agents: list[str], sampler: str | None = None, nfe: int | None = None,
-                 examples: bool = False) -> Stage:
+                 examples: bool = False, checkpoint: str | None = None, split: str = "test",
+                 episodes: int | None = None, **inference) -> Stage:
+        """Evaluate ``model`` (its ``best.pt``, or the run's file ``checkpoint``: a snapshot) on ``agents``
+        on ``split`` layouts; a planner plans with the preset's inference, ``sampler`` and ``nfe`` or
+        other InferenceConfig fields (``inference``) replaced."""
         ucap = model.kind == "planner" or model.config.get("model") == "planner"
-        config = {"level": self.level, "agents": agents, "episodes": self.preset.episodes,
-                  "method": "ucap" if ucap else "il", "device": self.device}
+        config = {"level": self.level, "agents": agents, "episodes": episodes or self.preset.episodes,
+                  "method": "ucap" if ucap else "il", "device": self.device, "split": split,
+                  "checkpoint": checkpoint}
         inputs = {"model": model}
         if ucap:
-            inference = replace(self.preset.inference, sampler=sampler, nfe=nfe) if sampler else self.preset.inference
-            settings = inference.to_dict()
+            changes = {**inference, **({"sampler": sampler, "nfe": nfe} if sampler else {})}
+            settings = replace(self.preset.inference, **changes).to_dict()
             del settings["device"]  # the stage's own device says where it runs
             config.update(inference=settings, examples=examples)
             inputs.update({f"ivd:{a}": self.ivd(a) for a in agents}, data=self.data)
-        return Stage("evaluate", config, inputs, label=f"evaluate {model.label} on {', '.join(agents)}")
+        at = f" at {checkpoint}" if checkpoint else ""
+        return Stage("evaluate", config, inputs, label=f"evaluate {model.label}{at} on {', '.join(agents)} ({split})")

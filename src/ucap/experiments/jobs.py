@@ -92,8 +92,8 @@ RECIPES = {
 _BASE = ("embodiments.py", "grid.py")
 _TRAINING = (*_BASE, "training.py", "data/store.py", "data/windows.py")
 _EVALUATION = (*_BASE, "evaluate.py", "methods.py", "plans.py", "envs/", "expert.py", "data/seeds.py")
-_MODEL = {"ivd": (*_TRAINING, "ivd.py"), "planner": (*_TRAINING, "planner/", "text.py"),
-          "il": (*_TRAINING, "baselines.py", "text.py")}
+_MODEL = {"ivd": (*_TRAINING, "ivd.py"), "planner": (*_TRAINING, "planner/", "grounding.py", "augment.py", "text.py"),
+          "il": (*_TRAINING, "baselines.py", "grounding.py", "augment.py", "text.py")}
 #: The source files whose code makes each kind of stage's result (a change to one rebuilds those stages).
 CODE = {
     "data": (*_BASE, "envs/", "expert.py", "data/generate.py", "data/seeds.py", "data/store.py",
@@ -101,8 +101,8 @@ CODE = {
     **_MODEL,
     "finetune planner": ("finetune.py", *_MODEL["planner"]),
     "finetune il": ("finetune.py", *_MODEL["il"]),
-    "evaluate ucap": (*_EVALUATION, "planner/", "ivd.py", "text.py", "training.py"),
-    "evaluate il": (*_EVALUATION, "baselines.py", "text.py", "training.py"),
+    "evaluate ucap": (*_EVALUATION, "planner/", "grounding.py", "ivd.py", "text.py", "training.py"),
+    "evaluate il": (*_EVALUATION, "baselines.py", "grounding.py", "augment.py", "text.py", "training.py"),
 }
 
 
@@ -127,31 +127,42 @@ def data(config: dict, inputs: dict, out: Path) -> dict:
 def ivd(config: dict, inputs: dict, out: Path) -> dict:
     from ucap.ivd import IVD, train_ivd
 
+    from ucap.ivd import CHECKPOINT_FORMAT
+    from ucap.training import run_budget
+
     path = train_ivd(_ivd_config(config, inputs, out), config["agent"], resume=True, progress=False)
-    return {"val_accuracy": IVD.load(path).metrics.get("val_accuracy")}
+    return {"val_accuracy": IVD.load(path).metrics.get("val_accuracy"), **run_budget(path, CHECKPOINT_FORMAT)}
 
 
 def planner(config: dict, inputs: dict, out: Path) -> dict:
+    from ucap.planner.checkpoint import CHECKPOINT_FORMAT
     from ucap.planner.train import train_planner
+    from ucap.training import run_budget
 
-    train_planner(_planner_config(config, inputs, out), resume=True, progress=False)
-    return {}
+    return run_budget(train_planner(_planner_config(config, inputs, out), resume=True, progress=False),
+                      CHECKPOINT_FORMAT)
 
 
 def il(config: dict, inputs: dict, out: Path) -> dict:
-    from ucap.baselines import train_il
+    from ucap.baselines import CHECKPOINT_FORMAT, train_il
+    from ucap.training import run_budget
 
-    train_il(_il_config(config, inputs, out), resume=True, progress=False)
-    return {}
+    return run_budget(train_il(_il_config(config, inputs, out), resume=True, progress=False), CHECKPOINT_FORMAT)
 
 
 def finetune(config: dict, inputs: dict, out: Path) -> dict:
     from ucap.finetune import finetune as run
 
+    from ucap.training import run_budget
+
     agent = config["agent"]
-    run(config["model"], inputs["model"], _dataset(inputs, config["level"], f"{agent}-train"), agent, out / "run",
-        steps=config["steps"], progress=False, device=_device(config))
-    return {}
+    path = run(config["model"], inputs["model"], _dataset(inputs, config["level"], f"{agent}-train"), agent,
+               out / "run", steps=config["steps"], progress=False, device=_device(config))
+    if config["model"] == "planner":
+        from ucap.planner.checkpoint import CHECKPOINT_FORMAT
+    else:
+        from ucap.baselines import CHECKPOINT_FORMAT
+    return run_budget(path, CHECKPOINT_FORMAT)
 
 
 def evaluate(config: dict, inputs: dict, out: Path) -> dict:
@@ -160,6 +171,8 @@ def evaluate(config: dict, inputs: dict, out: Path) -> dict:
     from ucap.methods import build_method
 
     model = inputs["model"] / "run" if (inputs["model"] / "run").exists() else inputs["model"]
+    if config.get("checkpoint"):
+        model = model / config["checkpoint"]
     ivds = [path for name, path in sorted(inputs.items()) if name.startswith("ivd:")]
     if config["method"] == "ucap":
         examples = str(inputs["data"] / config["level"] / "examples.zarr") if config["examples"] else None
@@ -168,7 +181,7 @@ def evaluate(config: dict, inputs: dict, out: Path) -> dict:
     else:
         method = build_method(config["level"], policy=model, inference=_inference(config))  # on its device
     report = run(config["level"], config["agents"], method.make, method.name, episodes=config["episodes"],
-                 config={**method.config, "stage": str(out)})
+                 config={**method.config, "stage": str(out)}, split=config.get("split", "test"))
     write_report(report, out / "report.json")
     return {agent: r["success_rate"] for agent, r in report["results"].items()}
 

@@ -8,7 +8,7 @@
   (the paper and the authors' code), with the reference-faithful planner; for GPUs.
 
 ``demo`` and ``quick`` use the efficient planner (field codec, stacked 2D
-U-Net, grounding stage) and its inference (3-NFE DPM-Solver++, plans snapped
+U-Net, grounding stage) and its inference (10-NFE DPM-Solver++, plans snapped
 to feasible successors, replanning after every action); see README "Planner
 quality per CPU-minute".
 """
@@ -32,6 +32,7 @@ class ReproducePreset:
     episodes: int                   # test episodes per agent
     inference: InferenceConfig = InferenceConfig()  # how UCAP plans and acts (default: the efficient protocol)
     nfe_grid: tuple[int, ...] = (3, 5, 10, 20, 40)
+    curve_episodes: int = 64        # validation episodes per agent at each learning-curve snapshot
     extra: dict = field(default_factory=dict)
 
     def with_overrides(self, **overrides) -> "ReproducePreset":
@@ -41,12 +42,14 @@ class ReproducePreset:
 PRESETS = {
     "demo": ReproducePreset(
         data="demo", seeds=1, episodes=64, finetune_steps=150,
-        planner={"steps": 1500, "val_every": 500, "ckpt_every": 500},
+        planner={"steps": 1500, "val_every": 500, "ckpt_every": 500, "snapshot_steps": (500, 1500)},
         ivd={"steps": 300, "channels": 32, "val_every": 300, "ckpt_every": 300},
-        il={"steps": 300, "channels": 32, "batch_size": 128, "val_every": 300, "ckpt_every": 300},
-        nfe_grid=(3, 5, 10, 20)),
-    # The trainers' own defaults (the measured best at this data size).
-    "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_steps=1000, planner={}, ivd={}, il={}),
+        il={"steps": 300, "batch_size": 128, "val_every": 150, "ckpt_every": 150, "snapshot_steps": (150, 300)},
+        nfe_grid=(3, 5, 10, 20), curve_episodes=16),
+    # The trainers' own defaults (the measured best at this data size), plus learning-curve snapshots.
+    "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_steps=1000,
+                             planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
+                             il={"snapshot_steps": (500, 1000, 2000, 4000)}),
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000,
         inference=INFERENCE_PRESETS["reference"],

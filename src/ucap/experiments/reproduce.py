@@ -11,7 +11,8 @@ from ucap.experiments.executor import make_executor, run_pipeline
 from ucap.experiments.figure1 import figure1_stages, nfe_stages, transfer_stages, write_figure1, write_nfe
 from ucap.experiments.graph import ID_AGENTS, Builder
 from ucap.experiments.presets import get_preset
-from ucap.experiments.table1 import all_stages, summarize, table1_stages, write_table
+from ucap.experiments.table1 import (all_stages, curve_points, curve_stages, summarize, table1_stages, write_curves,
+                                     write_table)
 
 
 def check_preset(scale) -> None:
@@ -52,7 +53,8 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
     out = Path(out)
     if what == "table1":
         plan = table1_stages(builder, seeds)
-        targets = all_stages(plan)
+        curves = curve_stages(builder, plan)
+        targets = all_stages(plan) + [s for runs in curves.values() for run in runs for v in run.values() for s in v]
     elif what == "figure1":
         plan, transfer = figure1_stages(builder, seeds), transfer_stages(builder, seeds)
         targets = [s for v in plan.values() for s in v] + [s for v in transfer.values() for r in v for s in r]
@@ -66,7 +68,8 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
         {"level": level, "preset": preset, "seeds": seeds, "scale": asdict(scale)}, indent=2, default=str))
     if what == "table1":
         rows = summarize(plan, out)
-        return list(write_table(rows, out, f"Table 1 ({level}, preset {preset}, {seeds} seed(s))"))
+        title = f"Table 1 ({level}, preset {preset}, {seeds} seed(s))"
+        return [*write_table(rows, out, title), *write_curves(curve_points(curves, out), out, title)]
     if what == "figure1":
         return write_figure1(plan, transfer, out, out, level)
     return write_nfe(plan, out, out, level)

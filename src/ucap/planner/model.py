@@ -27,6 +27,7 @@ from torch import nn
 
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
 from ucap.errors import UcapError
+from ucap.grounding import Grounding, heat_plane
 from ucap.planner.codec import get_codec
 from ucap.planner.edm import EDMConfig, EDMLoss, EDMPrecond
 from ucap.planner.unet import UNet3D, UNetConfig, noise_embedding
@@ -126,10 +127,9 @@ class PlannerNet(nn.Module):
         example = config.conditioning == "example"
         emb = config.unet.emb_dim
         planes = TEXT_PLANES if config.text == "planes" else 0
-        if config.goal_head:  # a grounding stage: instruction x cell features -> logits; its softmax is an input plane
-            self.ground_cells = nn.Sequential(nn.Conv2d(cc, 32, 3, padding=1), nn.SiLU(), nn.Conv2d(32, 32, 1))
-            self.ground_text = nn.Linear(config.text_dim, 32)
-            self.ground_out = nn.Conv2d(32, 1, 1)
+        if config.goal_head:  # a grounding stage (ucap.grounding) over the encoded current grid
+            self.grounding = Grounding(cc, config.text_dim)
+            self._register_load_state_dict_pre_hook(_legacy_grounding_keys)
         cc += planes + int(config.goal_head)
         if config.layout == "time":
             cin, cout = c + cc + int(example), c
@@ -152,11 +152,9 @@ class PlannerNet(nn.Module):
         if self.config.text == "planes":
             text = self.text_norm(text)
             x0 = torch.cat([x0, self.text_planes(text)[:, :, None, None].expand(-1, -1, *x0.shape[-2:])], dim=1)
-        if self.config.goal_head:  # cell features times instruction features: a per-cell match score
-            h = self.ground_cells(x0) * self.ground_text(text)[:, :, None, None]
-            self.goal_logits = self.ground_out(F.silu(h))[:, 0]
-            heat = self.goal_logits.flatten(1).softmax(1).view_as(self.goal_logits)
-            x0 = torch.cat([x0, heat[:, None] * heat.shape[-1] * heat.shape[-2] / 4], dim=1)  # ~1 on a 4-object grid
+        if self.config.goal_head:
+            self.goal_logits = self.grounding(x0, text)
+            x0 = torch.cat([x0, heat_plane(self.goal_logits)], dim=1)
         emb = self.noise_mlp(noise_embedding(c_noise, self.config.unet.emb_dim)) + self.text(text)
         if self.config.conditioning in ("agent-id", "action-space"):
             emb = emb + self.agent(agent)
@@ -176,6 +174,14 @@ class PlannerNet(nn.Module):
             h = torch.cat([torch.cat([ex, flag[1]], dim=1), torch.cat([h, flag[0]], dim=1)], dim=2)
         out = self.unet(h, emb)
         return out[:, :, -horizon:]
+
+
+def _legacy_grounding_keys(state_dict, prefix, *args):
+    """Checkpoints saved before the grounding stage became :class:`ucap.grounding.Grounding`."""
+    for old, new in (("ground_cells.", "grounding.cells."), ("ground_text.", "grounding.text."),
+                     ("ground_out.", "grounding.out.")):
+        for key in [k for k in state_dict if k.startswith(prefix + old)]:
+            state_dict[prefix + new + key[len(prefix + old):]] = state_dict.pop(key)
 
 
 def build_denoiser(config: PlannerConfig) -> EDMPrecond:

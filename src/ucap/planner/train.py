@@ -28,11 +28,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ucap.data.store import Dataset
 from ucap.data.windows import WindowLoader
+from ucap.augment import AUGMENT_HELP, AUGMENTATIONS, TaskPermutation
 from ucap.errors import UcapError
+from ucap.grounding import grounding_loss
 from ucap.options import option
 from ucap.text import ENCODER_HELP, MissionTable
 from ucap.training import LoopConfig, Run, fit, load_weights, open_run, resumable_batches
@@ -69,6 +70,7 @@ class TrainConfig(LoopConfig):
     goal_loss: float = option(0.1, "weight of the grounding stage: a map of the instruction's object that feeds "
                                    "the U-Net, trained to point at the cell each episode ends facing (0 = off, the "
                                    "reference)", minimum=0)
+    augment: str = option("none", AUGMENT_HELP, choices=AUGMENTATIONS)
     film: bool = option(True, "condition the U-Net by FiLM, scale and shift, or (--no-film) an added bias (the "
                               "reference)")
     noise_mean: float = option(0.8, "training noise levels: ln(sigma) ~ N(mean, std^2), EDM's P_mean (the "
@@ -132,7 +134,8 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     data, episodes, val, val_episodes = training.data, training.episodes, training.val, training.val_episodes
     rank, state = training.rank, training.state
     net_config = replace(PLANNER_PRESETS[config.preset].unet, scale_shift=config.film)
-    missions = training.missions
+    relabel = TaskPermutation(config.augment, list(data.missions))
+    missions = list(dict.fromkeys([*training.missions, *relabel.vocabulary()]))
     texts = MissionTable(config.encoder, missions)
     if state is not None:  # resuming: the run's own config wins
         planner_config = saved_planner_config(state)
@@ -163,18 +166,23 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
         raise UcapError("--goal-loss needs a planner with a goal head (this run was started without one)")
 
     def loss(model, batch, rng, gen):
+        if config.augment != "none":  # the same relabelling of every frame of a window and of its words
+            frames, words = relabel(batch["frames"], batch["mission"], rng)
+            batch = {**batch, "frames": frames}
+            cond = conditioner.inputs(frames[:, 0], words, batch["agent"], rng, gen.device)
+        else:
+            cond = conditioner(batch, data.missions, rng, gen.device)
         target = conditioner.target(batch, gen.device)
-        value = loss_fn(model, target, generator=gen, **conditioner(batch, data.missions, rng, gen.device)).mean()
+        value = loss_fn(model, target, generator=gen, **cond).mean()
         if goals is not None:  # the network's goal map after the same forward pass
-            logits = getattr(model, "module", model).net.goal_logits.float().flatten(1)
-            goal = goals[torch.as_tensor(batch["episode"], dtype=torch.long)].to(logits.device)
-            value = value + config.goal_loss * F.cross_entropy(logits, goal, ignore_index=-1)
+            logits = getattr(model, "module", model).net.goal_logits
+            goal = goals[torch.as_tensor(batch["episode"], dtype=torch.long)]
+            value = value + config.goal_loss * grounding_loss(logits, goal)
         return value
 
     def batches(start_step):
-        return resumable_batches(lambda epoch: WindowLoader(data, batch_size=config.batch_size, window=4,
-                                                            episodes=episodes, seed=[config.seed, rank, epoch]),
-                                 start_step)
+        return resumable_batches(lambda epoch: training.loader(config.batch_size, [config.seed, rank, epoch],
+                                                               window=4), start_step)
 
     def validate(ema, amp):
         return {"val_loss": validation_loss(ema, val, conditioner, config, ema_device(ema), amp, val_episodes)}

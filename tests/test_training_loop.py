@@ -1,0 +1,56 @@
+"""The shared training loop's budgets: plateau stopping, CPU time, step snapshots."""
+
+import itertools
+
+import torch
+
+from ucap.training import LoopConfig, Run, fit, load_checkpoint, run_budget
+
+
+def _toy_run(out, scores):
+    """A linear model whose scripted validation scores decide where the plateau is."""
+    model = torch.nn.Linear(2, 1)
+    scores = iter(scores)
+
+    def loss(model, batch, rng, gen):
+        return model(batch).pow(2).mean()
+
+    def batches(start):
+        return itertools.repeat(torch.ones(4, 2))
+
+    return Run(kind="toy", out=out, model=model, loss=loss, batches=batches,
+               validate=lambda ema, amp: {"val_loss": next(scores)},
+               meta={"train_config": '{"batch_size": 4}'})
+
+
+def _config(out, **kw):
+    return LoopConfig(**{"steps": 100, "val_every": 10, "ckpt_every": 10, "warmup": 0, "precision": "fp32",
+                         "device": "cpu", **kw})
+
+
+def test_patience_stops_at_the_plateau_and_the_stopped_run_stays_finished(tmp_path):
+    out = tmp_path / "run"
+    fit(_toy_run(out, [3.0, 2.0, 2.5, 2.4, 9.0, 1.0]), _config(out, patience=3, snapshot_steps=(20, 90)),
+        progress=False)
+    last, best = load_checkpoint(out / "last.pt", "toy"), load_checkpoint(out / "best.pt", "toy")
+    assert (last["step"], last["plateau"], best["step"]) == (50, True, 20)  # 3 validations without a gain
+    budget = run_budget(out, "toy")
+    assert (budget["steps"], budget["samples"], budget["best_step"]) == (50, 200, 20)
+    assert budget["cpu_minutes"] > 0
+    # the snapshot past the stop holds the final weights, at the final CPU time
+    assert set(budget["snapshots"]) == {"snapshot-step20.pt", "snapshot-step90.pt"}
+    assert budget["snapshots"]["snapshot-step20.pt"] <= budget["snapshots"]["snapshot-step90.pt"]
+    assert torch.equal(load_checkpoint(out / "snapshot-step90.pt", "toy")["ema"]["weight"], last["ema"]["weight"])
+    state = load_checkpoint(out / "last.pt", "toy")
+    fit(_toy_run(out, []), _config(out, patience=3, snapshot_steps=(20, 90)), state=state, progress=False)
+    assert load_checkpoint(out / "last.pt", "toy")["step"] == 50  # resuming a finished run trains no step
+
+
+def test_without_patience_every_step_runs_and_cpu_time_adds_up_over_resumes(tmp_path):
+    out = tmp_path / "run"
+    fit(_toy_run(out, [3.0, 4.0, 5.0, 6.0]), _config(out, steps=40), stop_at=20, progress=False)
+    first = load_checkpoint(out / "last.pt", "toy")
+    fit(_toy_run(out, [7.0, 8.0]), _config(out, steps=40), state=first, progress=False)
+    last = load_checkpoint(out / "last.pt", "toy")
+    assert last["step"] == 40 and not last["plateau"]
+    assert last["cpu_seconds"] >= first["cpu_seconds"] > 0
