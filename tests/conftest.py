@@ -31,6 +31,21 @@ def paper_agent(request):
     return request.param
 
 
+@pytest.fixture
+def fresh_registry(monkeypatch):
+    """Only the built-in agents, as in a new process; the agents a test defines are gone after it. The
+    fixture's value starts afresh again when called (a new session)."""
+    from ucap import embodiments
+
+    def reset():
+        built_in = embodiments._BUILT_IN
+        monkeypatch.setattr(embodiments, "_REGISTRY", {i: e for i, e in embodiments._REGISTRY.items() if i in built_in})
+        monkeypatch.setattr(embodiments, "_ALIASES", {a: i for a, i in embodiments._ALIASES.items() if i in built_in})
+
+    reset()
+    return reset
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _private_embedding_cache(tmp_path_factory):
     """Keep the tests' instruction-embedding cache out of the user's home directory."""

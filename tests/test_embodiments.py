@@ -1,19 +1,30 @@
-"""The embodiment registry: lookups, action-space vectors, custom agents, errors."""
+"""The embodiment registry: lookups, action-space vectors, custom agents, their ids, definitions and files,
+errors."""
+
+import itertools
+import json
 
 import numpy as np
 import pytest
+from conftest import run_main
 
 from ucap.embodiments import (
     NUM_PRIMITIVES,
     PRIMITIVES,
-    all_embodiments,
+    USER_IDS,
     get_embodiment,
+    load_embodiments,
     parse_agents,
     primitive,
+    register_definitions,
     register_embodiment,
+    user_embodiments,
+    user_id,
 )
 from ucap.envs import make_env
 from ucap.errors import UcapError
+
+CRAB = ["left_move_no_turn", "right_move_no_turn", "forward", "done"]  # the issue's example
 
 
 def test_primitive_table():
@@ -44,9 +55,9 @@ def test_navigation_actions_give_example_lengths():
     assert lengths == [4, 3, 3, 6, 5, 10, 4, 7]
 
 
-def test_custom_embodiment_end_to_end():
+def test_custom_embodiment_end_to_end(fresh_registry):
     emb = register_embodiment("test_crab", ["left_move_no_turn", "right_move_no_turn", "right", "toggle"])
-    assert emb.id == max(e.id for e in all_embodiments())
+    assert emb.id == user_id("test_crab") and emb.id in USER_IDS
     assert emb.action_vector().sum() == 4
     env = make_env("goto", "test_crab")
     env.reset(seed=0)
@@ -55,21 +66,126 @@ def test_custom_embodiment_end_to_end():
     assert not info["legal"] and (env.agent_pos, env.agent_dir) == before
     # Registering the same definition again is harmless; a different one under the same name is not.
     assert register_embodiment("test_crab", [16, 17, 1, 5]) is emb
-    with pytest.raises(UcapError, match="already registered"):
+    with pytest.raises(UcapError, match="'test_crab' is already defined as left_move_no_turn,right_move_no_turn,"
+                                        "right,toggle"):
         register_embodiment("test_crab", [16, 17])
 
 
 @pytest.mark.parametrize("actions,message", [(["teleport"], "unknown primitive"), ([42], "unknown primitive"),
                                              ([], "at least one"), ([1, 1], "twice")])
-def test_bad_custom_embodiments(actions, message):
+def test_bad_custom_embodiments(fresh_registry, actions, message):
     with pytest.raises(UcapError, match=message):
         register_embodiment("test_bad", actions)
 
 
-def test_bad_names_and_ids():
+def test_bad_names_and_ids(fresh_registry):
     with pytest.raises(UcapError):
         register_embodiment("12", [1])
     with pytest.raises(UcapError, match="taken"):
         register_embodiment("test_clash", [1], id=0)
     with pytest.raises(UcapError, match="unknown agent id"):
         get_embodiment(99)
+
+
+def test_a_new_agents_id_comes_from_its_name(fresh_registry):
+    """Datasets store agent ids: the same name gets the same id in any order, process or session."""
+    first = [register_embodiment(n, ["forward"]).id for n in ("test_a", "test_b")]
+    fresh_registry()
+    assert [register_embodiment(n, ["forward"]).id for n in ("test_b", "test_a")] == first[::-1]
+    assert user_id("crab") == 18  # a stored id must never change: this pins the hash
+    assert all(e.id in USER_IDS for e in map(get_embodiment, ("test_a", "test_b")))
+
+
+def test_definitions_on_the_command_line(fresh_registry):
+    agents = parse_agents("standard,crab=" + ",".join(CRAB) + ",wsad,7")
+    assert [e.name for e in agents] == ["standard", "crab", "wsad", "all_diagonal"]
+    assert agents[1].actions == (16, 17, 2, 6) and get_embodiment("crab") is agents[1]
+    assert get_embodiment("crab=" + ",".join(CRAB)) is agents[1]  # the same definition again: the same agent
+    assert user_embodiments() == [agents[1].to_dict()]
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("crab=", "needs at least one action"),
+    ("=forward", "invalid embodiment name ''"),
+    ("crab/2=forward", "invalid embodiment name"),
+    ("forward=left", "not a primitive action's name"),
+    ("crab=teleport", "unknown primitive action 'teleport'; known: left, right, forward"),
+    ("crab=forward,forward", "twice"),
+    ("crab", "or define one: NAME=PRIMITIVE"),
+])
+def test_malformed_definitions(fresh_registry, spec, message):
+    with pytest.raises(UcapError, match=message):
+        parse_agents(spec)
+
+
+def test_conflicting_definitions(fresh_registry):
+    crab = register_embodiment("crab", CRAB)
+    with pytest.raises(UcapError, match="'crab' is already defined as left_move_no_turn"):
+        get_embodiment("crab=forward,backward")  # the same name, other actions
+    twin = next(f"n{i}" for i in itertools.count() if user_id(f"n{i}") == crab.id)
+    with pytest.raises(UcapError, match=f"id {crab.id} of '{twin}' is taken by 'crab'; rename one"):
+        register_embodiment(twin, ["forward"])  # another name, the same id
+    with pytest.raises(UcapError, match="already defined"):
+        register_definitions([{**crab.to_dict(), "id": crab.id + 1}])  # a table where crab has another id
+    register_definitions([crab.to_dict(), get_embodiment("wsad").to_dict()])  # what is known: a no-op
+
+
+@pytest.mark.parametrize("suffix,text", [
+    (".toml", 'crab = ["left_move_no_turn", "right_move_no_turn", "forward", "done"]\nhermit = ["left", 2]\n'),
+    (".json", json.dumps({"crab": CRAB, "hermit": ["left", 2]})),
+])
+def test_embodiments_files(fresh_registry, tmp_path, suffix, text):
+    path = tmp_path / f"agents{suffix}"
+    path.write_text(text)
+    crab, hermit = load_embodiments(path)
+    assert (crab.name, crab.actions, hermit.actions) == ("crab", (16, 17, 2, 6), (0, 2))
+    assert load_embodiments(path) == [crab, hermit]  # loading a file twice is harmless
+
+
+@pytest.mark.parametrize("name,text,message", [
+    ("agents.yaml", "crab: [forward]", "name it \\*.toml or \\*.json"),
+    ("agents.toml", "crab = [forward", "is not valid TOML"),
+    ("agents.json", "{crab: 1}", "is not valid JSON"),
+    ("agents.toml", "[crab]\nactions = ['forward']", "expected one entry per agent"),
+    ("agents.json", '["crab"]', "expected one entry per agent"),
+    ("agents.toml", "crab = ['teleport']", "agents.toml: unknown primitive action 'teleport'"),
+    ("agents.toml", "missing", "cannot read embodiments file"),
+])
+def test_bad_embodiments_files(fresh_registry, tmp_path, name, text, message):
+    path = tmp_path / name
+    if text != "missing":
+        path.write_text(text)
+    with pytest.raises(UcapError, match=message):
+        load_embodiments(path)
+
+
+def test_every_command_takes_an_embodiments_file_by_flag_or_environment(fresh_registry, tmp_path, monkeypatch):
+    path = tmp_path / "agents.toml"
+    path.write_text(f"crab = {json.dumps(CRAB)}\n")
+    expert = ["expert", "--level", "goto", "--agent", "crab", "--episodes", "2", "--json", "--quiet"]
+    for args in (["--embodiments", path, *expert], [*expert, "--embodiments", path]):  # before or after the command
+        fresh_registry()
+        out = run_main(args)
+        assert out.returncode == 0, out.stderr
+        assert json.loads(out.stdout)["results"]["crab"]["episodes"] == 2
+    fresh_registry()
+    monkeypatch.setenv("UCAP_EMBODIMENTS", str(path))
+    out = run_main(["agents", "--json"])
+    assert out.returncode == 0 and json.loads(out.stdout)[-1]["name"] == "crab"
+    monkeypatch.setenv("UCAP_EMBODIMENTS", str(tmp_path / "none.toml"))
+    out = run_main(["agents"])
+    assert out.returncode == 1 and out.stderr.startswith("ucap: error: cannot read embodiments file")
+
+
+def test_a_new_agent_in_the_env(fresh_registry):
+    """``info["action_mask"]`` and the no-op of an illegal action hold for a new agent (test_levels runs
+    gymnasium's check_env on one)."""
+    env = make_env("goto-distractor", "crab=" + ",".join(CRAB))
+    _, info = env.reset(seed=0)
+    expected = np.zeros(NUM_PRIMITIVES, dtype=np.int8)
+    expected[[16, 17, 2, 6]] = 1
+    assert np.array_equal(info["action_mask"], expected)
+    before = (env.agent_pos, env.agent_dir)
+    *_, info = env.step(0)  # left: not a crab action
+    assert not info["legal"] and (env.agent_pos, env.agent_dir) == before
+    assert np.array_equal(info["action_mask"], expected)

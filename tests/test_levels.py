@@ -13,17 +13,19 @@ from ucap.errors import UcapError
 from ucap.expert import expert_plan
 
 LEVEL_NAMES = list(LEVELS)
+#: The paper's agents, the union and an agent defined where it is used (registered by the env).
+AGENTS = [*PAPER_AGENTS, 8, "test_levels_crab=left_move_no_turn,right_move_no_turn,forward,done"]
 
 
 @pytest.mark.parametrize("level", LEVEL_NAMES)
-@pytest.mark.parametrize("agent", [*PAPER_AGENTS, 8])
+@pytest.mark.parametrize("agent", AGENTS)
 def test_check_env(level, agent):
     env = gymnasium.make(LEVELS[level].gym_id, agent=agent)
     check_env(env.unwrapped, skip_render_check=True)
     env.close()
 
 
-@pytest.mark.parametrize("agent", [*PAPER_AGENTS, 8])
+@pytest.mark.parametrize("agent", AGENTS)
 def test_info_carries_the_legal_action_mask(agent):
     from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
 

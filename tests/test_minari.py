@@ -84,6 +84,15 @@ def test_round_trip_of_a_mix_keeps_each_episodes_agent(batch_frames, data, tmp_p
 
 # --- what Minari sees ----------------------------------------------------------------------------
 
+def test_round_trip_of_a_new_agent_defines_it_where_it_is_imported(fresh_registry, tmp_path):
+    crab = GenerationConfig("goto", "crab=left_move_no_turn,right_move_no_turn,forward,backward,done", 4)
+    exported = export_minari(generate(crab, tmp_path / "crab.zarr", workers=1), tmp_path / "minari")
+    fresh_registry()  # another session, which never heard of crab
+    restored = open_dataset(import_minari(exported, tmp_path / "back.zarr"))
+    assert restored.summary(verify=False)["agents"] == {"crab": 4}
+    assert get_embodiment("crab").actions == (16, 17, 2, 18, 6)
+
+
 def test_minari_loads_the_export(data, tmp_path, monkeypatch):
     original = open_dataset(data.wsad)
     exported = export_minari(data.wsad, tmp_path)

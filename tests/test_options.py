@@ -39,7 +39,9 @@ def subparser(path: tuple[str, ...]) -> argparse.ArgumentParser:
 
 
 def options_of(parser) -> dict[str, argparse.Action]:
-    return {a.option_strings[0]: a for a in parser._actions if a.option_strings and a.dest != "help"}
+    """A command's own options (every command also takes --help and --embodiments)."""
+    return {a.option_strings[0]: a for a in parser._actions
+            if a.option_strings and a.dest not in ("help", "embodiments")}
 
 
 @pytest.mark.parametrize("path,config,extra", COMMANDS, ids=lambda v: " ".join(v) if isinstance(v, tuple) else None)

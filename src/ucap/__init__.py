@@ -17,6 +17,7 @@ from ucap.embodiments import (  # noqa: E402
     Embodiment,
     all_embodiments,
     get_embodiment,
+    load_embodiments,
     register_embodiment,
 )
 from ucap.envs import LEVELS, get_level, make_env  # noqa: E402
@@ -30,6 +31,7 @@ __all__ = [
     "get_embodiment",
     "get_level",
     "load_agent",
+    "load_embodiments",
     "make_env",
     "register_embodiment",
 ]

@@ -10,17 +10,27 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from tqdm import tqdm
 
-from ucap.embodiments import PRIMITIVES, all_embodiments, parse_agents
+from ucap.embodiments import PRIMITIVES, all_embodiments, load_embodiments, parse_agents
 from ucap.errors import UcapError
 from ucap.options import add_options, explicit, number
 
 
+EMBODIMENTS_HELP = ("a TOML or JSON file of new agents, one NAME = [PRIMITIVE, ...] each, that every agent option "
+                    "then accepts by name (default: $UCAP_EMBODIMENTS)")
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse, but bad arguments give one error line instead of usage + error; --help shows defaults."""
+    """argparse, but bad arguments give one error line instead of usage + error; --help shows defaults.
+    Every command, before or after its name, takes --embodiments."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.add_argument("--embodiments", metavar="FILE", default=argparse.SUPPRESS, help=EMBODIMENTS_HELP)
 
     def error(self, message):
         self.exit(2, f"ucap: error: {message} (see '{self.prog} --help')\n")
@@ -33,7 +43,8 @@ _positive = number(int, 1)
 # --- arguments shared by several commands: each name, help and default is written here once ----------
 
 AGENTS_HELP = ("agent name or id, a comma list, or 'all' for the 8 paper agents; the union embodiment is '8' or "
-               "'union'")
+               "'union'; a new agent is NAME=PRIMITIVE,PRIMITIVE,... (see `ucap agents`)")
+AGENT_HELP = "agent name or id, or a new agent NAME=PRIMITIVE,PRIMITIVE,..."
 LEVEL_HELP = "goto, goto-distractor or goto-distractor-large"
 
 
@@ -403,10 +414,10 @@ def cmd_evaluate(args) -> None:
     from ucap.envs import get_level
     from ucap.evaluate import evaluate, write_report
 
-    agents = parse_agents(args.agent)
     if args.out:
         _check_out(args.out)
     method = _method(args)
+    agents = parse_agents(args.agent)  # after the models, which register the agents they were trained on
     budget = args.budget or get_level(args.level).eval_steps
     with tqdm(total=len(agents) * budget, desc=f"evaluate {method.name}", unit="step", disable=args.quiet,
               file=sys.stderr, dynamic_ncols=True) as bar:
@@ -434,9 +445,10 @@ def cmd_render(args) -> None:
 
     _check_out(args.out, ".gif")
     method = _method(args)
-    images, success = render_episode(args.level, get_embodiment(args.agent), args.seed, method.make(), args.budget)
+    agent = get_embodiment(args.agent)
+    images, success = render_episode(args.level, agent, args.seed, method.make(), args.budget)
     print(save_gif(images, args.out))
-    print(f"{method.name}, agent {args.agent}, seed {args.seed}: {'success' if success else 'failure'} after "
+    print(f"{method.name}, agent {agent.name}, seed {args.seed}: {'success' if success else 'failure'} after "
           f"{len(images) - 1} steps (left: the real grid; right: the plan being executed)")
 
 
@@ -490,7 +502,7 @@ def _add_render_command(sub) -> None:
                        description="Run one episode with a method and save a GIF: at each step the real grid and "
                                    "the plan being executed, drawn with minigrid's renderer.")
     _add_level(p)
-    _add_agent(p, "standard", help="agent name or id")
+    _add_agent(p, "standard", help=AGENT_HELP)
     _add_seed(p, "layout seed")
     _add_out(p, "GIF file")
     _add_method_options(p)
@@ -560,7 +572,7 @@ def _add_sample_command(sub) -> None:
                                    "(top), the start and the expert's true next frames (bottom).")
     p.add_argument("--planner", required=True, help="planner run directory or checkpoint")
     _add_level(p, required=False, help="level (default: the planner's)")
-    _add_agent(p, "standard", help="agent name or id")
+    _add_agent(p, "standard", help=AGENT_HELP)
     _add_seed(p, "layout seed")
     _add_out(p, "PNG file")
     _add_inference_options(p, exclude=("snap", "execute"))
@@ -580,8 +592,6 @@ def cmd_reproduce(args) -> None:
 
 
 def _add_reproduce_command(sub) -> None:
-    import os
-
     p = sub.add_parser("reproduce", help=COMMANDS["reproduce"],
                        description=(
                            "Build (or reuse) every dataset, IVD, planner and baseline a result needs, evaluate "
@@ -685,7 +695,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def _command_of(argv: list[str]) -> str | None:
-    return next((a for a in argv if not a.startswith("-")), None)
+    """The sub-command: the first word that is neither an option nor the file of a leading --embodiments."""
+    return next((a for before, a in zip([None, *argv], argv) if not a.startswith("-") and before != "--embodiments"),
+                None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -696,6 +708,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(_command_of(argv)).parse_args(argv)
     try:
+        embodiments = getattr(args, "embodiments", None) or os.environ.get("UCAP_EMBODIMENTS")
+        if embodiments:
+            load_embodiments(embodiments)
         args.func(args)
         sys.stdout.flush()
     except UcapError as error:
@@ -705,7 +720,6 @@ def main(argv: list[str] | None = None) -> int:
         print("ucap: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:
-        import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
         return 0
     except OSError as error:

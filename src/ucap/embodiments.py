@@ -10,18 +10,41 @@ Directions follow minigrid: 0 = east (+x), 1 = south (+y), 2 = west (-x),
 3 = north (-y). A move is described relative to the agent's facing, as
 ``forward * fwd + right * right_vec``; ``left`` is ``right == -1``.
 
-Define your own embodiment in one line::
+Define your own embodiment in one line, in Python, on the command line or in a file::
 
     from ucap.embodiments import register_embodiment
     knight = register_embodiment("knightish", ["diagonal_left", "diagonal_right", "right", "toggle"])
 
-and it works with the levels, the expert and the action-space vector.
+    ucap expert --level goto --agent 'crab=left_move_no_turn,right_move_no_turn,forward,done'
+    ucap expert --level goto --agent crab --embodiments agents.toml    # or UCAP_EMBODIMENTS=agents.toml
+    # agents.toml: crab = ["left_move_no_turn", "right_move_no_turn", "forward", "done"]
+    # (JSON: {"crab": [...]})
+
+and it works with the levels, the expert, the action-space vector, datasets,
+IVDs, planners and ``ucap reproduce``. (The command line reads the file and
+``UCAP_EMBODIMENTS``; in Python, call :func:`load_embodiments`.)
+
+**Ids.** Datasets store each episode's agent as an int, so an id must mean
+the same agent in every process and session, whatever order agents were
+defined in: a new agent's id is derived from its name (:func:`user_id`, a
+hash into :data:`USER_IDS`). Conflicting definitions are a
+:class:`UcapError`: a name already defined with other actions, or two names
+that get the same id (rename one). **Definitions travel**: datasets
+(``attrs["embodiments"]``) and checkpoints (``"embodiments"``) record them
+and register those of their agents when opened or loaded, and worker
+processes (data generation, ``ucap reproduce``'s local and Ray executors),
+which may start with a fresh registry, receive :func:`user_embodiments` with
+their jobs and pass it to :func:`register_definitions`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
@@ -150,18 +173,32 @@ _ALIASES: dict[str, int] = {}
 PAPER_AGENTS = tuple(range(8))
 IN_DISTRIBUTION = tuple(range(6))
 OUT_OF_DISTRIBUTION = (6, 7)
+#: ids of new agents: below 32, the size of the union IL policy's agent input and of the planner's agent-id
+#: table, so that a new agent can be trained on by every method.
+USER_IDS = range(9, 32)
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")  # also a file and directory name (crab-train.zarr, ivd/crab)
+
+
+def user_id(name: str) -> int:
+    """The id of a new agent named ``name``: a hash of the name, the same in every process and session."""
+    return USER_IDS[int(hashlib.sha256(name.encode()).hexdigest()[:8], 16) % len(USER_IDS)]
+
+
+def _names(actions: Iterable[int]) -> str:
+    return ",".join(PRIMITIVES[a].name for a in actions)
 
 
 def register_embodiment(name: str, actions: Iterable[int | str], id: int | None = None,
                         aliases: Iterable[str] = ()) -> Embodiment:
     """Register a new embodiment from a name and its primitive actions (ids or names).
 
-    Returns the :class:`Embodiment`; its id is the next free one unless given.
-    Re-registering an identical embodiment is a no-op, so modules that define
-    embodiments can be imported twice (e.g. by worker processes).
+    Returns the :class:`Embodiment`; its id is :func:`user_id` of its name unless given.
+    Re-registering an identical embodiment is a no-op, so modules, files, datasets and
+    checkpoints that define the same agent can all be loaded (e.g. by worker processes).
     """
-    if not name or name.strip() != name or name.isdigit() or "," in name:
-        raise UcapError(f"invalid embodiment name {name!r}")
+    if not isinstance(name, str) or not _NAME.fullmatch(name) or name in PRIMITIVE_BY_NAME:
+        raise UcapError(f"invalid embodiment name {name!r}: use letters, digits, '_' and '-' (not first), and "
+                        "not a primitive action's name; define an agent as NAME=PRIMITIVE,PRIMITIVE,...")
     ids = tuple(primitive(a).id for a in actions)
     if not ids:
         raise UcapError(f"embodiment {name!r} needs at least one action")
@@ -171,11 +208,13 @@ def register_embodiment(name: str, actions: Iterable[int | str], id: int | None 
         existing = _REGISTRY[_ALIASES[name]]
         if existing.actions == ids and (id is None or id == existing.id):
             return existing
-        raise UcapError(f"an embodiment named {name!r} is already registered (id {existing.id})")
+        raise UcapError(f"agent {name!r} is already defined as {_names(existing.actions)} (id {existing.id}), not "
+                        f"as {_names(ids)} (id {user_id(name) if id is None else id})")
     if id is None:
-        id = max(_REGISTRY, default=-1) + 1
+        id = user_id(name)
     if id in _REGISTRY:
-        raise UcapError(f"embodiment id {id} is taken by {_REGISTRY[id].name!r}")
+        raise UcapError(f"embodiment id {id} of {name!r} is taken by {_REGISTRY[id].name!r}; rename one of them "
+                        "(a new agent's id comes from its name)")
     emb = Embodiment(id=id, name=name, actions=ids)
     _REGISTRY[id] = emb
     for alias in (name, *aliases):
@@ -183,8 +222,45 @@ def register_embodiment(name: str, actions: Iterable[int | str], id: int | None 
     return emb
 
 
+def register_definitions(definitions: Iterable[dict]) -> None:
+    """Register embodiments as :meth:`Embodiment.to_dict` records them (:func:`user_embodiments`, a
+    dataset's or a checkpoint's table); known ones are a no-op, conflicting ones a UcapError."""
+    for d in definitions:
+        register_embodiment(d["name"], d["actions"], id=d["id"])
+
+
+def user_embodiments() -> list[dict]:
+    """The agents registered in this process beyond the built-in ones, for :func:`register_definitions`
+    in a worker process."""
+    return [e.to_dict() for e in all_embodiments() if e.id not in _BUILT_IN]
+
+
+def load_embodiments(path: str | Path) -> list[Embodiment]:
+    """Register the agents of an embodiments file: TOML (``crab = ["forward", "right"]``) or JSON
+    (``{"crab": ["forward", "right"]}``), one entry per agent, its primitive actions by name or id."""
+    path = Path(path)
+    kind = path.suffix.lower().lstrip(".")
+    if kind not in ("toml", "json"):
+        raise UcapError(f"embodiments file {path}: name it *.toml or *.json")
+    try:
+        text = path.read_text()
+        table = tomllib.loads(text) if kind == "toml" else json.loads(text)
+    except OSError as error:
+        raise UcapError(f"cannot read embodiments file {path}: {error.strerror or error}") from None
+    except ValueError as error:  # TOMLDecodeError and JSONDecodeError
+        raise UcapError(f"embodiments file {path} is not valid {kind.upper()}: {error}") from None
+    if not isinstance(table, dict) or not all(isinstance(v, list) and all(isinstance(a, (str, int)) for a in v)
+                                              for v in table.values()):
+        raise UcapError(f"embodiments file {path}: expected one entry per agent, NAME = [PRIMITIVE, ...]")
+    try:
+        return [register_embodiment(name, actions) for name, actions in table.items()]
+    except UcapError as error:
+        raise UcapError(f"embodiments file {path}: {error}") from None
+
+
 def get_embodiment(agent: int | str | Embodiment) -> Embodiment:
-    """Accept an agent by :class:`Embodiment`, id (int or digit string) or name."""
+    """Accept an agent by :class:`Embodiment`, id (int or digit string), name, or definition
+    ``NAME=PRIMITIVE,PRIMITIVE,...`` (registered, see :func:`register_embodiment`)."""
     if isinstance(agent, Embodiment):
         return agent
     if isinstance(agent, (int, np.integer)) or (isinstance(agent, str) and agent.strip().isdigit()):
@@ -192,10 +268,13 @@ def get_embodiment(agent: int | str | Embodiment) -> Embodiment:
         if index not in _REGISTRY:
             raise UcapError(f"unknown agent id {index}; known ids: {sorted(_REGISTRY)}")
         return _REGISTRY[index]
+    if isinstance(agent, str) and "=" in agent:
+        name, _, actions = agent.partition("=")
+        return register_embodiment(name.strip(), [a.strip() for a in actions.split(",") if a.strip()])
     if isinstance(agent, str) and agent in _ALIASES:
         return _REGISTRY[_ALIASES[agent]]
     known = ", ".join(f"{e.id}={e.name}" for e in all_embodiments())
-    raise UcapError(f"unknown agent {agent!r}; known agents: {known}")
+    raise UcapError(f"unknown agent {agent!r}; known agents: {known} (or define one: NAME=PRIMITIVE,PRIMITIVE,...)")
 
 
 def all_embodiments() -> list[Embodiment]:
@@ -203,7 +282,8 @@ def all_embodiments() -> list[Embodiment]:
 
 
 def parse_agents(spec: str | int | Iterable[int | str]) -> list[Embodiment]:
-    """Agents named on a command line: ``all`` (the paper's 8 agents), or a comma list of names/ids.
+    """Agents named on a command line: ``all`` (the paper's 8 agents), or a comma list of names, ids
+    and definitions (a definition ``NAME=PRIMITIVE,...`` takes the primitive names that follow it).
 
     On the command line ``all`` means *every paper agent* (ids 0-7); the union
     embodiment (id 8, also named ``all`` in the registry) is chosen there by
@@ -212,7 +292,12 @@ def parse_agents(spec: str | int | Iterable[int | str]) -> list[Embodiment]:
     if isinstance(spec, str):
         if spec.strip() == "all":
             return [get_embodiment(i) for i in PAPER_AGENTS]
-        items = [s.strip() for s in spec.split(",") if s.strip()]
+        items = []
+        for item in (s.strip() for s in spec.split(",")):
+            if items and "=" in items[-1] and item in PRIMITIVE_BY_NAME:
+                items[-1] += "," + item
+            elif item:
+                items.append(item)
     elif isinstance(spec, (int, np.integer)):
         items = [spec]
     else:
@@ -237,3 +322,4 @@ DIR8 = register_embodiment("dir8", [17, 18, 16, 2, 14, 15, 8, 7, 1, 3, 4, 5, 6],
 LEFT_RIGHT = register_embodiment("left_right", [16, 17, 1, 3, 4, 5, 6], id=6)
 ALL_DIAGONAL = register_embodiment("all_diagonal", [1, 17, 14, 15, 8, 7, 3, 4, 5, 6], id=7)
 UNION = register_embodiment("all", range(NUM_PRIMITIVES), id=8, aliases=("union",))
+_BUILT_IN = frozenset(_REGISTRY)

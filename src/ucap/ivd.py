@@ -141,7 +141,8 @@ def load_ivds(path: str | Path) -> dict[int, IVD]:
 class IVDTrainConfig(LoopConfig):
     data: str = option(help="dataset (plain or pooled)", metavar="PATH")
     out: str = option(help="run directory (with --agent all: one sub-directory per agent)", metavar="DIR")
-    agent: str = option("all", "agent name or id, or 'all' (every agent in the data)")
+    agent: str = option("all", "agent name, id or definition NAME=PRIMITIVE,..., or 'all' (every agent in the "
+                               "data)")
     val_data: str | None = option(None, "validation dataset (none: every 20th episode of the agent is held out)",
                                   metavar="PATH")
     channels: int = option(64, "convolution width", minimum=1)
@@ -212,9 +213,9 @@ def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: boo
 
 def train_ivds(config: IVDTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Path]:
     """``--agent all``: one IVD per agent present in the data, in ``OUT/<agent>/``; else one IVD in ``OUT``."""
+    data = open_dataset(config.data)  # first: it registers the agents it holds, which --agent may name
     if config.agent != "all":
         return {get_embodiment(config.agent).name: train_ivd(config, config.agent, resume, progress)}
-    data = open_dataset(config.data)
     runs = {}
     for k, agent_id in enumerate(sorted(set(data.agents.tolist()))):
         name = get_embodiment(agent_id).name

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from ucap.embodiments import register_definitions
 from ucap.errors import UcapError
 from ucap.locks import check_output, output_lock, refuse_if_locked
 from ucap.options import default_of, flag_name, option, validate
@@ -121,6 +122,10 @@ def load_checkpoint(path: str | Path, kind: str) -> dict:
         raise UcapError(f"{path} is not a {kind} checkpoint" + (f" (it is a {found} checkpoint)" if found else ""))
     if payload.get("version") != CHECKPOINT_VERSION:
         raise UcapError(f"{path} has checkpoint version {payload.get('version')}, expected {CHECKPOINT_VERSION}")
+    try:  # the agents the model was trained on, so that a process that never defined them can use it
+        register_definitions(payload.get("embodiments", ()))
+    except UcapError as error:
+        raise UcapError(f"{path}: {error}") from None
     return payload
 
 
@@ -445,7 +450,7 @@ class TrainingData:
     agents: list[int]          # the ids of the agents trained on
     rank: int = 0              # this process under torchrun (part of its data order seed)
     state: dict | None = None  # ``last.pt`` of the run being resumed
-    meta: dict | None = None   # what every checkpoint records of the data: level, grid, content hashes
+    meta: dict | None = None   # what every checkpoint records of the data: level, grid, content hashes, agents
 
     @property
     def missions(self) -> list[str]:
@@ -514,7 +519,8 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
         if not len(val_episodes):
             raise UcapError(f"the validation dataset has no episodes of {whose}")
     meta = {"data_hash": data.content_hash, "val_data_hash": None if held_out else val.content_hash,
-            "level": data.level, "grid": list(data.grid)}
+            "level": data.level, "grid": list(data.grid),
+            "embodiments": [get_embodiment(i).to_dict() for i in ids]}  # registered again on load
 
     state = None
     if (out / "last.pt").exists():

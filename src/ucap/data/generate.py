@@ -43,7 +43,7 @@ import numpy as np
 
 from ucap.data.seeds import SPLITS, candidate_seed, check_split, layout_hash, split_of
 from ucap.data.store import DatasetWriter
-from ucap.embodiments import get_embodiment
+from ucap.embodiments import PRIMITIVES, get_embodiment, register_definitions, user_embodiments
 from ucap.envs import get_level, make_env
 from ucap.errors import UcapError
 from ucap.expert import expert_plan
@@ -68,7 +68,7 @@ class GenerationConfig:
     """Everything that determines a dataset's content."""
 
     level: str = option(help="goto, goto-distractor or goto-distractor-large")
-    agent: str = option(help="agent name or id")
+    agent: str = option(help="agent name, id or definition NAME=PRIMITIVE,PRIMITIVE,...")
     episodes: int = option(help="number of episodes", minimum=1)
     split: str = option("train", "the split whose layouts to use (splits are disjoint by layout content)",
                         choices=SPLITS)
@@ -177,9 +177,14 @@ def generate_block(config: GenerationConfig, block: int, count: int | None = Non
     env = make_env(config.level, config.agent)
     frames, directions, actions, rewards = [], [], [], []
     lengths, seeds, hashes, missions, seen = [], [], [], [], set()
-    index = tried = 0
+    index = tried = no_plan = 0
     while len(lengths) < count:
         if tried - len(lengths) > MAX_REJECTED + 100 * len(lengths):
+            if 2 * no_plan > tried - len(lengths):  # mostly layouts the agent cannot solve at all
+                actions = ", ".join(PRIMITIVES[a].name for a in env.embodiment.actions)
+                raise UcapError(f"the expert found no plan for agent {config.agent} on {no_plan} of {tried} layouts "
+                                f"of {config.level}: its actions ({actions}) cannot reach the objects; give it "
+                                "moves and turns that can")
             raise UcapError(f"only {len(lengths)} of {tried} layouts of the {config.split} split (block {block}) "
                             f"were new and had a plan of at least {config.min_length} actions for {config.agent} "
                             f"on {config.level}; lower --min-length")
@@ -193,6 +198,7 @@ def generate_block(config: GenerationConfig, block: int, count: int | None = Non
         if h in seen:
             continue
         plan = expert_plan(env)
+        no_plan += plan is None
         if plan is None or len(plan) < config.min_length:
             continue
         ep_frames, ep_dirs, ep_rewards = [obs["image"]], [obs["direction"]], []
@@ -224,9 +230,11 @@ def generate_block(config: GenerationConfig, block: int, count: int | None = Non
 _counter = None
 
 
-def _init_worker(counter) -> None:
+def _init_worker(counter, embodiments: list[dict]) -> None:
+    """A worker's progress counter, and the parent's own agents (a spawned worker starts without them)."""
     global _counter
     _counter = counter
+    register_definitions(embodiments)
 
 
 def _progress_in_worker(n: int) -> None:
@@ -266,7 +274,8 @@ def run_blocks(config: GenerationConfig, parts: Path, blocks: list[int], workers
         return
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     counter = ctx.Value("q", 0)
-    with ctx.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(counter,)) as pool:
+    with ctx.Pool(min(workers, len(todo)), initializer=_init_worker,
+                  initargs=(counter, user_embodiments())) as pool:
         results = [pool.apply_async(_block_job, (job,)) for job in jobs]
         reported = 0
         while results:

@@ -46,7 +46,7 @@ from gymnasium import spaces
 from ucap import __version__
 from ucap.data.seeds import layout_hash
 from ucap.data.store import FORMAT, FORMAT_VERSION, Dataset, DatasetWriter, open_dataset
-from ucap.embodiments import NUM_PRIMITIVES, embodiment_table, get_embodiment
+from ucap.embodiments import NUM_PRIMITIVES, embodiment_table, get_embodiment, register_embodiment
 from ucap.envs import get_level
 from ucap.errors import UcapError
 from ucap.locks import check_output, output_lock
@@ -310,9 +310,8 @@ def _check_agents(meta: dict, agent_ids: set[int], source) -> None:
             raise UcapError(f"{source}: agent id {agent_id} is not in the dataset's embodiment table")
         try:
             here = get_embodiment(agent_id)
-        except UcapError:
-            raise UcapError(f"{source}: agent {exported['name']!r} (id {agent_id}) is not registered here; "
-                            "register it (ucap.register_embodiment) before importing") from None
+        except UcapError:  # an agent defined where the dataset was made: defined here too, as opening a dataset does
+            here = register_embodiment(exported["name"], exported["actions"], id=agent_id)
         if here.name != exported["name"] or list(here.actions) != exported["actions"]:
             raise UcapError(f"{source}: agent id {agent_id} is {exported['name']!r} {exported['actions']} in the "
                             f"dataset but {here.name!r} {list(here.actions)} here")

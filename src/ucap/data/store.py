@@ -25,8 +25,9 @@ Episode ``i`` has frames ``start .. start + length`` and actions
 ``start - i .. start - i + length``: action ``t`` leads from frame ``t`` to
 ``t + 1``. The group's attributes hold the format version, ``complete``
 (written last, so a half-written dataset is never mistaken for a finished
-one), the generating command and config, the embodiment table, the package
-version, per-array SHA-256 checksums and a content hash.
+one), the generating command and config, the embodiment table (opening a
+dataset registers the agents of its episodes), the package version, per-array
+SHA-256 checksums and a content hash.
 
 A *mix* (``ucap data mix``) is a small group with ``kind = "mix"`` that lists
 its source datasets (relative paths and content hashes) and the agent of each
@@ -47,7 +48,7 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from ucap import __version__
-from ucap.embodiments import DIR_VECTORS, embodiment_table
+from ucap.embodiments import DIR_VECTORS, embodiment_table, register_definitions
 from ucap.errors import UcapError
 from ucap.grid import AGENT
 from ucap.locks import output_lock
@@ -184,6 +185,11 @@ class _Source:
                                 f"({type(error).__name__})") from None
         source = cls(path, group, attrs, tables)
         source.check_structure()
+        present = set(tables["episode_agent"].tolist())
+        try:  # the dataset's own agents, so that a process that never defined them can read it
+            register_definitions(e for e in attrs.get("embodiments", ()) if e["id"] in present)
+        except UcapError as error:
+            raise UcapError(f"{path}: {error}") from None
         return source
 
     def read(self, name: str, start: int, stop: int | None) -> np.ndarray:
