@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import pytest
 
+from ucap.embodiments import get_embodiment
 from ucap.experiments.executor import LocalExecutor, run_pipeline
 from ucap.experiments.graph import Builder
 from ucap.experiments.presets import get_preset
@@ -56,6 +57,34 @@ def test_table1_has_every_row_and_column(table1):
     planned = [r["config"]["inference"] for r in reports if "inference" in r["config"]]
     assert planned and {(i["sampler"], i["nfe"], i["snap"], i["execute"]) for i in planned} == {
         ("dpmpp_2m", 3, "feasible", 1)}
+
+
+CRAB = "crab=left_move_no_turn,right_move_no_turn,forward,backward,done"
+
+
+def test_table1_with_a_new_agent_and_its_own_split(tmp_path, fresh_registry):
+    """--train-agents/--heldout-agents: the datasets, pools, models and columns of the agents given, a new one
+    included (defined here, then sent to the spawned workers)."""
+    paths = reproduce("table1", "goto-distractor", "demo", tmp_path, workers=2, overrides=TINY, report=lambda _: None,
+                      train_agents=f"standard,{CRAB}", heldout_agents="left_right")
+    assert "training agents standard, crab, held out left_right" in paths[0].read_text()
+    rows = list(csv.DictReader(open(tmp_path / "table1.csv")))
+    assert [r["method"] for r in rows] == ROWS and all(0.0 <= float(r["ood"]) <= 1.0 for r in rows)
+    data = next((tmp_path / "stages").glob("data-*")) / "goto-distractor"
+    assert sorted(p.name for p in data.glob("*.zarr")) == sorted(
+        [f"{a}-{d}.zarr" for a in ("standard", "crab", "left_right") for d in ("train", "val", "large")]
+        + ["pooled-train.zarr", "pooled-val.zarr", "examples.zarr"])
+    from ucap.data.store import open_dataset
+    assert open_dataset(data / "pooled-train.zarr").summary(verify=False)["agents"] == {"standard": 40, "crab": 40}
+    evaluated = {a for p in (tmp_path / "stages").glob("evaluate-*/report.json")
+                 for a in json.loads(p.read_text())["results"]}
+    assert evaluated == {"standard", "crab", "left_right"}
+    # The agent's definition is part of every key: redefined, it is another dataset.
+    key = Builder("goto-distractor", get_preset("demo"), train_agents=f"standard,{CRAB}").data.key
+    fresh_registry()
+    other = Builder("goto-distractor", get_preset("demo"), train_agents=f"standard,{CRAB},right")  # one more action
+    assert get_embodiment("crab").actions == (16, 17, 2, 18, 6, 1) and other.data.key != key
+    assert other.heldout_agents == ["left_right", "all_diagonal"]  # the paper's, by default
 
 
 def test_paper_preset_plans_as_the_paper():
@@ -238,11 +267,12 @@ def test_ready_stages_are_submitted_longest_first(tmp_path):
     assert all(s.done(tmp_path) for s in stages)
 
 
-def test_ray_executor_runs_stages_on_a_local_runtime(tmp_path):
+def test_ray_executor_runs_stages_on_a_local_runtime(tmp_path, fresh_registry):
     pytest.importorskip("ray")
     from ucap.experiments.executor import RayExecutor
-    builder = Builder("goto-distractor", get_preset("demo").with_overrides(**TINY), device="cpu")
-    stages = [builder.ivd("standard"), builder.ivd("wsad")]
+    builder = Builder("goto-distractor", get_preset("demo").with_overrides(**TINY), device="cpu",
+                      train_agents=f"standard,{CRAB}", heldout_agents="wsad")  # Ray's workers learn what crab is
+    stages = [builder.ivd("crab"), builder.ivd("wsad")]
     results = run_pipeline(stages, tmp_path, RayExecutor("local"), report=lambda _: None)
     assert all(s.done(tmp_path) for s in stages)
     assert all(0.0 <= results[s.key]["val_accuracy"] <= 1.0 for s in stages)

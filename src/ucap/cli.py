@@ -583,7 +583,8 @@ def cmd_reproduce(args) -> None:
     from ucap.experiments.reproduce import reproduce
 
     paths = reproduce(args.what, args.level, args.preset, args.out, seeds=args.seeds, workers=args.workers,
-                      ray=args.ray, device=args.device, episodes=args.episodes)
+                      ray=args.ray, device=args.device, episodes=args.episodes,
+                      train_agents=args.train_agents, heldout_agents=args.heldout_agents)
     for path in paths:
         print(path)
     if args.what == "table1":
@@ -602,8 +603,9 @@ def _add_reproduce_command(sub) -> None:
                            "2 CPU cores, 1 to 1.5 hours for 2 seeds), paper (the reference's sizes and 4 seeds, "
                            "for GPUs). Independent stages run in parallel (--workers, or a Ray cluster)."))
     p.add_argument("what", choices=["table1", "figure1", "nfe"],
-                   help="table1: every method on agents 0-5 and 6-7; figure1: agent conditioning for the "
-                        "standard agent, plus positive transfer; nfe: success against network evaluations")
+                   help="table1: every method on the training agents (0-5) and the held-out ones (6-7); figure1: "
+                        "agent conditioning for the standard agent, plus positive transfer; nfe: success against "
+                        "network evaluations")
     p.add_argument("--level", default="goto-distractor",
                    help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
     _add_scale(p, "run scale", default="demo")
@@ -618,6 +620,9 @@ def _add_reproduce_command(sub) -> None:
                         "pip install 'ucap[ray]' and a file system every node sees")
     p.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda (default: auto)")
     p.add_argument("--episodes", type=_positive, help="test episodes per agent (default: the preset's)")
+    p.add_argument("--train-agents", help="the agents of the pooled training data, as --agent names them "
+                                          "(default: the paper's, 0-5)")
+    p.add_argument("--heldout-agents", help="the unseen agents, as --agent names them (default: the paper's, 6-7)")
     p.set_defaults(func=cmd_reproduce)
 
 

@@ -5,9 +5,9 @@ size of the single-agent ``large`` datasets (the size of the pooled set, as
 in the paper), validation episodes per agent, and example trajectories per
 agent. ``build_preset`` makes, under ``OUT/<level>/``::
 
-    <agent>-train.zarr  <agent>-val.zarr  <agent>-large.zarr   for all 8 agents
-    pooled-train.zarr   pooled-val.zarr   mixes of agents 0-5 (no frames copied)
-    examples.zarr                          example trajectories of all 8 agents
+    <agent>-train.zarr  <agent>-val.zarr  <agent>-large.zarr   for every agent (the paper's 8 by default)
+    pooled-train.zarr   pooled-val.zarr   mixes of the training agents, 0-5 by default (no frames copied)
+    examples.zarr                          example trajectories of every agent
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Callable
 from ucap.data.examples import generate_examples
 from ucap.data.generate import GenerationConfig, generate
 from ucap.data.store import open_dataset, write_mix
-from ucap.embodiments import IN_DISTRIBUTION, PAPER_AGENTS, get_embodiment
+from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, PAPER_AGENTS, get_embodiment
 from ucap.envs import get_level
 from ucap.errors import UcapError
 from ucap.locks import check_output
@@ -60,13 +60,13 @@ def preset_sizes(preset: str, level: str) -> LevelSizes:
     return PRESETS[preset][get_level(level).name]
 
 
-def preset_jobs(preset: str, level: str, **settings) -> dict[str, GenerationConfig]:
-    """Every dataset of a preset, by file stem; ``settings`` are :class:`GenerationConfig` fields
-    (``seed``, ``min_length``) shared by all of them."""
+def preset_jobs(preset: str, level: str, agents=PAPER_AGENTS, **settings) -> dict[str, GenerationConfig]:
+    """Every dataset of a preset for ``agents``, by file stem; ``settings`` are :class:`GenerationConfig`
+    fields (``seed``, ``min_length``) shared by all of them."""
     level = get_level(level).name
     sizes = preset_sizes(preset, level)
     jobs = {}
-    for agent in PAPER_AGENTS:
+    for agent in agents:
         name = get_embodiment(agent).name
         for stem, n, split in ((f"{name}-train", sizes.small, "train"), (f"{name}-val", sizes.val, "val"),
                                (f"{name}-large", sizes.large, "train")):
@@ -76,21 +76,23 @@ def preset_jobs(preset: str, level: str, **settings) -> dict[str, GenerationConf
 
 def build_preset(preset: str, level: str, out: str | Path, workers: int | None = None, command: str = "",
                  on_start: Callable[[str, int], None] | None = None,
-                 progress: Callable[[int], None] | None = None, **settings) -> dict[str, Path]:
-    """Generate (or finish) every dataset of a preset for one level, then the mixes and examples
-    (``settings``: see :func:`preset_jobs`)."""
+                 progress: Callable[[int], None] | None = None, train_agents=IN_DISTRIBUTION,
+                 heldout_agents=OUT_OF_DISTRIBUTION, **settings) -> dict[str, Path]:
+    """Generate (or finish) every dataset of a preset for one level and the agents, then the mixes of the
+    training agents and the examples (``settings``: see :func:`preset_jobs`)."""
     level = get_level(level).name
     root = check_output(Path(out) / level, directory=True)
     root.mkdir(parents=True, exist_ok=True)
     paths = {}
-    jobs = preset_jobs(preset, level, **settings)
+    agents = [*train_agents, *heldout_agents]
+    jobs = preset_jobs(preset, level, agents, **settings)
     for stem, config in jobs.items():
         if on_start is not None:
             on_start(stem, config.total_generated)
         paths[stem] = generate(config, dataset_path(out, level, stem), workers=workers, command=command,
                                progress=progress)
     for split in ("train", "val"):
-        sources = [paths[f"{get_embodiment(a).name}-{split}"] for a in IN_DISTRIBUTION]
+        sources = [paths[f"{get_embodiment(a).name}-{split}"] for a in train_agents]
         target = dataset_path(out, level, f"pooled-{split}")
         if not _mix_is_current(target, sources):
             write_mix(sources, target, command=command)
@@ -99,11 +101,11 @@ def build_preset(preset: str, level: str, out: str | Path, workers: int | None =
     sizes, seed = preset_sizes(preset, level), next(iter(jobs.values())).seed
     if examples.exists():
         made_with = open_dataset(examples).attrs.get("config", {})
-        if (made_with.get("per_agent"), made_with.get("seed")) != (sizes.examples, seed):
+        wanted = {"per_agent": sizes.examples, "seed": seed, "agents": [get_embodiment(a).name for a in agents]}
+        if any(made_with.get(key) != value for key, value in wanted.items()):
             raise UcapError(f"{examples} was made with other settings; remove it or choose another --out")
     else:
-        generate_examples(level, PAPER_AGENTS, examples, per_agent=sizes.examples,
-                          seed=seed, command=command)
+        generate_examples(level, agents, examples, per_agent=sizes.examples, seed=seed, command=command)
     paths["examples"] = examples
     return paths
 

@@ -17,6 +17,9 @@ Finished stages (``stage.json`` present) are skipped: that is the cache.
   or ``auto`` on a cluster that has GPUs (:func:`gpus_for`); Ray then places
   it on a GPU node and makes that GPU the task's ``cuda``. Data stages never
   take a GPU.
+
+Both send each stage the agents defined in this process
+(:func:`ucap.embodiments.user_embodiments`): their workers start without them.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Callable
 
+from ucap.embodiments import user_embodiments
 from ucap.errors import UcapError
 from ucap.experiments.stages import Stage, closure, run_stage
 
@@ -68,7 +72,7 @@ class LocalExecutor:
     def submit(self, stage: Stage, root: Path):
         return self.pool.submit(run_stage, stage.kind, stage.config,
                                 {k: str(v.path(root)) for k, v in stage.inputs.items()}, str(stage.path(root)),
-                                self.threads)
+                                self.threads, user_embodiments())
 
     def wait_any(self, futures: list):
         done, _ = wait(futures, return_when=FIRST_COMPLETED)
@@ -106,7 +110,7 @@ class RayExecutor:
     def submit(self, stage: Stage, root: Path):
         task = self.task.options(num_gpus=gpus_for(stage, self.cluster_gpus))
         return task.remote(stage.kind, stage.config, {k: str(v.path(root)) for k, v in stage.inputs.items()},
-                           str(stage.path(root)), self.threads)
+                           str(stage.path(root)), self.threads, user_embodiments())
 
     def wait_any(self, futures: list):
         done, _ = self.ray.wait(futures, num_returns=1)

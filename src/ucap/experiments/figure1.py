@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ucap.experiments.graph import ID_AGENTS, Builder
+from ucap.experiments.graph import Builder
 
 BARS = ["single-agent small", "single-agent large", "pooled, no conditioning", "pooled, agent id",
         "pooled, action space", "pooled, example trajectory"]
@@ -40,9 +40,10 @@ def figure1_stages(builder: Builder, seeds: int) -> dict:
 
 
 def transfer_stages(builder: Builder, seeds: int) -> dict:
-    single = [[builder.evaluate(builder.planner(seed, f"{a}-train", f"{a}-val", "none"), [a]) for a in ID_AGENTS]
+    agents = builder.train_agents
+    single = [[builder.evaluate(builder.planner(seed, f"{a}-train", f"{a}-val", "none"), [a]) for a in agents]
               for seed in range(seeds)]
-    pooled = [[builder.evaluate(builder.planner(seed), ID_AGENTS)] for seed in range(seeds)]
+    pooled = [[builder.evaluate(builder.planner(seed), agents)] for seed in range(seeds)]
     names = list(PAPER_TRANSFER)
     return {names[0]: single, names[1]: pooled}
 

@@ -9,23 +9,31 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, PAPER_AGENTS, get_embodiment
+from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, get_embodiment, parse_agents
+from ucap.errors import UcapError
 from ucap.experiments.presets import ReproducePreset
 from ucap.experiments.stages import Stage
 
 ID_AGENTS = [get_embodiment(a).name for a in IN_DISTRIBUTION]
 OOD_AGENTS = [get_embodiment(a).name for a in OUT_OF_DISTRIBUTION]
-ALL_AGENTS = [get_embodiment(a).name for a in PAPER_AGENTS]
 
 
 class Builder:
-    """Stage factory for one level and preset. Every stage reads the datasets of one ``data`` stage
-    (generated with all cores: everything else waits for it). Every network stage runs on ``device``
-    (``--device`` of ``ucap reproduce``), which is not part of any key."""
+    """Stage factory for one level, preset and split of the agents (names, ids or definitions; default:
+    the paper's): ``train_agents`` make the pooled data, ``heldout_agents`` are the unseen ones. Every stage
+    reads the datasets of one ``data`` stage (generated with all cores: everything else waits for it). Every
+    network stage runs on ``device`` (``--device`` of ``ucap reproduce``), which is not part of any key."""
 
-    def __init__(self, level: str, preset: ReproducePreset, device: str = "auto"):
+    def __init__(self, level: str, preset: ReproducePreset, device: str = "auto", train_agents=ID_AGENTS,
+                 heldout_agents=OOD_AGENTS):
         self.level, self.preset, self.device = level, preset, device
-        self.data = Stage("data", {"preset": preset.data, "level": level, "seed": 0}, label=f"data ({preset.data})")
+        self.train_agents = [e.name for e in parse_agents(train_agents)]
+        self.heldout_agents = [e.name for e in parse_agents(heldout_agents)]
+        both = sorted(set(self.train_agents) & set(self.heldout_agents))
+        if both:
+            raise UcapError(f"{', '.join(both)}: an agent is either a training or a held-out agent, not both")
+        self.data = Stage("data", {"preset": preset.data, "level": level, "seed": 0, "train_agents": self.train_agents,
+                                   "heldout_agents": self.heldout_agents}, label=f"data ({preset.data})")
 
     def _train(self, fields: dict, seed: int) -> dict:
         return {**fields, "seed": seed}

@@ -32,12 +32,16 @@ def _device(config: dict) -> str:
 # --- the configs each job builds (shared by the job and its recipe) ----------------------------
 
 def _data_recipe(config: dict, inputs: dict, out: Path) -> dict:
-    """Every dataset the preset builds, each :class:`GenerationConfig` resolved, and the preset's sizes."""
+    """Every dataset the preset builds, each :class:`GenerationConfig` resolved, the preset's sizes and the
+    agents' actions (a redefined agent is another dataset)."""
     from ucap.data.presets import preset_jobs, preset_sizes
+    from ucap.embodiments import get_embodiment
 
-    jobs = preset_jobs(config["preset"], config["level"], seed=config["seed"])
+    agents = [*config["train_agents"], *config["heldout_agents"]]
+    jobs = preset_jobs(config["preset"], config["level"], agents, seed=config["seed"])
     return {**config, "sizes": asdict(preset_sizes(config["preset"], config["level"])),
-            "datasets": {stem: job.to_dict() for stem, job in jobs.items()}}
+            "datasets": {stem: job.to_dict() for stem, job in jobs.items()},
+            "embodiments": [get_embodiment(a).to_dict() for a in agents]}
 
 
 def _ivd_config(config: dict, inputs: dict, out: Path):
@@ -120,7 +124,8 @@ def code_of(kind: str, config: dict) -> tuple[str, ...]:
 def data(config: dict, inputs: dict, out: Path) -> dict:
     from ucap.data.presets import build_preset
 
-    paths = build_preset(config["preset"], config["level"], out, workers=config.get("workers"), seed=config["seed"])
+    paths = build_preset(config["preset"], config["level"], out, workers=config.get("workers"), seed=config["seed"],
+                         train_agents=config["train_agents"], heldout_agents=config["heldout_agents"])
     return {"datasets": sorted(paths)}
 
 

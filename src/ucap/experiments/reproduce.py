@@ -7,9 +7,10 @@ from dataclasses import asdict
 from pathlib import Path
 
 from ucap.envs import get_level
+from ucap.errors import UcapError
 from ucap.experiments.executor import make_executor, run_pipeline
 from ucap.experiments.figure1 import figure1_stages, nfe_stages, transfer_stages, write_figure1, write_nfe
-from ucap.experiments.graph import ID_AGENTS, Builder
+from ucap.experiments.graph import ID_AGENTS, OOD_AGENTS, Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.table1 import all_stages, summarize, table1_stages, write_table
 
@@ -19,7 +20,6 @@ def check_preset(scale) -> None:
     from dataclasses import fields
 
     from ucap.baselines import ILTrainConfig
-    from ucap.errors import UcapError
     from ucap.ivd import IVDTrainConfig
     from ucap.options import validate
     from ucap.planner.train import TrainConfig, apply_preset
@@ -35,11 +35,12 @@ def check_preset(scale) -> None:
 
 def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | None = None,
               workers: int = 1, ray: str | None = None, device: str = "auto", episodes: int | None = None,
-              overrides: dict | None = None, report=print) -> list[Path]:
+              overrides: dict | None = None, train_agents=None, heldout_agents=None, report=print) -> list[Path]:
     """Run one pipeline into ``out`` (its stages under ``out/stages``); the files it wrote.
 
     ``overrides`` replaces fields of the preset (e.g. ``{"planner": {...}}``), for
     small test runs and ablations; they change the stage keys they touch.
+    ``train_agents`` and ``heldout_agents`` (see :class:`Builder`) default to the paper's split.
     """
     level = get_level(level).name
     scale = get_preset(preset).with_overrides(**{**(overrides or {}), **({"episodes": episodes} if episodes else {})})
@@ -48,7 +49,10 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
         from ucap.training import resolve_device
         resolve_device(device)
     seeds = seeds or scale.seeds
-    builder = Builder(level, scale, device=device)
+    builder = Builder(level, scale, device=device, train_agents=train_agents or ID_AGENTS,
+                      heldout_agents=heldout_agents or OOD_AGENTS)
+    if what == "figure1" and "standard" not in builder.train_agents:
+        raise UcapError("figure1 is about the standard agent: keep it in --train-agents")
     out = Path(out)
     if what == "table1":
         plan = table1_stages(builder, seeds)
@@ -57,16 +61,19 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
         plan, transfer = figure1_stages(builder, seeds), transfer_stages(builder, seeds)
         targets = [s for v in plan.values() for s in v] + [s for v in transfer.values() for r in v for s in r]
     elif what == "nfe":
-        plan = nfe_stages(builder, seeds, ID_AGENTS)
+        plan = nfe_stages(builder, seeds, builder.train_agents)
         targets = [s for by_nfe in plan.values() for v in by_nfe.values() for s in v]
     else:
         raise ValueError(what)
     run_pipeline(targets, out, make_executor(ray, workers), report=report)
     (out / f"{what}-config.json").write_text(json.dumps(
-        {"level": level, "preset": preset, "seeds": seeds, "scale": asdict(scale)}, indent=2, default=str))
+        {"level": level, "preset": preset, "seeds": seeds, "scale": asdict(scale), "train_agents": builder.train_agents,
+         "heldout_agents": builder.heldout_agents}, indent=2, default=str))
     if what == "table1":
         rows = summarize(plan, out)
-        return list(write_table(rows, out, f"Table 1 ({level}, preset {preset}, {seeds} seed(s))"))
+        split = "" if (builder.train_agents, builder.heldout_agents) == (ID_AGENTS, OOD_AGENTS) else (
+            f"; training agents {', '.join(builder.train_agents)}, held out {', '.join(builder.heldout_agents)}")
+        return list(write_table(rows, out, f"Table 1 ({level}, preset {preset}, {seeds} seed(s){split})"))
     if what == "figure1":
         return write_figure1(plan, transfer, out, out, level)
     return write_nfe(plan, out, out, level)

@@ -136,14 +136,20 @@ class Stage:
         return json.loads((self.path(root) / "stage.json").read_text())["result"]
 
 
-def run_stage(kind: str, config: dict, inputs: dict[str, str], out: str, threads: int = 0) -> dict:
+def run_stage(kind: str, config: dict, inputs: dict[str, str], out: str, threads: int = 0,
+              embodiments: list[dict] = ()) -> dict:
     """Run one stage in this process (what executors call); returns its result.
 
     ``inputs`` maps input names to their stage directories. ``threads`` caps
     torch's intra-op threads so parallel jobs do not oversubscribe the cores.
+    ``embodiments``: the driver's own agents (:func:`ucap.embodiments.user_embodiments`),
+    which a spawned or Ray worker does not have.
     """
     import torch
 
+    from ucap.embodiments import register_definitions
+
+    register_definitions(embodiments)
     if threads:
         torch.set_num_threads(threads)
     from ucap.experiments.jobs import JOBS, RESUMABLE

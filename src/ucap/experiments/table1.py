@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ucap.experiments.graph import ALL_AGENTS, ID_AGENTS, OOD_AGENTS, Builder
+from ucap.experiments.graph import Builder
 from ucap.experiments.stages import Stage
 
 #: The paper's Table 1 (GoToDistractor, 4 seeds): (ID mean, s.e., OOD mean, s.e.).
@@ -42,21 +42,23 @@ ROWS = list(PAPER)
 
 
 def table1_stages(builder: Builder, seeds: int) -> dict:
-    """``{row: [per seed: {"id": [eval stages], "ood": [eval stages]}]}``."""
+    """``{row: [per seed: {"id": [eval stages], "ood": [eval stages]}]}``: id = the builder's training agents,
+    ood = its held-out ones."""
+    train, heldout = builder.train_agents, builder.heldout_agents
     plan = {row: [] for row in ROWS}
     for seed in range(seeds):
         for row, dataset in (("IL-SA-Small", "train"), ("IL-SA-Large (upper bound)", "large")):
             evals = {a: builder.evaluate(builder.il(seed, "sa", f"{a}-{dataset}", f"{a}-val", agent=a), [a])
-                     for a in ALL_AGENTS}
-            plan[row].append({"id": [evals[a] for a in ID_AGENTS], "ood": [evals[a] for a in OOD_AGENTS]})
+                     for a in train + heldout}
+            plan[row].append({"id": [evals[a] for a in train], "ood": [evals[a] for a in heldout]})
         pooled = {"IL-CA-Union": builder.il(seed, "union"), "IL-CA-AH": builder.il(seed, "heads"),
                   "UCAP (action-space)": builder.planner(seed)}
         for row, model in pooled.items():
-            plan[row].append({"id": [builder.evaluate(model, ID_AGENTS)], "ood": [builder.evaluate(model, OOD_AGENTS)]})
+            plan[row].append({"id": [builder.evaluate(model, train)], "ood": [builder.evaluate(model, heldout)]})
             kind = "planner" if model.kind == "planner" else "il"
-            tuned = {a: builder.finetune(model, kind, a) for a in OOD_AGENTS}
+            tuned = {a: builder.finetune(model, kind, a) for a in heldout}
             name = "UCAP Finetuned" if kind == "planner" else f"{row} Finetuned"
-            plan[name].append({"id": [builder.evaluate(m, ID_AGENTS) for m in tuned.values()],
+            plan[name].append({"id": [builder.evaluate(m, train) for m in tuned.values()],
                                "ood": [builder.evaluate(m, [a]) for a, m in tuned.items()]})
     return plan
 

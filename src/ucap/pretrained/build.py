@@ -30,12 +30,12 @@ DTYPE = torch.float16  # not bf16: fp16 keeps 3 more mantissa bits, and numpy (t
 
 def stages(level: str, preset: str = "quick") -> dict:
     """The stages a set needs, by the file each one becomes."""
-    from ucap.experiments.graph import ALL_AGENTS, Builder
+    from ucap.experiments.graph import Builder
     from ucap.experiments.presets import get_preset
 
     builder = Builder(level, get_preset(preset))
     return {"planner/best.pt": builder.planner(0), "policy/best.pt": builder.il(0, "union"),
-            **{f"ivd/{agent}/best.pt": builder.ivd(agent) for agent in ALL_AGENTS}}
+            **{f"ivd/{agent}/best.pt": builder.ivd(agent) for agent in builder.train_agents + builder.heldout_agents}}
 
 
 def half(tensors: dict) -> dict:
