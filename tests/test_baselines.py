@@ -29,7 +29,7 @@ def data(tmp_path_factory):
 
 def _config(datasets, out, **kw):
     base = dict(data=str(datasets["pooled"]), out=str(out), encoder="hash", steps=300, batch_size=128, channels=32,
-                lr=3e-3, val_every=300, ckpt_every=300, precision="fp32")
+                lr=3e-3, val_every=300, ckpt_every=300, precision="fp32", augment="none")
     base.update(kw)
     return ILTrainConfig(**base)
 

@@ -22,7 +22,7 @@ TINY = {
                 "batch_size": 8, "val_every": 6, "ckpt_every": 6, "warmup": 0, "val_batches": 1},
     "ivd": {"steps": 10, "channels": 8, "batch_size": 32, "val_every": 10, "ckpt_every": 10, "warmup": 0},
     "il": {"steps": 4, "channels": 8, "batch_size": 16, "encoder": "hash", "val_every": 4, "ckpt_every": 4,
-           "warmup": 0, "val_batches": 1},
+           "warmup": 0, "val_batches": 1, "snapshot_steps": (2, 4)},
     "nfe_grid": (3,),
 }
 
@@ -41,22 +41,39 @@ def table1(tmp_path_factory):
 
 def test_table1_has_every_row_and_column(table1):
     out, paths, _ = table1
-    assert [p.name for p in paths] == ["table1.md", "table1.csv"]
+    assert [p.name for p in paths] == ["table1.md", "table1.csv", "learning-curves.csv", "learning-curves.png"]
     rows = list(csv.DictReader(open(out / "table1.csv")))
     assert [r["method"] for r in rows] == ROWS
     for r in rows:
-        for column in ("id", "ood", "paper_id", "paper_ood"):
+        for column in ("id", "ood") + (("paper_id", "paper_ood") if r["paper_id"] else ()):
             assert 0.0 <= float(r[column]) <= 1.0
+        # the budget per model: finetuned rows add the finetuning run to their pooled model's
+        steps = (TINY["planner"]["steps"] if "UCAP" in r["method"] else TINY["il"]["steps"]) + (
+            TINY["finetune_steps"] if "Finetuned" in r["method"] else 0)
+        assert float(r["steps"]) == steps and 0 < float(r["best_step"]) <= steps
+        assert float(r["cpu_minutes"]) > 0 and float(r["samples"]) > 0
+    assert not [r for r in rows if r["method"].endswith("(ours)") and r["paper_id"]]  # no paper number for ours
+    assert rows[ROWS.index("UCAP (action-space)")]["ivd_cpu_minutes"]
+    curves = list(csv.DictReader(open(out / "learning-curves.csv")))  # IL rows: snapshots at steps 2 and 4
+    assert {r["method"] for r in curves} == {"IL-SA-Small", "IL-SA-Large (upper bound)", "IL-CA-Union", "IL-CA-AH",
+                                             "IL-CA-Union, no grounding stage (ours)"}
+    assert all(0 <= float(r["val_success"]) <= 1 for r in curves)
+    for method in {r["method"] for r in curves}:  # later snapshots, more CPU time
+        minutes = [float(r["cpu_minutes"]) for r in curves if r["method"] == method]
+        assert len(minutes) == 2 and 0 < minutes[0] <= minutes[1]
     md = (out / "table1.md").read_text()
     assert all(row in md for row in ROWS) and "0.892 (0.053)" in md  # the paper's UCAP number beside ours
     # Every evaluation used the shared protocol: the test stream and the step budget of the level.
     reports = [json.loads(p.read_text()) for p in (out / "stages").glob("evaluate-*/report.json")]
     assert reports and {r["config"]["budget"] for r in reports} == {18}
-    assert len({tuple(r["config"]["first_seeds"]) for r in reports}) == 1
-    # UCAP plans as the demo preset says: few-step plans snapped to feasible successors, replanned every action.
+    tests = [r for r in reports if r["config"]["split"] == "test"]
+    assert len({tuple(r["config"]["first_seeds"]) for r in tests}) == 1
+    assert {r["config"]["split"] for r in reports} == {"test", "val"}  # learning curves on validation layouts
+    # UCAP plans as the demo preset says: few-step plans snapped to feasible successors, replanned every action,
+    # and the row of its learned parts alone as the paper does (no snapping, 3 actions per plan).
     planned = [r["config"]["inference"] for r in reports if "inference" in r["config"]]
     assert planned and {(i["sampler"], i["nfe"], i["snap"], i["execute"]) for i in planned} == {
-        ("dpmpp_2m", 3, "feasible", 1)}
+        ("dpmpp_2m", 10, "feasible", 1), ("dpmpp_2m", 10, "none", 3)}
 
 
 CRAB = "crab=left_move_no_turn,right_move_no_turn,forward,backward,done"

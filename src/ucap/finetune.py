@@ -58,9 +58,9 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
 
     resolve_device(device)  # a missing GPU fails before any data is read
     steps = steps or get_preset(preset).finetune_steps
-    emb = get_embodiment(agent)
     from ucap.data import open_dataset
-    dataset = open_dataset(data)
+    dataset = open_dataset(data)  # first: it registers the agents its episodes were made with
+    emb = get_embodiment(agent)
     if emb.id not in set(dataset.agents.tolist()):
         raise UcapError(f"{data} has no episodes of agent {emb.name!r}; finetune on the agent's own dataset")
     if kind not in ("il", "planner"):

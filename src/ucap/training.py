@@ -110,7 +110,7 @@ def run_budget(out: str | Path, kind: str) -> dict:
     out = Path(out)
     last, best = load_checkpoint(out / "last.pt", kind), load_checkpoint(out / "best.pt", kind)
     steps, batch = int(last["step"]), json.loads(last["train_config"])["batch_size"]
-    minutes = lambda ckpt: round(float(ckpt.get("cpu_seconds", float("nan"))) / 60, 3)  # noqa: E731
+    minutes = lambda ckpt: round(float(ckpt.get("cpu_seconds", float("nan"))) / 60, 5)  # noqa: E731
     snapshots = {path.name: minutes(load_checkpoint(path, kind)) for path in sorted(out.glob("snapshot-step*.pt"))}
     return {"steps": steps, "samples": steps * batch, "best_step": int(best["step"]), "cpu_minutes": minutes(last),
             "snapshots": snapshots}

@@ -49,7 +49,7 @@ PRESETS = {
     # The trainers' own defaults (the measured best at this data size), plus learning-curve snapshots.
     "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_steps=1000,
                              planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
-                             il={"snapshot_steps": (500, 1000, 2000, 4000)}),
+                             il={"snapshot_steps": (250, 500, 1000, 2000)}),
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000,
         inference=INFERENCE_PRESETS["reference"],

@@ -136,7 +136,7 @@ def write_curves(points: dict, out: Path, title: str) -> tuple[Path, Path]:
         writer = csv.writer(f)
         writer.writerow(["method", "cpu_minutes", "val_success"])
         for row, pts in points.items():
-            writer.writerows([row, f"{m:.3f}", f"{v:.4f}"] for m, v in pts)
+            writer.writerows([row, f"{m:.5f}", f"{v:.4f}"] for m, v in pts)
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for row, pts in points.items():
         if pts:
