@@ -246,6 +246,35 @@ def test_oracle_planner_with_ivds_nearly_always_succeeds(ivd_data):
         assert r["plan_diagnostics"]["feasible_rate"] > 0.9
 
 
+def test_a_universal_ivd_labels_agents_it_never_saw(ivd_data, tmp_path):
+    """Trained on agents 0-5 only, masked to each agent's actions, it labels agents 6 and 7 zero-shot."""
+    from ucap.data import open_dataset
+    from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION
+    from ucap.ivd import AnyAgentIVDs, accuracy
+
+    seen = write_mix([ivd_data["root"] / f"{a}.zarr" for a in IN_DISTRIBUTION], tmp_path / "seen.zarr")
+    config = IVDTrainConfig(data=str(seen), out=str(tmp_path / "universal"), agent="universal", steps=800,
+                            batch_size=128, channels=32, lr=3e-3, val_every=800, ckpt_every=800, precision="fp32")
+    runs = train_ivds(config, progress=False)
+    ivds = load_ivds(runs["universal"])
+    assert isinstance(ivds, AnyAgentIVDs)
+    for agent_id in OUT_OF_DISTRIBUTION:
+        ds = open_dataset(ivd_data["root"] / f"{agent_id}.zarr")
+        acc, _ = accuracy(ivds[agent_id].net, ds, np.arange(ds.num_episodes))
+        assert acc >= 0.9, (get_embodiment(agent_id).name, acc)
+        env = make_env("goto-distractor", agent_id)  # predictions stay within the agent's own actions
+        obs, _ = env.reset(seed=3)
+        frames = [obs["image"]]
+        for action in expert_plan(env)[:4]:
+            frames.append(env.step(action)[0]["image"])
+        labels = ivds[agent_id].predict(np.stack(frames[:-1]), np.stack(frames[1:]))
+        assert set(labels.tolist()) <= get_embodiment(agent_id).action_set
+    method = build_method("goto-distractor", oracle_planner=True, ivd=[runs["universal"], ivd_data["ivds"]])
+    assert method.make().ivds[0].net.config.agent == "standard"  # an agent's own IVD is used before the universal
+    with pytest.raises(UcapError, match="only a universal IVD"):
+        load_ivds(ivd_data["ivds"])[0].for_agent("wsad")
+
+
 def test_ivd_resume_and_errors(ivd_data, tmp_path):
     config = IVDTrainConfig(data=str(ivd_data["pooled"]), out=str(tmp_path / "one"), steps=6, batch_size=32,
                             channels=8, val_every=3, ckpt_every=3, precision="fp32")

@@ -12,6 +12,13 @@ episodes.
 
 ``ucap train ivd --agent all`` trains one IVD per agent present in a (pooled)
 dataset, in ``DIR/<agent name>/``; ``load_ivds(DIR)`` finds them again.
+
+``--agent universal`` trains **one IVD for every agent** instead: over all 19
+primitives, on every agent's transitions, each sample's logits masked to its
+agent's legal actions. The primitives mean the same move for every agent, so
+the network learns what each one does to a grid, and it labels an agent it
+never saw (masked to that agent's actions) as long as each of its primitives
+was seen in some training agent: a new agent then needs no data at all.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ from ucap.pretrained import resolve
 from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
 
 CHECKPOINT_FORMAT = "ucap-ivd"
+UNIVERSAL = "universal"  # --agent: one IVD for every agent
 
 
 @dataclass(frozen=True)
@@ -44,6 +52,7 @@ class IVDConfig:
     grid: tuple[int, int]
     channels: int = 128
     blocks: int = 1
+    universal: bool = False  # over all primitives, for any agent (masked to its legal actions)
 
     @classmethod
     def from_dict(cls, d: dict) -> "IVDConfig":
@@ -95,7 +104,17 @@ class IVD:
         self.net, self.embodiment, self.level = net.eval(), embodiment, level
         self.metrics = metrics or {}
         self._global = torch.tensor(net.config.actions)
+        self._legal = None  # a universal IVD acting for one agent: which of its outputs that agent has
         self.device = torch.device("cpu")
+
+    def for_agent(self, agent) -> "IVD":
+        """This universal IVD labelling ``agent``'s transitions: its outputs masked to the agent's actions."""
+        emb = get_embodiment(agent)
+        if not self.net.config.universal:
+            raise UcapError(f"this IVD is agent {self.embodiment.name!r}'s; only a universal IVD labels others")
+        view = IVD(self.net, emb, self.level, self.metrics)
+        view._legal, view.device = torch.tensor([a in emb.action_set for a in self.net.config.actions]), self.device
+        return view
 
     def to(self, device) -> "IVD":
         """Run the network on ``device``; :meth:`predict` still takes and returns numpy arrays."""
@@ -119,15 +138,34 @@ class IVD:
     def predict(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
         """Global primitive ids for transitions ``before -> after`` (uint8 ``(B, X, Y, 3)`` each)."""
         x = normalize(torch.as_tensor(np.stack([before, after], axis=1)).to(self.device))  # uint8 over the bus
-        return self._global[self.net(x[:, :, 0], x[:, :, 1]).argmax(dim=1).cpu()].numpy()
+        logits = self.net(x[:, :, 0], x[:, :, 1])
+        if self._legal is not None:
+            logits = logits.masked_fill(~self._legal.to(logits.device), -torch.inf)
+        return self._global[logits.argmax(dim=1).cpu()].numpy()
+
+
+class AnyAgentIVDs(dict):
+    """IVDs by agent id where one universal IVD serves every agent without one of its own."""
+
+    def __init__(self, universal: IVD, own: dict[int, IVD] | None = None):
+        super().__init__(own or {})
+        self.universal = universal
+
+    def __contains__(self, agent_id) -> bool:
+        return True
+
+    def __missing__(self, agent_id) -> IVD:
+        self[agent_id] = view = self.universal.for_agent(agent_id)
+        return view
 
 
 def load_ivds(path: str | Path) -> dict[int, IVD]:
-    """IVDs by agent id: ``path`` is one IVD run, a directory of per-agent runs or ``pretrained:<name>``."""
+    """IVDs by agent id: ``path`` is one IVD run, a directory of per-agent runs or ``pretrained:<name>``;
+    a universal IVD run gives an :class:`AnyAgentIVDs` (every agent)."""
     path = Path(resolve(path, "ivd"))
     if (path / "best.pt").exists() or path.is_file():
         ivd = IVD.load(path)
-        return {ivd.embodiment.id: ivd}
+        return AnyAgentIVDs(ivd) if ivd.net.config.universal else {ivd.embodiment.id: ivd}
     runs = sorted(p for p in path.glob("*/best.pt"))
     if not runs:
         raise UcapError(f"no IVD under {path} (expected {path}/<agent>/best.pt from `ucap train ivd`)")
@@ -141,8 +179,9 @@ def load_ivds(path: str | Path) -> dict[int, IVD]:
 class IVDTrainConfig(LoopConfig):
     data: str = option(help="dataset (plain or pooled)", metavar="PATH")
     out: str = option(help="run directory (with --agent all: one sub-directory per agent)", metavar="DIR")
-    agent: str = option("all", "agent name, id or definition NAME=PRIMITIVE,..., or 'all' (every agent in the "
-                               "data)")
+    agent: str = option("all", "agent name, id or definition NAME=PRIMITIVE,..., 'all' (one IVD per agent in "
+                               "the data) or 'universal' (one IVD for every agent, masked to each one's actions, "
+                               "trained on all the data's agents)")
     val_data: str | None = option(None, "validation dataset (none: every 20th episode of the agent is held out)",
                                   metavar="PATH")
     channels: int = option(64, "convolution width", minimum=1)
@@ -157,6 +196,23 @@ class IVDTrainConfig(LoopConfig):
     ckpt_every: int = 300
 
 
+def _legal_mask(net: IVDNet, agents: np.ndarray, device) -> torch.Tensor:
+    """``(B, outputs)``: which outputs of a universal IVD each sample's agent has."""
+    table = {a: [p in get_embodiment(int(a)).action_set for p in net.config.actions] for a in np.unique(agents)}
+    return torch.tensor([table[a] for a in agents.tolist()], device=device)
+
+
+def _logits(net: IVDNet, batch: dict, device) -> torch.Tensor:
+    """The network's logits for a batch of windows (a universal IVD's masked to each sample's agent);
+    ``net`` may be wrapped by DDP."""
+    before, after = _pair(batch["frames"])
+    logits = net(before.to(device), after.to(device)).float()
+    inner = getattr(net, "module", net)
+    if inner.config.universal:
+        logits = logits.masked_fill(~_legal_mask(inner, batch["agent"], device), -torch.inf)
+    return logits
+
+
 @torch.no_grad()
 def accuracy(net: IVDNet, ds: Dataset, episodes: np.ndarray, batch_size: int = 1024) -> tuple[float, float]:
     """(accuracy, mean cross-entropy) of ``net`` over every transition of ``episodes``."""
@@ -167,8 +223,7 @@ def accuracy(net: IVDNet, ds: Dataset, episodes: np.ndarray, batch_size: int = 1
     for batch in WindowLoader(ds, batch_size=batch_size, window=2, episodes=episodes, every_start=True,
                               drop_last=False, seed=0):
         labels = torch.tensor([emb_actions[int(a)] for a in batch["actions"][:, 0]], device=device)
-        before, after = _pair(batch["frames"])
-        logits = net(before.to(device), after.to(device)).float()
+        logits = _logits(net, batch, device)
         losses.append(float(F.cross_entropy(logits, labels, reduction="sum")))
         correct += int((logits.argmax(1) == labels).sum())
         total += len(labels)
@@ -177,12 +232,14 @@ def accuracy(net: IVDNet, ds: Dataset, episodes: np.ndarray, batch_size: int = 1
 
 def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: bool = True,
               stop_at: int | None = None) -> Path:
-    """Train one agent's IVD into ``config.out``."""
-    emb = get_embodiment(agent)
-    training = open_run(config, CHECKPOINT_FORMAT, agents=[emb], resume=resume, same={"agent": emb.name})
+    """Train one agent's IVD (``agent`` ``universal``: one for every agent of the data) into ``config.out``."""
+    universal = agent == UNIVERSAL
+    emb = get_embodiment("union" if universal else agent)
+    training = open_run(config, CHECKPOINT_FORMAT, agents=None if universal else [emb], resume=resume,
+                        same={"agent": emb.name})
     data = training.data
     ivd_config = IVDConfig(agent=emb.name, actions=emb.actions, grid=tuple(data.grid), channels=config.channels,
-                           blocks=config.blocks)
+                           blocks=config.blocks, universal=universal)
     local = {a: i for i, a in enumerate(emb.actions)}
 
     def loss(model, batch, rng, gen):
@@ -191,8 +248,7 @@ def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: boo
             raise UcapError(f"the dataset has actions {sorted(set(actions) - local.keys())} outside agent "
                             f"{emb.name!r}'s action space")
         labels = torch.tensor([local[a] for a in actions], device=gen.device)
-        before, after = _pair(batch["frames"])
-        return F.cross_entropy(model(before.to(gen.device), after.to(gen.device)).float(), labels)
+        return F.cross_entropy(_logits(model, batch, gen.device), labels)
 
     def batches(start_step):
         return resumable_batches(lambda epoch: training.loader(config.batch_size, [config.seed, epoch], window=2,
@@ -213,6 +269,8 @@ def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: boo
 def train_ivds(config: IVDTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Path]:
     """``--agent all``: one IVD per agent present in the data, in ``OUT/<agent>/``; else one IVD in ``OUT``."""
     data = open_dataset(config.data)  # first: it registers the agents it holds, which --agent may name
+    if config.agent == UNIVERSAL:
+        return {UNIVERSAL: train_ivd(config, UNIVERSAL, resume, progress)}
     if config.agent != "all":
         return {get_embodiment(config.agent).name: train_ivd(config, config.agent, resume, progress)}
     runs = {}

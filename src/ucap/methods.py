@@ -324,11 +324,15 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
         return Method("il-" + loaded.net.config.variant, lambda: PolicyController(loaded), config)
     if not ivd:
         raise UcapError("planning methods need --ivd DIR (see `ucap train ivd`)")
-    from ucap.ivd import load_ivds
+    from ucap.ivd import AnyAgentIVDs, load_ivds
     paths = list(ivd) if isinstance(ivd, (list, tuple)) else [ivd]
     ivds = {}
     for path in paths:
-        for agent_id, one in load_ivds(path).items():
+        loaded_ivds = load_ivds(path)
+        if isinstance(loaded_ivds, AnyAgentIVDs):  # a universal IVD: every agent without one of its own
+            _check_level("the universal IVD", path, loaded_ivds.universal.level, level)
+            ivds = AnyAgentIVDs(loaded_ivds.universal.to(device), ivds)
+        for agent_id, one in loaded_ivds.items():
             _check_level(f"the IVD of {one.embodiment.name}", path, one.level, level)
             ivds[agent_id] = one.to(device)
     config = {"inference": inference.to_dict(), "device": str(device),
