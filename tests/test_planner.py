@@ -80,6 +80,26 @@ def test_unseen_agents_accepted_by_action_space_and_example():
         agent_condition(PlannerConfig(grid=(8, 8), conditioning="agent-id", num_agent_ids=4), [crab])
 
 
+def test_primitive_encoding_describes_actions_by_what_they_do(datasets, tmp_path):
+    from ucap.embodiments import PRIMITIVE_BY_NAME, primitive_features
+    from ucap.planner.model import PrimitiveSetEncoder
+
+    features = primitive_features()
+    assert len({tuple(row) for row in features}) == 19  # every primitive has its own description
+    step = lambda name: features[PRIMITIVE_BY_NAME[name].id]  # noqa: E731
+    # a move differs from its mirror image in one step direction only
+    assert (step("left_move_no_turn") != step("right_move_no_turn")).sum() == 2
+    encoder = PrimitiveSetEncoder(16)
+    legal = torch.from_numpy(np.stack([get_embodiment(a).action_vector() for a in ("standard", "left_right")]))
+    codes = encoder(legal)
+    assert codes.shape == (2, 16) and not torch.allclose(codes[0], codes[1])
+    # a planner conditioned this way trains, saves it in its config and reloads
+    run = train_planner(_config(datasets, tmp_path / "p", action_encoding="primitives", steps=4), progress=False)
+    planner = Planner.load(run)
+    assert planner.config.action_encoding == "primitives"
+    assert isinstance(planner.denoiser.net.agent, PrimitiveSetEncoder)
+
+
 def test_normalisation_round_trip():
     frames = np.random.default_rng(0).integers(0, 11, size=(2, 4, 8, 8, 3)).astype(np.uint8)
     x = normalize(frames)

@@ -100,6 +100,20 @@ PRIMITIVES: tuple[Primitive, ...] = (
     Primitive(18, "backward", "move to the back cell, keep direction", move=(-1, 0)),
 )
 NUM_PRIMITIVES = len(PRIMITIVES)
+
+
+def primitive_features() -> np.ndarray:
+    """``(19, 21)`` what each primitive does, not its index: one-hots of its relative turn (-1, 0, +1, +2),
+    absolute facing (none, E, S, W, N), forward and sideways steps (-1, 0, +1 each), interaction (none,
+    pickup, drop, toggle), and whether it moves at all. Two primitives that move alike get alike codes,
+    so an agent made of new combinations of known moves has a meaningful description."""
+    rows = []
+    for p in PRIMITIVES:
+        forward, right = p.move or (0, 0)
+        parts = [(p.turn, (-1, 0, 1, 2)), (p.face, (None, 0, 1, 2, 3)), (forward, (-1, 0, 1)), (right, (-1, 0, 1)),
+                 (p.interaction, (None, "pickup", "drop", "toggle")), (p.move is not None, (False, True))]
+        rows.append(np.concatenate([np.eye(len(values))[values.index(v)] for v, values in parts]))
+    return np.stack(rows).astype(np.float32)
 PRIMITIVE_BY_NAME = {p.name: p for p in PRIMITIVES}
 
 

@@ -15,7 +15,7 @@ from ucap.training import load_checkpoint as _load_checkpoint
 CHECKPOINT_FORMAT = "ucap-planner"
 
 #: What runs saved before an option existed used: --text bias, no grounding stage.
-OLD_RUN_DEFAULTS = {"text": "bias", "goal_loss": 0.0, "augment": "none"}
+OLD_RUN_DEFAULTS = {"text": "bias", "goal_loss": 0.0, "augment": "none", "action_encoding": "mask"}
 
 
 def load_checkpoint(path: str | Path) -> dict:

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
+from ucap.embodiments import NUM_PRIMITIVES, get_embodiment, primitive_features
 from ucap.errors import UcapError
 from ucap.grounding import Grounding, heat_plane
 from ucap.planner.codec import get_codec
@@ -41,6 +41,11 @@ LAYOUTS = ("time", "stacked")
 #: instructions are close: cosine 0.8 for "red ball" vs "blue ball") and also broadcasts a projection of it
 #: as extra input planes, so the first convolutions can match it against each cell's object and colour.
 TEXT_INPUTS = ("bias", "planes")
+#: How ``action-space`` conditioning encodes the legal set: ``mask`` = the 19-bit vector through a linear
+#: layer (the paper; a primitive no training agent has keeps an untrained weight); ``primitives`` = a set
+#: encoder over the legal primitives' descriptions (:func:`ucap.embodiments.primitive_features`), the mean
+#: of a learned map of each, so a new combination of known moves is described by what its moves do.
+ACTION_ENCODINGS = ("mask", "primitives")
 TEXT_PLANES = 16
 #: Frames planned ahead of the current one (the reference's 3); the oracle planner plans as many.
 HORIZON = 3
@@ -89,6 +94,7 @@ class PlannerConfig:
     text: str = "bias"  # how the instruction enters: see TEXT_INPUTS
     goal_head: bool = False  # a grounding stage: logits over cells of where the instruction's object is, whose
     # softmax enters the U-Net as an input plane (trained by TrainConfig.goal_loss)
+    action_encoding: str = "mask"  # how action-space conditioning reads the legal set: see ACTION_ENCODINGS
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
@@ -97,6 +103,9 @@ class PlannerConfig:
             raise UcapError(f"unknown layout {self.layout!r}; choose from {', '.join(LAYOUTS)}")
         if self.text not in TEXT_INPUTS:
             raise UcapError(f"unknown text input {self.text!r}; choose from {', '.join(TEXT_INPUTS)}")
+        if self.action_encoding not in ACTION_ENCODINGS:
+            raise UcapError(f"unknown action encoding {self.action_encoding!r}; choose from "
+                            f"{', '.join(ACTION_ENCODINGS)}")
         get_codec(self.codec)
 
     def to_dict(self) -> dict:
@@ -144,6 +153,8 @@ class PlannerNet(nn.Module):
             self.text_planes = nn.Linear(config.text_dim, planes)
         if config.conditioning == "agent-id":
             self.agent = nn.Embedding(config.num_agent_ids, emb)
+        elif config.conditioning == "action-space" and config.action_encoding == "primitives":
+            self.agent = PrimitiveSetEncoder(emb)
         elif config.conditioning == "action-space":
             self.agent = nn.Linear(NUM_PRIMITIVES, emb)
 
@@ -174,6 +185,22 @@ class PlannerNet(nn.Module):
             h = torch.cat([torch.cat([ex, flag[1]], dim=1), torch.cat([h, flag[0]], dim=1)], dim=2)
         out = self.unet(h, emb)
         return out[:, :, -horizon:]
+
+
+class PrimitiveSetEncoder(nn.Module):
+    """Legal-action vectors ``(B, 19)`` -> ``(B, emb)``: the mean over the legal primitives of an MLP of
+    what each does (DeepSets), then a linear layer."""
+
+    def __init__(self, emb: int, width: int = 64):
+        super().__init__()
+        self.register_buffer("features", torch.from_numpy(primitive_features()), persistent=False)
+        self.each = nn.Sequential(nn.Linear(self.features.shape[1], width), nn.SiLU(), nn.Linear(width, width))
+        self.out = nn.Linear(width, emb)
+
+    def forward(self, legal: torch.Tensor) -> torch.Tensor:
+        legal = legal.float()
+        pooled = legal @ self.each(self.features) / legal.sum(1, keepdim=True).clamp(min=1)
+        return self.out(F.silu(pooled))
 
 
 def _legacy_grounding_keys(state_dict, prefix, *args):

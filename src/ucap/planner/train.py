@@ -42,6 +42,7 @@ from ucap.planner.conditioning import Conditioner, load_examples
 from ucap.planner.edm import EDMConfig
 from ucap.planner.codec import CODECS
 from ucap.planner.model import (
+    ACTION_ENCODINGS,
     CONDITIONINGS,
     LAYOUTS,
     TEXT_INPUTS,
@@ -67,6 +68,10 @@ class TrainConfig(LoopConfig):
     text: str = option("bias", "how the instruction enters: bias = projected into the conditioning vector (the "
                                "reference); planes = layer-normalised first and also broadcast as input planes "
                                "(measured no better)", choices=TEXT_INPUTS)
+    action_encoding: str = option("mask", "action-space conditioning: mask = the 19-bit legal vector through a "
+                                          "linear layer (the paper); primitives = a set encoder over what each "
+                                          "legal primitive does (turn, facing, step), for unseen agents",
+                                  choices=ACTION_ENCODINGS)
     goal_loss: float = option(0.1, "weight of the grounding stage: a map of the instruction's object that feeds "
                                    "the U-Net, trained to point at the cell each episode ends facing (0 = off, the "
                                    "reference)", minimum=0)
@@ -148,6 +153,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
         planner_config = PlannerConfig(grid=tuple(data.grid), conditioning=config.conditioning,
                                        text_dim=texts.dim, unet=net_config, codec=config.codec, layout=config.layout,
                                        text=config.text, goal_head=config.goal_loss > 0,
+                                       action_encoding=config.action_encoding,
                                        edm=EDMConfig(P_mean=config.noise_mean, P_std=config.noise_std))
     if config.goal_loss > 0 and not planner_config.goal_head:
         raise UcapError("--goal-loss: the planner being continued has no grounding stage; use --goal-loss 0")
