@@ -190,6 +190,20 @@ def test_finetuning_with_replay_trains_on_the_source_data_and_the_new_agent(trai
                  replay=lr_data)
 
 
+def test_finetuning_a_policy_saved_before_the_grounding_stage(tmp_path):
+    """The shipped IL policy predates --goal-loss and --augment: it finetunes as the network it is."""
+    from ucap.finetune import finetune
+
+    lr_data = generate(GenerationConfig("goto-distractor", "left_right", 60, block_size=60),
+                       tmp_path / "left_right.zarr", workers=1)
+    out = finetune("il", "pretrained:goto-distractor", lr_data, "left_right", tmp_path / "ft", steps=2,
+                   progress=False, replay=None)
+    policy = Policy.load(out)
+    assert not policy.net.config.grounding and policy.net.config.channels == 64
+    config = json.loads(load_checkpoint(out / "last.pt", "ucap-il")["train_config"])
+    assert (config["goal_loss"], config["augment"]) == (0.0, "none")
+
+
 def test_finetuning_a_planner(data, tmp_path):
     from ucap.finetune import finetune
     from ucap.planner.checkpoint import load_checkpoint as load_planner

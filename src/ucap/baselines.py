@@ -43,6 +43,8 @@ from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, o
 CHECKPOINT_FORMAT = "ucap-il"
 VARIANTS = ("sa", "union", "heads")
 AGENT_SLOTS = 32  # size of the union policy's agent one-hot
+#: What runs saved before an option existed used (the paper's network, no relabelling, every step).
+OLD_RUN_DEFAULTS = {"goal_loss": 0.0, "augment": "none", "patience": None}
 
 
 @dataclass(frozen=True)
@@ -223,7 +225,7 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
              init: dict | None = None) -> Path:
     """Train an IL policy on every transition of the data; ``init`` starts from another run's weights."""
     agents = None if config.agent is None else [config.agent]  # train on that agent's episodes only
-    training = open_run(config, CHECKPOINT_FORMAT, agents=agents, resume=resume)
+    training = open_run(config, CHECKPOINT_FORMAT, agents=agents, resume=resume, defaults=OLD_RUN_DEFAULTS)
     data, val, present = training.data, training.val, training.agents
     if config.variant == "sa" and len(present) > 1:
         raise UcapError("an sa policy is for one agent: pass --agent (the data has several)")

@@ -66,9 +66,9 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     if kind not in ("il", "planner"):
         raise UcapError(f"unknown model kind {kind!r}: use il or planner")
     if kind == "il":
-        from ucap.baselines import CHECKPOINT_FORMAT, ILTrainConfig as Config, train_il as train
+        from ucap.baselines import CHECKPOINT_FORMAT, OLD_RUN_DEFAULTS, ILTrainConfig as Config, train_il as train
         init = _same_level(load_checkpoint(_best(source, "policy"), CHECKPOINT_FORMAT), source, dataset)
-        saved = json.loads(init["train_config"])
+        saved = {**OLD_RUN_DEFAULTS, **json.loads(init["train_config"])}
         if saved["variant"] == "sa" and saved.get("agent") not in (None, emb.name):
             raise UcapError("an sa policy has its own agent's action space: finetune a union or heads policy")
     else:
