@@ -185,9 +185,11 @@ def test_finetuning_with_replay_trains_on_the_source_data_and_the_new_agent(trai
     assert not torch.equal(before["heads.0.weight"], after["heads.0.weight"])  # the replayed agents train too
     config = json.loads(load_checkpoint(out / "last.pt", "ucap-il")["train_config"])
     assert (config["focus"], config["focus_fraction"]) == ("left_right", 0.5)
-    with pytest.raises(UcapError, match="no agent other than"):
-        finetune("il", trained["heads"], lr_data, "left_right", tmp_path / "ft2", steps=2, progress=False,
-                 replay=lr_data)
+    # replaying the agent's own data keeps nothing more: the run finetunes on that data alone
+    again = finetune("il", trained["heads"], lr_data, "left_right", tmp_path / "ft2", steps=2, progress=False,
+                     replay=lr_data)
+    assert json.loads(load_checkpoint(again / "last.pt", "ucap-il")["train_config"])["focus"] is None
+    assert not (tmp_path / "ft2-replay.zarr").exists()
 
 
 def test_finetuning_a_policy_saved_before_the_grounding_stage(tmp_path):

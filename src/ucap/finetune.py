@@ -26,6 +26,7 @@ from pathlib import Path
 from ucap.embodiments import get_embodiment
 from ucap.errors import UcapError
 from ucap.pretrained import resolve
+from ucap.locks import check_output, refuse_if_locked
 from ucap.training import load_checkpoint, resolve_device
 
 def _best(path: str | Path, kind: str) -> Path:
@@ -57,6 +58,8 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     from ucap.experiments.presets import get_preset
 
     resolve_device(device)  # a missing GPU fails before any data is read
+    check_output(Path(out), directory=True)  # and an unwritable or busy --out before the replay mix is written
+    refuse_if_locked(Path(out))
     steps = steps or get_preset(preset).finetune_steps
     from ucap.data import open_dataset
     dataset = open_dataset(data)  # first: it registers the agents its episodes were made with
@@ -76,16 +79,17 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
         from ucap.planner.train import TrainConfig as Config, train_planner as train
         init = _same_level(load_checkpoint(_best(source, "planner"), CHECKPOINT_FORMAT), source, dataset)
         saved = saved_train_config(init)
-    if replay is None and kind == "planner" and set(dataset.agents.tolist()) != {emb.id}:
+    replayed = None if replay is None else saved["data"] if replay == REPLAY_SOURCE else replay
+    replaying = replayed is not None and _adds_agents(replayed, dataset)
+    if not replaying and kind == "planner" and set(dataset.agents.tolist()) != {emb.id}:
         raise UcapError(f"finetune the planner on {emb.name}'s own dataset (this one has other agents too)")
     keep = {f.name for f in fields(Config)} - {"data", "out", "steps", "val_data", "agent", "warmup", "device",
                                                "focus", "focus_fraction"}
     settings = {k: v for k, v in saved.items() if k in keep}
-    if replay is not None:
-        replayed = saved["data"] if replay == REPLAY_SOURCE else replay
+    if replaying:
         settings.update(data=str(_replay_mix(data, replayed, Path(out))), focus=emb.name,
                         focus_fraction=1 - replay_fraction)
-    else:
+    else:  # nothing to replay (no data, or none of other agents): the agent's data alone
         settings.update(data=str(data), **({"agent": emb.name} if kind == "il" else {}))
     if lr is not None:
         settings["lr"] = lr
@@ -93,19 +97,24 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     return train(config, progress=progress, init=init)
 
 
-def _replay_mix(data: str | Path, replayed: str | Path, out: Path) -> Path:
-    """The new agent's data and the replayed data as one mix beside ``out`` (no frames copied)."""
+def _adds_agents(replayed: str | Path, dataset) -> bool:
+    """Whether the replay data holds agents the finetuning data has not (else it keeps nothing more)."""
     from ucap.data import open_dataset
-    from ucap.data.store import write_mix
 
     try:
         replay_set = open_dataset(replayed)
     except UcapError as error:
         raise UcapError(f"replay data: {error} (pass --replay PATH, or --replay none to finetune on the "
                         "agent's data alone)") from None
-    dataset = open_dataset(data)
-    if set(replay_set.agents.tolist()) <= set(dataset.agents.tolist()):
-        raise UcapError(f"the replay data {replayed} has no agent other than the finetuning data's")
+    return not set(replay_set.agents.tolist()) <= set(dataset.agents.tolist())
+
+
+def _replay_mix(data: str | Path, replayed: str | Path, out: Path) -> Path:
+    """The new agent's data and the replayed data as one mix beside ``out`` (no frames copied)."""
+    from ucap.data import open_dataset
+    from ucap.data.store import write_mix
+
+    replay_set, dataset = open_dataset(replayed), open_dataset(data)
     mine = {source.path.resolve() for source in dataset.sources}
     if mine <= {source.path.resolve() for source in replay_set.sources}:
         return Path(replayed)  # a training agent's own data is in the replay already: focus on it there
