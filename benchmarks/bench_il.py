@@ -36,8 +36,8 @@ def steps_per_second(data: str, variant: str, agent: str | None, steps: int, set
                                val_every=10 * steps, ckpt_every=10 * steps, log_every=steps, verify=False,
                                **settings)
         out = train_il(config, progress=False)
-        record = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()][-1]
-        return record["steps_per_s"] * config.batch_size
+        records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+        return [r for r in records if "steps_per_s" in r][-1]["steps_per_s"] * config.batch_size
 
 
 def main() -> None:
