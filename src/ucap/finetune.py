@@ -80,16 +80,17 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
         init = _same_level(load_checkpoint(_best(source, "planner"), CHECKPOINT_FORMAT), source, dataset)
         saved = saved_train_config(init)
     replayed = None if replay is None else saved["data"] if replay == REPLAY_SOURCE else replay
-    replaying = replayed is not None and _adds_agents(replayed, dataset)
+    replay_set = None if replayed is None else _open_replay(replayed)
+    replaying = replay_set is not None and not set(replay_set.agents.tolist()) <= set(dataset.agents.tolist())
     if not replaying and kind == "planner" and set(dataset.agents.tolist()) != {emb.id}:
         raise UcapError(f"finetune the planner on {emb.name}'s own dataset (this one has other agents too)")
     keep = {f.name for f in fields(Config)} - {"data", "out", "steps", "val_data", "agent", "warmup", "device",
                                                "focus", "focus_fraction"}
     settings = {k: v for k, v in saved.items() if k in keep}
     if replaying:
-        settings.update(data=str(_replay_mix(data, replayed, Path(out))), focus=emb.name,
+        settings.update(data=str(_replay_mix(dataset, replay_set, Path(out))), focus=emb.name,
                         focus_fraction=1 - replay_fraction)
-    else:  # nothing to replay (no data, or none of other agents): the agent's data alone
+    else:  # nothing to replay (no replay data, or none of other agents): the agent's data alone
         settings.update(data=str(data), **({"agent": emb.name} if kind == "il" else {}))
     if lr is not None:
         settings["lr"] = lr
@@ -97,25 +98,21 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     return train(config, progress=progress, init=init)
 
 
-def _adds_agents(replayed: str | Path, dataset) -> bool:
-    """Whether the replay data holds agents the finetuning data has not (else it keeps nothing more)."""
+def _open_replay(replayed: str | Path):
     from ucap.data import open_dataset
 
     try:
-        replay_set = open_dataset(replayed)
+        return open_dataset(replayed)
     except UcapError as error:
         raise UcapError(f"replay data: {error} (pass --replay PATH, or --replay none to finetune on the "
                         "agent's data alone)") from None
-    return not set(replay_set.agents.tolist()) <= set(dataset.agents.tolist())
 
 
-def _replay_mix(data: str | Path, replayed: str | Path, out: Path) -> Path:
+def _replay_mix(dataset, replay_set, out: Path) -> Path:
     """The new agent's data and the replayed data as one mix beside ``out`` (no frames copied)."""
-    from ucap.data import open_dataset
     from ucap.data.store import write_mix
 
-    replay_set, dataset = open_dataset(replayed), open_dataset(data)
     mine = {source.path.resolve() for source in dataset.sources}
     if mine <= {source.path.resolve() for source in replay_set.sources}:
-        return Path(replayed)  # a training agent's own data is in the replay already: focus on it there
-    return write_mix([data, replayed], out.with_name(out.name + "-replay.zarr"))
+        return replay_set.path  # a training agent's own data is in the replay already: focus on it there
+    return write_mix([dataset.path, replay_set.path], out.with_name(out.name + "-replay.zarr"))
