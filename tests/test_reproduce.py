@@ -90,7 +90,7 @@ def test_table1_with_a_new_agent_and_its_own_split(tmp_path, fresh_registry):
     data = next((tmp_path / "stages").glob("data-*")) / "goto-distractor"
     assert sorted(p.name for p in data.glob("*.zarr")) == sorted(
         [f"{a}-{d}.zarr" for a in ("standard", "crab", "left_right") for d in ("train", "val", "large")]
-        + ["pooled-train.zarr", "pooled-val.zarr", "examples.zarr"])
+        + ["pooled-train.zarr", "pooled-val.zarr", "examples.zarr", "procedural-train.zarr"])
     from ucap.data.store import open_dataset
     assert open_dataset(data / "pooled-train.zarr").summary(verify=False)["agents"] == {"standard": 40, "crab": 40}
     evaluated = {a for p in (tmp_path / "stages").glob("evaluate-*/report.json")

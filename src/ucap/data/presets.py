@@ -8,6 +8,10 @@ agent. ``build_preset`` makes, under ``OUT/<level>/``::
     <agent>-train.zarr  <agent>-val.zarr  <agent>-large.zarr   for every agent (the paper's 8 by default)
     pooled-train.zarr   pooled-val.zarr   mixes of the training agents, 0-5 by default (no frames copied)
     examples.zarr                          example trajectories of every agent
+    procedural-train.zarr                  where the preset has ``procedural`` embodiments: a mix of the
+                                           training agents and random embodiments (:mod:`ucap.procedural`,
+                                           never a held-out agent's action set), with as many episodes in
+                                           all as pooled-train, each agent's in ``procedural/<agent>.zarr``
 """
 
 from __future__ import annotations
@@ -31,20 +35,26 @@ class LevelSizes:
     large: int
     val: int
     examples: int = 16
+    procedural: int = 0  # agents in procedural-train.zarr: the training agents plus random embodiments
+
+    def procedural_episodes(self, train_agents: int) -> int:
+        """Episodes per agent of procedural-train: as many in all as the pooled training set."""
+        return self.small * train_agents // self.procedural
 
 
 PRESETS: dict[str, dict[str, LevelSizes]] = {
     # The paper's sizes: per agent / pooled (agents 0-5) = large.
-    "paper": {"goto": LevelSizes(1_494, 8_964, 500), "goto-distractor": LevelSizes(90_000, 540_000, 5_000),
+    "paper": {"goto": LevelSizes(1_494, 8_964, 500), "goto-distractor": LevelSizes(90_000, 540_000, 5_000,
+                                                                                     procedural=120),
               "goto-distractor-large": LevelSizes(25_000, 150_000, 2_500)},
     # About 1/18 of the paper on goto-distractor (the prototype's 5,000 episodes per agent).
-    "quick": {"goto": LevelSizes(1_494, 8_964, 300), "goto-distractor": LevelSizes(5_000, 30_000, 500),
+    "quick": {"goto": LevelSizes(1_494, 8_964, 300), "goto-distractor": LevelSizes(5_000, 30_000, 500, procedural=60),
               "goto-distractor-large": LevelSizes(1_000, 6_000, 200)},
     # Minutes end to end, for the demo pipeline and smoke tests.
-    "demo": {"goto": LevelSizes(300, 1_800, 100, 4), "goto-distractor": LevelSizes(1_000, 6_000, 200, 4),
+    "demo": {"goto": LevelSizes(300, 1_800, 100, 4), "goto-distractor": LevelSizes(1_000, 6_000, 200, 4, 30),
              "goto-distractor-large": LevelSizes(200, 1_200, 100, 4)},
     # Seconds: the end-to-end pipeline tests.
-    "smoke": {"goto": LevelSizes(40, 80, 20, 2), "goto-distractor": LevelSizes(40, 80, 20, 2),
+    "smoke": {"goto": LevelSizes(40, 80, 20, 2), "goto-distractor": LevelSizes(40, 80, 20, 2, 8),
              "goto-distractor-large": LevelSizes(20, 40, 10, 2)},
 }
 
@@ -74,6 +84,26 @@ def preset_jobs(preset: str, level: str, agents=PAPER_AGENTS, **settings) -> dic
     return jobs
 
 
+def procedural_jobs(preset: str, level: str, train_agents, heldout_agents, **settings) -> dict[str, GenerationConfig]:
+    """The datasets of procedural-train by file stem (none where the preset has no procedural agents): the
+    training agents' first episodes (a prefix of their ``-train`` sets) and those of random embodiments."""
+    from ucap.procedural import draw_embodiments
+
+    level = get_level(level).name
+    sizes = preset_sizes(preset, level)
+    if not sizes.procedural:
+        return {}
+    train = [get_embodiment(a) for a in train_agents]
+    if sizes.procedural <= len(train):
+        raise UcapError(f"the {preset} preset's {sizes.procedural} procedural agents leave no room for random "
+                        f"ones beside the {len(train)} training agents")
+    drawn = draw_embodiments(level, sizes.procedural - len(train), seed=settings.get("seed", 0),
+                             exclude=[*train, *heldout_agents])
+    n = sizes.procedural_episodes(len(train))
+    return {f"procedural/{e.name}": GenerationConfig(level, e.name, n, split="train", **settings)
+            for e in (*train, *drawn)}
+
+
 def build_preset(preset: str, level: str, out: str | Path, workers: int | None = None, command: str = "",
                  on_start: Callable[[str, int], None] | None = None,
                  progress: Callable[[int], None] | None = None, train_agents=IN_DISTRIBUTION,
@@ -86,17 +116,25 @@ def build_preset(preset: str, level: str, out: str | Path, workers: int | None =
     paths = {}
     agents = [*train_agents, *heldout_agents]
     jobs = preset_jobs(preset, level, agents, **settings)
+    jobs.update(procedural_jobs(preset, level, train_agents, heldout_agents, **settings))
     for stem, config in jobs.items():
         if on_start is not None:
             on_start(stem, config.total_generated)
-        paths[stem] = generate(config, dataset_path(out, level, stem), workers=workers, command=command,
-                               progress=progress)
+        path = dataset_path(out, level, stem)
+        path.parent.mkdir(exist_ok=True)  # procedural/
+        paths[stem] = generate(config, path, workers=workers, command=command, progress=progress)
     for split in ("train", "val"):
         sources = [paths[f"{get_embodiment(a).name}-{split}"] for a in train_agents]
         target = dataset_path(out, level, f"pooled-{split}")
         if not _mix_is_current(target, sources):
             write_mix(sources, target, command=command)
         paths[f"pooled-{split}"] = target
+    procedural = [paths[stem] for stem in jobs if stem.startswith("procedural/")]
+    if procedural:
+        target = dataset_path(out, level, "procedural-train")
+        if not _mix_is_current(target, procedural):
+            write_mix(procedural, target, command=command)
+        paths["procedural-train"] = target
     examples = dataset_path(out, level, "examples")
     sizes, seed = preset_sizes(preset, level), next(iter(jobs.values())).seed
     if examples.exists():

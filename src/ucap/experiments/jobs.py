@@ -101,7 +101,7 @@ _MODEL = {"ivd": (*_TRAINING, "ivd.py"), "planner": (*_TRAINING, "planner/", "gr
 #: The source files whose code makes each kind of stage's result (a change to one rebuilds those stages).
 CODE = {
     "data": (*_BASE, "envs/", "expert.py", "data/generate.py", "data/seeds.py", "data/store.py",
-             "data/examples.py", "data/presets.py"),
+             "data/examples.py", "data/presets.py", "procedural.py"),
     **_MODEL,
     "finetune planner": ("finetune.py", *_MODEL["planner"]),
     "finetune il": ("finetune.py", *_MODEL["il"]),

@@ -17,7 +17,11 @@ Rows beyond the paper (marked "ours") separate where the gains come from:
 * IL-CA-Union without its grounding stage (the paper's network; every IL row
   above has the grounding stage, as the planner has);
 * UCAP with its learned parts alone: the paper's inference (no snapping of
-  plans to feasible successors, 3 planned actions run per plan).
+  plans to feasible successors, 3 planned actions run per plan);
+* UCAP whose planner trained on procedurally generated embodiments
+  (``procedural-train``: the training agents and random action spaces, as
+  many episodes in all as the pooled set; :mod:`ucap.procedural`), so agents
+  6-7 are a new point among many rather than beyond six.
 
 A cell is the mean over agents; the table shows mean (standard error) over
 seeds next to the paper's numbers. Each row also carries its training budget
@@ -52,6 +56,7 @@ PAPER = {
 OURS = {
     "IL-CA-Union, no grounding stage (ours)": {"il": {"goal_loss": 0.0}},
     "UCAP, learned parts alone (ours)": {"inference": {"snap": "none", "execute": 3}},
+    "UCAP, procedural embodiments (ours)": {"planner": {"dataset": "procedural-train"}},
 }
 ROWS = [*PAPER, *OURS]
 
@@ -69,8 +74,9 @@ def table1_stages(builder: Builder, seeds: int) -> dict:
         pooled = {"IL-CA-Union": builder.il(seed, "union"), "IL-CA-AH": builder.il(seed, "heads"),
                   "UCAP (action-space)": builder.planner(seed)}
         for row, change in OURS.items():
-            if "il" in change:
-                model = builder.il(seed, "union", **change["il"])
+            if "il" in change or "planner" in change:
+                model = (builder.il(seed, "union", **change["il"]) if "il" in change
+                         else builder.planner(seed, **change["planner"]))
                 plan[row].append({"id": [builder.evaluate(model, train)], "ood": [builder.evaluate(model, heldout)]})
             else:
                 plan[row].append({column: [builder.evaluate(pooled["UCAP (action-space)"], agents,
@@ -92,7 +98,7 @@ def curve_stages(builder: Builder, plan: dict) -> dict:
     snapshot of each model (the preset's ``snapshot_steps``) on ``preset.curve_episodes`` per agent."""
     curves = {}
     for row, runs in plan.items():
-        if "Finetuned" in row or row in OURS and "inference" in OURS[row]:
+        if "Finetuned" in row or row in OURS and "il" not in OURS[row]:
             continue
         curves[row] = []
         for run in runs:
