@@ -104,6 +104,29 @@ def test_table1_with_a_new_agent_and_its_own_split(tmp_path, fresh_registry):
     assert other.heldout_agents == ["left_right", "all_diagonal"]  # the paper's, by default
 
 
+def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_ivd(table1):
+    from ucap.experiments.zeroshot import DESIGNS, NEW_AGENTS
+
+    out = table1[0]
+    before, lines = _stage_times(out), []
+    paths = reproduce("zeroshot", "goto-distractor", "demo", out, workers=2, overrides=TINY, report=lines.append)
+    assert [p.name for p in paths] == ["zeroshot.md", "zeroshot.csv"]
+    after = _stage_times(out)
+    assert {k: v for k, v in after.items() if k in before} == before  # Table 1's planners and own-IVD cells reused
+    assert sorted(name.split("-")[0] for name in set(after) - set(before)) == ["evaluate"] * len(DESIGNS) + ["ivd"]
+    rows = list(csv.DictReader(open(out / "zeroshot.csv")))
+    heldout = ["left_right", "all_diagonal"]
+    for method in DESIGNS:
+        assert [r["agent"] for r in rows if (r["method"], r["ivd"]) == (method, "own")] == heldout
+        assert [r["agent"] for r in rows if (r["method"], r["ivd"]) == (method, "universal")] == [*heldout, *NEW_AGENTS]
+    assert all(0 <= float(r["success"]) <= 1 for r in rows)
+    universal = [json.loads(p.read_text()) for p in (out / "stages").glob("evaluate-*/report.json")
+                 if "reverser" in json.loads(p.read_text())["results"]]
+    assert len(universal) == len(DESIGNS) and all(len(r["config"]["ivd"]) == 1 for r in universal)
+    own_row = next(line for line in (out / "zeroshot.md").read_text().splitlines() if "| own |" in line)
+    assert own_row.endswith("| - | - | - |")  # a new agent has no data, so no IVD of its own
+
+
 def test_paper_preset_plans_as_the_paper():
     builder = Builder("goto-distractor", get_preset("paper"))
     inference = InferenceConfig(**builder.evaluate(builder.planner(0), ["standard"]).config["inference"])

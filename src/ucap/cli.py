@@ -599,7 +599,7 @@ def cmd_reproduce(args) -> None:
                       train_agents=args.train_agents, heldout_agents=args.heldout_agents)
     for path in paths:
         print(path)
-    if args.what == "table1":
+    if args.what in ("table1", "zeroshot"):
         print()
         print(paths[0].read_text())
 
@@ -614,10 +614,11 @@ def _add_reproduce_command(sub) -> None:
                            "demo (about 10 minutes on 2 CPU cores, a smoke test), quick (meaningful numbers on "
                            "2 CPU cores, 1 to 1.5 hours for 2 seeds), paper (the reference's sizes and 4 seeds, "
                            "for GPUs). Independent stages run in parallel (--workers, or a Ray cluster)."))
-    p.add_argument("what", choices=["table1", "figure1", "nfe"],
+    p.add_argument("what", choices=["table1", "figure1", "nfe", "zeroshot"],
                    help="table1: every method on the training agents (0-5) and the held-out ones (6-7); figure1: "
                         "agent conditioning for the standard agent, plus positive transfer; nfe: success against "
-                        "network evaluations")
+                        "network evaluations; zeroshot: planner designs on agents no planner trained on (the "
+                        "held-out ones and three new ones), with their own IVDs and the universal IVD")
     p.add_argument("--level", default="goto-distractor",
                    help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
     _add_scale(p, "run scale", default="demo")

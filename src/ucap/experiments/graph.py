@@ -42,6 +42,13 @@ class Builder:
         return Stage("ivd", {"level": self.level, "agent": agent, "train": self._train(self.preset.ivd, 0),
                              "device": self.device}, {"data": self.data}, label=f"ivd {agent}")
 
+    def universal_ivd(self) -> Stage:
+        """One IVD for every agent (masked to each one's actions), trained on the training agents' pooled data:
+        a new agent needs no data of its own."""
+        return Stage("ivd", {"level": self.level, "agent": "universal", "dataset": "pooled-train", "val": "pooled-val",
+                             "train": self._train(self.preset.ivd, 0), "device": self.device}, {"data": self.data},
+                     label="ivd universal")
+
     def planner(self, seed: int, dataset: str = "pooled-train", val: str = "pooled-val",
                 conditioning: str = "action-space") -> Stage:
         train = self._train({**self.preset.planner, "conditioning": conditioning}, seed)
@@ -64,10 +71,11 @@ class Builder:
 
     def evaluate(self, model: Stage, agents: list[str], sampler: str | None = None, nfe: int | None = None,
                  examples: bool = False, checkpoint: str | None = None, split: str = "test",
-                 episodes: int | None = None, **inference) -> Stage:
+                 episodes: int | None = None, ivd: str = "own", **inference) -> Stage:
         """Evaluate ``model`` (its ``best.pt``, or the run's file ``checkpoint``: a snapshot) on ``agents``
         on ``split`` layouts; a planner plans with the preset's inference, ``sampler`` and ``nfe`` or
-        other InferenceConfig fields (``inference``) replaced."""
+        other InferenceConfig fields (``inference``) replaced, and labels with each agent's ``own`` IVD or
+        the ``universal`` one."""
         ucap = model.kind == "planner" or model.config.get("model") == "planner"
         config = {"level": self.level, "agents": agents, "episodes": episodes or self.preset.episodes,
                   "method": "ucap" if ucap else "il", "device": self.device, "split": split,
@@ -78,6 +86,9 @@ class Builder:
             settings = replace(self.preset.inference, **changes).to_dict()
             del settings["device"]  # the stage's own device says where it runs
             config.update(inference=settings, examples=examples)
-            inputs.update({f"ivd:{a}": self.ivd(a) for a in agents}, data=self.data)
+            ivds = {"ivd:universal": self.universal_ivd()} if ivd == "universal" else {
+                f"ivd:{a}": self.ivd(a) for a in agents}
+            inputs.update(ivds, data=self.data)
         at = f" at {checkpoint}" if checkpoint else ""
+        at += " with the universal IVD" if ucap and ivd == "universal" else ""
         return Stage("evaluate", config, inputs, label=f"evaluate {model.label}{at} on {', '.join(agents)} ({split})")

@@ -48,7 +48,8 @@ def _ivd_config(config: dict, inputs: dict, out: Path):
     from ucap.ivd import IVDTrainConfig
 
     level, agent = config["level"], config["agent"]
-    return IVDTrainConfig(data=_dataset(inputs, level, f"{agent}-train"), val_data=_dataset(inputs, level, f"{agent}-val"),
+    data, val = config.get("dataset", f"{agent}-train"), config.get("val", f"{agent}-val")  # universal: the pool
+    return IVDTrainConfig(data=_dataset(inputs, level, data), val_data=_dataset(inputs, level, val),
                           out=str(out), agent=agent, **config["train"], device=_device(config))
 
 

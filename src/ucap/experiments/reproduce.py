@@ -1,4 +1,4 @@
-"""``ucap reproduce table1|figure1|nfe``: build the stage graph, run what is missing, write the outputs."""
+"""``ucap reproduce table1|figure1|nfe|zeroshot``: build the stage graph, run what is missing, write the outputs."""
 
 from __future__ import annotations
 
@@ -62,6 +62,10 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
     elif what == "figure1":
         plan, transfer = figure1_stages(builder, seeds), transfer_stages(builder, seeds)
         targets = [s for v in plan.values() for s in v] + [s for v in transfer.values() for r in v for s in r]
+    elif what == "zeroshot":
+        from ucap.experiments.zeroshot import new_agents, zeroshot_stages
+        plan = zeroshot_stages(builder, seeds, [a for a in new_agents() if a not in builder.train_agents])
+        targets = [s for stages in plan.values() for s in stages]
     elif what == "nfe":
         plan = nfe_stages(builder, seeds, builder.train_agents)
         targets = [s for by_nfe in plan.values() for v in by_nfe.values() for s in v]
@@ -77,6 +81,10 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
             f"; training agents {', '.join(builder.train_agents)}, held out {', '.join(builder.heldout_agents)}")
         title = f"Table 1 ({level}, preset {preset}, {seeds} seed(s){split})"
         return [*write_table(rows, out, title), *write_curves(curve_points(curves, out), out, title)]
+    if what == "zeroshot":
+        from ucap.experiments.zeroshot import summarize as summarize_zeroshot, write_zeroshot
+        return list(write_zeroshot(summarize_zeroshot(plan, out), out, f"Zero-shot agents ({level}, preset {preset}, "
+                                                                        f"{seeds} seed(s))"))
     if what == "figure1":
         return write_figure1(plan, transfer, out, out, level)
     return write_nfe(plan, out, out, level)
