@@ -80,6 +80,41 @@ def _evaluate_recipe(config: dict, inputs: dict, out: Path) -> dict:
     return {**config, "inference": _inference(config).to_dict()} if config["method"] == "ucap" else dict(config)
 
 
+def _episodes_config(config: dict):
+    """A few-shot stage's first ``episodes`` episodes of ``agent``'s training stream (generation is
+    prefix-stable: the first episodes of ``<agent>-train`` when the seed is the data stage's)."""
+    from ucap.data.generate import GenerationConfig
+
+    return GenerationConfig(config["level"], config["agent"], config["episodes"], split="train", seed=config["seed"])
+
+
+def _episodes_path(root: Path, config: dict) -> str:
+    """Where a ``fewshot-data`` stage at ``root`` keeps its dataset: ``<level>/<agent>-first<N>.zarr``."""
+    from ucap.data.presets import dataset_path
+
+    return str(dataset_path(root, config["level"], f"{config['agent']}-first{config['episodes']}"))
+
+
+def _episodes(inputs: dict, config: dict) -> str:
+    """The dataset of the ``fewshot-data`` stage a few-shot stage reads (its input ``episodes``)."""
+    return _episodes_path(inputs["episodes"], config)
+
+
+def _fewshot_ivd_config(config: dict, inputs: dict, out: Path):
+    """A new agent's IVD on its N episodes alone: no ``val_data``, so every 20th of them is held out to
+    pick ``best.pt`` (:func:`ucap.training.open_run`) and no other episode of the agent is used."""
+    from ucap.ivd import IVDTrainConfig
+
+    return IVDTrainConfig(data=_episodes(inputs, config), val_data=None, out=str(out), agent=config["agent"],
+                          **config["train"], device=_device(config))
+
+
+def _fewshot_data_recipe(config: dict, inputs: dict, out: Path) -> dict:
+    from ucap.embodiments import get_embodiment
+
+    return {**_episodes_config(config).to_dict(), "embodiment": get_embodiment(config["agent"]).to_dict()}
+
+
 #: ``kind -> recipe(config, inputs, out)``: what a stage's key hashes besides its code and its inputs' keys.
 #: A finetuning run's training config is its source model's (that stage's key) with the steps and agent here.
 RECIPES = {
@@ -89,6 +124,12 @@ RECIPES = {
     "il": lambda config, inputs, out: _il_config(config, inputs, out).to_dict(),
     "finetune": lambda config, inputs, out: dict(config),
     "evaluate": _evaluate_recipe,
+    # Few-shot (experiments/fewshot.py). The IVD's accuracy is also measured on the data stage's
+    # ``<agent>-val`` (never trained or selected on).
+    "fewshot-data": _fewshot_data_recipe,
+    "fewshot-ivd": lambda config, inputs, out: {**_fewshot_ivd_config(config, inputs, out).to_dict(),
+                                                "accuracy_on": f"{config['agent']}-val"},
+    "fewshot-finetune": lambda config, inputs, out: dict(config),
 }
 
 # --- the code each kind runs (files and folders under src/ucap) --------------------------------
@@ -107,12 +148,18 @@ CODE = {
     "finetune il": ("finetune.py", *_MODEL["il"]),
     "evaluate ucap": (*_EVALUATION, "planner/", "grounding.py", "ivd.py", "text.py", "training.py"),
     "evaluate il": (*_EVALUATION, "baselines.py", "grounding.py", "augment.py", "text.py", "training.py"),
+    # The few-shot episodes are generation's alone (not the preset's sizes: data/presets.py only names the file).
+    "fewshot-data": (*_BASE, "envs/", "expert.py", "data/generate.py", "data/seeds.py", "data/store.py"),
+    "fewshot-ivd": _MODEL["ivd"],
+    "fewshot-finetune planner": ("finetune.py", *_MODEL["planner"]),
+    "fewshot-finetune il": ("finetune.py", *_MODEL["il"]),
 }
 
 
 def code_of(kind: str, config: dict) -> tuple[str, ...]:
     """:data:`CODE` of a stage: finetuning and evaluation run the code of the model kind they read."""
-    variant = {"finetune": config.get("model"), "evaluate": config.get("method")}.get(kind)
+    variant = {"finetune": config.get("model"), "fewshot-finetune": config.get("model"),
+               "evaluate": config.get("method")}.get(kind)
     name = f"{kind} {variant}" if variant else kind
     if name not in CODE:
         raise UcapError(f"no code is known for a {name} stage (ucap.experiments.jobs.CODE)")
@@ -191,6 +238,49 @@ def evaluate(config: dict, inputs: dict, out: Path) -> dict:
     return {agent: r["success_rate"] for agent, r in report["results"].items()}
 
 
-JOBS = {"data": data, "ivd": ivd, "planner": planner, "il": il, "finetune": finetune, "evaluate": evaluate}
+# --- few-shot jobs (experiments/fewshot.py) -------------------------------------------------------
+
+def fewshot_data(config: dict, inputs: dict, out: Path) -> dict:
+    from ucap.data.generate import generate
+    from ucap.data.store import open_dataset
+
+    path = generate(_episodes_config(config), _episodes_path(out, config), workers=config.get("workers"))
+    return {"episodes": open_dataset(path).num_episodes}
+
+
+def fewshot_ivd(config: dict, inputs: dict, out: Path) -> dict:
+    """Train the IVD on the N episodes, then measure it on ``<agent>-val`` (what the curve shows); its
+    own held-out episodes, which chose ``best.pt``, give ``heldout_accuracy``."""
+    import numpy as np
+
+    from ucap.data.store import open_dataset
+    from ucap.ivd import CHECKPOINT_FORMAT, IVD, accuracy, train_ivd
+    from ucap.training import run_budget
+
+    path = train_ivd(_fewshot_ivd_config(config, inputs, out), config["agent"], resume=True, progress=False)
+    model = IVD.load(path)
+    val = open_dataset(_dataset(inputs, config["level"], f"{config['agent']}-val"))
+    val_accuracy, _ = accuracy(model.net, val, np.flatnonzero(val.agents == model.embodiment.id))
+    return {"val_accuracy": val_accuracy, "heldout_accuracy": model.metrics.get("val_accuracy"),
+            **run_budget(path, CHECKPOINT_FORMAT)}
+
+
+def fewshot_finetune(config: dict, inputs: dict, out: Path) -> dict:
+    """:func:`ucap.finetune.finetune` on the N episodes (replaying the source's data), into ``out/run``."""
+    from ucap.finetune import finetune as run
+    from ucap.training import run_budget
+
+    path = run(config["model"], inputs["model"], _episodes(inputs, config), config["agent"], out / "run",
+               steps=config["steps"], progress=False, device=_device(config),
+               replay_fraction=config["replay_fraction"])
+    if config["model"] == "planner":
+        from ucap.planner.checkpoint import CHECKPOINT_FORMAT
+    else:
+        from ucap.baselines import CHECKPOINT_FORMAT
+    return run_budget(path, CHECKPOINT_FORMAT)
+
+
+JOBS = {"data": data, "ivd": ivd, "planner": planner, "il": il, "finetune": finetune, "evaluate": evaluate,
+        "fewshot-data": fewshot_data, "fewshot-ivd": fewshot_ivd, "fewshot-finetune": fewshot_finetune}
 #: Stages that continue from their own partial output (generation blocks, training checkpoints).
-RESUMABLE = {"data", "ivd", "planner", "il"}
+RESUMABLE = {"data", "ivd", "planner", "il", "fewshot-data", "fewshot-ivd"}
