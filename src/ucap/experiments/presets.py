@@ -33,6 +33,7 @@ class ReproducePreset:
     inference: InferenceConfig = InferenceConfig()  # how UCAP plans and acts (default: the efficient protocol)
     nfe_grid: tuple[int, ...] = (3, 5, 10, 20, 40)
     curve_episodes: int = 64        # validation episodes per agent at each learning-curve snapshot
+    fewshot_grid: tuple[int, ...] = (10, 100, 1000)  # the new agent's episodes N of `reproduce fewshot`
     extra: dict = field(default_factory=dict)
 
     def with_overrides(self, **overrides) -> "ReproducePreset":
@@ -49,14 +50,15 @@ PRESETS = {
     # The trainers' own defaults (the measured best at this data size), plus learning-curve snapshots.
     "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_steps=1000,
                              planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
-                             il={"snapshot_steps": (250, 500, 1000, 2000)}),
+                             il={"snapshot_steps": (250, 500, 1000, 2000)},
+                             fewshot_grid=(10, 30, 100, 300, 1000, 5000)),
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000,
         inference=INFERENCE_PRESETS["reference"],
         planner={"preset": "reference", "steps": 500_000, "val_every": 10_000, "ckpt_every": 10_000},
         ivd={"steps": 20_000, "channels": 128, "val_every": 2000, "ckpt_every": 2000},
         il={"steps": 100_000, "channels": 128, "val_every": 5000, "ckpt_every": 5000},
-        nfe_grid=(5, 10, 20, 40, 79, 127)),
+        nfe_grid=(5, 10, 20, 40, 79, 127), fewshot_grid=(10, 100, 1000, 10_000, 90_000)),
 }
 
 

@@ -1,4 +1,4 @@
-"""``ucap reproduce table1|figure1|nfe``: build the stage graph, run what is missing, write the outputs."""
+"""``ucap reproduce table1|figure1|nfe|fewshot``: build the stage graph, run what is missing, write the outputs."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ from pathlib import Path
 from ucap.envs import get_level
 from ucap.errors import UcapError
 from ucap.experiments.executor import make_executor, run_pipeline
+from ucap.experiments.fewshot import (fewshot_stages, fewshot_targets, fewshot_title, summarize as summarize_fewshot,
+                                      write_fewshot)
 from ucap.experiments.figure1 import figure1_stages, nfe_stages, transfer_stages, write_figure1, write_nfe
 from ucap.experiments.graph import ID_AGENTS, OOD_AGENTS, Builder
 from ucap.experiments.presets import get_preset
@@ -65,6 +67,9 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
     elif what == "nfe":
         plan = nfe_stages(builder, seeds, builder.train_agents)
         targets = [s for by_nfe in plan.values() for v in by_nfe.values() for s in v]
+    elif what == "fewshot":
+        plan = fewshot_stages(builder, seeds)
+        targets = fewshot_targets(plan)
     else:
         raise ValueError(what)
     run_pipeline(targets, out, make_executor(ray, workers), report=report)
@@ -77,6 +82,8 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
             f"; training agents {', '.join(builder.train_agents)}, held out {', '.join(builder.heldout_agents)}")
         title = f"Table 1 ({level}, preset {preset}, {seeds} seed(s){split})"
         return [*write_table(rows, out, title), *write_curves(curve_points(curves, out), out, title)]
+    if what == "fewshot":
+        return write_fewshot(*summarize_fewshot(plan, out), out, fewshot_title(builder, preset, seeds))
     if what == "figure1":
         return write_figure1(plan, transfer, out, out, level)
     return write_nfe(plan, out, out, level)
