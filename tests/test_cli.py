@@ -47,6 +47,7 @@ def test_levels_table():
     (["expert"], "--level"),
     (["reproduce", "table1", "--out", "x", "--preset", "huge"], "--preset"),
     (["reproduce", "table1", "--out", "x", "--level", "nowhere"], "unknown level"),
+    (["reproduce", "fewshot", "--out", "x", "--level", "nowhere"], "unknown level"),
     (["train", "planner", "--data", "d", "--out", "o", "--snapshot-minutes", "5,x"], "--snapshot-minutes"),
 ])
 def test_bad_input_is_one_line_and_non_zero(args, needle):

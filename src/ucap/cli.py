@@ -599,7 +599,7 @@ def cmd_reproduce(args) -> None:
                       train_agents=args.train_agents, heldout_agents=args.heldout_agents)
     for path in paths:
         print(path)
-    if args.what == "table1":
+    if args.what in ("table1", "fewshot"):  # their first file is a markdown table
         print()
         print(paths[0].read_text())
 
@@ -613,11 +613,18 @@ def _add_reproduce_command(sub) -> None:
                            "an interruption, or with one setting changed, rebuilds only what changed. Presets: "
                            "demo (about 10 minutes on 2 CPU cores, a smoke test), quick (meaningful numbers on "
                            "2 CPU cores, 1 to 1.5 hours for 2 seeds), paper (the reference's sizes and 4 seeds, "
-                           "for GPUs). Independent stages run in parallel (--workers, or a Ray cluster)."))
-    p.add_argument("what", choices=["table1", "figure1", "nfe"],
+                           "for GPUs). Independent stages run in parallel (--workers, or a Ray cluster). "
+                           "Beyond the paper, `ucap reproduce fewshot --level goto-distractor --preset quick` "
+                           "measures how many episodes a new agent needs (fewshot.md, .csv, .png)."))
+    p.add_argument("what", choices=["table1", "figure1", "nfe", "fewshot"],
                    help="table1: every method on the training agents (0-5) and the held-out ones (6-7); figure1: "
                         "agent conditioning for the standard agent, plus positive transfer; nfe: success against "
-                        "network evaluations")
+                        "network evaluations; fewshot (beyond the paper): the held-out agents' test success "
+                        "against N, the new agent's episodes (the preset's grid: demo 10, 100, 1000; quick 10 to "
+                        "5000), for UCAP with only a new IVD trained on them, UCAP with the planner finetuned on "
+                        "them too, and IL-CA-Union / IL-CA-AH finetuned on them, plus the new IVD's accuracy; "
+                        "every 20th of the N episodes is held out for validation and no other episode of the "
+                        "agent is used; it reuses table1's pooled models in the same --out")
     p.add_argument("--level", default="goto-distractor",
                    help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
     _add_scale(p, "run scale", default="demo")
@@ -685,7 +692,7 @@ COMMANDS = {
     "evaluate": "evaluate a method on the shared test layouts",
     "render": "draw one episode and its plans as a GIF",
     "finetune": "continue training a pooled model on one agent's data",
-    "reproduce": "reproduce the paper: Table 1, Figure 1, success against NFE",
+    "reproduce": "reproduce the paper: Table 1, Figure 1, success against NFE; and the few-shot curve",
 }
 _BUILDERS = {"agents": _add_listing_commands, "levels": _add_levels_command, "expert": _add_expert_command,
              "data": _add_data_commands, "train": _add_train_commands, "sample": _add_sample_command,
