@@ -1,4 +1,4 @@
-"""``ucap reproduce table1|figure1|nfe|zeroshot``: build the stage graph, run what is missing, write the outputs."""
+"""``ucap reproduce table1|figure1|nfe|fewshot|zeroshot``: build the stage graph, run what is missing, write the outputs."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ from pathlib import Path
 from ucap.envs import get_level
 from ucap.errors import UcapError
 from ucap.experiments.executor import make_executor, run_pipeline
+from ucap.experiments.fewshot import (fewshot_stages, fewshot_targets, fewshot_title, summarize as summarize_fewshot,
+                                      write_fewshot)
 from ucap.experiments.figure1 import figure1_stages, nfe_stages, transfer_stages, write_figure1, write_nfe
 from ucap.experiments.graph import ID_AGENTS, OOD_AGENTS, Builder
 from ucap.experiments.presets import get_preset
@@ -69,6 +71,9 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
     elif what == "nfe":
         plan = nfe_stages(builder, seeds, builder.train_agents)
         targets = [s for by_nfe in plan.values() for v in by_nfe.values() for s in v]
+    elif what == "fewshot":
+        plan = fewshot_stages(builder, seeds)
+        targets = fewshot_targets(plan)
     else:
         raise ValueError(what)
     run_pipeline(targets, out, make_executor(ray, workers), report=report)
@@ -85,6 +90,8 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
         from ucap.experiments.zeroshot import summarize as summarize_zeroshot, write_zeroshot
         return list(write_zeroshot(summarize_zeroshot(plan, out), out, f"Zero-shot agents ({level}, preset {preset}, "
                                                                         f"{seeds} seed(s))"))
+    if what == "fewshot":
+        return write_fewshot(*summarize_fewshot(plan, out), out, fewshot_title(builder, preset, seeds))
     if what == "figure1":
         return write_figure1(plan, transfer, out, out, level)
     return write_nfe(plan, out, out, level)
