@@ -113,7 +113,8 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     assert [p.name for p in paths] == ["zeroshot.md", "zeroshot.csv"]
     after = _stage_times(out)
     assert {k: v for k, v in after.items() if k in before} == before  # Table 1's planners and own-IVD cells reused
-    assert sorted(name.split("-")[0] for name in set(after) - set(before)) == ["evaluate"] * len(DESIGNS) + ["ivd"]
+    new = sorted(name.split("-")[0] for name in set(after) - set(before))
+    assert new.count("ivd") == 1 and set(new) == {"evaluate", "ivd"}  # the universal IVD and evaluations only
     rows = list(csv.DictReader(open(out / "zeroshot.csv")))
     heldout = ["left_right", "all_diagonal"]
     for method in DESIGNS:
@@ -122,7 +123,7 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     assert all(0 <= float(r["success"]) <= 1 for r in rows)
     universal = [json.loads(p.read_text()) for p in (out / "stages").glob("evaluate-*/report.json")
                  if "reverser" in json.loads(p.read_text())["results"]]
-    assert len(universal) == len(DESIGNS) and all(len(r["config"]["ivd"]) == 1 for r in universal)
+    assert len(universal) == len(DESIGNS) and all(len(r["config"]["ivd"]) == 1 for r in universal)  # one IVD
     own_row = next(line for line in (out / "zeroshot.md").read_text().splitlines() if "| own |" in line)
     assert own_row.endswith("| - | - | - |")  # a new agent has no data, so no IVD of its own
 

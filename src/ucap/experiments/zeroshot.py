@@ -11,7 +11,8 @@ labels any agent, so a new agent needs nothing but its action list):
   (no snapping to feasible successors, 3 planned actions run per plan);
 * UCAP (action-space): the pooled planner with the presets' inference;
 * UCAP, procedural embodiments: the planner trained on the training agents
-  plus random embodiments (:mod:`ucap.procedural`), the presets' inference.
+  plus random embodiments (:mod:`ucap.procedural`), the presets' inference,
+  and with its learned parts alone.
 
 The own-IVD cells are the same stages as Table 1's, so a ``table1`` run in the
 same ``--out`` shares them.
@@ -40,6 +41,7 @@ DESIGNS = {
     "UCAP, paper protocol (learned parts alone)": ("pooled-train", {"snap": "none", "execute": 3}),
     "UCAP (action-space)": ("pooled-train", {}),
     "UCAP, procedural embodiments": ("procedural-train", {}),
+    "UCAP, procedural embodiments, learned parts alone": ("procedural-train", {"snap": "none", "execute": 3}),
 }
 
 
