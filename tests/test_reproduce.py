@@ -109,8 +109,9 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
 
     out = table1[0]
     before, lines = _stage_times(out), []
-    paths = reproduce("zeroshot", "goto-distractor", "demo", out, workers=2, overrides=TINY, report=lines.append)
-    assert [p.name for p in paths] == ["zeroshot.md", "zeroshot.csv"]
+    paths = reproduce(["table1", "zeroshot"], "goto-distractor", "demo", out, workers=2, overrides=TINY,
+                      report=lines.append)  # several pipelines, one executor: only zeroshot's own stages run
+    assert [p.name for p in paths[-2:]] == ["zeroshot.md", "zeroshot.csv"] and paths[0].name == "table1.md"
     after = _stage_times(out)
     assert {k: v for k, v in after.items() if k in before} == before  # Table 1's planners and own-IVD cells reused
     new = sorted(name.split("-")[0] for name in set(after) - set(before))

@@ -599,12 +599,15 @@ def cmd_reproduce(args) -> None:
                       train_agents=args.train_agents, heldout_agents=args.heldout_agents)
     for path in paths:
         print(path)
-    if args.what in ("table1", "fewshot", "zeroshot"):  # their first file is a markdown table
-        print()
-        print(paths[0].read_text())
+    for path in paths:  # the tables of table1, fewshot and zeroshot
+        if path.suffix == ".md":
+            print()
+            print(path.read_text())
 
 
 def _add_reproduce_command(sub) -> None:
+    from ucap.experiments.reproduce import PIPELINES
+
     p = sub.add_parser("reproduce", help=COMMANDS["reproduce"],
                        description=(
                            "Build (or reuse) every dataset, IVD, planner and baseline a result needs, evaluate "
@@ -617,8 +620,9 @@ def _add_reproduce_command(sub) -> None:
                            "Beyond the paper, `ucap reproduce fewshot --level goto-distractor --preset quick` "
                            "measures how many episodes a new agent needs (fewshot.md, .csv, .png), and "
                            "`ucap reproduce zeroshot` how well agents no planner trained on do (zeroshot.md, .csv)."))
-    p.add_argument("what", choices=["table1", "figure1", "nfe", "fewshot", "zeroshot"],
-                   help="table1: every method on the training agents (0-5) and the held-out ones (6-7); figure1: "
+    p.add_argument("what", nargs="+", choices=PIPELINES, metavar="PIPELINE",
+                   help="one or several (one executor runs all their stages, each shared stage once) of "
+                        f"{', '.join(PIPELINES)}. table1: every method on the training agents (0-5) and the held-out ones (6-7); figure1: "
                         "agent conditioning for the standard agent, plus positive transfer; nfe: success against "
                         "network evaluations; fewshot (beyond the paper): the held-out agents' test success "
                         "against N, the new agent's episodes (the preset's grid: demo 10, 100, 1000; quick 10 to "

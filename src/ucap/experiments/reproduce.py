@@ -1,4 +1,5 @@
-"""``ucap reproduce table1|figure1|nfe|fewshot|zeroshot``: build the stage graph, run what is missing, write the outputs."""
+"""``ucap reproduce table1|figure1|nfe|fewshot|zeroshot`` (one or several): build the stage graph, run what is
+missing, write the outputs."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from ucap.experiments.fewshot import (fewshot_stages, fewshot_targets, fewshot_t
 from ucap.experiments.figure1 import figure1_stages, nfe_stages, transfer_stages, write_figure1, write_nfe
 from ucap.experiments.graph import ID_AGENTS, OOD_AGENTS, Builder
 from ucap.experiments.presets import get_preset
+from ucap.experiments.stages import Stage
 from ucap.experiments.table1 import (all_stages, curve_points, curve_stages, summarize, table1_stages, write_curves,
                                      write_table)
 
@@ -36,15 +38,23 @@ def check_preset(scale) -> None:
         validate(apply_preset(config, set(values)) if config_class is TrainConfig else config)
 
 
-def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | None = None,
+PIPELINES = ("table1", "figure1", "nfe", "fewshot", "zeroshot")
+
+
+def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None = None,
               workers: int = 1, ray: str | None = None, device: str = "auto", episodes: int | None = None,
               overrides: dict | None = None, train_agents=None, heldout_agents=None, report=print) -> list[Path]:
-    """Run one pipeline into ``out`` (its stages under ``out/stages``); the files it wrote.
+    """Run one pipeline, or several (a list: one executor over all their stages, each shared stage once),
+    into ``out`` (its stages under ``out/stages``); the files they wrote.
 
     ``overrides`` replaces fields of the preset (e.g. ``{"planner": {...}}``), for
     small test runs and ablations; they change the stage keys they touch.
     ``train_agents`` and ``heldout_agents`` (see :class:`Builder`) default to the paper's split.
     """
+    whats = list(dict.fromkeys([what] if isinstance(what, str) else what))
+    unknown = [w for w in whats if w not in PIPELINES]
+    if unknown or not whats:
+        raise UcapError(f"unknown pipeline {', '.join(unknown) or '(none)'}; choose from {', '.join(PIPELINES)}")
     level = get_level(level).name
     scale = get_preset(preset).with_overrides(**{**(overrides or {}), **({"episodes": episodes} if episodes else {})})
     check_preset(scale)
@@ -54,33 +64,47 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
     seeds = seeds or scale.seeds
     builder = Builder(level, scale, device=device, train_agents=train_agents or ID_AGENTS,
                       heldout_agents=heldout_agents or OOD_AGENTS)
-    if what == "figure1" and "standard" not in builder.train_agents:
+    if "figure1" in whats and "standard" not in builder.train_agents:
         raise UcapError("figure1 is about the standard agent: keep it in --train-agents")
     out = Path(out)
+    plans = {w: _plan(w, builder, seeds) for w in whats}
+    run_pipeline([s for _, targets in plans.values() for s in targets], out, make_executor(ray, workers), report=report)
+    paths = []
+    for w, (plan, _) in plans.items():
+        (out / f"{w}-config.json").write_text(json.dumps(
+            {"level": level, "preset": preset, "seeds": seeds, "scale": asdict(scale),
+             "train_agents": builder.train_agents, "heldout_agents": builder.heldout_agents}, indent=2, default=str))
+        paths += _write(w, plan, builder, out, preset, seeds)
+    return paths
+
+
+def _plan(what: str, builder: Builder, seeds: int) -> tuple[object, list[Stage]]:
+    """One pipeline's stages as its writer reads them, and the stages to run."""
     if what == "table1":
         plan = table1_stages(builder, seeds)
         curves = curve_stages(builder, plan)
-        targets = all_stages(plan) + [s for runs in curves.values() for run in runs for v in run.values() for s in v]
-    elif what == "figure1":
+        return (plan, curves), all_stages(plan) + [s for runs in curves.values() for run in runs for v in run.values()
+                                                   for s in v]
+    if what == "figure1":
         plan, transfer = figure1_stages(builder, seeds), transfer_stages(builder, seeds)
-        targets = [s for v in plan.values() for s in v] + [s for v in transfer.values() for r in v for s in r]
-    elif what == "zeroshot":
+        return (plan, transfer), [s for v in plan.values() for s in v] + [s for v in transfer.values() for r in v
+                                                                          for s in r]
+    if what == "zeroshot":
         from ucap.experiments.zeroshot import new_agents, zeroshot_stages
         plan = zeroshot_stages(builder, seeds, [a for a in new_agents() if a not in builder.train_agents])
-        targets = [s for stages in plan.values() for s in stages]
-    elif what == "nfe":
+        return plan, [s for stages in plan.values() for s in stages]
+    if what == "nfe":
         plan = nfe_stages(builder, seeds, builder.train_agents)
-        targets = [s for by_nfe in plan.values() for v in by_nfe.values() for s in v]
-    elif what == "fewshot":
-        plan = fewshot_stages(builder, seeds)
-        targets = fewshot_targets(plan)
-    else:
-        raise ValueError(what)
-    run_pipeline(targets, out, make_executor(ray, workers), report=report)
-    (out / f"{what}-config.json").write_text(json.dumps(
-        {"level": level, "preset": preset, "seeds": seeds, "scale": asdict(scale), "train_agents": builder.train_agents,
-         "heldout_agents": builder.heldout_agents}, indent=2, default=str))
+        return plan, [s for by_nfe in plan.values() for v in by_nfe.values() for s in v]
+    plan = fewshot_stages(builder, seeds)
+    return plan, fewshot_targets(plan)
+
+
+def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int) -> list[Path]:
+    """The files of one pipeline whose stages are done."""
+    level = builder.level
     if what == "table1":
+        plan, curves = plan
         rows = summarize(plan, out)
         split = "" if (builder.train_agents, builder.heldout_agents) == (ID_AGENTS, OOD_AGENTS) else (
             f"; training agents {', '.join(builder.train_agents)}, held out {', '.join(builder.heldout_agents)}")
@@ -93,5 +117,5 @@ def reproduce(what: str, level: str, preset: str, out: str | Path, seeds: int | 
     if what == "fewshot":
         return write_fewshot(*summarize_fewshot(plan, out), out, fewshot_title(builder, preset, seeds))
     if what == "figure1":
-        return write_figure1(plan, transfer, out, out, level)
+        return write_figure1(*plan, out, out, level)
     return write_nfe(plan, out, out, level)
