@@ -2,6 +2,8 @@
 
 import csv
 import json
+import subprocess
+import sys
 from dataclasses import replace
 
 import pytest
@@ -275,6 +277,58 @@ def test_failed_stage_is_reported_and_not_marked_done(tmp_path):
     with pytest.raises(Exception, match="failed"):
         run_pipeline([model], tmp_path, LocalExecutor(1), report=lambda _: None)
     assert not model.done(tmp_path)
+
+
+_ORPHAN = """
+import os, sys, time
+from ucap.experiments.executor import LocalExecutor
+executor = LocalExecutor(1)
+print(executor.pool.submit(os.getpid).result(), flush=True)
+executor.pool.submit(time.sleep, 120)  # a long stage
+time.sleep(120)
+"""
+
+
+def _gone(pid: int, within: float = 30.0) -> bool:
+    import os
+    import time
+
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return True
+        try:  # reap it when it is this process's child
+            os.waitpid(pid, os.WNOHANG)
+        except ChildProcessError:
+            pass
+        time.sleep(0.2)
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the kernel's parent-death signal is Linux's")
+def test_workers_die_with_a_killed_pipeline():
+    """kill -9 of `ucap reproduce` leaves no worker training on, holding its stage's lock."""
+    parent = subprocess.Popen([sys.executable, "-c", _ORPHAN], stdout=subprocess.PIPE, text=True)
+    worker = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait()
+    assert _gone(worker)
+
+
+def test_closing_the_executor_stops_a_running_stage():
+    """A failed stage (or Ctrl-C) ends the pipeline at once: close() does not wait for the other stages."""
+    import time
+
+    executor = LocalExecutor(1)
+    worker = executor.pool.submit(__import__("os").getpid).result()
+    stage = executor.pool.submit(time.sleep, 120)
+    while not stage.running():
+        time.sleep(0.05)
+    executor.close()
+    assert _gone(worker)
+    assert stage.exception() is not None  # stopped (the pool reports it broken), not waited for
 
 
 class _Recording:

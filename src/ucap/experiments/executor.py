@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
+import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -50,8 +52,19 @@ def gpu_of_worker(worker: int, gpus: list[str]) -> str | None:
     return gpus[worker % len(gpus)] if len(gpus) > 1 else None
 
 
+def _die_with_parent() -> None:
+    """On Linux, have the kernel send this worker SIGTERM when the pipeline's process dies, even by SIGKILL: an
+    orphaned worker would go on training a stage nobody waits for, holding its lock and the cores."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def _start_worker(counter, gpus: list[str]) -> None:
-    """First thing in each worker process, before any stage imports torch: take the next worker number's GPU."""
+    """First thing in each worker process, before any stage imports torch: die with the pipeline, and take
+    the next worker number's GPU."""
+    _die_with_parent()
     with counter.get_lock():
         worker = counter.value
         counter.value += 1
@@ -83,7 +96,15 @@ class LocalExecutor:
         return future.result()
 
     def close(self) -> None:
-        self.pool.shutdown(cancel_futures=True)
+        """Stop the workers now, also those still running a stage (a failed stage or Ctrl-C ends the pipeline
+        without waiting for the others; training stages resume from their checkpoints next time)."""
+        processes = list((self.pool._processes or {}).values())
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+        for process in processes:
+            process.join(timeout=10)
 
 
 class RayExecutor:
