@@ -626,7 +626,7 @@ def _add_reproduce_command(sub) -> None:
                         "agent conditioning for the standard agent, plus positive transfer; nfe: success against "
                         "network evaluations; fewshot (beyond the paper): the held-out agents' test success "
                         "against N, the new agent's episodes (the preset's grid: demo 10, 100, 1000; quick 10 to "
-                        "5000), for UCAP with only a new IVD trained on them, UCAP with the planner finetuned on "
+                        "1000), for UCAP with only a new IVD trained on them, UCAP with the planner finetuned on "
                         "them too, and IL-CA-Union / IL-CA-AH finetuned on them, plus the new IVD's accuracy; "
                         "every 20th of the N episodes is held out for validation and no other episode of the "
                         "agent is used; it reuses table1's pooled models in the same --out; zeroshot (beyond "

@@ -49,9 +49,8 @@ alone:
   per episode, an IL batch one per transition; below about 34 episodes at
   quick), the new agent's share is what they are sure to fill
   (:func:`new_agent_share`): the library would otherwise refuse to train.
-  At the largest quick N (5,000, the size of ``<agent>-train``) a
-  finetuning run computes what Table 1's does, on the same episodes (in a
-  stage of its own: its data is another dataset file).
+  The quick grid stops at 1,000: N = 5,000, all of ``<agent>-train``, is
+  what Table 1's UCAP and finetuned rows train on.
 
 Outputs: ``fewshot.md``, ``fewshot.csv`` (methods x N: mean success over the
 held-out agents, mean and standard error over seeds, per-agent means and the

@@ -51,7 +51,7 @@ PRESETS = {
     "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_steps=1000,
                              planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
                              il={"snapshot_steps": (250, 500, 1000, 2000)},
-                             fewshot_grid=(10, 30, 100, 300, 1000, 5000)),
+                             fewshot_grid=(10, 30, 100, 300, 1000)),  # 5,000 (all of <agent>-train): Table 1
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000,
         inference=INFERENCE_PRESETS["reference"],
