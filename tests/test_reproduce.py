@@ -106,7 +106,7 @@ def test_table1_with_a_new_agent_and_its_own_split(tmp_path, fresh_registry):
     assert other.heldout_agents == ["left_right", "all_diagonal"]  # the paper's, by default
 
 
-def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_ivd(table1):
+def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_ivd(table1, fresh_registry):
     from ucap.experiments.zeroshot import DESIGNS, NEW_AGENTS
 
     out = table1[0]
@@ -129,6 +129,9 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     assert len(universal) == len(DESIGNS) and all(len(r["config"]["ivd"]) == 1 for r in universal)  # one IVD
     own_row = next(line for line in (out / "zeroshot.md").read_text().splitlines() if "| own |" in line)
     assert own_row.endswith("| - | - | - |")  # a new agent has no data, so no IVD of its own
+    from ucap.embodiments import register_embodiment
+    crab = register_embodiment("test_planner_crab", ["left", "forward"])  # a user agent with reverser's hash id
+    assert crab.id not in {get_embodiment(a).id for a in NEW_AGENTS}
 
 
 def test_paper_preset_plans_as_the_paper():

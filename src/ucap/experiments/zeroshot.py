@@ -46,8 +46,16 @@ DESIGNS = {
 
 
 def new_agents() -> list[str]:
-    """Register :data:`NEW_AGENTS`; their names."""
-    return [register_embodiment(name, [*moves, *_INTERACTIONS]).name for name, moves in NEW_AGENTS.items()]
+    """Register :data:`NEW_AGENTS`; their names. Their ids are those of their action sets
+    (:func:`ucap.procedural.set_id`, past the user ids), so no agent a user defines by name can clash."""
+    from ucap.embodiments import primitive
+    from ucap.procedural import set_id
+
+    names = []
+    for name, moves in NEW_AGENTS.items():
+        actions = [primitive(a).id for a in [*moves, *_INTERACTIONS]]
+        names.append(register_embodiment(name, actions, id=set_id(actions)).name)
+    return names
 
 
 def zeroshot_stages(builder: Builder, seeds: int, extra_agents: list[str]) -> dict:
