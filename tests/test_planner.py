@@ -15,7 +15,7 @@ from ucap.data.examples import generate_examples
 from ucap.embodiments import get_embodiment, register_embodiment
 from ucap.errors import UcapError
 from ucap.grid import denormalize, normalize
-from ucap.planner.checkpoint import load_checkpoint
+from ucap.planner.checkpoint import load_checkpoint, saved_planner_config
 from ucap.planner.model import PLANNER_PRESETS, PlannerConfig, agent_condition, build_denoiser
 from ucap.planner.planner import Planner
 from ucap.planner.train import TrainConfig, apply_preset, train_planner
@@ -211,12 +211,30 @@ def test_maze_grid_trains_and_plans(datasets, tmp_path):
                                 steps=2, batch_size=8), progress=False)
     assert "val_loss" in (out / "log.jsonl").read_text()  # 1 of its 16 episodes held out
     planner = Planner.load(out)
-    from ucap.envs import make_env
-    obs, _ = make_env("goto-distractor-large", "dir8").reset(seed=3)
-    plan = planner.plan(obs["image"][None], [obs["mission"]], ["dir8"], sampler="euler", nfe=2)
+    plan = planner.plan(*_maze_observation(), sampler="euler", nfe=2)
     assert plan.shape == (1, 3, 19, 19, 3)
     with pytest.raises(UcapError, match="grids"):
         planner.plan(np.zeros((1, 8, 8, 3), np.uint8), ["go to the red ball"], ["dir8"], sampler="euler")
+
+
+def test_warm_start_carries_8x8_weights_to_the_maze(datasets, tmp_path):
+    small = train_planner(_config(datasets, tmp_path / "8x8", steps=4), progress=False)
+    # A vanishing learning rate: the maze run's weights are the 8x8 run's EMA weights, only the grid changes.
+    maze = train_planner(_config(datasets, tmp_path / "maze", data=str(datasets["maze"]), val_data=None, steps=2,
+                                 batch_size=8, lr=1e-12, warm_start=str(small)), progress=False)
+    source, warm = load_checkpoint(small / "best.pt"), load_checkpoint(maze / "last.pt")
+    assert saved_planner_config(warm).grid == (19, 19) and saved_planner_config(source).grid == (8, 8)
+    for key, value in source["ema"].items():
+        assert torch.allclose(warm["model"][key], value, atol=1e-6), key
+    assert json.loads(warm["train_config"])["warm_start"] == str(small)
+    plan = Planner.load(maze).plan(*_maze_observation(), sampler="euler", nfe=2)
+    assert plan.shape == (1, 3, 19, 19, 3)
+
+
+def _maze_observation():
+    from ucap.envs import make_env
+    obs, _ = make_env("goto-distractor-large", "dir8").reset(seed=3)
+    return obs["image"][None], [obs["mission"]], ["dir8"]
 
 
 def test_loading_a_planner_does_not_import_the_trainer():

@@ -85,7 +85,7 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     if not replaying and kind == "planner" and set(dataset.agents.tolist()) != {emb.id}:
         raise UcapError(f"finetune the planner on {emb.name}'s own dataset (this one has other agents too)")
     keep = {f.name for f in fields(Config)} - {"data", "out", "steps", "val_data", "agent", "warmup", "device",
-                                               "focus", "focus_fraction"}
+                                               "focus", "focus_fraction", "warm_start"}
     settings = {k: v for k, v in saved.items() if k in keep}
     if replaying:
         settings.update(data=str(_replay_mix(dataset, replay_set, Path(out))), focus=emb.name,

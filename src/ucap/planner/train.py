@@ -36,7 +36,7 @@ from ucap.errors import UcapError
 from ucap.grounding import grounding_loss
 from ucap.options import option
 from ucap.text import ENCODER_HELP, MissionTable
-from ucap.training import LoopConfig, Run, fit, load_weights, open_run, resumable_batches
+from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
 from ucap.planner.checkpoint import CHECKPOINT_FORMAT, OLD_RUN_DEFAULTS, saved_planner_config
 from ucap.planner.conditioning import Conditioner, load_examples
 from ucap.planner.edm import EDMConfig
@@ -84,6 +84,10 @@ class TrainConfig(LoopConfig):
     noise_std: float = option(1.2, "EDM's P_std", minimum=0)
     val_data: str | None = option(None, "validation dataset (none: every 20th training episode is held out)",
                                   metavar="PATH")
+    warm_start: str | None = option(None, "start from this planner's EMA weights and network (its own settings "
+                                          "replace the network options above), also one trained on another "
+                                          "level: the U-Net is convolutional, so 8x8 weights fit the 19x19 maze",
+                                    metavar="PATH")
     examples: str | None = option(None, "example trajectories (needed by --conditioning example)", metavar="PATH")
     preset: str = option("default", "network size and the hyper-parameters that go with it: reference = the "
                                     "paper's (~6M parameters, fills every option you do not set)",
@@ -137,6 +141,8 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     """
     training = open_run(config, CHECKPOINT_FORMAT, resume=resume, defaults=OLD_RUN_DEFAULTS)
     data, episodes, val, val_episodes = training.data, training.episodes, training.val, training.val_episodes
+    if init is None and config.warm_start and training.state is None:  # resuming: the run's own weights
+        init = warm_start(config.warm_start, tuple(data.grid))
     rank, state = training.rank, training.state
     net_config = replace(PLANNER_PRESETS[config.preset].unet, scale_shift=config.film)
     relabel = TaskPermutation(config.augment, list(data.missions))
@@ -204,6 +210,18 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
                   "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(texts.vectors),
                   "encoder": config.encoder})
     return fit(run, config, state=state, progress=progress, stop_at=stop_at)
+
+
+def warm_start(path: str | Path, grid: tuple[int, int]) -> dict:
+    """A planner checkpoint (a run directory's ``best.pt``, or ``pretrained:NAME``) as ``init`` for a run on
+    ``grid``: every weight of the network is independent of the grid size, only its recorded grid changes."""
+    from ucap.pretrained import resolve
+
+    path = Path(resolve(path, "planner"))
+    init = load_checkpoint(path / "best.pt" if path.is_dir() else path, CHECKPOINT_FORMAT)
+    planner_config = json.loads(init["planner_config"])
+    planner_config["grid"] = list(grid)
+    return {**init, "planner_config": json.dumps(planner_config)}
 
 
 def ema_device(module: torch.nn.Module) -> torch.device:
