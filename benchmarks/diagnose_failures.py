@@ -15,7 +15,7 @@ IL policy and measures, with the shortest-path expert as the yardstick:
   half of them or more), ``stuck, turning`` / ``stuck, moving into a wall``
   / ``stuck, interacting`` (it never left its cell, and most of its actions
   were turns / moves that did not move / pickup, drop, toggle or done),
-  ``heading to the target`` (the target came at least window/2 actions
+  ``back and forth`` (between two cells), ``heading to the target`` (the target came at least window/2 actions
   closer: it was on its way when the budget ran out), or ``wandering``
   (none of these).
 
@@ -45,7 +45,7 @@ from ucap.options import add_options, explicit
 
 OBJECT_TYPES = ("ball", "box", "key")
 ENDINGS = ("at a closed door", "at a wrong object", "stuck, turning", "stuck, moving into a wall", "stuck, interacting",
-           "heading to the target", "wandering")
+           "back and forth", "heading to the target", "wandering")
 
 
 def target_distance(env) -> float:
@@ -85,10 +85,13 @@ def ending(trace: list[dict], window: int) -> str:
         return "at a closed door"
     if faced["object"] * 2 >= len(last):
         return "at a wrong object"
-    if len({step["pos"] for step in last}) == 1:
+    cells = {step["pos"] for step in last}
+    if len(cells) == 1:
         kinds = collections.Counter(step.get("action", "interaction") for step in last)
         kind = max(("turn", "move", "interaction"), key=lambda k: kinds[k])
         return {"turn": "stuck, turning", "move": "stuck, moving into a wall", "interaction": "stuck, interacting"}[kind]
+    if len(cells) == 2:
+        return "back and forth"
     before = trace[-window - 1]["distance"] if len(trace) > window else trace[0]["distance"]
     if before - last[-1]["distance"] >= window / 2:
         return "heading to the target"

@@ -47,7 +47,9 @@ def test_endings_are_judged_on_the_last_steps():
     at_object = [step((i % 2, 1), "object") for i in range(6)]
     assert diagnose_failures.ending(at_object, window=4) == "at a wrong object"
     back_and_forth = [step((i % 2, 1)) for i in range(6)]
-    assert diagnose_failures.ending(back_and_forth, window=4) == "wandering"
+    assert diagnose_failures.ending(back_and_forth, window=4) == "back and forth"
+    in_circles = [step((i % 3, i % 2)) for i in range(6)]
+    assert diagnose_failures.ending(in_circles, window=4) == "wandering"
     into_a_wall = [step((1, 1)) for _ in range(6)]
     assert diagnose_failures.ending(into_a_wall, window=4) == "stuck, moving into a wall"
     toggling = [step((1, 1), action="interaction") for _ in range(6)]
