@@ -20,7 +20,7 @@ $(VENV)/.installed: pyproject.toml
 
 setup: $(VENV)/.installed
 
-# The main job: the whole Table 1 pipeline at demo scale (about 10 minutes on 2 CPU cores), printed at the end.
+# The main job: the whole Table 1 pipeline at demo scale (10 to 20 minutes on 2 CPU cores), printed at the end.
 demo: $(VENV)/.installed
 	$(VENV)/bin/ucap reproduce table1 --level goto-distractor --preset demo --workers 2 --out results/demo
 

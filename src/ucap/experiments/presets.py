@@ -1,6 +1,6 @@
 """Reproduction presets: one scale for every stage of a pipeline.
 
-* ``demo`` -- the whole Table 1 pipeline in about 10 minutes on 2 CPU cores
+* ``demo`` -- the whole Table 1 pipeline in 10 to 20 minutes on 2 CPU cores
   (tiny data and training: numbers are a smoke test, not results);
 * ``quick`` -- meaningful numbers on 2 CPU cores in 1 to 1.5 hours for its 2
   seeds (85 minutes measured, README "The `quick` table");
