@@ -15,9 +15,9 @@ IL policy and measures, with the shortest-path expert as the yardstick:
   half of them or more), ``stuck, turning`` / ``stuck, moving into a wall``
   / ``stuck, interacting`` (it never left its cell, and most of its actions
   were turns / moves that did not move / pickup, drop, toggle or done),
-  ``back and forth`` (between two cells), ``heading to the target`` (the target came at least window/2 actions
-  closer: it was on its way when the budget ran out), or ``wandering``
-  (none of these).
+  ``back and forth`` (between two cells), ``heading to the target`` (the
+  target came at least window/2 actions closer: it was on its way when the
+  budget ran out), or ``wandering`` (none of these).
 
 A method that understands the instruction but plans poorly wanders near the
 target; one that does not ground the instruction walks to the wrong object;
@@ -72,6 +72,15 @@ def facing(env) -> str:
     return "other"
 
 
+def trace_step(env, distance: float, action: int | None = None) -> dict:
+    """What :func:`ending` reads of one step: where the agent stands, what it faces, its distance to a target
+    and the kind of action that led there (none at the start)."""
+    step = {"pos": tuple(int(v) for v in env.unwrapped.agent_pos), "facing": facing(env), "distance": distance}
+    if action is not None:
+        step["action"] = action_kind(action)
+    return step
+
+
 def action_kind(primitive: int) -> str:
     p = PRIMITIVES[primitive]
     return "move" if p.move is not None else "turn" if p.turn or p.face is not None else "interaction"
@@ -108,8 +117,7 @@ def diagnose(level, agent, make_controller, episodes: int, split: str = "test", 
     controller = make_controller()
     controller.begin(envs, obs)
     start = [target_distance(env) for env in envs]
-    traces = [[{"pos": tuple(int(v) for v in env.unwrapped.agent_pos), "facing": facing(env), "distance": d}]
-              for env, d in zip(envs, start)]
+    traces = [[trace_step(env, d)] for env, d in zip(envs, start)]
     active, success = np.ones(len(envs), bool), np.zeros(len(envs), bool)
     steps = collections.Counter()
     for _ in range(spec.eval_steps):
@@ -125,8 +133,7 @@ def diagnose(level, agent, make_controller, episodes: int, split: str = "test", 
                 continue
             d = target_distance(envs[i])
             steps[int(np.clip(d - traces[i][-1]["distance"], -1, 2))] += 1
-            traces[i].append({"pos": tuple(int(v) for v in envs[i].unwrapped.agent_pos),
-                              "facing": facing(envs[i]), "distance": d, "action": action_kind(int(actions[i]))})
+            traces[i].append(trace_step(envs[i], d, int(actions[i])))
     failed = np.flatnonzero(~success)
     endings = collections.Counter(ending(traces[i], window) for i in failed)
     total = sum(steps.values())
