@@ -13,7 +13,7 @@ from ucap.experiments.executor import LocalExecutor, run_pipeline
 from ucap.experiments.graph import Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import reproduce
-from ucap.experiments.stages import Stage
+from ucap.experiments.stages import Stage, recipe
 from ucap.experiments.table1 import ROWS
 from ucap.methods import INFERENCE_PRESETS, InferenceConfig
 from ucap.planner.train import TrainConfig, apply_preset
@@ -144,6 +144,18 @@ def test_paper_preset_plans_as_the_paper():
     train = builder.planner(0).config["train"]
     planner = apply_preset(TrainConfig(data="d", out="o", **train), set(train))
     assert (planner.codec, planner.layout, planner.goal_loss, planner.film) == ("raw", "time", 0.0, False)
+
+
+def test_finetuning_gives_il_and_the_planner_the_same_samples():
+    """Pooled IL and planners see the same windows in different batches; so does every finetuning run."""
+    builder = Builder("goto-distractor", get_preset("quick"))
+    planner, il = builder.planner(0), builder.il(0, "union")
+    steps = {stage.kind: builder.finetune(stage, stage.kind, "left_right").config["steps"] for stage in (planner, il)}
+    assert steps == {"planner": 4000, "il": 1000}
+    batch = {stage.kind: recipe(stage.kind, stage.config, stage.inputs)["batch_size"] for stage in (planner, il)}
+    assert steps["planner"] * batch["planner"] == steps["il"] * batch["il"] == 256_000
+    paper = Builder("goto-distractor", get_preset("paper"))  # the paper's protocol: a fixed number of steps
+    assert paper.finetune(paper.planner(0), "planner", "left_right").config["steps"] == 20_000
 
 
 def test_evaluation_keys_do_not_depend_on_the_inference_device():

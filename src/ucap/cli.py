@@ -492,8 +492,11 @@ def _add_finetune_command(sub) -> None:
     p.add_argument("--data", required=True, help="the agent's training dataset")
     _add_agent(p, help="the agent to finetune for", required=True)
     _add_out(p, "run directory")
-    p.add_argument("--steps", type=_positive, help="finetuning steps (default: the preset's)")
-    _add_scale(p, "finetuning budget: the run scale's finetuning steps", default="quick")
+    p.add_argument("--steps", type=_positive, help="finetuning steps (default: the preset's finetuning samples in the "
+                                                     "model's batches: quick 256,000 windows = 1,000 IL steps of 256 "
+                                                     "or 4,000 planner steps of 64)")
+    _add_scale(p, "finetuning budget: the run scale's finetuning samples (the same for IL and the planner)",
+               default="quick")
     p.add_argument("--replay", default=REPLAY_SOURCE, metavar="PATH|source|none",
                    help="data replayed in every batch so the model keeps what it knew: source = the data the "
                         "model was trained on (its run's --data), a dataset path, or none (the agent's data "

@@ -2,7 +2,9 @@
 
 The same data and the same budget for IL and UCAP, so the comparison is fair:
 a finetuning run continues from a pooled model's weights on the target
-agent's training dataset for the preset's number of steps. For the planner
+agent's training dataset for the preset's number of samples (quick: 256,000
+windows, half the pooled runs'; IL takes them in 1,000 steps of 256, the
+planner in 4,000 of 64, as in pooled training, where both see 512,000). For the planner
 the agent also needs its own IVD (trained on that same dataset, ``ucap train
 ivd``). A ``heads`` policy gains a new head for the agent; a ``union`` policy
 uses the agent's slot of its agent input.
@@ -51,7 +53,8 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
              replay: str | Path | None = REPLAY_SOURCE, replay_fraction: float = REPLAY_FRACTION,
              lr: float | None = None) -> Path:
     """Continue training the model at ``source`` on ``agent``'s episodes of ``data`` into ``out``, for
-    ``steps`` (default: the run scale ``preset``'s finetuning steps, the same for IL and the planner), on
+    ``steps`` (default: the run scale ``preset``'s finetuning budget in the source's batches, the same
+    number of samples for IL and the planner), on
     ``device`` (this machine's choice, not the device the source run was trained on), replaying
     ``replay`` (a dataset, the source's own training data, or None) as ``replay_fraction`` of each batch,
     at peak learning rate ``lr`` (default: the source run's)."""
@@ -60,7 +63,6 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     resolve_device(device)  # a missing GPU fails before any data is read
     check_output(Path(out), directory=True)  # and an unwritable or busy --out before the replay mix is written
     refuse_if_locked(Path(out))
-    steps = steps or get_preset(preset).finetune_steps
     from ucap.data import open_dataset
     dataset = open_dataset(data)  # first: it registers the agents its episodes were made with
     emb = get_embodiment(agent)
@@ -79,6 +81,7 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
         from ucap.planner.train import TrainConfig as Config, train_planner as train
         init = _same_level(load_checkpoint(_best(source, "planner"), CHECKPOINT_FORMAT), source, dataset)
         saved = saved_train_config(init)
+    steps = steps or get_preset(preset).finetune_steps_for(saved["batch_size"])
     replayed = None if replay is None else saved["data"] if replay == REPLAY_SOURCE else replay
     replay_set = None if replayed is None else _open_replay(replayed)
     replaying = replay_set is not None and not set(replay_set.agents.tolist()) <= set(dataset.agents.tolist())

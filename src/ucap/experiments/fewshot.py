@@ -42,7 +42,8 @@ alone:
   with its batch cut to the transitions the training episodes are sure to
   hold (every episode has at least ``min_length`` = 4 actions) where those are
   fewer, since a loader with no full batch cannot train;
-* finetuning: the run scale's ``finetune_steps`` (Table 1's: quick 1,000), by
+* finetuning: Table 1's budget (:meth:`ReproducePreset.finetune_steps_for`:
+  quick 256,000 windows, 1,000 IL steps or 4,000 planner steps), by
   :func:`ucap.finetune.finetune` with its defaults: the pooled model's own
   training data replayed, half of each batch the new agent's. Where the
   training episodes cannot fill half a batch (a planner batch takes one window
@@ -136,9 +137,9 @@ def new_agent_share(model: Stage, n: int) -> float:
 
 
 def finetune_stage(builder: Builder, model: Stage, agent: str, n: int) -> Stage:
-    """Table 1's finetuning protocol (``finetune_steps``, replay) on the agent's ``n`` episodes."""
+    """Table 1's finetuning protocol (its budget, replay) on the agent's ``n`` episodes."""
     return Stage("fewshot-finetune", {"level": builder.level, "model": "planner" if model.kind == "planner" else "il",
-                                      "agent": agent, "episodes": n, "steps": builder.preset.finetune_steps,
+                                      "agent": agent, "episodes": n, "steps": builder.finetune_steps(model),
                                       "replay_fraction": 1 - new_agent_share(model, n), "device": builder.device},
                  {"model": model, "episodes": episodes_stage(builder, agent, n)},
                  label=f"finetune {model.label} on {n} episodes of {agent}")
@@ -251,11 +252,12 @@ def write_fewshot(rows: list[dict], ivd_rows: list[dict], out: Path, title: str)
         md.append(f"| {method} | " + " | ".join(cells[n] for n in grid) + " |")
     md.append("| new IVD: accuracy on `<agent>-val` | "
               + " | ".join(_fmt(r["val_accuracy"], r["val_accuracy_se"]) for r in ivd_rows) + " |")
-    steps = next(r["finetune_steps"] for r in rows if "finetune_steps" in r)
+    steps = " and ".join(f"{r['finetune_steps']:,} steps ({r['method']})" for r in rows
+                         if "finetune_steps" in r and r["episodes"] == grid[0])
     md += ["", "Test success of the held-out agents (mean over them; standard error over seeds, none with one "
                "seed) against N, the new agent's episodes; every 20th of the N (the first included) is held out "
                "for validation, and no other episode of the agent is trained on or selected by. Finetuning: "
-               f"{steps:,} steps for every N, half of each batch replayed pooled data (the new agent's share is "
+               f"{steps} for every N, half of each batch replayed pooled data (the new agent's share is "
                "smaller where its episodes cannot fill half a batch: `new_agent_share` in fewshot.csv). The IVD's "
                "accuracy is measured on the agent's validation dataset (fewshot-ivd.csv)."]
     (out / "fewshot.md").write_text("\n".join(md) + "\n")

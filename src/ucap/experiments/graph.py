@@ -12,7 +12,7 @@ from dataclasses import replace
 from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, get_embodiment, parse_agents
 from ucap.errors import UcapError
 from ucap.experiments.presets import ReproducePreset
-from ucap.experiments.stages import Stage
+from ucap.experiments.stages import Stage, recipe
 
 ID_AGENTS = [get_embodiment(a).name for a in IN_DISTRIBUTION]
 OOD_AGENTS = [get_embodiment(a).name for a in OUT_OF_DISTRIBUTION]
@@ -64,9 +64,13 @@ class Builder:
                             "device": self.device},
                      {"data": self.data}, label=f"il-{variant} on {dataset} (seed {seed})")
 
+    def finetune_steps(self, model: Stage) -> int:
+        """The preset's finetuning budget for the pooled ``model``, in its own batches."""
+        return self.preset.finetune_steps_for(recipe(model.kind, model.config, model.inputs)["batch_size"])
+
     def finetune(self, model: Stage, kind: str, agent: str) -> Stage:
         return Stage("finetune", {"level": self.level, "model": kind, "agent": agent,
-                                  "steps": self.preset.finetune_steps, "device": self.device},
+                                  "steps": self.finetune_steps(model), "device": self.device},
                      {"model": model, "data": self.data}, label=f"finetune {model.label} on {agent}")
 
     def evaluate(self, model: Stage, agents: list[str], sampler: str | None = None, nfe: int | None = None,
