@@ -618,7 +618,7 @@ def _add_reproduce_command(sub) -> None:
                            "cached in OUT/stages by the content of its config and inputs: running again after "
                            "an interruption, or with one setting changed, rebuilds only what changed. Presets: "
                            "demo (10 to 20 minutes on 2 CPU cores, a smoke test), quick (meaningful numbers on "
-                           "2 CPU cores, 1 to 1.5 hours for 2 seeds), paper (the reference's sizes and 4 seeds, "
+                           "2 CPU cores, about 2 hours for 2 seeds), paper (the reference's sizes and 4 seeds, "
                            "for GPUs). Independent stages run in parallel (--workers, or a Ray cluster). "
                            "Beyond the paper, `ucap reproduce fewshot --level goto-distractor --preset quick` "
                            "measures how many episodes a new agent needs (fewshot.md, .csv, .png), and "

@@ -2,8 +2,9 @@
 
 * ``demo`` -- the whole Table 1 pipeline in 10 to 20 minutes on 2 CPU cores
   (tiny data and training: numbers are a smoke test, not results);
-* ``quick`` -- meaningful numbers on 2 CPU cores in 1 to 1.5 hours for its 2
-  seeds (85 minutes measured, README "The `quick` table");
+* ``quick`` -- meaningful numbers on 2 CPU cores in about 2 hours for its 2
+  seeds (85 minutes measured before planner finetuning took 4,000 steps
+  instead of 1,000, README "The `quick` table");
 * ``paper`` -- the reference's data sizes, training length and 4 seeds
   (the paper and the authors' code), with the reference-faithful planner; for GPUs.
 
