@@ -29,13 +29,15 @@ class ReproducePreset:
     planner: dict                   # planner TrainConfig fields (pooled and single-agent planners)
     ivd: dict                       # IVDTrainConfig fields
     il: dict                        # ILTrainConfig fields (every IL model)
-    finetune_steps: int | None      # finetuning steps for every model (the paper's protocol), or None:
     episodes: int                   # test episodes per agent
     inference: InferenceConfig = InferenceConfig()  # how UCAP plans and acts (default: the efficient protocol)
     nfe_grid: tuple[int, ...] = (3, 5, 10, 20, 40)
     curve_episodes: int = 64        # validation episodes per agent at each learning-curve snapshot
     fewshot_grid: tuple[int, ...] = (10, 100, 1000)  # the new agent's episodes N of `reproduce fewshot`
-    finetune_samples: int | None = None  # ... the windows every finetuning run sees, IL or planner alike
+    # The finetuning budget: fixed steps for every model (the paper's protocol), else the windows every
+    # finetuning run sees, IL or planner alike (:meth:`finetune_steps_for`).
+    finetune_steps: int | None = None
+    finetune_samples: int | None = None
     extra: dict = field(default_factory=dict)
 
     def finetune_steps_for(self, batch_size: int) -> int:
@@ -54,14 +56,14 @@ class ReproducePreset:
 
 PRESETS = {
     "demo": ReproducePreset(
-        data="demo", seeds=1, episodes=64, finetune_steps=None, finetune_samples=19_200,
+        data="demo", seeds=1, episodes=64, finetune_samples=19_200,
         planner={"steps": 1500, "val_every": 500, "ckpt_every": 500, "snapshot_steps": (500, 1500)},
         ivd={"steps": 300, "channels": 32, "val_every": 300, "ckpt_every": 300},
         il={"steps": 300, "batch_size": 128, "val_every": 150, "ckpt_every": 150, "snapshot_steps": (150, 300)},
         nfe_grid=(3, 5, 10, 20), curve_episodes=16),
     # The trainers' own defaults (the measured best at this data size), plus learning-curve snapshots.
     # Finetuning: 256,000 windows, half the pooled runs' (IL: 1,000 steps of 256; the planner: 4,000 of 64).
-    "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_steps=None, finetune_samples=256_000,
+    "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_samples=256_000,
                              planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
                              il={"snapshot_steps": (250, 500, 1000, 2000)},
                              fewshot_grid=(10, 30, 100, 300, 1000)),  # 5,000 (all of <agent>-train): Table 1
