@@ -93,3 +93,28 @@ def test_field_codec_encodes_padding_frames_of_examples_as_no_pose(windows):
     planes = get_codec("field").encode_target(frames)
     assert torch.all(planes[:, :4, 0] == 0) and torch.equal(planes[:, :, 1], get_codec("field").encode_target(
         windows[:2, 1:2])[:, :, 0])
+
+
+def test_field_offsets_are_in_the_same_units_on_every_grid(windows):
+    """A one-cell offset is 1/8 in the maze as on 8x8: the maze's cells are as far apart against the noise,
+    and 8x8 weights warm-started there read offsets at the scale they learned."""
+    from ucap.grid import AGENT
+    codec = get_codec("field")
+    frame = windows[:1, 1:2]
+    target = codec.encode_target(frame)[0, :, 0]
+    ax, ay = np.argwhere(frame[0, 0, ..., 0] == AGENT)[0]
+    x = ax + 1 if ax + 1 < frame.shape[2] else ax - 1
+    assert target[0, x, ay].item() == pytest.approx((ax - x) / 8)
+    assert target[0, ax, ay].item() == 0.0
+
+
+def test_planners_saved_with_the_grid_scaled_field_refuse_to_load_in_the_maze():
+    from ucap.planner.model import PLANNER_PRESETS, PlannerConfig
+    saved = PlannerConfig(grid=(19, 19), unet=PLANNER_PRESETS["tiny"].unet, codec="field").to_dict()
+    assert PlannerConfig.from_dict(saved).field_scale == 8.0
+    del saved["field_scale"]  # a run from before the fixed scale
+    with pytest.raises(UcapError, match="train it again"):
+        PlannerConfig.from_dict(saved)
+    eight = PlannerConfig(grid=(8, 8), unet=PLANNER_PRESETS["tiny"].unet, codec="field").to_dict()
+    del eight["field_scale"]  # on 8x8 the two scales are the same: old runs load unchanged
+    assert PlannerConfig.from_dict(eight).field_scale == 8.0

@@ -78,6 +78,10 @@ def test_unset_options_keep_the_dataclass_defaults():
     assert ILTrainConfig(**explicit(args, ILTrainConfig)) == ILTrainConfig(data="d", out="o")
     args = parse("train", "planner", "--data", "d", "--out", "o", "--lr", "3e-4", "--no-film")
     assert explicit(args, TrainConfig) == {"data": "d", "out": "o", "lr": 3e-4, "film": False}
+    lists = explicit(parse("train", "planner", "--data", "d", "--out", "o", "--snapshot-steps", "250,500",
+                           "--snapshot-minutes", "2.5"), TrainConfig)  # each list keeps its field's number type
+    assert lists["snapshot_steps"] == (250, 500) and all(type(k) is int for k in lists["snapshot_steps"])
+    assert lists["snapshot_minutes"] == (2.5,)
     assert _inference(parse("evaluate", "--level", "goto", "--expert")) == InferenceConfig()
     reference = _inference(parse("evaluate", "--level", "goto", "--expert", "--inference", "reference", "--nfe", "9"))
     assert reference == INFERENCE_PRESETS["reference"].with_overrides(nfe=9)

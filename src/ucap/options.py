@@ -110,10 +110,10 @@ def number(kind, minimum: float | None = None, maximum: float | None = None, nam
     return parse
 
 
-def _number_list(name: str, minimum):
-    item = number(float, minimum)
+def _number_list(name: str, kind: type, minimum):
+    item = number(kind, minimum)
 
-    def parse(text: str) -> tuple[float, ...]:
+    def parse(text: str) -> tuple:
         try:
             return tuple(item(v) for v in text.split(","))
         except argparse.ArgumentTypeError as error:
@@ -161,7 +161,7 @@ def add_options(parser: argparse.ArgumentParser, config_class, *, exclude: Itera
             kwargs["type"] = number(kind, meta["minimum"], meta["maximum"], above=meta["above"],
                                     below=meta["below"])
         elif typing.get_origin(kind) is tuple:
-            kwargs["type"] = _number_list("list", meta["minimum"])
+            kwargs["type"] = _number_list("list", typing.get_args(kind)[0], meta["minimum"])
         if meta["choices"] is not None:
             kwargs["choices"] = meta["choices"]
         if meta["metavar"]:

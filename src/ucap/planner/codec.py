@@ -124,14 +124,25 @@ class OneHotCodec:
         return out
 
 
+#: Cells per unit of the field codec's offsets and coordinates: the 8x8 levels' size, so 8x8 runs are unchanged.
+FIELD_SCALE = 8.0
+
+
 class FieldCodec:
     """Dense pose fields: every cell holds its offset to the agent and the agent's heading.
 
-    Channels per frame: ``(ax - x) / X``, ``(ay - y) / Y`` at each cell ``(x, y)``,
+    Channels per frame: ``(ax - x) / S``, ``(ay - y) / S`` at each cell ``(x, y)``,
     ``cos`` and ``sin`` of the heading everywhere, and the door-open plane. The
     pose is a few numbers written into every cell, so decoding averages the
     noise of ``X * Y`` cells away before rounding to the nearest cell the agent
-    can stand on. The context adds the cells' coordinates.
+    can stand on. The context adds the cells' coordinates, ``x / S`` and ``y / S``.
+
+    ``S`` is :data:`FIELD_SCALE` on every grid, not the grid's size: a one-cell
+    move is the same step of the signal in the 19x19 maze as on 8x8. Scaled by
+    the grid (as it once was) a maze cell was 2.4x smaller against the
+    diffusion noise, so a third of the maze plans put the agent two or more
+    cells from where it stood, and 8x8 weights warm-started in the maze read
+    every offset 2.4x too short (README, "The maze: diagnosis").
     """
 
     name = "field"
@@ -156,8 +167,8 @@ class FieldCodec:
         ax, ay = (idx // grid[1]).float(), (idx % grid[1]).float()
         heading = flat.flatten(1, 2)[..., 2].gather(1, idx[:, None].long())[:, 0].float() * (np.pi / 2)
         xs, ys = self._coords(grid)
-        dx = (ax[:, None, None] - xs) / grid[0]
-        dy = (ay[:, None, None] - ys) / grid[1]
+        dx = (ax[:, None, None] - xs) / FIELD_SCALE
+        dy = (ay[:, None, None] - ys) / FIELD_SCALE
         cos = heading.cos()[:, None, None].expand(-1, *grid)
         sin = heading.sin()[:, None, None].expand(-1, *grid)
         door = _open_door_plane(flat[..., 0], flat[..., 2]).float() * 2 - 1
@@ -168,7 +179,7 @@ class FieldCodec:
     def encode_context(self, frame) -> torch.Tensor:
         one_hot = _one_hot_context(frame)
         xs, ys = self._coords(one_hot.shape[-2:])
-        coords = torch.stack([xs / one_hot.shape[-2], ys / one_hot.shape[-1]])[None].expand(len(one_hot), -1, -1, -1)
+        coords = torch.stack([xs / FIELD_SCALE, ys / FIELD_SCALE])[None].expand(len(one_hot), -1, -1, -1)
         return torch.cat([one_hot, coords], dim=1)
 
     def decode(self, x: torch.Tensor, current: np.ndarray) -> np.ndarray:
@@ -180,7 +191,7 @@ class FieldCodec:
             base, doors, start = _layout_of(current[i])
             for k in range(x.shape[2]):
                 f = x[i, :, k]
-                ax, ay = (xs + f[0] * width).mean(), (ys + f[1] * height).mean()
+                ax, ay = (xs + f[0] * FIELD_SCALE).mean(), (ys + f[1] * FIELD_SCALE).mean()
                 d = int(np.round(np.arctan2(f[3].mean(), f[2].mean()) / (np.pi / 2))) % 4
 
                 def nearest(standable, ax=ax, ay=ay, d=d):

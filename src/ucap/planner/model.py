@@ -28,7 +28,8 @@ from torch import nn
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment, primitive_features
 from ucap.errors import UcapError
 from ucap.grounding import Grounding, heat_plane
-from ucap.planner.codec import get_codec
+from ucap.planner.route import ROUTES, RouteStage
+from ucap.planner.codec import FIELD_SCALE, get_codec
 from ucap.planner.edm import EDMConfig, EDMLoss, EDMPrecond
 from ucap.planner.unet import UNet3D, UNetConfig, noise_embedding
 
@@ -95,6 +96,8 @@ class PlannerConfig:
     goal_head: bool = False  # a grounding stage: logits over cells of where the instruction's object is, whose
     # softmax enters the U-Net as an input plane (trained by TrainConfig.goal_loss)
     action_encoding: str = "mask"  # how action-space conditioning reads the legal set: see ACTION_ENCODINGS
+    route: str = "none"  # how the planner learns each cell's distance to the goal: see ROUTES (ucap.planner.route)
+    field_scale: float = FIELD_SCALE  # cells per unit of the field codec (runs before it existed: the grid size)
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
@@ -106,7 +109,15 @@ class PlannerConfig:
         if self.action_encoding not in ACTION_ENCODINGS:
             raise UcapError(f"unknown action encoding {self.action_encoding!r}; choose from "
                             f"{', '.join(ACTION_ENCODINGS)}")
+        if self.route not in ROUTES:
+            raise UcapError(f"unknown route {self.route!r}; choose from {', '.join(ROUTES)}")
+        if self.route != "none" and (self.layout != "stacked" or not self.goal_head):
+            raise UcapError("--route needs --layout stacked and the grounding stage (--goal-loss above 0)")
         get_codec(self.codec)
+        if self.codec == "field" and self.field_scale != FIELD_SCALE:
+            raise UcapError(f"this planner was trained when the field codec measured offsets in units of the grid "
+                            f"({self.field_scale:g} cells, not {FIELD_SCALE:g}); its plans on a {self.grid[0]}x"
+                            f"{self.grid[1]} grid would be wrong: train it again")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -116,6 +127,7 @@ class PlannerConfig:
         d = dict(d)
         unet = dict(d.pop("unet"))
         unet["channel_mult"] = tuple(unet["channel_mult"])
+        d.setdefault("field_scale", float(d["grid"][0]))  # saved before the fixed scale: it was the grid's size
         return cls(grid=tuple(d.pop("grid")), unet=UNetConfig(**unet), edm=EDMConfig(**d.pop("edm")), **d)
 
 
@@ -140,12 +152,18 @@ class PlannerNet(nn.Module):
             self.grounding = Grounding(cc, config.text_dim)
             self._register_load_state_dict_pre_hook(_legacy_grounding_keys)
         cc += planes + int(config.goal_head)
+        if config.route == "input":  # distances from the grid and the goal map, one more input plane
+            self.route = RouteStage(cc)
+            cc += 1
         if config.layout == "time":
             cin, cout = c + cc + int(example), c
         else:
             cin, cout = t * c + cc + (e * c if example else 0), t * c
         self.unet = UNet3D(in_channels=cin, out_channels=cout, config=config.unet, temporal=config.layout == "time")
         self.goal_logits: torch.Tensor | None = None  # (B, X, Y) of the last forward, for the auxiliary loss
+        self.route_pred: torch.Tensor | None = None  # (B, X, Y) of the last forward, for the route loss
+        if config.route == "head":
+            self.route = nn.Conv2d(self.unet.out.in_channels, 1, 3, padding=1)
         self.noise_mlp = nn.Sequential(nn.Linear(emb, emb), nn.SiLU(), nn.Linear(emb, emb))
         self.text = nn.Linear(config.text_dim, emb)
         if planes:
@@ -166,6 +184,9 @@ class PlannerNet(nn.Module):
         if self.config.goal_head:
             self.goal_logits = self.grounding(x0, text)
             x0 = torch.cat([x0, heat_plane(self.goal_logits)], dim=1)
+        if self.config.route == "input":
+            self.route_pred = self.route(x0)
+            x0 = torch.cat([x0, self.route_pred[:, None]], dim=1)
         emb = self.noise_mlp(noise_embedding(c_noise, self.config.unet.emb_dim)) + self.text(text)
         if self.config.conditioning in ("agent-id", "action-space"):
             emb = emb + self.agent(agent)
@@ -176,6 +197,8 @@ class PlannerNet(nn.Module):
             if self.config.conditioning == "example":
                 parts.append(example.flatten(1, 2))
             out = self.unet(torch.cat(parts, dim=1)[:, :, None], emb)[:, :, 0]
+            if self.config.route == "head":
+                self.route_pred = self.route(self.unet.last_features[:, :, 0])[:, 0]
             return out.reshape(b, c, horizon, *out.shape[-2:])
         h = torch.cat([x_in, x0[:, :, None].expand(-1, -1, horizon, -1, -1)], dim=1)
         if self.config.conditioning == "example":

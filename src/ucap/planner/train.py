@@ -22,6 +22,7 @@ and only rank 0 writes checkpoints and logs.
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -34,6 +35,7 @@ from ucap.data.windows import WindowLoader
 from ucap.augment import AUGMENT_HELP, AUGMENTATIONS, TaskPermutation
 from ucap.errors import UcapError
 from ucap.grounding import grounding_loss
+from ucap.planner.route import ROUTES, descent_accuracy, route_loss, route_targets
 from ucap.options import option
 from ucap.text import ENCODER_HELP, MissionTable
 from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
@@ -75,6 +77,12 @@ class TrainConfig(LoopConfig):
     goal_loss: float = option(0.1, "weight of the grounding stage: a map of the instruction's object that feeds "
                                    "the U-Net, trained to point at the cell each episode ends facing (0 = off, the "
                                    "reference)", minimum=0)
+    route: str = option("none", "route learning (ucap.planner.route), for the maze: input = a small route stage predicts "
+                                "every cell's distance in moves to the instruction's object and feeds it to the "
+                                "U-Net; head = the U-Net predicts it beside the plan; none = off. The distances "
+                                "are learned from the layout; with --warm-start or finetuning from a planner "
+                                "without one, the stage is added", choices=ROUTES)
+    route_loss: float = option(1.0, "weight of the route loss (with --route)", minimum=0)
     augment: str = option("none", AUGMENT_HELP, choices=AUGMENTATIONS)
     film: bool = option(True, "condition the U-Net by FiLM, scale and shift, or (--no-film) an added bias (the "
                               "reference)")
@@ -112,12 +120,14 @@ def apply_preset(config: TrainConfig, explicit: set[str]) -> TrainConfig:
 # --- the training loop --------------------------------------------------------------------
 
 def validation_loss(denoiser, ds: Dataset, conditioner: Conditioner, config: TrainConfig,
-                    device: torch.device, amp: torch.dtype | None, episodes: np.ndarray | None = None) -> float:
-    """Mean EDM loss of the EMA weights on fixed windows with fixed noise (comparable across steps)."""
+                    device: torch.device, amp: torch.dtype | None, episodes: np.ndarray | None = None,
+                    goals: torch.Tensor | None = None) -> dict:
+    """Mean EDM loss of the EMA weights on fixed windows with fixed noise (comparable across steps); with
+    ``goals`` (a planner with a route stage) also how often its route map points the right way."""
     loss_fn = build_loss(conditioner.config)
     loader = WindowLoader(ds, batch_size=min(config.batch_size, len(episodes) if episodes is not None else
                                              ds.num_episodes), window=4, seed=12345, episodes=episodes)
-    losses = []
+    losses, accuracies = [], []
     with torch.no_grad():
         for k, batch in enumerate(loader):
             if k >= config.val_batches:
@@ -128,7 +138,14 @@ def validation_loss(denoiser, ds: Dataset, conditioner: Conditioner, config: Tra
             with torch.autocast(device.type, dtype=amp, enabled=amp is not None):
                 loss = loss_fn(denoiser, target, generator=gen, **conditioner(batch, ds.missions, rng, device))
             losses.append(float(loss.mean()))
-    return float(np.mean(losses)) if losses else float("nan")
+            if goals is not None:
+                goal = goals[torch.as_tensor(batch["episode"], dtype=torch.long)].numpy()
+                accuracies.append(descent_accuracy(getattr(denoiser, "module", denoiser).net.route_pred,
+                                                   route_targets(batch["frames"][:, 0], goal)))
+    out = {"val_loss": float(np.mean(losses)) if losses else float("nan")}
+    if accuracies:
+        out["val_route_accuracy"] = float(np.nanmean(accuracies))
+    return out
 
 
 def train_planner(config: TrainConfig, resume: bool = False, progress: bool = True,
@@ -159,10 +176,14 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
         planner_config = PlannerConfig(grid=tuple(data.grid), conditioning=config.conditioning,
                                        text_dim=texts.dim, unet=net_config, codec=config.codec, layout=config.layout,
                                        text=config.text, goal_head=config.goal_loss > 0,
-                                       action_encoding=config.action_encoding,
+                                       action_encoding=config.action_encoding, route=config.route,
                                        edm=EDMConfig(P_mean=config.noise_mean, P_std=config.noise_std))
     if config.goal_loss > 0 and not planner_config.goal_head:
         raise UcapError("--goal-loss: the planner being continued has no grounding stage; use --goal-loss 0")
+    if config.route != "none" and config.route != planner_config.route:  # (a resumed run keeps its --route)
+        if planner_config.route != "none":
+            raise UcapError(f"--route {config.route}: the planner being continued has --route {planner_config.route}")
+        planner_config = replace(planner_config, route=config.route)  # a new route stage on the --from weights
     examples = {}
     if planner_config.conditioning == "example":
         if not config.examples:
@@ -173,8 +194,9 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     if len(episodes) < config.batch_size:
         raise UcapError(f"the dataset has fewer episodes ({len(episodes)}) than one batch ({config.batch_size})")
     loss_fn = build_loss(planner_config)
-    goals = torch.from_numpy(data.final_front_cells()) if config.goal_loss > 0 else None
-    if goals is not None and not planner_config.goal_head:
+    routed = planner_config.route != "none"
+    goals = torch.from_numpy(data.final_front_cells()) if config.goal_loss > 0 or routed else None
+    if config.goal_loss > 0 and not planner_config.goal_head:
         raise UcapError("--goal-loss needs a planner with a goal head (this run was started without one)")
 
     def loss(model, batch, rng, gen):
@@ -186,23 +208,32 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
             cond = conditioner(batch, data.missions, rng, gen.device)
         target = conditioner.target(batch, gen.device)
         value = loss_fn(model, target, generator=gen, **cond).mean()
-        if goals is not None:  # the network's goal map after the same forward pass
-            logits = getattr(model, "module", model).net.goal_logits
+        net = getattr(model, "module", model).net
+        if goals is not None:
             goal = goals[torch.as_tensor(batch["episode"], dtype=torch.long)]
-            value = value + config.goal_loss * grounding_loss(logits, goal)
+        if config.goal_loss > 0:  # the network's goal map after the same forward pass
+            value = value + config.goal_loss * grounding_loss(net.goal_logits, goal)
+        if routed:  # its distances to the same goal, from the current grid's layout
+            value = value + config.route_loss * route_loss(net.route_pred, route_targets(batch["frames"][:, 0],
+                                                                                        goal.numpy()))
         return value
 
     def batches(start_step):
         return resumable_batches(lambda epoch: training.loader(config.batch_size, [config.seed, rank, epoch],
                                                                window=4), start_step)
 
+    val_goals = functools.cache(lambda: torch.from_numpy(val.final_front_cells()))
+
     def validate(ema, amp):
-        return {"val_loss": validation_loss(ema, val, conditioner, config, ema_device(ema), amp, val_episodes)}
+        return validation_loss(ema, val, conditioner, config, ema_device(ema), amp, val_episodes,
+                               val_goals() if routed else None)
 
     torch.manual_seed(config.seed)
     model = build_denoiser(planner_config)
     if init is not None and state is None:
-        load_weights(model, init["ema"], "--from", "planner config")
+        added = planner_config.route != saved_planner_config(init).route
+        load_weights(model, with_route_plane(init["ema"], model) if added else init["ema"], "--from",
+                     "planner config", strict=not added)
     run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=model, loss=loss, batches=batches,
               validate=validate, desc="train planner", meta={
                   **training.meta, "planner": planner_config.to_dict(),
@@ -210,6 +241,18 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
                   "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(texts.vectors),
                   "encoder": config.encoder})
     return fit(run, config, state=state, progress=progress, stop_at=stop_at)
+
+
+def with_route_plane(weights: dict, model: torch.nn.Module) -> dict:
+    """Weights of a planner without a route stage for one with it: the U-Net's first convolution gets a zero
+    weight for the new input plane (the last one), so the plans start as the source planner's."""
+    key = "net.unet.inp.weight"
+    wanted = model.state_dict()[key].shape
+    if key not in weights or weights[key].shape == wanted:
+        return weights
+    grown = torch.zeros(wanted, dtype=weights[key].dtype)
+    grown[:, :weights[key].shape[1]] = weights[key]
+    return {**weights, key: grown}
 
 
 def warm_start(path: str | Path, grid: tuple[int, int]) -> dict:
@@ -220,6 +263,7 @@ def warm_start(path: str | Path, grid: tuple[int, int]) -> dict:
     path = Path(resolve(path, "planner"))
     init = load_checkpoint(path / "best.pt" if path.is_dir() else path, CHECKPOINT_FORMAT)
     planner_config = json.loads(init["planner_config"])
+    planner_config.setdefault("field_scale", float(planner_config["grid"][0]))  # its own grid's, if saved before
     planner_config["grid"] = list(grid)
     return {**init, "planner_config": json.dumps(planner_config)}
 

@@ -190,8 +190,9 @@ class UNet3D(nn.Module):
                 h = block(h, emb)
             h = attn(h)
             h = up(h)
-        h = self.out(F.silu(self.out_norm(h)))
-        return h[..., :size[0], :size[1]]
+        h = F.silu(self.out_norm(h))
+        self.last_features = h[..., :size[0], :size[1]]  # read by heads beside the output (the route head)
+        return self.out(h)[..., :size[0], :size[1]]
 
 
 def noise_embedding(c_noise: torch.Tensor, dim: int) -> torch.Tensor:
