@@ -118,3 +118,12 @@ def test_planners_saved_with_the_grid_scaled_field_refuse_to_load_in_the_maze():
     eight = PlannerConfig(grid=(8, 8), unet=PLANNER_PRESETS["tiny"].unet, codec="field").to_dict()
     del eight["field_scale"]  # on 8x8 the two scales are the same: old runs load unchanged
     assert PlannerConfig.from_dict(eight).field_scale == 8.0
+
+
+@pytest.mark.parametrize("grid", [(8, 8), (19, 19)])
+def test_the_planners_goal_map_peaks_at_the_same_value_on_every_grid(grid):
+    from ucap.grounding import PLANNER_HEAT_PEAK, heat_plane
+    sure = torch.full((1, *grid), -1e9)
+    sure[0, 2, 3] = 0.0
+    assert heat_plane(sure, PLANNER_HEAT_PEAK)[0, 0, 2, 3].item() == pytest.approx(16.0)
+    assert heat_plane(sure)[0, 0, 2, 3].item() == pytest.approx(grid[0] * grid[1] / 4)  # the IL policies' scale

@@ -51,11 +51,17 @@ class CellGrounding(nn.Module):
         return torch.einsum("bxyw,bw->bxy", cells, self.text(text))
 
 
-def heat_plane(logits: torch.Tensor) -> torch.Tensor:
-    """The goal map as an input plane ``(B, 1, X, Y)``: the softmax over cells, scaled to about 1
-    on a 4-object grid."""
+def heat_plane(logits: torch.Tensor, peak: float | None = None) -> torch.Tensor:
+    """The goal map as an input plane ``(B, 1, X, Y)``: the softmax over cells times ``peak``, its value
+    where the map is sure of one cell. ``None``: the grid's cells / 4 (about 1 per cell on a 4-object grid;
+    the IL policies'). The planner passes :data:`PLANNER_HEAT_PEAK` on every grid."""
     heat = logits.flatten(1).softmax(1).view_as(logits)
-    return heat[:, None] * heat.shape[-1] * heat.shape[-2] / 4
+    return heat[:, None] * (peak if peak is not None else heat.shape[-1] * heat.shape[-2] / 4)
+
+
+#: The planner's goal-map peak: its 8x8 value (64 / 4). Scaled by the grid, a sure map peaked at 90 in the
+#: 19x19 maze, 5.6x what 8x8 weights warm-started there had learned to read.
+PLANNER_HEAT_PEAK = 16.0
 
 
 def grounding_loss(logits: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:

@@ -27,7 +27,7 @@ from torch import nn
 
 from ucap.embodiments import NUM_PRIMITIVES, get_embodiment, primitive_features
 from ucap.errors import UcapError
-from ucap.grounding import Grounding, heat_plane
+from ucap.grounding import PLANNER_HEAT_PEAK, Grounding, heat_plane
 from ucap.planner.route import ROUTES, RouteStage
 from ucap.planner.codec import FIELD_SCALE, get_codec
 from ucap.planner.edm import EDMConfig, EDMLoss, EDMPrecond
@@ -97,7 +97,9 @@ class PlannerConfig:
     # softmax enters the U-Net as an input plane (trained by TrainConfig.goal_loss)
     action_encoding: str = "mask"  # how action-space conditioning reads the legal set: see ACTION_ENCODINGS
     route: str = "none"  # how the planner learns each cell's distance to the goal: see ROUTES (ucap.planner.route)
-    field_scale: float = FIELD_SCALE  # cells per unit of the field codec (runs before it existed: the grid size)
+    # Cells per unit of the field codec. Runs from before it existed had the grid's size here, and a goal map
+    # scaled by the grid (ucap.grounding.PLANNER_HEAT_PEAK): on 8x8 both are the same, elsewhere they refuse.
+    field_scale: float = FIELD_SCALE
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
@@ -114,9 +116,9 @@ class PlannerConfig:
         if self.route != "none" and (self.layout != "stacked" or not self.goal_head):
             raise UcapError("--route needs --layout stacked and the grounding stage (--goal-loss above 0)")
         get_codec(self.codec)
-        if self.codec == "field" and self.field_scale != FIELD_SCALE:
-            raise UcapError(f"this planner was trained when the field codec measured offsets in units of the grid "
-                            f"({self.field_scale:g} cells, not {FIELD_SCALE:g}); its plans on a {self.grid[0]}x"
+        if (self.codec == "field" or self.goal_head) and self.field_scale != FIELD_SCALE:
+            raise UcapError(f"this planner was trained when the field codec and the goal map were scaled by the "
+                            f"grid ({self.field_scale:g} cells, not {FIELD_SCALE:g}); its plans on a {self.grid[0]}x"
                             f"{self.grid[1]} grid would be wrong: train it again")
 
     def to_dict(self) -> dict:
@@ -183,7 +185,7 @@ class PlannerNet(nn.Module):
             x0 = torch.cat([x0, self.text_planes(text)[:, :, None, None].expand(-1, -1, *x0.shape[-2:])], dim=1)
         if self.config.goal_head:
             self.goal_logits = self.grounding(x0, text)
-            x0 = torch.cat([x0, heat_plane(self.goal_logits)], dim=1)
+            x0 = torch.cat([x0, heat_plane(self.goal_logits, PLANNER_HEAT_PEAK)], dim=1)
         if self.config.route == "input":
             self.route_pred = self.route(x0)
             x0 = torch.cat([x0, self.route_pred[:, None]], dim=1)
