@@ -77,9 +77,9 @@ class TrainConfig(LoopConfig):
     goal_loss: float = option(0.1, "weight of the grounding stage: a map of the instruction's object that feeds "
                                    "the U-Net, trained to point at the cell each episode ends facing (0 = off, the "
                                    "reference)", minimum=0)
-    route: str = option("none", "route learning (ucap.planner.route), for the maze: input = a small route stage predicts "
-                                "every cell's distance in moves to the instruction's object and feeds it to the "
-                                "U-Net; head = the U-Net predicts it beside the plan; none = off. The distances "
+    route: str = option("none", "route learning (ucap.planner.route), for the maze: input = a small route stage "
+                                "predicts every cell's distance in moves to the instruction's object and feeds it "
+                                "to the U-Net; head = the U-Net predicts it beside the plan; none = off. The distances "
                                 "are learned from the layout; with --warm-start or finetuning from a planner "
                                 "without one, the stage is added", choices=ROUTES)
     route_loss: float = option(1.0, "weight of the route loss (with --route)", minimum=0)
