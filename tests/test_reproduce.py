@@ -7,8 +7,10 @@ import sys
 from dataclasses import replace
 
 import pytest
+import torch
 
 from ucap.embodiments import get_embodiment
+from ucap.errors import UcapError
 from ucap.experiments.executor import LocalExecutor, run_pipeline
 from ucap.experiments.graph import Builder
 from ucap.experiments.presets import get_preset
@@ -474,3 +476,37 @@ def test_ray_refuses_cuda_on_a_cluster_without_gpus(monkeypatch, tmp_path):
     builder = Builder("goto-distractor", get_preset("demo"), device="cuda")
     with pytest.raises(UcapError, match="has no GPU"):
         RayExecutor("auto").submit(builder.ivd("wsad"), tmp_path)
+
+
+def test_a_level_of_a_preset_runs_with_its_own_planner_warm_started_from_another_level(tmp_path):
+    """A preset's per-level changes (the maze: route learning, planners warm-started from the 8x8 ones): the
+    maze planner reads the 8x8 planner of the same recipe, itself a stage on the 8x8 level's data."""
+    maze = {"warm_start": "goto-distractor", "episodes": 2, "planner": {"route": "input", "steps": 4}}
+    preset = replace(get_preset("demo").with_overrides(**TINY), levels={"goto-distractor-large": maze})
+    assert preset.for_level("goto-distractor") == replace(preset, levels={})  # other levels are unchanged
+    builder = Builder("goto-distractor-large", preset.for_level("goto-distractor-large"))
+    assert builder.preset.episodes == 2 and builder.preset.planner["batch_size"] == 8  # merged into the preset's
+    planner = builder.planner(0, conditioning="agent-id")
+    source = planner.inputs["warm_start"]
+    assert (source.config["level"], source.config["train"]["conditioning"]) == ("goto-distractor", "agent-id")
+    assert "route" not in source.config["train"] and source.config["train"]["steps"] == 6
+    assert source.inputs["data"].config["level"] == "goto-distractor"
+    assert builder.planner(1).inputs["warm_start"].config["train"]["seed"] == 1
+    run_pipeline([planner], tmp_path, LocalExecutor(1), report=lambda _: None)
+    saved = torch.load(planner.path(tmp_path) / "best.pt", weights_only=False)
+    train = json.loads(saved["train_config"])
+    assert train["warm_start"] == str(source.path(tmp_path)) and train["route"] == "input"
+    assert json.loads(saved["planner_config"])["grid"] == [19, 19]
+    with pytest.raises(UcapError, match="its own level"):
+        replace(preset, levels={"goto": {"warm_start": "goto"}}).for_level("goto")
+
+
+def test_the_quick_maze_warm_starts_from_the_8x8_table1_planners():
+    """The maze's planners start from the very stages the 8x8 pipelines train (shared in one --out)."""
+    quick = get_preset("quick")
+    maze, eight = (Builder(level, quick.for_level(level)) for level in ("goto-distractor-large", "goto-distractor"))
+    for conditioning in ("action-space", "agent-id"):
+        assert maze.planner(1, conditioning=conditioning).inputs["warm_start"].key == eight.planner(
+            1, conditioning=conditioning).key
+    assert maze.planner(0).config["train"]["route"] == "input" and "warm_start" not in eight.planner(0).inputs
+    assert (maze.il(0, "union").config["train"]["steps"], maze.preset.episodes) == (8000, 128)

@@ -8,6 +8,7 @@ datasets, IVDs and planners.
 from __future__ import annotations
 
 from dataclasses import replace
+from functools import cached_property
 
 from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, get_embodiment, parse_agents
 from ucap.errors import UcapError
@@ -51,10 +52,21 @@ class Builder:
 
     def planner(self, seed: int, dataset: str = "pooled-train", val: str = "pooled-val",
                 conditioning: str = "action-space") -> Stage:
+        """A planner; where the preset warm-starts this level's planners from another level's, that
+        level's planner of the same dataset, conditioning and seed is one of its inputs."""
         train = self._train({**self.preset.planner, "conditioning": conditioning}, seed)
+        inputs = {"data": self.data}
+        if self.preset.warm_start:
+            inputs["warm_start"] = self.warm_start_source.planner(seed, dataset, val, conditioning)
         return Stage("planner", {"level": self.level, "dataset": dataset, "val": val, "train": train,
                                  "device": self.device},
-                     {"data": self.data}, label=f"planner {conditioning} on {dataset} (seed {seed})")
+                     inputs, label=f"planner {conditioning} on {dataset} (seed {seed})")
+
+    @cached_property
+    def warm_start_source(self) -> "Builder":
+        """The builder of the level this level's planners warm-start from (the same agents and device)."""
+        return Builder(self.preset.warm_start, self.preset.warm_start_preset, self.device, self.train_agents,
+                       self.heldout_agents)
 
     def il(self, seed: int, variant: str, dataset: str = "pooled-train", val: str = "pooled-val",
            agent: str | None = None, **settings) -> Stage:

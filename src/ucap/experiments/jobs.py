@@ -58,6 +58,8 @@ def _planner_config(config: dict, inputs: dict, out: Path):
 
     level, train = config["level"], config["train"]
     extra = {"examples": _dataset(inputs, level, "examples")} if train.get("conditioning") == "example" else {}
+    if "warm_start" in inputs:  # another level's planner (the preset's warm_start)
+        extra["warm_start"] = str(inputs["warm_start"])
     cfg = TrainConfig(data=_dataset(inputs, level, config["dataset"]), val_data=_dataset(inputs, level, config["val"]),
                       out=str(out), **train, **extra, device=_device(config))
     return apply_preset(cfg, set(train) | {"device"})

@@ -39,6 +39,22 @@ class ReproducePreset:
     finetune_steps: int | None = None
     finetune_samples: int | None = None
     extra: dict = field(default_factory=dict)
+    # Per-level changes (``level -> {field: value}``, dict fields merged): what was measured best on that
+    # level's validation layouts. ``warm_start`` names a level whose planner of the same recipe each of this
+    # level's planners starts from (a stage of its own, on that level's data).
+    levels: dict = field(default_factory=dict)
+    warm_start: str | None = None
+    warm_start_preset: "ReproducePreset | None" = None  # that level's preset (set by :meth:`for_level`)
+
+    def for_level(self, level: str) -> "ReproducePreset":
+        """This preset as it runs on ``level``: the level's changes merged in."""
+        changes = self.levels.get(level, {})
+        merged = {name: {**getattr(self, name), **value} if isinstance(getattr(self, name), dict) else value
+                  for name, value in changes.items()}
+        source = merged.get("warm_start")
+        if source == level:
+            raise UcapError(f"the {level} preset warm-starts its planners from its own level")
+        return replace(self, **merged, levels={}, warm_start_preset=self.for_level(source) if source else None)
 
     def finetune_steps_for(self, batch_size: int) -> int:
         """Finetuning steps of a model trained with batches of ``batch_size``: the fixed steps, else the
@@ -54,6 +70,14 @@ class ReproducePreset:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
+#: The maze in the quick preset (README "The maze"): planners start from the 8x8 planners of the same recipe
+#: and learn routes (``--route input``), 4,000 steps (62 minutes on 2 cores at 1.8 CPU-seconds each).
+#: IL, which has not learned to act in the maze by 2,000 steps, may train 4x longer: a CPU budget close to the
+#: planner's. 102-step test episodes cost several times the 8x8 ones, so there are fewer of them.
+MAZE_QUICK = {"warm_start": "goto-distractor", "episodes": 128, "curve_episodes": 32,
+              "planner": {"route": "input", "steps": 4000, "snapshot_steps": (1000, 2000, 4000)},
+              "il": {"steps": 8000, "snapshot_steps": (1000, 2000, 4000, 8000)}}
+
 PRESETS = {
     "demo": ReproducePreset(
         data="demo", seeds=1, episodes=64, finetune_samples=19_200,
@@ -66,7 +90,8 @@ PRESETS = {
     "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_samples=256_000,
                              planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
                              il={"snapshot_steps": (250, 500, 1000, 2000)},
-                             fewshot_grid=(10, 30, 100, 300, 1000)),  # 5,000 (all of <agent>-train): Table 1
+                             fewshot_grid=(10, 30, 100, 300, 1000),  # 5,000 (all of <agent>-train): Table 1
+                             levels={"goto-distractor-large": MAZE_QUICK}),
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000,
         inference=INFERENCE_PRESETS["reference"],

@@ -58,7 +58,7 @@ from ucap.experiments.jobs import RECIPES, code_of
 #: Settings that do not change a stage's result: never part of a key.
 RUNTIME = frozenset({"device", "log_every", "workers"})
 #: Recipe fields that hold paths (written with forward slashes, whatever the OS).
-PATHS = frozenset({"data", "val_data", "out", "examples"})
+PATHS = frozenset({"data", "val_data", "out", "examples", "warm_start"})
 PACKAGE = Path(ucap.__file__).parent
 
 

@@ -33,7 +33,7 @@ def stages(level: str, preset: str = "quick") -> dict:
     from ucap.experiments.graph import Builder
     from ucap.experiments.presets import get_preset
 
-    builder = Builder(level, get_preset(preset))
+    builder = Builder(level, get_preset(preset).for_level(level))
     return {"planner/best.pt": builder.planner(0), "policy/best.pt": builder.il(0, "union"),
             **{f"ivd/{agent}/best.pt": builder.ivd(agent) for agent in builder.train_agents + builder.heldout_agents}}
 
