@@ -56,7 +56,8 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
     if unknown or not whats:
         raise UcapError(f"unknown pipeline {', '.join(unknown) or '(none)'}; choose from {', '.join(PIPELINES)}")
     level = get_level(level).name
-    scale = get_preset(preset).for_level(level).with_overrides(**{**(overrides or {}), **({"episodes": episodes} if episodes else {})})
+    changes = {**(overrides or {}), **({"episodes": episodes} if episodes else {})}
+    scale = get_preset(preset).for_level(level).with_overrides(**changes)
     check_preset(scale)
     if not ray:  # local stages run on this machine's devices: a missing GPU fails before any stage
         from ucap.training import resolve_device
