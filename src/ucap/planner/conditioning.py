@@ -15,6 +15,7 @@ import torch
 from ucap.data.examples import pad_front
 from ucap.data.store import open_dataset
 from ucap.errors import UcapError
+from ucap.planner import window
 from ucap.planner.model import PlannerConfig, agent_condition, get_codec
 from ucap.text import MissionTable
 
@@ -39,6 +40,10 @@ class Conditioner:
         codec = get_codec(self.config.codec)
         cond = {"x0": codec.encode_context(current).to(device),
                 "text": torch.from_numpy(self.text.lookup(missions)).to(device)}
+        if self.config.window:  # the window around the agent, and the whole grid for the grounding and route stages
+            origin = window.origins(current, self.config.window)
+            cond.update(x0=codec.encode_context(window.crop(current, origin, self.config.window)).to(device),
+                        scene=cond["x0"], origin=torch.from_numpy(origin).to(device))
         agent = agent_condition(self.config, agents)
         if agent is not None:
             cond["agent"] = agent.to(device)
@@ -48,8 +53,11 @@ class Conditioner:
         return cond
 
     def target(self, batch: dict, device: torch.device) -> torch.Tensor:
-        """The frames to generate, encoded: ``(B, C, T, X, Y)``."""
-        return get_codec(self.config.codec).encode_target(batch["frames"][:, 1:]).to(device)
+        """The frames to generate, encoded: ``(B, C, T, X, Y)`` (or ``(B, C, T, W, W)``, the windows)."""
+        frames = np.asarray(batch["frames"])[:, 1:]
+        if self.config.window:
+            frames = window.crop(frames, window.origins(batch["frames"][:, 0], self.config.window), self.config.window)
+        return get_codec(self.config.codec).encode_target(frames).to(device)
 
     def example_frames(self, agents, rng: np.random.Generator | None) -> np.ndarray:
         out = []

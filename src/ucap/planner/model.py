@@ -32,6 +32,7 @@ from ucap.planner.route import ROUTES, RouteStage
 from ucap.planner.codec import FIELD_SCALE, get_codec
 from ucap.planner.edm import EDMConfig, EDMLoss, EDMPrecond
 from ucap.planner.unet import UNet3D, UNetConfig, noise_embedding
+from ucap.planner.window import crop_maps
 
 CONDITIONINGS = ("none", "agent-id", "action-space", "example")
 #: How frames meet the network: ``time`` keeps frames on a time axis (3D U-Net, the reference);
@@ -100,6 +101,8 @@ class PlannerConfig:
     # Cells per unit of the field codec. Runs from before it existed had the grid's size here, and a goal map
     # scaled by the grid (ucap.grounding.PLANNER_HEAT_PEAK): on 8x8 both are the same, elsewhere they refuse.
     field_scale: float = FIELD_SCALE
+    window: int = 0  # plan a window of this many cells a side around the agent (0 = the whole grid); see
+    # ucap.planner.window
 
     def __post_init__(self):
         if self.conditioning not in CONDITIONINGS:
@@ -115,6 +118,9 @@ class PlannerConfig:
             raise UcapError(f"unknown route {self.route!r}; choose from {', '.join(ROUTES)}")
         if self.route != "none" and (self.layout != "stacked" or not self.goal_head):
             raise UcapError("--route needs --layout stacked and the grounding stage (--goal-loss above 0)")
+        if self.window and (self.window < 3 or self.conditioning == "example" or self.codec == "raw"):
+            raise UcapError("--window needs at least 3 cells, the field or onehot codec, and no example "
+                            "conditioning (example frames are whole grids)")
         get_codec(self.codec)
         if (self.codec == "field" or self.goal_head) and self.field_scale != FIELD_SCALE:
             raise UcapError(f"this planner was trained when the field codec and the goal map were scaled by the "
@@ -179,16 +185,17 @@ class PlannerNet(nn.Module):
             self.agent = nn.Linear(NUM_PRIMITIVES, emb)
 
     def forward(self, x_in: torch.Tensor, c_noise: torch.Tensor, *, x0: torch.Tensor, text: torch.Tensor,
-                agent: torch.Tensor | None = None, example: torch.Tensor | None = None) -> torch.Tensor:
+                agent: torch.Tensor | None = None, example: torch.Tensor | None = None,
+                scene: torch.Tensor | None = None, origin: torch.Tensor | None = None) -> torch.Tensor:
+        """With a window, ``x0`` is the encoded window, ``scene`` the whole encoded grid (what the grounding
+        and route stages read) and ``origin (B, 2)`` the window's corner in it."""
         if self.config.text == "planes":
             text = self.text_norm(text)
-            x0 = torch.cat([x0, self.text_planes(text)[:, :, None, None].expand(-1, -1, *x0.shape[-2:])], dim=1)
-        if self.config.goal_head:
-            self.goal_logits = self.grounding(x0, text)
-            x0 = torch.cat([x0, heat_plane(self.goal_logits, PLANNER_HEAT_PEAK)], dim=1)
-        if self.config.route == "input":
-            self.route_pred = self.route(x0)
-            x0 = torch.cat([x0, self.route_pred[:, None]], dim=1)
+            planes = self.text_planes(text)[:, :, None, None]
+            x0 = torch.cat([x0, planes.expand(-1, -1, *x0.shape[-2:])], dim=1)
+            if scene is not None:
+                scene = torch.cat([scene, planes.expand(-1, -1, *scene.shape[-2:])], dim=1)
+        x0 = torch.cat([x0, self._maps(x0 if scene is None else scene, text, origin)], dim=1)
         emb = self.noise_mlp(noise_embedding(c_noise, self.config.unet.emb_dim)) + self.text(text)
         if self.config.conditioning in ("agent-id", "action-space"):
             emb = emb + self.agent(agent)
@@ -210,6 +217,26 @@ class PlannerNet(nn.Module):
             h = torch.cat([torch.cat([ex, flag[1]], dim=1), torch.cat([h, flag[0]], dim=1)], dim=2)
         out = self.unet(h, emb)
         return out[:, :, -horizon:]
+
+
+    def _maps(self, cells: torch.Tensor, text: torch.Tensor, origin: torch.Tensor | None) -> torch.Tensor:
+        """The grounding stage's goal map and the route stage's distances over the encoded grid ``cells``,
+        ``(B, 0..2, X, Y)``, cropped to the window at ``origin`` when there is one."""
+        maps, outside = [], []
+        if self.config.goal_head:
+            self.goal_logits = self.grounding(cells, text)
+            maps.append(heat_plane(self.goal_logits, PLANNER_HEAT_PEAK))
+            outside.append(torch.zeros_like(maps[-1][:, 0, 0, 0]))
+        if self.config.route == "input":
+            self.route_pred = self.route(torch.cat([cells, *maps], dim=1))
+            maps.append(self.route_pred[:, None])
+            outside.append(self.route_pred.flatten(1).amax(1))  # beyond the grid: as far as its farthest cell
+        if not maps:
+            return cells[:, :0]
+        maps = torch.cat(maps, dim=1)
+        if origin is None:
+            return maps
+        return crop_maps(maps, origin, self.config.window, torch.stack(outside, dim=1).detach())
 
 
 class PrimitiveSetEncoder(nn.Module):

@@ -17,6 +17,7 @@ from ucap.errors import UcapError
 from ucap.planner.checkpoint import load_checkpoint, saved_planner_config, saved_train_config
 from ucap.planner.conditioning import Conditioner, load_examples
 from ucap.planner.edm import sample
+from ucap.planner import window
 from ucap.planner.model import PlannerConfig, build_denoiser, get_codec
 from ucap.pretrained import resolve
 from ucap.text import MissionTable
@@ -60,9 +61,13 @@ class Planner:
             raise UcapError(f"this planner is for {self.config.grid} grids, got {frames.shape[1:3]}")
         cond = self.conditioner.inputs(frames, list(missions), list(agents), None, self.device)
         codec = get_codec(self.config.codec)
-        shape = (len(frames), codec.channels, self.config.horizon, *self.config.grid)
+        size = self.config.window
+        shape = (len(frames), codec.channels, self.config.horizon, *((size, size) if size else self.config.grid))
         generator = torch.Generator(device=self.device).manual_seed(seed)
         with torch.autocast(self.device.type, dtype=self.amp, enabled=self.amp is not None):
             x = sample(self.denoiser, shape, sampler=sampler, nfe=nfe, num_steps=num_steps, generator=generator,
                        config=self.config.edm, device=self.device, **cond)  # the noise levels it was trained with
-        return codec.decode(x.float().cpu(), frames)
+        if not size:
+            return codec.decode(x.float().cpu(), frames)
+        origin = window.origins(frames, size)  # decoded on the window (its layout), then pasted into the grid
+        return window.paste(codec.decode(x.float().cpu(), window.crop(frames, origin, size)), frames, origin)

@@ -83,6 +83,11 @@ class TrainConfig(LoopConfig):
                                 "are learned from the layout; with --warm-start or finetuning from a planner "
                                 "without one, the stage is added", choices=ROUTES)
     route_loss: float = option(1.0, "weight of the route loss (with --route)", minimum=0)
+    window: int = option(0, "plan only a square of this many cells a side around the agent, pasted back into the "
+                            "grid (0 = the whole grid); the grounding and route stages still read the whole grid. "
+                            "For the maze: a step costs about what an 8x8 step does (ucap.planner.window). With "
+                            "--warm-start or finetuning, a nonzero value replaces the source planner's",
+                         minimum=0)
     augment: str = option("none", AUGMENT_HELP, choices=AUGMENTATIONS)
     film: bool = option(True, "condition the U-Net by FiLM, scale and shift, or (--no-film) an added bias (the "
                               "reference)")
@@ -177,13 +182,15 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
                                        text_dim=texts.dim, unet=net_config, codec=config.codec, layout=config.layout,
                                        text=config.text, goal_head=config.goal_loss > 0,
                                        action_encoding=config.action_encoding, route=config.route,
-                                       edm=EDMConfig(P_mean=config.noise_mean, P_std=config.noise_std))
+                                       window=config.window, edm=EDMConfig(P_mean=config.noise_mean, P_std=config.noise_std))
     if config.goal_loss > 0 and not planner_config.goal_head:
         raise UcapError("--goal-loss: the planner being continued has no grounding stage; use --goal-loss 0")
     if config.route != "none" and config.route != planner_config.route:  # (a resumed run keeps its --route)
         if planner_config.route != "none":
             raise UcapError(f"--route {config.route}: the planner being continued has --route {planner_config.route}")
         planner_config = replace(planner_config, route=config.route)  # a new route stage on the --from weights
+    if state is None and config.window and config.window != planner_config.window:
+        planner_config = replace(planner_config, window=config.window)  # the U-Net is convolutional: any window
     examples = {}
     if planner_config.conditioning == "example":
         if not config.examples:
