@@ -481,7 +481,7 @@ def test_ray_refuses_cuda_on_a_cluster_without_gpus(monkeypatch, tmp_path):
 def test_a_level_of_a_preset_runs_with_its_own_planner_warm_started_from_another_level(tmp_path):
     """A preset's per-level changes (the maze: route learning, planners warm-started from the 8x8 ones): the
     maze planner reads the 8x8 planner of the same recipe, itself a stage on the 8x8 level's data."""
-    maze = {"warm_start": "goto-distractor", "episodes": 2, "planner": {"route": "input", "steps": 4}}
+    maze = {"warm_start": "goto-distractor", "episodes": 2, "planner": {"route": "input", "window": 9, "steps": 4}}
     preset = replace(get_preset("demo").with_overrides(**TINY), levels={"goto-distractor-large": maze})
     assert preset.for_level("goto-distractor") == replace(preset, levels={})  # other levels are unchanged
     builder = Builder("goto-distractor-large", preset.for_level("goto-distractor-large"))
@@ -496,7 +496,7 @@ def test_a_level_of_a_preset_runs_with_its_own_planner_warm_started_from_another
     saved = torch.load(planner.path(tmp_path) / "best.pt", weights_only=False)
     train = json.loads(saved["train_config"])
     assert train["warm_start"] == str(source.path(tmp_path)) and train["route"] == "input"
-    assert json.loads(saved["planner_config"])["grid"] == [19, 19]
+    assert json.loads(saved["planner_config"])["grid"] == [19, 19] and json.loads(saved["planner_config"])["window"] == 9
     with pytest.raises(UcapError, match="its own level"):
         replace(preset, levels={"goto": {"warm_start": "goto"}}).for_level("goto")
 
@@ -509,4 +509,5 @@ def test_the_quick_maze_warm_starts_from_the_8x8_table1_planners():
         assert maze.planner(1, conditioning=conditioning).inputs["warm_start"].key == eight.planner(
             1, conditioning=conditioning).key
     assert maze.planner(0).config["train"]["route"] == "input" and "warm_start" not in eight.planner(0).inputs
+    assert (maze.planner(0).config["train"]["window"], eight.planner(0).config["train"].get("window", 0)) == (9, 0)
     assert (maze.il(0, "union").config["train"]["steps"], maze.preset.episodes) == (8000, 128)

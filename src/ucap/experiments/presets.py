@@ -70,12 +70,13 @@ class ReproducePreset:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-#: The maze in the quick preset (README "The maze"): planners start from the 8x8 planners of the same recipe
-#: and learn routes (``--route input``), 4,000 steps (62 minutes on 2 cores at 1.8 CPU-seconds each).
+#: The maze in the quick preset (README "The maze"): planners start from the 8x8 planners of the same recipe,
+#: learn routes (``--route input``) and plan a 9x9 window around the agent (``--window 9``), 6,000 steps (the
+#: measured run made 6,302 steps in its first 60 minutes on 2 cores, at 0.9 to 1.4 CPU-seconds each).
 #: IL, which has not learned to act in the maze by 2,000 steps, may train 4x longer: a CPU budget close to the
 #: planner's. 102-step test episodes cost several times the 8x8 ones, so there are fewer of them.
 MAZE_QUICK = {"warm_start": "goto-distractor", "episodes": 128, "curve_episodes": 32,
-              "planner": {"route": "input", "steps": 4000, "snapshot_steps": (1000, 2000, 4000)},
+              "planner": {"route": "input", "window": 9, "steps": 6000, "snapshot_steps": (1000, 2000, 4000, 6000)},
               "il": {"steps": 8000, "snapshot_steps": (1000, 2000, 4000, 8000)}}
 
 PRESETS = {
