@@ -496,7 +496,8 @@ def test_a_level_of_a_preset_runs_with_its_own_planner_warm_started_from_another
     saved = torch.load(planner.path(tmp_path) / "best.pt", weights_only=False)
     train = json.loads(saved["train_config"])
     assert train["warm_start"] == str(source.path(tmp_path)) and train["route"] == "input"
-    assert json.loads(saved["planner_config"])["grid"] == [19, 19] and json.loads(saved["planner_config"])["window"] == 9
+    planner_config = json.loads(saved["planner_config"])
+    assert planner_config["grid"] == [19, 19] and planner_config["window"] == 9
     with pytest.raises(UcapError, match="its own level"):
         replace(preset, levels={"goto": {"warm_start": "goto"}}).for_level("goto")
 
