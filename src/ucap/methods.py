@@ -59,6 +59,9 @@ class InferenceConfig:
                        choices=SNAPS)
     execute: int | None = option(1, "planned actions run open loop before replanning (none: the whole plan, "
                                     "the reference)", minimum=1, maximum=HORIZON)
+    candidates: int = option(1, "plans sampled at each replanning; the one whose frames bring the agent nearest "
+                                "the instruction's object by the planner's own learned route map is executed "
+                                "(planners trained with --route input)", minimum=1)
     precision: str = option("auto", "planner network evaluations: auto = bf16 where the hardware is fast",
                             choices=PRECISIONS)
     examples: str | None = option(None, "example trajectories for an example-conditioned planner "
@@ -170,6 +173,20 @@ class PlanSource:
 
     horizon: int
     frames: Callable
+    candidates: int = 1  # plans per env that ``frames`` returns, env by env: ``(len(indices) * candidates, ...)``
+    distances: Callable | None = None  # ``() -> (len(indices) * candidates, X, Y)``: the last plans' route maps
+
+
+def nearest_candidate(candidates: np.ndarray, distances: np.ndarray) -> np.ndarray:
+    """Of each env's candidate plans ``(B, K, H, X, Y, 3)``, the one whose frames put the agent nearest the
+    object by a route map ``(B, X, Y)`` (mean over its frames; a frame without exactly one agent counts as
+    infinitely far; ties go to the earlier candidate) -> ``(B, H, X, Y, 3)``."""
+    def score(plan, distance):
+        cells = [plans.agent_cells(frame) for frame in plan]
+        return np.mean([distance[tuple(c[0])] if len(c) == 1 else np.inf for c in cells])
+
+    best = [int(np.argmin([score(plan, d) for plan in plans_k])) for plans_k, d in zip(candidates, distances)]
+    return candidates[np.arange(len(candidates)), best]
 
 
 def snap_plans(planned: np.ndarray, current: np.ndarray, snap: str, embodiment) -> np.ndarray:
@@ -223,7 +240,12 @@ class PlanningController:
 
     def _replan(self, envs, obs, need: list[int]) -> None:
         current = np.stack([obs[i]["image"] for i in need])
-        planned = snap_plans(self.source.frames(envs, obs, need), current, self.snap, self.embodiment)
+        k = self.source.candidates
+        planned = snap_plans(self.source.frames(envs, obs, need), np.repeat(current, k, 0), self.snap,
+                             self.embodiment)
+        if k > 1:
+            distances = self.source.distances()[::k]  # one map per env: it reads only the grid and instruction
+            planned = nearest_candidate(planned.reshape(len(need), k, *planned.shape[1:]), distances)
         chain = np.concatenate([current[:, None], planned], axis=1)  # x0, p1, ..., pH
         labels = [self.ivd.predict(chain[:, k], chain[:, k + 1]) for k in range(self.horizon)]
         for j, i in enumerate(need):
@@ -258,18 +280,23 @@ def oracle_frames(horizon: int = HORIZON) -> PlanSource:
 
 
 def planner_frames(planner, inference: InferenceConfig = InferenceConfig(), seed: int = 0) -> PlanSource:
-    """Plans from a trained diffusion planner (of its own horizon), batched over the envs that need one."""
+    """Plans from a trained diffusion planner (of its own horizon), batched over the envs that need one
+    (``inference.candidates`` of them per env, each from its own noise)."""
     calls = {"n": 0}
+    k = inference.candidates
+    if k > 1 and planner.config.route != "input":
+        raise UcapError(f"--candidates {k} chooses plans by the planner's learned route map: this planner has "
+                        "none (train one with --route input), so use --candidates 1")
 
     def frames(envs, obs, indices):
         calls["n"] += 1
-        current = np.stack([obs[i]["image"] for i in indices])
-        missions = [obs[i]["mission"] for i in indices]
-        agents = [envs[i].unwrapped.embodiment for i in indices]
+        current = np.repeat(np.stack([obs[i]["image"] for i in indices]), k, 0)
+        missions = [obs[i]["mission"] for i in indices for _ in range(k)]
+        agents = [envs[i].unwrapped.embodiment for i in indices for _ in range(k)]
         return planner.plan(current, missions, agents, sampler=inference.sampler, nfe=inference.nfe,
                             seed=seed + calls["n"])
 
-    return PlanSource(planner.config.horizon, frames)
+    return PlanSource(planner.config.horizon, frames, k, planner.distances if k > 1 else None)
 
 
 # --- the factory --------------------------------------------------------------------------------

@@ -71,3 +71,11 @@ class Planner:
             return codec.decode(x.float().cpu(), frames)
         origin = window.origins(frames, size)  # decoded on the window (its layout), then pasted into the grid
         return window.paste(codec.decode(x.float().cpu(), window.crop(frames, origin, size)), frames, origin)
+
+    def distances(self) -> np.ndarray:
+        """The route stage's map of the last :meth:`plan`, ``(B, X, Y)`` in moves to the instruction's object:
+        what the planner itself believes about how far each cell is (``--route input`` planners only)."""
+        if self.config.route != "input":
+            raise UcapError("this planner has no route stage (train it with --route input)")
+        from ucap.planner.route import ROUTE_SCALE
+        return self.denoiser.net.route_pred.float().cpu().numpy() * ROUTE_SCALE
