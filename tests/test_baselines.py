@@ -212,9 +212,12 @@ def test_finetuning_a_planner(data, tmp_path):
     from ucap.planner.train import TrainConfig, train_planner
 
     pooled = train_planner(TrainConfig(data=str(data["pooled"]), out=str(tmp_path / "p"), preset="tiny", steps=3,
-                                       batch_size=16, encoder="hash", precision="fp32", ckpt_every=3),
+                                       batch_size=16, encoder="hash", precision="fp32", ckpt_every=3,
+                                       snapshot_steps=(2, 3), snapshot_minutes=(30,)),
                            progress=False)
-    out = finetune("planner", pooled, data["paths"]["wsad"], "wsad", tmp_path / "pft", steps=3, progress=False)
+    out = finetune("planner", pooled, data["paths"]["wsad"], "wsad", tmp_path / "pft", steps=2, progress=False)
+    # only the source's snapshots this run reaches: none named for a step or minute it never saw
+    assert sorted(p.name for p in out.glob("snapshot-*.pt")) == ["snapshot-step2.pt"]
     a, b = load_planner(pooled / "best.pt"), load_planner(out / "best.pt")
     assert a["planner_config"] == b["planner_config"]
     assert any(not torch.equal(a["ema"][k], b["ema"][k]) for k in a["ema"])

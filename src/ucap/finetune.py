@@ -90,6 +90,10 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     keep = {f.name for f in fields(Config)} - {"data", "out", "steps", "val_data", "agent", "warmup", "device",
                                                "focus", "focus_fraction", "warm_start"}
     settings = {k: v for k, v in saved.items() if k in keep}
+    # The source's learning-curve snapshots, where this run reaches them (a snapshot named for a later step or
+    # minute than the run lasts would hold its final weights under a misleading name).
+    settings.update(snapshot_steps=tuple(k for k in settings.get("snapshot_steps", ()) if k <= steps),
+                    snapshot_minutes=())
     if replaying:
         settings.update(data=str(_replay_mix(dataset, replay_set, Path(out))), focus=emb.name,
                         focus_fraction=1 - replay_fraction)
