@@ -1,4 +1,5 @@
-"""Candidate plans: several plans per replanning, the one the planner's learned route map rates nearest runs."""
+"""Candidate plans: several plans per replanning; the one most of them agree on, or the one the planner's
+learned route map rates nearest, runs."""
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ from ucap.embodiments import get_embodiment
 from ucap.envs import make_env
 from ucap.errors import UcapError
 from ucap.grid import EMPTY
-from ucap.methods import InferenceConfig, PlanningController, nearest_candidate, planner_frames
+from ucap.methods import InferenceConfig, PlanningController, nearest_candidate, planner_frames, voted_candidate
 
 
 def _frame_after(frame, action):
@@ -78,7 +79,7 @@ def test_the_controller_runs_the_chosen_candidate():
             envs.append(env)
             obs.append(o)
     assert len(envs) == 2
-    inference = InferenceConfig(candidates=3, snap="none", execute=1)
+    inference = InferenceConfig(candidates=3, choose="route", snap="none", execute=1)
     proposer = _Proposer()
     controller = PlanningController("ucap", planner_frames(proposer, inference),
                                     {0: _TrueLabels(get_embodiment("standard"))}, inference)
@@ -92,8 +93,35 @@ def test_candidates_need_a_planner_with_a_route_map():
         class config:
             horizon, route = 1, "none"
 
-    planner_frames(Plain(), InferenceConfig())  # one plan needs no route map
+    planner_frames(Plain(), InferenceConfig(choose="route"))  # one plan needs no route map
+    planner_frames(Plain(), InferenceConfig(candidates=2))  # nor does a vote
     with pytest.raises(UcapError, match="route input"):
-        planner_frames(Plain(), InferenceConfig(candidates=2))
+        planner_frames(Plain(), InferenceConfig(candidates=2, choose="route"))
+    with pytest.raises(UcapError, match="choose"):
+        InferenceConfig(choose="best")
     with pytest.raises(UcapError, match="candidates"):
         InferenceConfig(candidates=0)
+
+
+def test_the_vote_runs_what_most_candidates_would_execute():
+    a, b, c = (np.full((2, 3, 3, 3), v, np.uint8) for v in (1, 2, 3))
+    b_then_a = np.stack([b[0], a[1]])  # b's first frame, a's second
+    candidates = np.stack([np.stack([a, b, b_then_a, c])])
+    assert np.array_equal(voted_candidate(candidates, executed=1)[0], b)         # b's first frame: 2 of 4
+    assert np.array_equal(voted_candidate(candidates, executed=2)[0], a)         # all differ: the first
+    assert np.array_equal(voted_candidate(np.stack([np.stack([c, a, a, c])]), executed=2)[0], c)  # a tie: the first
+
+
+def test_the_controller_votes_over_its_candidates():
+    env = make_env("goto-distractor", "standard")
+    obs = [env.reset(seed=0)[0]]
+    inference = InferenceConfig(candidates=3, snap="none", execute=1)
+
+    class TwoRights(_Proposer):  # candidates: left, right, right
+        def plan(self, frames, missions, agents, sampler, nfe, seed):
+            return np.stack([_frame_after(f, min(k % 3, 1))[None] for k, f in enumerate(frames)])
+
+    controller = PlanningController("ucap", planner_frames(TwoRights(), inference),
+                                    {0: _TrueLabels(get_embodiment("standard"))}, inference)
+    controller.begin([env], obs)
+    assert controller.act([env], obs, np.ones(1, dtype=bool)).tolist() == [1]

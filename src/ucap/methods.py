@@ -45,6 +45,10 @@ from ucap.plans import SNAPS
 from ucap.training import PRECISIONS, resolve_device
 
 
+#: How one of several candidate plans is chosen (:func:`voted_candidate`, :func:`nearest_candidate`).
+CHOICES = ("vote", "route")
+
+
 @dataclass(frozen=True)
 class InferenceConfig:
     """How a planning method turns a planner and IVDs into actions."""
@@ -59,9 +63,12 @@ class InferenceConfig:
                        choices=SNAPS)
     execute: int | None = option(1, "planned actions run open loop before replanning (none: the whole plan, "
                                     "the reference)", minimum=1, maximum=HORIZON)
-    candidates: int = option(1, "plans sampled at each replanning; the one whose frames bring the agent nearest "
-                                "the instruction's object by the planner's own learned route map is executed "
-                                "(planners trained with --route input)", minimum=1)
+    candidates: int = option(1, "plans sampled at each replanning, each from its own noise; --choose says "
+                                "which one runs", minimum=1)
+    choose: str = option("vote", "which of several candidate plans runs: vote = the executed frames most of them "
+                                 "agree on (the planner's own mode); route = the one whose frames bring the agent "
+                                 "nearest the instruction's object by the planner's learned route map (planners "
+                                 "trained with --route input)", choices=CHOICES)
     precision: str = option("auto", "planner network evaluations: auto = bf16 where the hardware is fast",
                             choices=PRECISIONS)
     examples: str | None = option(None, "example trajectories for an example-conditioned planner "
@@ -174,7 +181,17 @@ class PlanSource:
     horizon: int
     frames: Callable
     candidates: int = 1  # plans per env that ``frames`` returns, env by env: ``(len(indices) * candidates, ...)``
-    distances: Callable | None = None  # ``() -> (len(indices) * candidates, X, Y)``: the last plans' route maps
+    choose: Callable | None = None  # ``(B, candidates, H, X, Y, 3) snapped plans -> (B, H, X, Y, 3)``
+
+
+def voted_candidate(candidates: np.ndarray, executed: int) -> np.ndarray:
+    """Of each env's candidate plans ``(B, K, H, X, Y, 3)``, one whose first ``executed`` frames (what will run)
+    the most candidates share (ties go to the group that appears first) -> ``(B, H, X, Y, 3)``."""
+    best = []
+    for plans_k in candidates:
+        keys = [plan[:executed].tobytes() for plan in plans_k]
+        best.append(max(range(len(keys)), key=lambda j: (keys.count(keys[j]), -keys.index(keys[j]))))
+    return candidates[np.arange(len(candidates)), best]
 
 
 def nearest_candidate(candidates: np.ndarray, distances: np.ndarray) -> np.ndarray:
@@ -244,8 +261,7 @@ class PlanningController:
         planned = snap_plans(self.source.frames(envs, obs, need), np.repeat(current, k, 0), self.snap,
                              self.embodiment)
         if k > 1:
-            distances = self.source.distances()[::k]  # one map per env: it reads only the grid and instruction
-            planned = nearest_candidate(planned.reshape(len(need), k, *planned.shape[1:]), distances)
+            planned = self.source.choose(planned.reshape(len(need), k, *planned.shape[1:]))
         chain = np.concatenate([current[:, None], planned], axis=1)  # x0, p1, ..., pH
         labels = [self.ivd.predict(chain[:, k], chain[:, k + 1]) for k in range(self.horizon)]
         for j, i in enumerate(need):
@@ -284,9 +300,15 @@ def planner_frames(planner, inference: InferenceConfig = InferenceConfig(), seed
     (``inference.candidates`` of them per env, each from its own noise)."""
     calls = {"n": 0}
     k = inference.candidates
-    if k > 1 and planner.config.route != "input":
-        raise UcapError(f"--candidates {k} chooses plans by the planner's learned route map: this planner has "
-                        "none (train one with --route input), so use --candidates 1")
+    if k > 1 and inference.choose == "route" and planner.config.route != "input":
+        raise UcapError("--choose route reads the planner's learned route map: this planner has none (train one "
+                        "with --route input); use --choose vote")
+    executed = planner.config.horizon if inference.execute is None else inference.execute
+
+    def choose(candidates):
+        if inference.choose == "vote":
+            return voted_candidate(candidates, executed)
+        return nearest_candidate(candidates, planner.distances()[::k])  # one map per env: grid and instruction
 
     def frames(envs, obs, indices):
         calls["n"] += 1
@@ -296,7 +318,7 @@ def planner_frames(planner, inference: InferenceConfig = InferenceConfig(), seed
         return planner.plan(current, missions, agents, sampler=inference.sampler, nfe=inference.nfe,
                             seed=seed + calls["n"])
 
-    return PlanSource(planner.config.horizon, frames, k, planner.distances if k > 1 else None)
+    return PlanSource(planner.config.horizon, frames, k, choose)
 
 
 # --- the factory --------------------------------------------------------------------------------
