@@ -40,7 +40,7 @@ from ucap.data.seeds import split_seeds
 from ucap.embodiments import PRIMITIVES, get_embodiment
 from ucap.envs import get_level, make_env
 from ucap.expert import shortest_plan
-from ucap.methods import INFERENCE_PRESETS, InferenceConfig, build_method
+from ucap.methods import INFERENCE_PRESETS, InferenceConfig, build_method, get_inference
 from ucap.options import add_options, explicit
 
 OBJECT_TYPES = ("ball", "box", "key")
@@ -168,8 +168,9 @@ def main() -> None:
                                                    "step budget / 10, at least 4)")
     parser.add_argument("--json", help="also write every agent's report to this file")
     args = parser.parse_args()
+    inference = get_inference(args.inference, args.level).with_overrides(**explicit(args, InferenceConfig))
     method = build_method(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
-                          inference=INFERENCE_PRESETS[args.inference].with_overrides(**explicit(args, InferenceConfig)))
+                          inference=inference)
     reports = []
     for agent in args.agents.split(","):
         r = diagnose(args.level, agent, method.make, args.episodes, args.split, window=args.window)

@@ -136,6 +136,14 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     assert crab.id not in {get_embodiment(a).id for a in NEW_AGENTS}
 
 
+def test_each_level_plans_with_its_measured_best_inference():
+    quick, paper = get_preset("quick"), get_preset("paper")
+    assert quick.for_level("goto-distractor").inference == InferenceConfig()
+    assert quick.for_level("goto-distractor-large").inference == InferenceConfig(nfe=20)
+    assert get_preset("demo").for_level("goto-distractor-large").inference.nfe == 20
+    assert paper.for_level("goto-distractor-large").inference == INFERENCE_PRESETS["reference"]
+
+
 def test_paper_preset_plans_as_the_paper():
     builder = Builder("goto-distractor", get_preset("paper"))
     inference = InferenceConfig(**builder.evaluate(builder.planner(0), ["standard"]).config["inference"])

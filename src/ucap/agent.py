@@ -98,17 +98,19 @@ def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool 
     * ``expert=True``: the shortest-path expert; ``oracle_planner=True`` + ``ivd``: the expert's frames
       labelled by the IVDs. These two need ``act(obs, env)``.
 
-    ``inference`` (:class:`ucap.methods.InferenceConfig`, default: the measured best) says how UCAP plans.
+    ``inference`` (:class:`ucap.methods.InferenceConfig`, default: the measured best on the planner's level) says
+    how UCAP plans.
     """
-    from ucap.methods import InferenceConfig, PlanningController, build_method
+    from ucap.methods import PlanningController, build_method, get_inference
     from ucap.pretrained import is_pretrained
 
     emb = get_embodiment(embodiment)
     if planner is not None and ivd is None and is_pretrained(planner):
         ivd = planner
     level = _level_of(planner) if planner is not None else None
+    inference = inference or get_inference("efficient", level)
     method = build_method(level, planner=planner, ivd=ivd, policy=policy, expert=expert,
-                          oracle_planner=oracle_planner, inference=inference or InferenceConfig(), seed=seed)
+                          oracle_planner=oracle_planner, inference=inference, seed=seed)
     agent = Agent(method, emb, needs_env=expert or oracle_planner)
     if isinstance(agent.controller, PlanningController) and emb.id not in agent.controller.ivds:
         raise UcapError(f"no IVD for agent {emb.name!r} in {ivd}")

@@ -363,10 +363,11 @@ def cmd_train_il(args) -> None:
 
 
 def _inference(args):
-    """The inference config: ``--inference``'s preset, then every inference option the user set."""
+    """The inference config: ``--inference``'s preset (on ``--level``: efficient is the level's measured best),
+    then every inference option the user set."""
     from ucap.methods import InferenceConfig, get_inference
 
-    return get_inference(args.inference).with_overrides(**explicit(args, InferenceConfig))
+    return get_inference(args.inference, getattr(args, "level", None)).with_overrides(**explicit(args, InferenceConfig))
 
 
 def _check_out(path: str, suffix: str | None = None) -> None:

@@ -94,9 +94,18 @@ INFERENCE_PRESETS = {
 }
 
 
-def get_inference(name: str) -> InferenceConfig:
+#: What ``efficient`` changes on a level: the measured best on that level's validation layouts (README, "The
+#: maze: inference"). The maze's plans take 20 network evaluations, not 10.
+EFFICIENT_BY_LEVEL = {"goto-distractor-large": {"nfe": 20}}
+
+
+def get_inference(name: str, level: str | None = None) -> InferenceConfig:
+    """The inference preset ``name``; ``efficient`` on ``level`` is that level's measured best."""
     if name not in INFERENCE_PRESETS:
         raise UcapError(f"unknown inference preset {name!r}; known: {', '.join(INFERENCE_PRESETS)}")
+    if name == "efficient" and level is not None:
+        from ucap.envs import get_level
+        return INFERENCE_PRESETS[name].with_overrides(**EFFICIENT_BY_LEVEL.get(get_level(level).name, {}))
     return INFERENCE_PRESETS[name]
 
 

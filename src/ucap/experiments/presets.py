@@ -19,7 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from ucap.errors import UcapError
-from ucap.methods import INFERENCE_PRESETS, InferenceConfig
+from ucap.methods import INFERENCE_PRESETS, InferenceConfig, get_inference
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,9 @@ class ReproducePreset:
         source = merged.get("warm_start")
         if source == level:
             raise UcapError(f"the {level} preset warm-starts its planners from its own level")
+        inference = merged.get("inference", self.inference)
+        if inference == INFERENCE_PRESETS["efficient"]:  # the efficient protocol as measured best on this level
+            merged["inference"] = get_inference("efficient", level)
         return replace(self, **merged, levels={}, warm_start_preset=self.for_level(source) if source else None)
 
     def finetune_steps_for(self, batch_size: int) -> int:
