@@ -132,6 +132,39 @@ def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_pe
     assert plans.feasible(current, plans.project_feasible(two[None], current, emb)[0], emb)
 
 
+@pytest.mark.parametrize("agent", PAPER_AGENTS)
+def test_reach_snap_ends_where_the_plan_ends_by_the_agents_own_legal_moves(agent):
+    emb = get_embodiment(agent)
+    env = make_env("goto-distractor", agent)
+    obs, _ = env.reset(seed=11)
+    current = obs["image"]
+    truth = np.stack([env.step(a)[0]["image"] for a in expert_plan(env)[:3]])
+    reached = plans.reach_plan(truth, current, emb)
+    assert reached.shape == truth.shape and plans._pose(reached[-1]) == plans._pose(truth[-1])
+    chain = [current, *reached]
+    for before, after in zip(chain, chain[1:]):  # legal one action at a time (a short chain is padded)
+        assert plans.feasible(before, after, emb) or np.array_equal(before, after)
+    # A plan that stays put falls back to the one-step snapping, which never stands still.
+    still = np.stack([current] * 3)
+    np.testing.assert_array_equal(plans.reach_plan(still, current, emb), plans.project_feasible(still, current, emb))
+
+
+def test_reach_snap_gets_a_new_motion_where_a_forward_plan_goes():
+    """left_right has no forward move: a plan one cell ahead becomes turn right, step left."""
+    emb = get_embodiment("left_right")
+    env = make_env("goto-distractor", emb)
+    for seed in range(20):
+        obs, _ = env.reset(seed=seed)
+        current = obs["image"]
+        ahead = plans.step_frame(current, get_embodiment("standard").actions[2])  # the standard agent's forward
+        if plans._pose(ahead)[:2] != plans._pose(current)[:2]:
+            break
+    reached = plans.reach_plan(np.stack([ahead] * 3), current, emb)
+    x, y, heading = plans._pose(current)
+    assert plans._pose(reached[0]) == (x, y, (heading + 1) % 4)  # turn right,
+    assert plans._pose(reached[1])[:2] == plans._pose(ahead)[:2]  # step left: there after two actions
+
+
 def test_feasible_snap_and_execute_one_action_per_plan():
     calls = {"n": 0}
     oracle = oracle_frames()

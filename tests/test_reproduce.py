@@ -73,11 +73,11 @@ def test_table1_has_every_row_and_column(table1):
     tests = [r for r in reports if r["config"]["split"] == "test"]
     assert len({tuple(r["config"]["first_seeds"]) for r in tests}) == 1
     assert {r["config"]["split"] for r in reports} == {"test", "val"}  # learning curves on validation layouts
-    # UCAP plans as the demo preset says: few-step plans snapped to feasible successors, replanned every action,
-    # and the row of its learned parts alone as the paper does (no snapping, 3 actions per plan).
+    # UCAP plans as the demo preset says: few-step plans replaced by the agent's chain to where they end, replanned
+    # every action; the one-step snapping row; its learned parts alone as the paper does (no snapping, 3 actions).
     planned = [r["config"]["inference"] for r in reports if "inference" in r["config"]]
     assert planned and {(i["sampler"], i["nfe"], i["snap"], i["execute"]) for i in planned} == {
-        ("dpmpp_2m", 10, "feasible", 1), ("dpmpp_2m", 10, "none", 3)}
+        ("dpmpp_2m", 10, "reach", 1), ("dpmpp_2m", 10, "feasible", 1), ("dpmpp_2m", 10, "none", 3)}
 
 
 CRAB = "crab=left_move_no_turn,right_move_no_turn,forward,backward,done"

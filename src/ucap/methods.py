@@ -13,7 +13,7 @@ A controller (:class:`Controller`) drives a batch of environments of one agent::
     controller.diagnostics                      # plan counts, None for methods that do not plan
 
 The UCAP agent plans ``horizon`` frames for every env whose queue is empty
-(batched through the planner), optionally snaps them (``snap``), labels the
+(batched through the planner), optionally snaps them (``snap``, :mod:`ucap.plans`), labels the
 transitions ``x0 -> p1 -> p2 -> p3`` with the agent's IVD and queues the
 actions; the first ``execute`` run open loop, then it replans::
 
@@ -57,9 +57,12 @@ class InferenceConfig:
     # 10 against 3: +0.04-0.05 success on validation layouts (agents 0-5, two seed roots), 3x the network time.
     nfe: int | None = option(10, "network evaluations per plan (none: the sampler's default steps, heun 64 = "
                                 "127 NFE)", minimum=1)
-    snap: str = option("feasible", "none: round the planned codes; project: snap each planned frame to the "
-                                   "nearest valid grid; feasible: snap the plan to the nearest chain of states the "
-                                   "agent reaches one legal action at a time (uses the agent's action semantics)",
+    # reach against feasible: +0.05 success on agents 0-5 and +0.44 on the unseen agents 6-7 (validation layouts).
+    snap: str = option("reach", "none: round the planned codes; project: snap each planned frame to the "
+                                "nearest valid grid; feasible: snap the plan to the nearest chain of states the "
+                                "agent reaches one legal action at a time; reach: replace it by the agent's "
+                                "shortest chain of legal actions to the pose nearest the plan's last frame "
+                                "(feasible and reach use the agent's action semantics)",
                        choices=SNAPS)
     execute: int | None = option(1, "planned actions run open loop before replanning (none: the whole plan, "
                                     "the reference)", minimum=1, maximum=HORIZON)
@@ -85,8 +88,8 @@ class InferenceConfig:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-#: ``efficient``: the measured best on validation layouts (10-NFE DPM-Solver++, feasible snapping, replanning
-#: after every action);
+#: ``efficient``: the measured best on validation layouts (10-NFE DPM-Solver++, plans replaced by the agent's own
+#: shortest legal chain to where they end, replanning after every action);
 #: ``reference``: the paper's protocol (64 Heun steps = 127 NFE, rounded codes, the whole 3-action plan run).
 INFERENCE_PRESETS = {
     "efficient": InferenceConfig(),
@@ -221,6 +224,8 @@ def snap_plans(planned: np.ndarray, current: np.ndarray, snap: str, embodiment) 
         return np.stack([[plans.project(p, c) for p in plan] for plan, c in zip(planned, current)])
     if snap == "feasible":
         return np.stack([plans.project_feasible(plan, c, embodiment) for plan, c in zip(planned, current)])
+    if snap == "reach":
+        return np.stack([plans.reach_plan(plan, c, embodiment) for plan, c in zip(planned, current)])
     return planned
 
 

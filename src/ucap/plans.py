@@ -3,7 +3,9 @@
 A diffusion planner imagines grids; nothing forces them to be grids an agent
 could be in, or ones this agent could reach in one action. :func:`project` maps
 a frame to the nearest valid grid; :func:`project_feasible` maps a whole plan
-to the nearest chain of states the agent can reach one legal action at a time.
+to the nearest chain of states the agent can reach one legal action at a time;
+:func:`reach_plan` keeps only where the plan ends and gets there by the agent's
+shortest chain of legal actions (a search over its poses, like the expert's).
 These functions say how far a plan is from the truth, per planned transition
 ``p_k -> p_{k+1}`` (``p_0`` is the real current grid):
 
@@ -29,8 +31,9 @@ from ucap.grid import (AGENT, BOX, DOOR, DOOR_CLOSED, DOOR_LOCKED, DOOR_OPEN, EM
 
 #: What happens to planned frames before the IVD labels them: ``none`` rounds the planned codes,
 #: ``project`` snaps each frame to the nearest valid grid (:func:`project`), ``feasible`` snaps the plan
-#: to the nearest chain of one-legal-action successors (:func:`project_feasible`).
-SNAPS = ("none", "project", "feasible")
+#: to the nearest chain of one-legal-action successors (:func:`project_feasible`), ``reach`` replaces it by
+#: the agent's shortest legal chain to where it ends (:func:`reach_plan`).
+SNAPS = ("none", "project", "feasible", "reach")
 
 
 def agent_cells(frame: np.ndarray) -> np.ndarray:
@@ -196,3 +199,43 @@ def project_feasible(plan: np.ndarray, current: np.ndarray, embodiment: Embodime
         before = nearest_successor(before, frame, embodiment)
         out.append(before)
     return np.stack(out)
+
+
+def _pose(frame: np.ndarray) -> tuple[int, int, int]:
+    (x, y), = agent_cells(frame)
+    return int(x), int(y), int(frame[x, y, 2])
+
+
+def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, depth: int = 8) -> np.ndarray:
+    """A plan ``(H, X, Y, 3)`` replaced by the agent's shortest chain of legal actions (under the true dynamics)
+    to the reachable pose nearest the plan's last frame (ties: the fewer actions, then the earlier found).
+
+    Where :func:`project_feasible` follows the plan one action at a time, this keeps only where the plan
+    goes: an agent whose motion the planner imagines badly (a new action space) still gets there by its
+    own moves. The chain is cut or padded (with its last frame) to ``H`` frames. A plan that stays
+    where the agent is falls back to :func:`project_feasible` (standing still never helps in GoTo)."""
+    goal = plan[-1] if is_valid(plan[-1]) else project(plan[-1], current)
+    start = _pose(current)
+    best_key, best_chain = (_pose_distance(current, goal), 0), []
+    seen, frontier = {start}, [(current, [])]
+    for steps in range(1, depth + 1):
+        nxt_frontier = []
+        for frame, chain in frontier:
+            for action in embodiment.actions:
+                nxt = step_frame(frame, action)
+                if nxt is None or not static_layout_kept(nxt, current):
+                    continue
+                pose = _pose(nxt)
+                if pose in seen:
+                    continue
+                seen.add(pose)
+                path = chain + [nxt]
+                key = (_pose_distance(nxt, goal), steps)
+                if key < best_key:
+                    best_key, best_chain = key, path
+                nxt_frontier.append((nxt, path))
+        frontier = nxt_frontier
+    if not best_chain:
+        return project_feasible(plan, current, embodiment)
+    chain = best_chain[:len(plan)]
+    return np.stack(chain + [chain[-1]] * (len(plan) - len(chain)))

@@ -17,7 +17,10 @@ Rows beyond the paper (marked "ours") separate where the gains come from:
 * IL-CA-Union without its grounding stage (the paper's network; every IL row
   above has the grounding stage, as the planner has);
 * UCAP with its learned parts alone: the paper's inference (no snapping of
-  plans to feasible successors, 3 planned actions run per plan);
+  plans, 3 planned actions run per plan);
+* UCAP with the earlier default snapping: each planned frame snapped to the
+  nearest one-action successor (``snap="feasible"``) instead of the agent's
+  shortest chain to where the plan ends (``reach``, the presets' default);
 * UCAP whose planner trained on procedurally generated embodiments
   (``procedural-train``: the training agents and random action spaces, as
   many episodes in all as the pooled set; :mod:`ucap.procedural`), so agents
@@ -56,6 +59,7 @@ PAPER = {
 OURS = {
     "IL-CA-Union, no grounding stage (ours)": {"il": {"goal_loss": 0.0}},
     "UCAP, learned parts alone (ours)": {"inference": {"snap": "none", "execute": 3}},
+    "UCAP, one-step snapping (ours)": {"inference": {"snap": "feasible"}},
     "UCAP, procedural embodiments (ours)": {"planner": {"dataset": "procedural-train"}},
 }
 ROWS = [*PAPER, *OURS]

@@ -9,7 +9,9 @@ labels any agent, so a new agent needs nothing but its action list):
 
 * UCAP, paper protocol: the pooled planner with its learned parts alone
   (no snapping to feasible successors, 3 planned actions run per plan);
-* UCAP (action-space): the pooled planner with the presets' inference;
+* UCAP (action-space): the pooled planner with the presets' inference, and
+  with the earlier default snapping (each planned frame to its nearest
+  one-action successor);
 * UCAP, procedural embodiments: the planner trained on the training agents
   plus random embodiments (:mod:`ucap.procedural`), the presets' inference,
   and with its learned parts alone.
@@ -40,6 +42,7 @@ NEW_AGENTS = {
 DESIGNS = {
     "UCAP, paper protocol (learned parts alone)": ("pooled-train", {"snap": "none", "execute": 3}),
     "UCAP (action-space)": ("pooled-train", {}),
+    "UCAP (action-space), one-step snapping": ("pooled-train", {"snap": "feasible"}),
     "UCAP, procedural embodiments": ("procedural-train", {}),
     "UCAP, procedural embodiments, learned parts alone": ("procedural-train", {"snap": "none", "execute": 3}),
 }
