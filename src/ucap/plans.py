@@ -206,36 +206,66 @@ def _pose(frame: np.ndarray) -> tuple[int, int, int]:
     return int(x), int(y), int(frame[x, y, 2])
 
 
+def _pose_steps(frame: np.ndarray, embodiment: Embodiment):
+    """``step(pose) -> [(action, next pose), ...]``: the agent's moves and turns that change its pose, over the
+    frame's layout (the frame-level dynamics of :func:`step_frame`, for the agent's pose alone)."""
+    width, height = frame.shape[:2]
+    free = np.isin(frame[..., 0], ENTERABLE) | ((frame[..., 0] == DOOR) & (frame[..., 2] == DOOR_OPEN))
+    free[agent_cells(frame)[0][0], agent_cells(frame)[0][1]] = True
+    moving = [(a, PRIMITIVES[a]) for a in embodiment.actions if PRIMITIVES[a].is_navigation]
+
+    def step(pose):
+        x, y, direction = pose
+        out = []
+        for action, prim in moving:
+            dx, dy, new_dir = move_offset(prim, direction)
+            tx, ty = x + dx, y + dy
+            nxt = (tx, ty, new_dir) if prim.move is not None and 0 <= tx < width and 0 <= ty < height \
+                and free[tx, ty] else (x, y, new_dir)
+            if nxt != pose:
+                out.append((action, nxt))
+        return out
+
+    return step
+
+
 def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, depth: int = 8) -> np.ndarray:
     """A plan ``(H, X, Y, 3)`` replaced by the agent's shortest chain of legal actions (under the true dynamics)
     to the reachable pose nearest the plan's last frame (ties: the fewer actions, then the earlier found).
 
     Where :func:`project_feasible` follows the plan one action at a time, this keeps only where the plan
     goes: an agent whose motion the planner imagines badly (a new action space) still gets there by its
-    own moves. The chain is cut or padded (with its last frame) to ``H`` frames. A plan that stays
-    where the agent is falls back to :func:`project_feasible` (standing still never helps in GoTo)."""
+    own moves. The search is breadth-first over the agent's poses, at most ``depth`` actions; the chain is
+    cut or padded (with its last frame) to ``H`` frames. A plan that stays where the agent is falls back to
+    :func:`project_feasible` (standing still never helps in GoTo)."""
     goal = plan[-1] if is_valid(plan[-1]) else project(plan[-1], current)
+    gx, gy, g_dir = _pose(goal)
+
+    def distance(pose):
+        x, y, direction = pose
+        turns = (direction - g_dir) % 4
+        return abs(x - gx) + abs(y - gy) + min(turns, 4 - turns)
+
+    step = _pose_steps(current, embodiment)
     start = _pose(current)
-    best_key, best_chain = (_pose_distance(current, goal), 0), []
-    seen, frontier = {start}, [(current, [])]
+    best_key, best_actions = (distance(start), 0), []
+    seen, frontier = {start}, [(start, [])]
     for steps in range(1, depth + 1):
-        nxt_frontier = []
-        for frame, chain in frontier:
-            for action in embodiment.actions:
-                nxt = step_frame(frame, action)
-                if nxt is None or not static_layout_kept(nxt, current):
+        next_frontier = []
+        for pose, actions in frontier:
+            for action, nxt in step(pose):
+                if nxt in seen:
                     continue
-                pose = _pose(nxt)
-                if pose in seen:
-                    continue
-                seen.add(pose)
-                path = chain + [nxt]
-                key = (_pose_distance(nxt, goal), steps)
-                if key < best_key:
-                    best_key, best_chain = key, path
-                nxt_frontier.append((nxt, path))
-        frontier = nxt_frontier
-    if not best_chain:
+                seen.add(nxt)
+                path = actions + [action]
+                if (key := (distance(nxt), steps)) < best_key:
+                    best_key, best_actions = key, path
+                next_frontier.append((nxt, path))
+        frontier = next_frontier
+    if not best_actions:
         return project_feasible(plan, current, embodiment)
-    chain = best_chain[:len(plan)]
+    chain, frame = [], current
+    for action in best_actions[:len(plan)]:
+        frame = step_frame(frame, action)
+        chain.append(frame)
     return np.stack(chain + [chain[-1]] * (len(plan) - len(chain)))
