@@ -103,13 +103,16 @@ def test_projection_gives_a_valid_grid_with_the_current_layout():
     assert np.array_equal(projected, after)
 
 
-@pytest.mark.parametrize("agent", PAPER_AGENTS)
-def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_per_step(agent):
-    emb = get_embodiment(agent)
+def _expert_frames(agent):
+    """(embodiment, the grid of a fixed layout, the expert's next 3 frames from it)."""
     env = make_env("goto-distractor", agent)
     obs, _ = env.reset(seed=11)
-    current = obs["image"]
-    truth = np.stack([env.step(a)[0]["image"] for a in expert_plan(env)[:3]])
+    return get_embodiment(agent), obs["image"], np.stack([env.step(a)[0]["image"] for a in expert_plan(env)[:3]])
+
+
+@pytest.mark.parametrize("agent", PAPER_AGENTS)
+def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_per_step(agent):
+    emb, current, truth = _expert_frames(agent)
     np.testing.assert_array_equal(plans.project_feasible(truth, current, emb), truth)  # feasible plans unchanged
     # A plan that teleports the agent: each projected frame is one legal action from the previous one,
     # the one nearest the planned pose among those that change the state.
@@ -134,11 +137,7 @@ def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_pe
 
 @pytest.mark.parametrize("agent", PAPER_AGENTS)
 def test_reach_snap_ends_where_the_plan_ends_by_the_agents_own_legal_moves(agent):
-    emb = get_embodiment(agent)
-    env = make_env("goto-distractor", agent)
-    obs, _ = env.reset(seed=11)
-    current = obs["image"]
-    truth = np.stack([env.step(a)[0]["image"] for a in expert_plan(env)[:3]])
+    emb, current, truth = _expert_frames(agent)
     reached = plans.reach_plan(truth, current, emb)
     assert reached.shape == truth.shape and plans._pose(reached[-1]) == plans._pose(truth[-1])
     chain = [current, *reached]
