@@ -162,13 +162,22 @@ def project(planned: np.ndarray, current: np.ndarray) -> np.ndarray:
     return out
 
 
+def _pose(frame: np.ndarray) -> tuple[int, int, int]:
+    """The agent's ``(x, y, direction)`` in a valid frame."""
+    (x, y), = agent_cells(frame)
+    return int(x), int(y), int(frame[x, y, 2])
+
+
+def _pose_gap(a: tuple[int, int, int], b: tuple[int, int, int]) -> int:
+    """Cells between two poses plus quarter turns between their headings."""
+    turns = (a[2] - b[2]) % 4
+    return abs(a[0] - b[0]) + abs(a[1] - b[1]) + min(turns, 4 - turns)
+
+
 def _pose_distance(a: np.ndarray, b: np.ndarray) -> int:
     """Cells between the agents, plus quarter turns between their headings, plus doors in another state."""
-    (ax, ay), = agent_cells(a)
-    (bx, by), = agent_cells(b)
-    turns = (int(a[ax, ay, 2]) - int(b[bx, by, 2])) % 4
     doors = (a[..., 0] == DOOR) & (b[..., 0] == DOOR) & (a[..., 2] != b[..., 2])
-    return abs(int(ax) - int(bx)) + abs(int(ay) - int(by)) + min(turns, 4 - turns) + int(doors.sum())
+    return _pose_gap(_pose(a), _pose(b)) + int(doors.sum())
 
 
 def nearest_successor(before: np.ndarray, planned: np.ndarray, embodiment: Embodiment) -> np.ndarray:
@@ -201,17 +210,13 @@ def project_feasible(plan: np.ndarray, current: np.ndarray, embodiment: Embodime
     return np.stack(out)
 
 
-def _pose(frame: np.ndarray) -> tuple[int, int, int]:
-    (x, y), = agent_cells(frame)
-    return int(x), int(y), int(frame[x, y, 2])
-
-
 def _pose_steps(frame: np.ndarray, embodiment: Embodiment):
     """``step(pose) -> [(action, next pose), ...]``: the agent's moves and turns that change its pose, over the
     frame's layout (the frame-level dynamics of :func:`step_frame`, for the agent's pose alone)."""
     width, height = frame.shape[:2]
     free = np.isin(frame[..., 0], ENTERABLE) | ((frame[..., 0] == DOOR) & (frame[..., 2] == DOOR_OPEN))
-    free[agent_cells(frame)[0][0], agent_cells(frame)[0][1]] = True
+    x, y, _ = _pose(frame)
+    free[x, y] = True
     moving = [(a, PRIMITIVES[a]) for a in embodiment.actions if PRIMITIVES[a].is_navigation]
 
     def step(pose):
@@ -238,19 +243,12 @@ def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, de
     own moves. The search is breadth-first over the agent's poses, at most ``depth`` actions; the chain is
     cut or padded (with its last frame) to ``H`` frames. A plan that stays where the agent is falls back to
     :func:`project_feasible` (standing still never helps in GoTo)."""
-    goal = plan[-1] if is_valid(plan[-1]) else project(plan[-1], current)
-    gx, gy, g_dir = _pose(goal)
-
-    def distance(pose):
-        x, y, direction = pose
-        turns = (direction - g_dir) % 4
-        return abs(x - gx) + abs(y - gy) + min(turns, 4 - turns)
-
+    goal = _pose(plan[-1] if is_valid(plan[-1]) else project(plan[-1], current))
     step = _pose_steps(current, embodiment)
     start = _pose(current)
-    best_key, best_actions = (distance(start), 0), []
+    best, best_actions = _pose_gap(start, goal), []
     seen, frontier = {start}, [(start, [])]
-    for steps in range(1, depth + 1):
+    for _ in range(depth):  # breadth-first: a pose found earlier is reached in no more actions
         next_frontier = []
         for pose, actions in frontier:
             for action, nxt in step(pose):
@@ -258,8 +256,8 @@ def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, de
                     continue
                 seen.add(nxt)
                 path = actions + [action]
-                if (key := (distance(nxt), steps)) < best_key:
-                    best_key, best_actions = key, path
+                if (gap := _pose_gap(nxt, goal)) < best:
+                    best, best_actions = gap, path
                 next_frontier.append((nxt, path))
         frontier = next_frontier
     if not best_actions:
