@@ -207,7 +207,7 @@ def test_finetuning_a_policy_saved_before_the_grounding_stage(tmp_path):
 
 
 def test_finetuning_a_planner(data, tmp_path):
-    from ucap.finetune import finetune
+    from ucap.finetune import LR_SCALE, finetune
     from ucap.planner.checkpoint import load_checkpoint as load_planner
     from ucap.planner.train import TrainConfig, train_planner
 
@@ -226,6 +226,12 @@ def test_finetuning_a_planner(data, tmp_path):
     # with replay, a training agent's own dataset is already in the replayed data: the run focuses on it there
     config = json.loads(load_planner(out / "last.pt")["train_config"])
     assert (config["data"], config["focus"]) == (str(data["pooled"]), "wsad")
+    # at a small share of the pooled run's peak learning rate, unless told otherwise
+    pooled_lr = json.loads(load_planner(pooled / "last.pt")["train_config"])["lr"]
+    assert config["lr"] == pytest.approx(LR_SCALE["planner"] * pooled_lr) and LR_SCALE["planner"] < 1
+    told = finetune("planner", pooled, data["paths"]["wsad"], "wsad", tmp_path / "pft3", steps=1, progress=False,
+                    lr=pooled_lr)
+    assert json.loads(load_planner(told / "last.pt")["train_config"])["lr"] == pooled_lr
 
 
 def test_policy_works_on_the_maze_grid():

@@ -479,7 +479,7 @@ def _add_method_options(p) -> None:
 
 
 def _add_finetune_command(sub) -> None:
-    from ucap.finetune import REPLAY_FRACTION, REPLAY_SOURCE
+    from ucap.finetune import LR_SCALE, REPLAY_FRACTION, REPLAY_SOURCE
     from ucap.options import default_of, field_metadata
     from ucap.training import LoopConfig
 
@@ -505,7 +505,9 @@ def _add_finetune_command(sub) -> None:
     p.add_argument("--replay-fraction", type=_fraction, default=REPLAY_FRACTION,
                    help=f"share of each batch from the replayed data (default: {REPLAY_FRACTION})")
     p.add_argument("--lr", type=number(float, above=0), default=None,
-                   help="peak learning rate (default: the pooled run's)")
+                   help=f"peak learning rate (default: the pooled run's x {LR_SCALE['planner']:g} for a planner, "
+                        f"x {LR_SCALE['il']:g} for IL, each measured best on validation layouts; the paper's "
+                        "protocol: the pooled run's own)")
     device = default_of(LoopConfig, "device")
     p.add_argument("--device", default=device,
                    help=f"{field_metadata(LoopConfig, 'device')['help']} (default: {device})")

@@ -46,6 +46,11 @@ def _same_level(init: dict, source, dataset) -> dict:
 
 REPLAY_SOURCE = "source"  # replay the data the source model was trained on (its run's recorded --data)
 REPLAY_FRACTION = 0.5
+#: The finetuning peak learning rate as a share of the source run's, per model kind, chosen on validation
+#: layouts (README, "Finetuning that keeps what it knew"): the planner at its own peak forgot the turning
+#: agents even while replaying them, while an IL policy at 0.05 of its peak moved its trunk to fit the new
+#: agent's untrained head and forgot more.
+LR_SCALE = {"planner": 0.05, "il": 1.0}
 
 
 def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | Path, steps: int | None = None,
@@ -57,7 +62,7 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
     number of samples for IL and the planner), on
     ``device`` (this machine's choice, not the device the source run was trained on), replaying
     ``replay`` (a dataset, the source's own training data, or None) as ``replay_fraction`` of each batch,
-    at peak learning rate ``lr`` (default: the source run's)."""
+    at peak learning rate ``lr`` (default: :data:`LR_SCALE` of the source run's)."""
     from ucap.experiments.presets import get_preset
 
     resolve_device(device)  # a missing GPU fails before any data is read
@@ -99,8 +104,7 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
                         focus_fraction=1 - replay_fraction)
     else:  # nothing to replay (no replay data, or none of other agents): the agent's data alone
         settings.update(data=str(data), **({"agent": emb.name} if kind == "il" else {}))
-    if lr is not None:
-        settings["lr"] = lr
+    settings["lr"] = lr if lr is not None else LR_SCALE[kind] * saved["lr"]
     config = Config(**settings, out=str(out), steps=steps, warmup=0, device=device)
     return train(config, progress=progress, init=init)
 
