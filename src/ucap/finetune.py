@@ -17,6 +17,10 @@ agents: down to 0.11-0.55 from 0.51-0.89 in the quick Table 1). The two
 datasets are mixed without copying frames, next to the run
 (``OUT-replay.zarr``); validation holds out every 20th episode of the mix, so
 ``best.pt`` is chosen on both.
+
+**Learning rate**: a cosine schedule from a peak of :data:`LR_SCALE` times the
+source run's, by model kind (the planner 0.05, IL 1), each measured best on
+validation layouts; the paper's protocol is the source's own (``lr``).
 """
 
 from __future__ import annotations
@@ -47,9 +51,9 @@ def _same_level(init: dict, source, dataset) -> dict:
 REPLAY_SOURCE = "source"  # replay the data the source model was trained on (its run's recorded --data)
 REPLAY_FRACTION = 0.5
 #: The finetuning peak learning rate as a share of the source run's, per model kind, chosen on validation
-#: layouts (README, "Finetuning that keeps what it knew"): the planner at its own peak forgot the turning
-#: agents even while replaying them, while an IL policy at 0.05 of its peak moved its trunk to fit the new
-#: agent's untrained head and forgot more.
+#: layouts (README, "Finetuning: the learning rate"): at its own peak the planner forgot the turning agents even
+#: while replaying them; at 0.05 of theirs the IL policies learned the new agent less and kept the others no
+#: better.
 LR_SCALE = {"planner": 0.05, "il": 1.0}
 
 
