@@ -225,7 +225,7 @@ def test_finetuning_a_planner(data, tmp_path):
         finetune("planner", pooled, data["pooled"], "wsad", tmp_path / "pft2", steps=2, progress=False, replay=None)
     # with replay, a training agent's own dataset is already in the replayed data: the run focuses on it there
     config = json.loads(load_planner(out / "last.pt")["train_config"])
-    assert (config["data"], config["focus"]) == (str(data["pooled"]), "wsad")
+    assert (config["data"], config["focus"], config["focus_fraction"]) == (str(data["pooled"]), "wsad", 0.25)
     # at a small share of the pooled run's peak learning rate, unless told otherwise
     pooled_lr = json.loads(load_planner(pooled / "last.pt")["train_config"])["lr"]
     assert config["lr"] == pytest.approx(LR_SCALE["planner"] * pooled_lr) and LR_SCALE["planner"] < 1

@@ -20,9 +20,10 @@ from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import reproduce
 from ucap.experiments.stages import closure
 from ucap.experiments.table1 import table1_stages
+from ucap.finetune import REPLAY_FRACTION
 
-#: N = 2 leaves one episode to train on: every finetuning batch then has less than half of the new agent's
-#: windows (the adapted share); 12 fits in the smoke data's 40 training episodes (the prefix check).
+#: N = 2 leaves one episode to train on: every finetuning batch then has less of the new agent's windows than
+#: the library's share (the adapted share); 12 fits in the smoke data's 40 training episodes (the prefix check).
 GRID = (2, 12)
 FEWSHOT = {**TINY, "fewshot_grid": GRID}
 
@@ -52,10 +53,10 @@ def test_fewshot_writes_every_method_at_every_n(fewshot):
         assert float(r["success"]) == pytest.approx(np.mean(values[1:]))  # the mean over the held-out agents
         if r["method"] == METHODS[0]:  # nothing finetuned: the pooled planner and a new IVD
             assert r["finetune_steps"] == r["new_agent_share"] == ""
-        else:  # Table 1's finetuning budget for every N; half of each batch the new agent's where it fills it
+        else:  # Table 1's finetuning budget for every N; the library's share of each batch where it fills it
             assert int(r["finetune_steps"]) == TINY["finetune_steps"] and float(r["cpu_minutes"]) > 0
-            share = float(r["new_agent_share"])
-            assert share == 0.5 if r["episodes"] == "12" else 0 < share < 0.5
+            share, full = float(r["new_agent_share"]), 1 - REPLAY_FRACTION["planner" if "UCAP" in r["method"] else "il"]
+            assert share == full if r["episodes"] == "12" else 0 < share < full
     ivd = list(csv.DictReader(open(out / "fewshot-ivd.csv")))
     assert [int(r["episodes"]) for r in ivd] == list(GRID) and [r["heldout_episodes"] for r in ivd] == ["1", "1"]
     for r in ivd:
@@ -176,11 +177,12 @@ def test_several_seeds_give_means_and_standard_errors(tmp_path):
 
 
 def test_the_new_agents_share_of_a_finetuning_batch():
-    """Half, as the library's finetuning, unless the N episodes' training windows cannot fill it; then at most
+    """As the library's finetuning (a planner's quarter, an IL policy's half), unless the N episodes' training
+    windows cannot fill it; then at most
     what they hold once the finetuning loader rounds it to windows."""
     builder = Builder("goto-distractor", get_preset("quick"))
     planner, union = builder.planner(0), builder.il(0, "union")  # batches of 64 windows, 256 transitions
-    assert new_agent_share(planner, 5000) == new_agent_share(union, 100) == 0.5
+    assert new_agent_share(planner, 5000) == 0.25 and new_agent_share(union, 100) == 0.5
     assert new_agent_share(planner, 10) == 9 / 64 and new_agent_share(union, 10) == 4 * 9 / 256
     for n in range(2, 40):
         for model, batch, per_episode in ((planner, 64, 1), (union, 256, 4)):

@@ -502,8 +502,9 @@ def _add_finetune_command(sub) -> None:
                    help="data replayed in every batch so the model keeps what it knew: source = the data the "
                         "model was trained on (its run's --data), a dataset path, or none (the agent's data "
                         f"alone, the paper's protocol) (default: {REPLAY_SOURCE})")
-    p.add_argument("--replay-fraction", type=_fraction, default=REPLAY_FRACTION,
-                   help=f"share of each batch from the replayed data (default: {REPLAY_FRACTION})")
+    p.add_argument("--replay-fraction", type=_fraction, default=None,
+                   help=f"share of each batch from the replayed data (default: {REPLAY_FRACTION['planner']} for a "
+                        f"planner, {REPLAY_FRACTION['il']} for IL, each measured best on validation layouts)")
     p.add_argument("--lr", type=number(float, above=0), default=None,
                    help=f"peak learning rate (default: the pooled run's x {LR_SCALE['planner']:g} for a planner, "
                         f"x {LR_SCALE['il']:g} for IL, each measured best on validation layouts; the paper's "

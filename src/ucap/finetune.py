@@ -10,6 +10,7 @@ ivd``). A ``heads`` policy gains a new head for the agent; a ``union`` policy
 uses the agent's slot of its agent input.
 
 **Replay** (the default): every batch takes ``replay_fraction`` of its windows
+(the planner 3/4, IL half: :data:`REPLAY_FRACTION`)
 from the data the model was trained on and the rest from the new agent's, so
 the model keeps what it knew (finetuning on the new agent alone, the authors'
 protocol and ``replay=None`` here, made the pooled models forget the training
@@ -49,7 +50,9 @@ def _same_level(init: dict, source, dataset) -> dict:
 
 
 REPLAY_SOURCE = "source"  # replay the data the source model was trained on (its run's recorded --data)
-REPLAY_FRACTION = 0.5
+#: The replayed share of each finetuning batch, per model kind, chosen on validation layouts (README,
+#: "Finetuning: the learning rate and the replayed share"): the planner forgot the turning agents with half.
+REPLAY_FRACTION = {"planner": 0.75, "il": 0.5}
 #: The finetuning peak learning rate as a share of the source run's, per model kind, chosen on validation
 #: layouts (README, "Finetuning: the learning rate"): at its own peak the planner forgot the turning agents even
 #: while replaying them; at 0.05 of theirs the IL policies learned the new agent less and kept the others no
@@ -59,13 +62,14 @@ LR_SCALE = {"planner": 0.05, "il": 1.0}
 
 def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | Path, steps: int | None = None,
              preset: str = "quick", progress: bool = True, device: str = "auto",
-             replay: str | Path | None = REPLAY_SOURCE, replay_fraction: float = REPLAY_FRACTION,
+             replay: str | Path | None = REPLAY_SOURCE, replay_fraction: float | None = None,
              lr: float | None = None) -> Path:
     """Continue training the model at ``source`` on ``agent``'s episodes of ``data`` into ``out``, for
     ``steps`` (default: the run scale ``preset``'s finetuning budget in the source's batches, the same
     number of samples for IL and the planner), on
     ``device`` (this machine's choice, not the device the source run was trained on), replaying
-    ``replay`` (a dataset, the source's own training data, or None) as ``replay_fraction`` of each batch,
+    ``replay`` (a dataset, the source's own training data, or None) as ``replay_fraction`` of each batch
+    (default: :data:`REPLAY_FRACTION` of the model kind),
     at peak learning rate ``lr`` (default: :data:`LR_SCALE` of the source run's)."""
     from ucap.experiments.presets import get_preset
 
@@ -105,7 +109,7 @@ def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | 
                     snapshot_minutes=())
     if replaying:
         settings.update(data=str(_replay_mix(dataset, replay_set, Path(out))), focus=emb.name,
-                        focus_fraction=1 - replay_fraction)
+                        focus_fraction=1 - (REPLAY_FRACTION[kind] if replay_fraction is None else replay_fraction))
     else:  # nothing to replay (no replay data, or none of other agents): the agent's data alone
         settings.update(data=str(data), **({"agent": emb.name} if kind == "il" else {}))
     settings["lr"] = lr if lr is not None else LR_SCALE[kind] * saved["lr"]

@@ -125,7 +125,8 @@ def ivd_stage(builder: Builder, agent: str, n: int, seed: int) -> Stage:
 
 
 def new_agent_share(model: Stage, n: int) -> float:
-    """The new agent's share of each finetuning batch of ``model``: the library's default (half), or, where
+    """The new agent's share of each finetuning batch of ``model``: the library's default (a planner's
+    quarter, an IL policy's half: :data:`ucap.finetune.REPLAY_FRACTION`), or, where
     the training windows of ``n`` episodes cannot fill it, the share they surely fill (a planner batch
     takes one window per episode, an IL batch one per transition, and an episode has at least
     ``min_length`` actions). The finetuning loader rounds ``batch * share`` to a number of windows."""
@@ -133,7 +134,7 @@ def new_agent_share(model: Stage, n: int) -> float:
 
     batch = recipe(model.kind, model.config, model.inputs)["batch_size"]
     windows = training_episodes(n) * (1 if model.kind == "planner" else _min_actions())
-    return min(1 - REPLAY_FRACTION, windows / batch)
+    return min(1 - REPLAY_FRACTION["planner" if model.kind == "planner" else "il"], windows / batch)
 
 
 def finetune_stage(builder: Builder, model: Stage, agent: str, n: int) -> Stage:
