@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from ucap import plans
+from ucap.dynamics import TRUE_DYNAMICS as TRUE
 from ucap.data import GenerationConfig, generate, write_mix
 from ucap.data.seeds import layout_hash, split_of, split_seeds
 from ucap.embodiments import PAPER_AGENTS, get_embodiment
@@ -45,7 +46,7 @@ def test_frame_dynamics_match_the_environment(level, paper_agent):
             obs, _, terminated, _, _ = env.step(action)
             if predicted is not None:
                 assert plans.same_ignoring_hidden(predicted, obs["image"]), (seed, t, action)
-                assert plans.feasible(before, obs["image"], emb) or action in (3, 4)
+                assert plans.feasible(before, obs["image"], emb, TRUE) or action in (3, 4)
                 checked += 1
             if terminated:
                 break
@@ -63,7 +64,7 @@ def _real_transition(agent="standard"):
 def test_diagnostics_on_hand_made_plans():
     before, after, standard = _real_transition()
     assert plans.is_valid(after) and plans.static_layout_kept(after, before) and plans.feasible(before, after,
-                                                                                                   standard)
+                                                                                                   standard, TRUE)
     # Infeasible: the agent jumps two cells (valid grid, layout kept, but no single action does it).
     (x, y), = plans.agent_cells(before)
     jump = before.copy()
@@ -72,19 +73,19 @@ def test_diagnostics_on_hand_made_plans():
     jump[x, y] = (1, 0, 0)
     jump[free[0]] = (10, 0, before[x, y, 2])
     assert plans.is_valid(jump) and plans.static_layout_kept(jump, before)
-    assert not plans.feasible(before, jump, standard)
+    assert not plans.feasible(before, jump, standard, TRUE)
     # Sideways: feasible for dir8 (right_move_no_turn), not for the standard agent.
     d = int(before[x, y, 2])
     rx, ry = [(1, 0), (0, 1), (-1, 0), (0, -1)][(d + 1) % 4]
     if before[x + rx, y + ry, 0] == 1:
         side = before.copy()
         side[x, y], side[x + rx, y + ry] = (1, 0, 0), (10, 0, d)
-        assert plans.feasible(before, side, get_embodiment("dir8"))
-        assert not plans.feasible(before, side, standard)
+        assert plans.feasible(before, side, get_embodiment("dir8"), TRUE)
+        assert not plans.feasible(before, side, standard, TRUE)
     # Invalid: two agents, or an unknown object code; a moved object breaks the static layout.
     two = after.copy()
     two[free[1]] = (10, 0, 1)
-    assert not plans.is_valid(two) and not plans.feasible(before, two, standard)
+    assert not plans.is_valid(two) and not plans.feasible(before, two, standard, TRUE)
     bad = after.copy()
     bad[free[1]] = (13, 0, 0)
     assert not plans.is_valid(bad)
@@ -98,7 +99,7 @@ def test_projection_gives_a_valid_grid_with_the_current_layout():
     before, after, _ = _real_transition()
     noisy = after.copy()
     noisy[0, 0] = (3, 4, 1)  # garbage on a wall cell
-    projected = plans.project(noisy, before)
+    projected = plans.project(noisy, before, TRUE)
     assert plans.is_valid(projected) and plans.static_layout_kept(projected, before)
     assert np.array_equal(projected, after)
 
@@ -113,17 +114,17 @@ def _expert_frames(agent):
 @pytest.mark.parametrize("agent", PAPER_AGENTS)
 def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_per_step(agent):
     emb, current, truth = _expert_frames(agent)
-    np.testing.assert_array_equal(plans.project_feasible(truth, current, emb), truth)  # feasible plans unchanged
+    np.testing.assert_array_equal(plans.project_feasible(truth, current, emb, TRUE), truth)  # feasible plans unchanged
     # A plan that teleports the agent: each projected frame is one legal action from the previous one,
     # the one nearest the planned pose among those that change the state.
     (x, y), = plans.agent_cells(current)
     free = [(i, j) for i in range(8) for j in range(8) if current[i, j, 0] == 1 and abs(i - x) + abs(j - y) >= 4]
     far = current.copy()
     far[x, y], far[free[0]] = (1, 0, 0), (10, 0, 0)
-    projected = plans.project_feasible(np.stack([far] * 3), current, emb)
+    projected = plans.project_feasible(np.stack([far] * 3), current, emb, TRUE)
     chain = [current, *projected]
     for before, after in zip(chain, chain[1:]):
-        assert plans.feasible(before, after, emb) and plans.static_layout_kept(after, current)
+        assert plans.feasible(before, after, emb, TRUE) and plans.static_layout_kept(after, current)
     for before, after in zip(chain, chain[1:]):
         moves = [n for a in emb.actions if (n := plans.step_frame(before, a)) is not None
                  and not np.array_equal(n, before) and plans.static_layout_kept(n, before)]
@@ -132,20 +133,21 @@ def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_pe
     # Invalid planned frames (two agents) are projected onto valid grids first.
     two = far.copy()
     two[free[1]] = (10, 0, 1)
-    assert plans.feasible(current, plans.project_feasible(two[None], current, emb)[0], emb)
+    assert plans.feasible(current, plans.project_feasible(two[None], current, emb, TRUE)[0], emb, TRUE)
 
 
 @pytest.mark.parametrize("agent", PAPER_AGENTS)
 def test_reach_snap_ends_where_the_plan_ends_by_the_agents_own_legal_moves(agent):
     emb, current, truth = _expert_frames(agent)
-    reached = plans.reach_plan(truth, current, emb)
+    reached = plans.reach_plan(truth, current, emb, TRUE)
     assert reached.shape == truth.shape and plans._pose(reached[-1]) == plans._pose(truth[-1])
     chain = [current, *reached]
     for before, after in zip(chain, chain[1:]):  # legal one action at a time (a short chain is padded)
-        assert plans.feasible(before, after, emb) or np.array_equal(before, after)
+        assert plans.feasible(before, after, emb, TRUE) or np.array_equal(before, after)
     # A plan that stays put falls back to the one-step snapping, which never stands still.
     still = np.stack([current] * 3)
-    np.testing.assert_array_equal(plans.reach_plan(still, current, emb), plans.project_feasible(still, current, emb))
+    np.testing.assert_array_equal(plans.reach_plan(still, current, emb, TRUE),
+                                  plans.project_feasible(still, current, emb, TRUE))
 
 
 def test_reach_snap_gets_a_new_motion_where_a_forward_plan_goes():
@@ -158,7 +160,7 @@ def test_reach_snap_gets_a_new_motion_where_a_forward_plan_goes():
         ahead = plans.step_frame(current, get_embodiment("standard").actions[2])  # the standard agent's forward
         if plans._pose(ahead)[:2] != plans._pose(current)[:2]:
             break
-    reached = plans.reach_plan(np.stack([ahead] * 3), current, emb)
+    reached = plans.reach_plan(np.stack([ahead] * 3), current, emb, TRUE)
     x, y, heading = plans._pose(current)
     assert plans._pose(reached[0]) == (x, y, (heading + 1) % 4)  # turn right,
     assert plans._pose(reached[1])[:2] == plans._pose(ahead)[:2]  # step left: there after two actions
@@ -183,14 +185,15 @@ def test_feasible_snap_and_execute_one_action_per_plan():
     source = PlanSource(oracle.horizon, counting)
     ivds = {0: Replay(get_embodiment("standard"))}
     report = evaluate("goto-distractor", ["standard"],
-                      lambda: PlanningController("oracle", source, ivds, InferenceConfig(snap="feasible", execute=1)),
+                      lambda: PlanningController("oracle", source, ivds, InferenceConfig(snap="feasible", execute=1),
+                                                 TRUE),
                       "oracle", episodes=8)
     r = report["results"]["standard"]
     assert r["success_rate"] == 1.0 and r["plan_diagnostics"]["feasible_rate"] == 1.0
     steps = r["mean_steps_to_success"] * 8
     assert calls["n"] == steps  # one plan per executed action
     with pytest.raises(UcapError, match="execute must be <= 3"):  # InferenceConfig checks its bounds
-        PlanningController("x", source, ivds, InferenceConfig(execute=4))
+        PlanningController("x", source, ivds, InferenceConfig(execute=4), TRUE)
     with pytest.raises(UcapError, match="unknown snap"):
         InferenceConfig(snap="nearest")
 
@@ -222,7 +225,7 @@ def test_the_plan_horizon_is_the_planners():
     assert [[p.shape[0] for p in log] for log in controller.plans_log] == [[2, 2]] * 3
     assert controller.diagnostics.planned == 3 * 2 * 2
     with pytest.raises(UcapError, match="horizon"):
-        PlanningController("ucap", planner_frames(_FakePlanner()), {}, InferenceConfig(execute=3))
+        PlanningController("ucap", planner_frames(_FakePlanner()), {}, InferenceConfig(execute=3), TRUE)
 
 
 def test_every_controller_satisfies_the_protocol():
@@ -231,8 +234,8 @@ def test_every_controller_satisfies_the_protocol():
             return np.zeros(len(frames), dtype=int)
 
     controllers = [ExpertController(), PolicyController(StubPolicy()),
-                   PlanningController("oracle-planner", oracle_frames(), {}),
-                   PlanningController("ucap", planner_frames(_FakePlanner()), {})]
+                   PlanningController("oracle-planner", oracle_frames(), {}, dynamics=TRUE),
+                   PlanningController("ucap", planner_frames(_FakePlanner()), {}, dynamics=TRUE)]
     for controller in controllers:
         assert isinstance(controller, Controller), type(controller).__name__
         assert isinstance(controller.name, str)
@@ -270,7 +273,7 @@ def test_ivds_learn_the_dynamics_of_every_agent(ivd_data):
 def test_oracle_planner_with_ivds_nearly_always_succeeds(ivd_data):
     ivds = load_ivds(ivd_data["ivds"])
     report = evaluate("goto-distractor", PAPER_AGENTS,
-                      lambda: PlanningController("oracle-planner", oracle_frames(), ivds, REFERENCE),
+                      lambda: PlanningController("oracle-planner", oracle_frames(), ivds, REFERENCE, TRUE),
                       "oracle-planner", episodes=24)
     for name, r in report["results"].items():
         assert r["success_rate"] >= 0.9, (name, r)
@@ -301,7 +304,8 @@ def test_a_universal_ivd_labels_agents_it_never_saw(ivd_data, tmp_path):
             frames.append(env.step(action)[0]["image"])
         labels = ivds[agent_id].predict(np.stack(frames[:-1]), np.stack(frames[1:]))
         assert set(labels.tolist()) <= get_embodiment(agent_id).action_set
-    method = build_method("goto-distractor", oracle_planner=True, ivd=[runs["universal"], ivd_data["ivds"]])
+    method = build_method("goto-distractor", oracle_planner=True, ivd=[runs["universal"], ivd_data["ivds"]],
+                          inference=InferenceConfig(dynamics="true"))
     assert method.make().ivds[0].net.config.agent == "standard"  # an agent's own IVD is used before the universal
     with pytest.raises(UcapError, match="only a universal IVD"):
         load_ivds(ivd_data["ivds"])[0].for_agent("wsad")
@@ -416,7 +420,7 @@ def test_ucap_path_runs_for_an_unseen_agent(ivd_data, tmp_path):
     ivds = load_ivds(ivd_data["ivds"])
     inference = InferenceConfig(sampler="euler", nfe=2, snap="project", execute=None)
     report = evaluate("goto-distractor", ["all_diagonal"],
-                      lambda: PlanningController("ucap", planner_frames(planner, inference), ivds, inference),
+                      lambda: PlanningController("ucap", planner_frames(planner, inference), ivds, inference, TRUE),
                       "ucap", episodes=6, budget=6)
     r = report["results"]["all_diagonal"]
     assert r["episodes"] == 6 and 0.0 <= r["success_rate"] <= 1.0
@@ -424,7 +428,7 @@ def test_ucap_path_runs_for_an_unseen_agent(ivd_data, tmp_path):
     assert r["plan_diagnostics"]["valid_rate"] == 1.0  # projection always gives valid grids
     with pytest.raises(UcapError, match="no IVD"):
         evaluate("goto-distractor", ["all_diagonal"],
-                 lambda: PlanningController("ucap", planner_frames(planner), {}), "ucap", episodes=2)
+                 lambda: PlanningController("ucap", planner_frames(planner), {}, dynamics=TRUE), "ucap", episodes=2)
     # The factory: the planner on the inference device, the inference settings in the report's config.
     method = build_method("goto-distractor", planner=out, ivd=ivd_data["ivds"], inference=inference)
     assert method.name == "ucap" and method.config["inference"] == inference.to_dict()
@@ -449,7 +453,7 @@ def test_every_network_of_a_method_runs_on_the_inference_device(ivd_data, monkey
     monkeypatch.setattr(methods, "resolve_device", lambda name: f"<{name}>")
     monkeypatch.setattr(IVD, "to", lambda self, device: placed.append(device) or self)
     method = build_method("goto-distractor", oracle_planner=True, ivd=ivd_data["ivds"],
-                          inference=InferenceConfig(device="cuda:1"))
+                          inference=InferenceConfig(device="cuda:1", dynamics="true"))
     assert placed == ["<cuda:1>"] * len(PAPER_AGENTS) and method.config["device"] == "<cuda:1>"
 
     class Loaded:  # what Policy.load gives

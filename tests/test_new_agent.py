@@ -41,14 +41,17 @@ def test_a_new_agent_from_the_command_line_alone(fresh_registry, tmp_path, monke
     fresh_registry()
     ok(["train", "planner", "--data", data, "--out", planner, "--preset", "tiny", "--steps", "2", "--val-batches",
         "1", "--val-every", "2", "--ckpt-every", "2", "--encoder", "hash", *FAST])
+    fresh_registry()
+    ok(["train", "dynamics", "--data", data, "--out", tmp_path / "dynamics", "--quiet"])
     fresh_registry()  # the IVD says what crab is
     report = json.loads(ok(["evaluate", "--level", "goto", "--agent", "crab", "--oracle-planner", "--ivd", ivd,
-                            "--episodes", "16", "--json", "--quiet"]))
+                            "--dynamics-model", tmp_path / "dynamics", "--episodes", "16", "--json", "--quiet"]))
+    assert report["config"]["dynamics"] == "learned"
     expert = json.loads(ok(["evaluate", "--level", "goto", "--agent", "crab", "--expert", "--episodes", "16",
                             "--json", "--quiet"]))
     assert 0.5 <= report["results"]["crab"]["success_rate"] <= expert["results"]["crab"]["success_rate"]
     fresh_registry()
-    gif = tmp_path / "crab.gif"
+    gif = tmp_path / "crab.gif"  # the planner's dynamics: learned from its own training data on the fly
     assert ok(["render", "--level", "goto", "--agent", CRAB, "--planner", planner, "--ivd", ivd, "--seed", "1",
                "--out", gif, "--budget", "3"]).splitlines()[1].startswith("ucap, agent crab, seed 1")
     assert gif.stat().st_size > 0

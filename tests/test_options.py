@@ -9,6 +9,7 @@ import pytest
 from ucap.baselines import VARIANTS, ILTrainConfig
 from ucap.cli import build_parser, main
 from ucap.data.generate import GenerationConfig
+from ucap.dynamics import DynamicsTrainConfig
 from ucap.ivd import IVDTrainConfig
 from ucap.methods import INFERENCE_PRESETS, InferenceConfig
 from ucap.options import cli_fields, default_text, flag_name
@@ -21,11 +22,13 @@ COMMANDS = [
     (("train", "planner"), TrainConfig, {"--resume", "--quiet"}),
     (("train", "ivd"), IVDTrainConfig, {"--resume", "--quiet"}),
     (("train", "il"), ILTrainConfig, {"--resume", "--quiet"}),
+    (("train", "dynamics"), DynamicsTrainConfig, {"--quiet"}),
     (("evaluate",), InferenceConfig, {"--level", "--agent", "--episodes", "--planner", "--ivd", "--policy", "--expert",
-                                      "--oracle-planner", "--inference", "--budget", "--seed", "--split", "--json", "--out",
-                                      "--quiet"}),
+                                      "--oracle-planner", "--grounded-path", "--dynamics-model", "--inference",
+                                      "--budget", "--seed", "--split", "--json", "--out", "--quiet"}),
     (("render",), InferenceConfig, {"--level", "--agent", "--seed", "--out", "--planner", "--ivd", "--policy",
-                                    "--expert", "--oracle-planner", "--inference", "--budget"}),
+                                    "--expert", "--oracle-planner", "--grounded-path", "--dynamics-model",
+                                    "--inference", "--budget"}),
     (("data", "generate"), GenerationConfig, {"--out", "--workers", "--shard", "--preset", "--quiet"}),
 ]
 

@@ -109,7 +109,8 @@ def test_build_trains_the_stages_of_the_quick_table1_pipeline():
 
     table1 = {s.key for s in closure(all_stages(table1_stages(Builder("goto-distractor", get_preset("quick")), 2)))}
     parts = stages("goto-distractor")
-    assert set(parts) == {"planner/best.pt", "policy/best.pt", *(f"ivd/{a}/best.pt" for a in AGENTS)}
+    assert set(parts) == {"planner/best.pt", "policy/best.pt", "dynamics/dynamics.json",
+                          *(f"ivd/{a}/best.pt" for a in AGENTS)}
     assert {s.key for s in parts.values()} <= table1
 
 
@@ -118,7 +119,8 @@ def test_build_trains_the_stages_of_the_quick_table1_pipeline():
 def test_the_shipped_set_is_complete_small_and_intact():
     manifest = pretrained.manifest("goto-distractor")
     assert manifest["level"] == "goto-distractor" and manifest["preset"] == "quick"
-    assert set(manifest["files"]) == {"planner/best.pt", "policy/best.pt", *(f"ivd/{a}/best.pt" for a in AGENTS)}
+    assert set(manifest["files"]) == {"planner/best.pt", "policy/best.pt", "dynamics/dynamics.json",
+                                      *(f"ivd/{a}/best.pt" for a in AGENTS)}
     assert manifest["total_bytes"] <= LIMIT
     pretrained.verify("goto-distractor")
     ckpt = load_checkpoint(pretrained.ROOT / "goto-distractor" / "planner" / "best.pt", "ucap-planner")
@@ -167,7 +169,8 @@ def test_the_pretrained_policy_and_planner_directories_through_load_agent():
     assert policy.name == "il-union"
     assert set().union(*(actions for _, actions in results)) <= get_embodiment("diagonal").action_set
     root = pretrained.ROOT / "goto-distractor"
-    planner = ucap.load_agent(root / "planner", ivd=root / "ivd", embodiment="diagonal")
+    planner = ucap.load_agent(root / "planner", ivd=root / "ivd", dynamics_model=root / "dynamics",
+                              embodiment="diagonal")
     assert planner.act(env.reset(seed=SEEDS[0])[0]) in get_embodiment("diagonal").action_set
     with pytest.raises(UcapError, match="acts for 'diagonal'"):
         planner.act(*_reset("wsad"))

@@ -16,7 +16,7 @@ from ucap.experiments.graph import Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import reproduce
 from ucap.experiments.stages import Stage, recipe
-from ucap.experiments.table1 import ROWS
+from ucap.experiments.table1 import KNOWLEDGE, ROWS
 from ucap.methods import INFERENCE_PRESETS, InferenceConfig
 from ucap.planner.train import TrainConfig, apply_preset
 
@@ -47,12 +47,13 @@ def test_table1_has_every_row_and_column(table1):
     out, paths, _ = table1
     assert [p.name for p in paths] == ["table1.md", "table1.csv", "learning-curves.csv", "learning-curves.png"]
     rows = list(csv.DictReader(open(out / "table1.csv")))
-    assert [r["method"] for r in rows] == ROWS
+    assert [r["method"] for r in rows] == ROWS and [r["knowledge"] for r in rows] == [KNOWLEDGE[m] for m in ROWS]
     for r in rows:
         for column in ("id", "ood") + (("paper_id", "paper_ood") if r["paper_id"] else ()):
             assert 0.0 <= float(r[column]) <= 1.0
         # the budget per model: finetuned rows add the finetuning run to their pooled model's
-        steps = (TINY["planner"]["steps"] if "UCAP" in r["method"] else TINY["il"]["steps"]) + (
+        planner = "UCAP" in r["method"] or r["knowledge"] == "oracle"  # the oracle reads the planner's grounding
+        steps = (TINY["planner"]["steps"] if planner else TINY["il"]["steps"]) + (
             TINY["finetune_steps"] if "Finetuned" in r["method"] else 0)
         assert float(r["steps"]) == steps and 0 < float(r["best_step"]) <= steps
         assert float(r["cpu_minutes"]) > 0 and float(r["samples"]) > 0
@@ -76,8 +77,16 @@ def test_table1_has_every_row_and_column(table1):
     # UCAP plans as the demo preset says: few-step plans replaced by the agent's chain to where they end, replanned
     # every action; the one-step snapping row; its learned parts alone as the paper does (no snapping, 3 actions).
     planned = [r["config"]["inference"] for r in reports if "inference" in r["config"]]
-    assert planned and {(i["sampler"], i["nfe"], i["snap"], i["execute"]) for i in planned} == {
-        ("dpmpp_2m", 10, "reach", 1), ("dpmpp_2m", 10, "feasible", 1), ("dpmpp_2m", 10, "none", 3)}
+    assert planned and {(i["sampler"], i["nfe"], i["snap"], i["execute"], i["dynamics"]) for i in planned} == {
+        ("dpmpp_2m", 10, "reach", 1, "learned"), ("dpmpp_2m", 10, "feasible", 1, "learned"),
+        ("dpmpp_2m", 10, "none", 3, "learned"), ("dpmpp_2m", 10, "reach", 1, "true")}
+    # Every snapped row learned its dynamics from the training agents' data: one dynamics stage for all.
+    snapped = [r for r in reports if r["config"].get("dynamics") == "learned"]
+    assert snapped and len({r["config"]["dynamics_model"] for r in snapped}) == 1
+    dynamics = next((out / "stages").glob("dynamics-*"))
+    assert set(json.loads((dynamics / "stage.json").read_text())["result"]["accuracy"]) == {
+        "standard", "no_left", "no_right", "diagonal", "wsad", "dir8", "left_right", "all_diagonal"}
+    assert {r["method"] for r in reports if "knowledge" in r["config"]} == {"grounded-path"}  # the oracle row
 
 
 CRAB = "crab=left_move_no_turn,right_move_no_turn,forward,backward,done"
@@ -118,8 +127,10 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     assert [p.name for p in paths[-2:]] == ["zeroshot.md", "zeroshot.csv"] and paths[0].name == "table1.md"
     after = _stage_times(out)
     assert {k: v for k, v in after.items() if k in before} == before  # Table 1's planners and own-IVD cells reused
-    new = sorted(name.split("-")[0] for name in set(after) - set(before))
-    assert new.count("ivd") == 1 and set(new) == {"evaluate", "ivd"}  # the universal IVD and evaluations only
+    new = sorted(name.rsplit("-", 1)[0] for name in set(after) - set(before))
+    # the universal IVD, evaluations, and the dynamics with reverser's first episodes (its new turn_around)
+    assert new.count("ivd") == 1 and new.count("dynamics") == 1 and new.count("fewshot-data") == 1
+    assert set(new) == {"evaluate", "ivd", "dynamics", "fewshot-data"}
     rows = list(csv.DictReader(open(out / "zeroshot.csv")))
     heldout = ["left_right", "all_diagonal"]
     for method in DESIGNS:
@@ -127,7 +138,7 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
         assert [r["agent"] for r in rows if (r["method"], r["ivd"]) == (method, "universal")] == [*heldout, *NEW_AGENTS]
     assert all(0 <= float(r["success"]) <= 1 for r in rows)
     universal = [json.loads(p.read_text()) for p in (out / "stages").glob("evaluate-*/report.json")
-                 if "reverser" in json.loads(p.read_text())["results"]]
+                 if "reverser" in json.loads(p.read_text())["results"] and "ivd" in json.loads(p.read_text())["config"]]
     assert len(universal) == len(DESIGNS) and all(len(r["config"]["ivd"]) == 1 for r in universal)  # one IVD
     own_row = next(line for line in (out / "zeroshot.md").read_text().splitlines() if "| own |" in line)
     assert own_row.endswith("| - | - | - |")  # a new agent has no data, so no IVD of its own

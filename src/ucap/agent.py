@@ -88,7 +88,7 @@ def _level_of(planner) -> str:
 
 
 def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool = False,
-               oracle_planner: bool = False, inference=None, seed: int = 0) -> Agent:
+               oracle_planner: bool = False, dynamics_model=None, inference=None, seed: int = 0) -> Agent:
     """An :class:`Agent` for ``embodiment`` (name or id), from exactly one method, as ``ucap evaluate``
     takes them:
 
@@ -99,7 +99,8 @@ def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool 
       labelled by the IVDs. These two need ``act(obs, env)``.
 
     ``inference`` (:class:`ucap.methods.InferenceConfig`, default: the measured best on the planner's level) says
-    how UCAP plans.
+    how UCAP plans; ``dynamics_model`` is the learned dynamics it snaps plans with (default: the pretrained
+    set's, or one learned from the planner's training data; :func:`ucap.methods.method_dynamics`).
     """
     from ucap.methods import PlanningController, build_method, get_inference
     from ucap.pretrained import is_pretrained
@@ -110,7 +111,8 @@ def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool 
     level = _level_of(planner) if planner is not None else None
     inference = inference or get_inference("efficient", level)
     method = build_method(level, planner=planner, ivd=ivd, policy=policy, expert=expert,
-                          oracle_planner=oracle_planner, inference=inference, seed=seed)
+                          oracle_planner=oracle_planner, dynamics_model=dynamics_model, inference=inference,
+                          seed=seed)
     agent = Agent(method, emb, needs_env=expert or oracle_planner)
     if isinstance(agent.controller, PlanningController) and emb.id not in agent.controller.ivds:
         raise UcapError(f"no IVD for agent {emb.name!r} in {ivd}")

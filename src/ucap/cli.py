@@ -356,6 +356,16 @@ def cmd_train_ivd(args) -> None:
         print(f"{name:<13} {path}  validation accuracy {acc:.4f}" if acc is not None else f"{name:<13} {path}")
 
 
+def cmd_train_dynamics(args) -> None:
+    from ucap.dynamics import DynamicsTrainConfig, train_dynamics
+
+    path, accuracy = train_dynamics(DynamicsTrainConfig(**explicit(args, DynamicsTrainConfig)),
+                                    progress=not args.quiet)
+    print(path)
+    for name, value in accuracy.items():
+        print(f"  {name:<13} next-pose accuracy {value:.4f}")
+
+
 def cmd_train_il(args) -> None:
     from ucap.baselines import ILTrainConfig, train_il
 
@@ -402,7 +412,8 @@ def _method(args):
     from ucap.methods import build_method
 
     return build_method(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
-                        oracle_planner=args.oracle_planner, inference=_inference(args), seed=args.seed)
+                        oracle_planner=args.oracle_planner, grounded_path=args.grounded_path,
+                        dynamics_model=args.dynamics_model, inference=_inference(args), seed=args.seed)
 
 
 def cmd_finetune(args) -> None:
@@ -436,8 +447,11 @@ def cmd_evaluate(args) -> None:
     print(f"  {'agent':<13} {'success':>7} {'s.e.':>6} {'reward':>6} {'steps':>6}  plan valid/static/feasible/executed")
     for name, r in report["results"].items():
         diag = r.get("plan_diagnostics")
-        extra = (f"  {diag['valid_rate']:.2f}/{diag['static_rate']:.2f}/{diag['feasible_rate']:.2f}/"
-                 f"{diag['executed_match_rate']:.2f}") if diag else ""
+        extra = ""
+        if diag:
+            feasible = "-" if diag["feasible_rate"] is None else f"{diag['feasible_rate']:.2f}"
+            extra = (f"  {diag['valid_rate']:.2f}/{diag['static_rate']:.2f}/{feasible}/"
+                     f"{diag['executed_match_rate']:.2f}")
         steps = f"{r['mean_steps_to_success']:.1f}" if r["mean_steps_to_success"] is not None else "-"
         print(f"  {name:<13} {r['success_rate']:>7.3f} {r['stderr']:>6.3f} {r['mean_reward']:>6.3f} {steps:>6}{extra}")
     print(f"  mean over agents: {report['aggregate']['mean_success_rate']:.3f}")
@@ -473,6 +487,12 @@ def _add_method_options(p) -> None:
     p.add_argument("--expert", action="store_true", help="the shortest-path expert")
     p.add_argument("--oracle-planner", action="store_true",
                    help="plan with the expert's true next frames (validates the IVDs and the harness)")
+    p.add_argument("--grounded-path", action="store_true",
+                   help="an oracle ceiling with --planner: the shortest path on the true dynamics (hand-written "
+                        "knowledge) to face the cell the planner's learned grounding stage picks; no plans")
+    p.add_argument("--dynamics-model", metavar="DIR",
+                   help="the learned dynamics model of --dynamics learned (from `ucap train dynamics`; default: "
+                        "the pretrained set's when --ivd is pretrained:NAME)")
     _add_inference_options(p)
     p.add_argument("--budget", type=_positive, help="step budget (default: the level's, 18 on 8x8 levels, 102 in "
                                                     "the maze)")
@@ -575,6 +595,20 @@ def _add_train_commands(sub) -> None:
     add_options(p, IVDTrainConfig, required=_RUN_REQUIRED)
     _add_run_flags(p)
     p.set_defaults(func=cmd_train_ivd)
+
+    from ucap.dynamics import DynamicsTrainConfig
+
+    p = tsub.add_parser("dynamics", help="learn a dynamics model (what each primitive does) from transitions",
+                        description=(
+                            "Learn the dynamics model that --dynamics learned (the default) snaps plans with: for "
+                            "each primitive and heading the pose change it makes, and which kinds of cell the "
+                            "agent enters or is stopped by, counted over every transition of --data (the "
+                            "training agents' datasets; seconds on a CPU). An agent whose primitives all occur "
+                            "in --data needs no data of its own; add a few episodes of an agent with a new "
+                            "primitive to --data."))
+    add_options(p, DynamicsTrainConfig, required=_RUN_REQUIRED)
+    _add_quiet(p)
+    p.set_defaults(func=cmd_train_dynamics)
 
     p = tsub.add_parser("il", help="train an imitation-learning baseline (sa, union or heads)",
                         description=(

@@ -28,6 +28,7 @@ Every planned transition is scored by :mod:`ucap.plans`.
 from __future__ import annotations
 
 import copy
+import sys
 from collections import deque
 from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Protocol, runtime_checkable
@@ -35,12 +36,13 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from ucap import plans
+from ucap.dynamics import DYNAMICS, Dynamics, get_dynamics
 from ucap.errors import UcapError
 from ucap.expert import expert_plan
 from ucap.grid import DONE
 from ucap.options import option, validate
 from ucap.planner.edm import SAMPLERS
-from ucap.planner.model import HORIZON
+from ucap.planner.model import HORIZON, get_codec
 from ucap.plans import SNAPS
 from ucap.training import PRECISIONS, resolve_device
 
@@ -64,6 +66,11 @@ class InferenceConfig:
                                 "shortest chain of legal actions to the pose nearest the plan's last frame "
                                 "(feasible and reach use the agent's action semantics)",
                        choices=SNAPS)
+    dynamics: str = option("learned", "what project, feasible and reach know of the agent's actions: learned = "
+                                      "a dynamics model learned from the training agents' transitions "
+                                      "(--dynamics-model, `ucap train dynamics`); true = the hand-coded "
+                                      "primitive table (hand-written knowledge: the true dynamics)",
+                           choices=DYNAMICS)
     execute: int | None = option(1, "planned actions run open loop before replanning (none: the whole plan, "
                                     "the reference)", minimum=1, maximum=HORIZON)
     candidates: int = option(1, "plans sampled at each replanning, each from its own noise; --choose says "
@@ -167,14 +174,14 @@ class Diagnostics:
     planned: int = 0
     valid: int = 0
     static: int = 0
-    feasible: int = 0
+    feasible: int | None = 0  # None: not measured (no dynamics model)
     executed: int = 0
     executed_checked: int = 0
 
     def rates(self) -> dict:
         n = max(self.planned, 1)
         return {"planned_transitions": self.planned, "valid_rate": self.valid / n, "static_rate": self.static / n,
-                "feasible_rate": self.feasible / n,
+                "feasible_rate": None if self.feasible is None else self.feasible / n,
                 "executed_match_rate": self.executed / max(self.executed_checked, 1)}
 
 
@@ -218,15 +225,24 @@ def nearest_candidate(candidates: np.ndarray, distances: np.ndarray) -> np.ndarr
     return candidates[np.arange(len(candidates)), best]
 
 
-def snap_plans(planned: np.ndarray, current: np.ndarray, snap: str, embodiment) -> np.ndarray:
-    """Plans ``(B, H, X, Y, 3)`` from current grids ``(B, X, Y, 3)``, snapped as ``snap`` says (:data:`SNAPS`)."""
-    if snap == "project":
-        return np.stack([[plans.project(p, c) for p in plan] for plan, c in zip(planned, current)])
-    if snap == "feasible":
-        return np.stack([plans.project_feasible(plan, c, embodiment) for plan, c in zip(planned, current)])
-    if snap == "reach":
-        return np.stack([plans.reach_plan(plan, c, embodiment) for plan, c in zip(planned, current)])
-    return planned
+#: ``snap`` -> ``(plan, current, embodiment, dynamics) -> snapped plan`` (:data:`ucap.plans.SNAPS`; none: as planned).
+SNAPPERS = {
+    "none": None,
+    "project": lambda plan, current, embodiment, dynamics: np.stack([plans.project(p, current, dynamics)
+                                                                    for p in plan]),
+    "feasible": plans.project_feasible,
+    "reach": plans.reach_plan,
+}
+
+
+def snap_plans(planned: np.ndarray, current: np.ndarray, snap: str, embodiment,
+               dynamics: Dynamics | None) -> np.ndarray:
+    """Plans ``(B, H, X, Y, 3)`` from current grids ``(B, X, Y, 3)``, snapped as ``snap`` says, under
+    ``dynamics``."""
+    snapper = SNAPPERS[snap]
+    if snapper is None:
+        return planned
+    return np.stack([snapper(plan, c, embodiment, dynamics) for plan, c in zip(planned, current)])
 
 
 class PlanningController:
@@ -234,17 +250,23 @@ class PlanningController:
 
     ``source`` supplies the plans (the diffusion planner, or the oracle) and
     their horizon; ``inference`` says how they are snapped and how many of
-    their actions run before the next plan.
+    their actions run before the next plan; ``dynamics`` answers what the
+    agent's actions do, for snapping and the feasibility diagnostic (None:
+    neither needs it).
     """
 
-    def __init__(self, name: str, source: PlanSource, ivds: dict, inference: InferenceConfig = InferenceConfig()):
+    def __init__(self, name: str, source: PlanSource, ivds: dict, inference: InferenceConfig = InferenceConfig(),
+                 dynamics: Dynamics | None = None):
         self.name, self.source, self.ivds, self.snap = name, source, ivds, inference.snap
+        if dynamics is None and SNAPPERS[self.snap] is not None:
+            raise UcapError(f"--snap {self.snap} needs a dynamics model (see --dynamics)")
+        self.dynamics = dynamics
+        self.diagnostics = Diagnostics(feasible=None if dynamics is None else 0)
         self.horizon = source.horizon
         self.execute = self.horizon if inference.execute is None else inference.execute
         if not 1 <= self.execute <= self.horizon:
             raise UcapError(f"--execute must be between 1 and the plan horizon ({self.horizon}), "
                             f"got {inference.execute}")
-        self.diagnostics = Diagnostics()
 
     def begin(self, envs, obs) -> None:
         self.queues = [_Queued() for _ in envs]
@@ -273,7 +295,7 @@ class PlanningController:
         current = np.stack([obs[i]["image"] for i in need])
         k = self.source.candidates
         planned = snap_plans(self.source.frames(envs, obs, need), np.repeat(current, k, 0), self.snap,
-                             self.embodiment)
+                             self.embodiment, self.dynamics)
         if k > 1:
             planned = self.source.choose(planned.reshape(len(need), k, *planned.shape[1:]))
         chain = np.concatenate([current[:, None], planned], axis=1)  # x0, p1, ..., pH
@@ -287,11 +309,58 @@ class PlanningController:
                 d.planned += 1
                 d.valid += int(plans.is_valid(after))
                 d.static += int(plans.static_layout_kept(after, current[j]))
-                d.feasible += int(plans.feasible(before, after, self.embodiment))
+                if self.dynamics is not None:
+                    d.feasible += int(plans.feasible(before, after, self.embodiment, self.dynamics))
                 if k < self.execute:
                     q.actions.append(int(labels[k][j]))
                     q.frames.append(after)
             self.plans_log[i].append(planned[j])
+
+
+def grounded_cells(planner, frames: np.ndarray, missions: list[str], agents) -> np.ndarray:
+    """``(B, 2)``: the cell of each grid that the planner's grounding stage scores highest for its instruction
+    (one network evaluation; the grounding stage reads only the current grid and the instruction)."""
+    import torch
+
+    if not planner.config.goal_head:
+        raise UcapError("this planner has no grounding stage (train it with --goal-loss above 0)")
+    cond = planner.conditioner.inputs(frames, list(missions), list(agents), None, planner.device)
+    size = planner.config.window
+    shape = (len(frames), get_codec(planner.config.codec).channels, planner.config.horizon,
+             *((size, size) if size else planner.config.grid))
+    with torch.no_grad(), torch.autocast(planner.device.type, dtype=planner.amp, enabled=planner.amp is not None):
+        planner.denoiser(torch.zeros(shape, device=planner.device), torch.ones(len(frames), device=planner.device),
+                         **cond)
+    logits = planner.denoiser.net.goal_logits.float().flatten(1).cpu().numpy()
+    return np.stack(np.unravel_index(logits.argmax(1), tuple(planner.config.grid)), axis=1)
+
+
+class GroundedPathController:
+    """An oracle ceiling, not a method: the shortest path on the true dynamics (the expert's search) to face
+    the cell the planner's learned grounding stage picks for the instruction. What the diffusion planner adds
+    over knowing where to go is the gap between this and UCAP."""
+
+    name = "grounded-path"
+    diagnostics = None
+
+    def __init__(self, planner):
+        self.planner = planner
+
+    def begin(self, envs, obs) -> None:
+        from ucap.expert import shortest_plan
+
+        images = np.stack([o["image"] for o in obs])
+        goals = grounded_cells(self.planner, images, [o["mission"] for o in obs],
+                               [e.unwrapped.embodiment for e in envs])
+        self.queues = []
+        for env, goal in zip(envs, goals):
+            base = env.unwrapped
+            path = shortest_plan(base.gen_obs()["image"], base.agent_pos, base.agent_dir, [tuple(goal)],
+                                 base.embodiment)
+            self.queues.append(deque(path or [DONE]))
+
+    def act(self, envs, obs, active) -> np.ndarray:
+        return np.array([q.popleft() if (a and q) else DONE for q, a in zip(self.queues, active)])
 
 
 def oracle_frames(horizon: int = HORIZON) -> PlanSource:
@@ -362,22 +431,73 @@ def _check_level(what: str, path, trained_on: str, level: str | None) -> None:
         raise UcapError(f"{what} ({path}) was trained on {trained_on}, not {level}")
 
 
+def _planner_training_data(planner) -> str | None:
+    """The dataset a planner run trained on (its ``config.json``), where it still exists."""
+    import json
+    from pathlib import Path
+
+    path = Path(str(planner))
+    config = (path if path.is_dir() else path.parent) / "config.json"
+    try:
+        data = json.loads(config.read_text()).get("data")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return data if data and Path(data).exists() else None
+
+
+def method_dynamics(inference: InferenceConfig, model=None, planner=None, ivd=None,
+                    level: str | None = None) -> Dynamics | None:
+    """The dynamics a planning method snaps with: the hand-coded table (``--dynamics true``), or a learned
+    model: ``model``; else the pretrained set's, when the planner or an IVD is ``pretrained:NAME``; else one
+    learned now from the planner's training data (the training agents' transitions; seconds). None where the
+    method needs none and has none (``--snap none``: the feasibility diagnostic is then not measured)."""
+    if inference.dynamics == "learned" and model is None:
+        from ucap.dynamics import LearnedDynamics
+        from ucap.pretrained import is_pretrained
+
+        sets = [p for p in [planner, *(ivd if isinstance(ivd, (list, tuple)) else [ivd])] if is_pretrained(p)]
+        data = None if sets or planner is None else _planner_training_data(planner)
+        if sets:
+            model = sets[0]
+        elif data is not None and SNAPPERS[inference.snap] is not None:
+            print(f"learning the dynamics model from the planner's training data {data} (save it for next time: "
+                  f"ucap train dynamics --data {data} --out DIR, then --dynamics-model DIR)", file=sys.stderr)
+            model = LearnedDynamics.fit([data])
+        elif SNAPPERS[inference.snap] is None:
+            return None
+    dynamics = get_dynamics(inference.dynamics, model)
+    _check_level("the dynamics model", model, getattr(dynamics, "level", None) or level, level)
+    return dynamics
+
+
 def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = False, oracle_planner: bool = False,
-                 inference: InferenceConfig = InferenceConfig(), seed: int = 0) -> Method:
-    """Exactly one method: ``planner`` + ``ivd`` (UCAP), ``oracle_planner`` + ``ivd``, ``policy`` (IL) or
-    ``expert``, for ``level`` (every model must have been trained on it; ``None`` skips that check). ``ivd`` is one IVD directory or a list of them. Every network (planner, IVDs, policy) runs on
-    ``inference.device``; controllers still see numpy arrays."""
+                 grounded_path: bool = False, dynamics_model=None, inference: InferenceConfig = InferenceConfig(),
+                 seed: int = 0) -> Method:
+    """Exactly one method: ``planner`` + ``ivd`` (UCAP), ``oracle_planner`` + ``ivd``, ``grounded_path`` +
+    ``planner`` (an oracle ceiling: :class:`GroundedPathController`), ``policy`` (IL) or ``expert``, for
+    ``level`` (every model must have been trained on it; ``None`` skips that check). ``ivd`` is one IVD
+    directory or a list of them; ``dynamics_model`` the learned dynamics of ``inference.dynamics ==
+    "learned"``. Every network (planner, IVDs, policy) runs on ``inference.device``; controllers still see
+    numpy arrays."""
     from ucap.envs import get_level
 
-    chosen = [m for m, v in (("planner", planner), ("expert", expert), ("oracle_planner", oracle_planner),
-                             ("policy", policy)) if v]
+    chosen = [m for m, v in (("planner", planner and not grounded_path), ("expert", expert),
+                             ("oracle_planner", oracle_planner), ("policy", policy), ("grounded_path", grounded_path))
+              if v]
     if len(chosen) != 1:
-        raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --policy DIR "
-                        "or --expert")
+        raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --grounded-path "
+                        "--planner DIR, --policy DIR or --expert")
     level = get_level(level).name if level is not None else None
     if expert:
         return Method("expert", ExpertController, {})
     device = resolve_device(inference.device)
+    if grounded_path:
+        if not planner:
+            raise UcapError("--grounded-path reads a planner's grounding stage: give --planner DIR")
+        loaded = load_planner(planner, inference)
+        _check_level("the planner", planner, loaded.level, level)
+        return Method("grounded-path", lambda: GroundedPathController(loaded),
+                      {"planner": str(planner), "knowledge": "oracle", "device": str(loaded.device)})
     if policy:
         from ucap.baselines import Policy
         loaded = Policy.load(policy).to(device)
@@ -398,8 +518,11 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
         for agent_id, one in loaded_ivds.items():
             _check_level(f"the IVD of {one.embodiment.name}", path, one.level, level)
             ivds[agent_id] = one.to(device)
+    dynamics = method_dynamics(inference, dynamics_model, None if oracle_planner else planner, ivd, level)
     config = {"inference": inference.to_dict(), "device": str(device),
-              "ivd": [str(p) for p in paths] if isinstance(ivd, (list, tuple)) else str(ivd)}
+              "ivd": [str(p) for p in paths] if isinstance(ivd, (list, tuple)) else str(ivd),
+              "dynamics": None if dynamics is None else dynamics.name,
+              "dynamics_model": None if dynamics_model is None else str(dynamics_model)}
     if oracle_planner:
         name, source = "oracle-planner", oracle_frames()
     else:
@@ -409,4 +532,4 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
         config.update(planner=str(planner), conditioning=loaded.config.conditioning, codec=loaded.config.codec,
                       precision=str(loaded.amp).replace("torch.", "") if loaded.amp else "float32",
                       device=str(loaded.device))
-    return Method(name, lambda: PlanningController(name, source, ivds, inference), config)
+    return Method(name, lambda: PlanningController(name, source, ivds, inference, dynamics), config)

@@ -13,21 +13,29 @@ These functions say how far a plan is from the truth, per planned transition
 * **static**: the layout (walls, objects, doors' kind and colour) is the one of
   the real current grid: nothing appeared, vanished or moved but the agent;
 * **feasible**: some legal action of *this* agent turns ``p_k`` into
-  ``p_{k+1}`` under the true dynamics -- what agent conditioning is for;
+  ``p_{k+1}`` under the method's dynamics -- what agent conditioning is for;
 * **executed**: after the IVD's action, the real grid equals ``p_{k+1}``.
 
-The dynamics here are the frame-level form of the environment's step (moves
-check only their destination, wsad turns when blocked, toggle opens or closes
-an unlocked door and opens a box); a test checks them against the real environment.
+Whatever needs "what does this action do" takes a ``dynamics``
+(:mod:`ucap.dynamics`: a learned model, or the hand-coded table). The
+hand-coded table lives here too (:func:`step_frame`, :func:`_pose_steps`): the
+frame-level form of the environment's step (moves check only their
+destination, wsad turns when blocked, toggle opens or closes an unlocked door
+and opens a box); a test checks it against the real environment.
 """
 
 from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ucap.embodiments import PRIMITIVES, Embodiment, move_offset
 from ucap.grid import (AGENT, BOX, DOOR, DOOR_CLOSED, DOOR_LOCKED, DOOR_OPEN, EMPTY, ENTERABLE, MAX_COLOR, MAX_OBJECT,
                        MAX_STATE, WALL)
+
+if TYPE_CHECKING:
+    from ucap.dynamics import Dynamics
 
 #: What happens to planned frames before the IVD labels them: ``none`` rounds the planned codes,
 #: ``project`` snaps each frame to the nearest valid grid (:func:`project`), ``feasible`` snaps the plan
@@ -118,12 +126,12 @@ def _door_color(frame: np.ndarray, x: int, y: int) -> int:
     return int(frame[x, y, 1]) if frame[x, y, 0] == DOOR else 0
 
 
-def feasible(before: np.ndarray, after: np.ndarray, embodiment: Embodiment) -> bool:
-    """Is there a legal action of ``embodiment`` that turns ``before`` into ``after``?"""
+def feasible(before: np.ndarray, after: np.ndarray, embodiment: Embodiment, dynamics: "Dynamics") -> bool:
+    """Is there a legal action of ``embodiment`` that turns ``before`` into ``after`` under ``dynamics``?"""
     if not (is_valid(before) and is_valid(after)):
         return False
     for action in embodiment.actions:
-        nxt = step_frame(before, action)
+        nxt = dynamics.successor(before, action)
         if nxt is not None and same_ignoring_hidden(nxt, after):
             return True
     return False
@@ -138,12 +146,12 @@ def same_ignoring_hidden(a: np.ndarray, b: np.ndarray) -> bool:
     return all(a[x, y, 0] == DOOR and b[x, y, 0] == DOOR and a[x, y, 2] == b[x, y, 2] for x, y in cells)
 
 
-def project(planned: np.ndarray, current: np.ndarray) -> np.ndarray:
+def project(planned: np.ndarray, current: np.ndarray, dynamics: "Dynamics") -> np.ndarray:
     """Nearest valid grid to a planned frame: the current layout, with the planned agent pose and doors.
 
-    The agent goes to the planned cell whose object code is closest to the
-    agent's (or stays put if none is close), facing the planned direction
-    clamped to 0..3; doors keep the planned open/closed state.
+    The agent goes to the planned cell, among those ``dynamics`` says it can stand on, whose object code is
+    closest to the agent's (or stays put if none is close), facing the planned direction clamped to 0..3;
+    doors keep the planned open/closed state.
     """
     out = current.copy()
     (cx, cy), = agent_cells(current)
@@ -152,8 +160,7 @@ def project(planned: np.ndarray, current: np.ndarray) -> np.ndarray:
     planned_state = np.clip(planned[..., 2], DOOR_OPEN, DOOR_CLOSED)
     out[..., 2] = np.where(doors & (out[..., 2] != DOOR_LOCKED), planned_state, out[..., 2])
     closeness = np.abs(planned[..., 0].astype(int) - AGENT)
-    enterable = np.isin(out[..., 0], ENTERABLE) | (doors & (out[..., 2] == DOOR_OPEN))
-    closeness = np.where(enterable, closeness, 99)
+    closeness = np.where(dynamics.enterable(out), closeness, 99)
     x, y = np.unravel_index(np.argmin(closeness), closeness.shape)
     if closeness[x, y] > 2:
         x, y = cx, cy
@@ -180,39 +187,41 @@ def _pose_distance(a: np.ndarray, b: np.ndarray) -> int:
     return _pose_gap(_pose(a), _pose(b)) + int(doors.sum())
 
 
-def nearest_successor(before: np.ndarray, planned: np.ndarray, embodiment: Embodiment) -> np.ndarray:
-    """Of the frames one legal action of ``embodiment`` leads to from ``before``, the one closest to
-    ``planned`` (ties go to the earlier action in the agent's action order).
+def nearest_successor(before: np.ndarray, planned: np.ndarray, embodiment: Embodiment,
+                      dynamics: "Dynamics") -> np.ndarray:
+    """Of the frames one legal action of ``embodiment`` leads to from ``before`` under ``dynamics``, the one
+    closest to ``planned`` (ties go to the earlier action in the agent's action order; none known: ``before``).
 
     Successors equal to ``before`` (a blocked move) are left out while another exists: standing
     still never helps in GoTo, and the IVD can only label it with an arbitrary no-op, which may
     be ``pickup`` or ``toggle`` and change the world. So are successors that change the layout
     (toggling a box destroys it).
     """
-    successors = [nxt for a in embodiment.actions if (nxt := step_frame(before, a)) is not None]
+    successors = [nxt for a in embodiment.actions if (nxt := dynamics.successor(before, a)) is not None]
     moving = [nxt for nxt in successors if not np.array_equal(nxt, before) and static_layout_kept(nxt, before)]
-    return min(moving or successors, key=lambda nxt: _pose_distance(nxt, planned))
+    return min(moving or successors or [before], key=lambda nxt: _pose_distance(nxt, planned))
 
 
-def project_feasible(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment) -> np.ndarray:
+def project_feasible(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment,
+                     dynamics: "Dynamics") -> np.ndarray:
     """A plan ``(H, X, Y, 3)`` made feasible for the agent: each frame becomes the successor of the
     previous (projected) frame nearest to it, so every planned transition is one legal action.
 
-    This uses the agent's action semantics (as the expert does), not the IVD: the IVD still
+    This uses ``dynamics`` (what each of the agent's actions does), not the IVD: the IVD still
     labels the projected transitions. Invalid planned frames are first projected onto valid grids.
     """
     out, before = [], current
     for frame in plan:
         if not is_valid(frame):
-            frame = project(frame, current)
-        before = nearest_successor(before, frame, embodiment)
+            frame = project(frame, current, dynamics)
+        before = nearest_successor(before, frame, embodiment, dynamics)
         out.append(before)
     return np.stack(out)
 
 
 def _pose_steps(frame: np.ndarray, embodiment: Embodiment):
     """``step(pose) -> [(action, next pose), ...]``: the agent's moves and turns that change its pose, over the
-    frame's layout (the frame-level dynamics of :func:`step_frame`, for the agent's pose alone)."""
+    frame's layout (the hand-coded table of :func:`step_frame`, for the agent's pose alone)."""
     width, height = frame.shape[:2]
     free = np.isin(frame[..., 0], ENTERABLE) | ((frame[..., 0] == DOOR) & (frame[..., 2] == DOOR_OPEN))
     x, y, _ = _pose(frame)
@@ -234,8 +243,9 @@ def _pose_steps(frame: np.ndarray, embodiment: Embodiment):
     return step
 
 
-def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, depth: int = 8) -> np.ndarray:
-    """A plan ``(H, X, Y, 3)`` replaced by the agent's shortest chain of legal actions (under the true dynamics)
+def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dynamics: "Dynamics",
+               depth: int = 8) -> np.ndarray:
+    """A plan ``(H, X, Y, 3)`` replaced by the agent's shortest chain of legal actions (under ``dynamics``)
     to the reachable pose nearest the plan's last frame (ties: the fewer actions, then the earlier found).
 
     Where :func:`project_feasible` follows the plan one action at a time, this keeps only where the plan
@@ -243,8 +253,8 @@ def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, de
     own moves. The search is breadth-first over the agent's poses, at most ``depth`` actions; the chain is
     cut or padded (with its last frame) to ``H`` frames. A plan that stays where the agent is falls back to
     :func:`project_feasible` (standing still never helps in GoTo)."""
-    goal = _pose(plan[-1] if is_valid(plan[-1]) else project(plan[-1], current))
-    step = _pose_steps(current, embodiment)
+    goal = _pose(plan[-1] if is_valid(plan[-1]) else project(plan[-1], current, dynamics))
+    step = dynamics.pose_steps(current, embodiment)
     start = _pose(current)
     best, best_actions = _pose_gap(start, goal), []
     seen, frontier = {start}, [(start, [])]
@@ -261,9 +271,9 @@ def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, de
                 next_frontier.append((nxt, path))
         frontier = next_frontier
     if not best_actions:
-        return project_feasible(plan, current, embodiment)
+        return project_feasible(plan, current, embodiment, dynamics)
     chain, frame = [], current
     for action in best_actions[:len(plan)]:
-        frame = step_frame(frame, action)
+        frame = dynamics.successor(frame, action)
         chain.append(frame)
     return np.stack(chain + [chain[-1]] * (len(plan) - len(chain)))

@@ -105,9 +105,8 @@ def check_grid(grid) -> tuple[int, ...]:
 
 
 def episodes_stage(builder: Builder, agent: str, n: int) -> Stage:
-    """The agent's first ``n`` training episodes (the data stage's seed, so a prefix of ``<agent>-train``)."""
-    return Stage("fewshot-data", {"level": builder.level, "agent": agent, "episodes": n,
-                                  "seed": builder.data.config["seed"]}, label=f"first {n} episodes of {agent}")
+    """The agent's first ``n`` training episodes (:meth:`Builder.episodes`)."""
+    return builder.episodes(agent, n)
 
 
 def ivd_stage(builder: Builder, agent: str, n: int, seed: int) -> Stage:

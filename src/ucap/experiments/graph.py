@@ -15,6 +15,9 @@ from ucap.errors import UcapError
 from ucap.experiments.presets import ReproducePreset
 from ucap.experiments.stages import Stage, recipe
 
+#: Episodes of its own that the learned dynamics takes from an agent with a primitive no training agent has
+#: (enough for every heading of reverser's turn_around: docs/dynamics.md).
+NEW_PRIMITIVE_EPISODES = 10
 ID_AGENTS = [get_embodiment(a).name for a in IN_DISTRIBUTION]
 OOD_AGENTS = [get_embodiment(a).name for a in OUT_OF_DISTRIBUTION]
 
@@ -85,6 +88,25 @@ class Builder:
                                   "steps": self.finetune_steps(model), "device": self.device},
                      {"model": model, "data": self.data}, label=f"finetune {model.label} on {agent}")
 
+    def episodes(self, agent: str, n: int) -> Stage:
+        """The agent's first ``n`` training episodes (the data stage's seed, so a prefix of ``<agent>-train``)."""
+        return Stage("fewshot-data", {"level": self.level, "agent": agent, "episodes": n,
+                                      "seed": self.data.config["seed"]}, label=f"first {n} episodes of {agent}")
+
+    def dynamics(self, agents: list[str]) -> Stage:
+        """The learned dynamics for evaluating ``agents``: the training agents' pooled transitions, plus the
+        first :data:`NEW_PRIMITIVE_EPISODES` episodes of each of ``agents`` with a primitive none of the
+        training agents has; validated on every agent's ``-val`` set of the data stage."""
+        from ucap.embodiments import get_embodiment
+
+        known = {a for t in self.train_agents for a in get_embodiment(t).actions}
+        new = sorted(a for a in agents if not set(get_embodiment(a).actions) <= known)
+        inputs = {"data": self.data, **{f"episodes:{a}": self.episodes(a, NEW_PRIMITIVE_EPISODES) for a in new}}
+        return Stage("dynamics", {"level": self.level, "dataset": "pooled-train",
+                                  "val": [f"{a}-val" for a in [*self.train_agents, *self.heldout_agents]],
+                                  "new_agent_episodes": NEW_PRIMITIVE_EPISODES},
+                     inputs, label="dynamics" + (f" (+ {', '.join(new)})" if new else ""))
+
     def evaluate(self, model: Stage, agents: list[str], sampler: str | None = None, nfe: int | None = None,
                  examples: bool = False, checkpoint: str | None = None, split: str = "test",
                  episodes: int | None = None, ivd: str = "own", **inference) -> Stage:
@@ -105,6 +127,16 @@ class Builder:
             ivds = {"ivd:universal": self.universal_ivd()} if ivd == "universal" else {
                 f"ivd:{a}": self.ivd(a) for a in agents}
             inputs.update(ivds, data=self.data)
+            if settings["dynamics"] == "learned" and settings["snap"] != "none":
+                inputs["dynamics"] = self.dynamics(agents)
         at = f" at {checkpoint}" if checkpoint else ""
         at += " with the universal IVD" if ucap and ivd == "universal" else ""
+        at += " with true dynamics" if ucap and config["inference"]["dynamics"] == "true" else ""
         return Stage("evaluate", config, inputs, label=f"evaluate {model.label}{at} on {', '.join(agents)} ({split})")
+
+    def grounded_path(self, planner: Stage, agents: list[str], split: str = "test") -> Stage:
+        """The oracle ceiling: shortest paths on the true dynamics to the cell ``planner``'s grounding picks."""
+        config = {"level": self.level, "agents": agents, "episodes": self.preset.episodes, "method": "grounded-path",
+                  "device": self.device, "split": split, "checkpoint": None}
+        return Stage("evaluate", config, {"model": planner},
+                     label=f"evaluate grounded shortest paths of {planner.label} on {', '.join(agents)} ({split})")

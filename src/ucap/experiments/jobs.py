@@ -79,6 +79,19 @@ def _inference(config: dict):
     return InferenceConfig(**config.get("inference", {}), device=_device(config))
 
 
+def _dynamics_config(config: dict, inputs: dict, out: Path):
+    """The learned dynamics of a pipeline: the training agents' pooled data, plus the first episodes of each
+    evaluated agent with a primitive no training agent has (inputs ``episodes:<agent>``)."""
+    from ucap.dynamics import DynamicsTrainConfig
+
+    level = config["level"]
+    extra = [_episodes_path(path, {"level": level, "agent": name.split(":", 1)[1], "episodes": n})
+             for name, path in sorted(inputs.items()) if name.startswith("episodes:")
+             for n in [config["new_agent_episodes"]]]
+    return DynamicsTrainConfig(data=",".join([_dataset(inputs, level, config["dataset"]), *extra]), out=str(out),
+                               val_data=",".join(_dataset(inputs, level, v) for v in config["val"]))
+
+
 def _evaluate_recipe(config: dict, inputs: dict, out: Path) -> dict:
     return {**config, "inference": _inference(config).to_dict()} if config["method"] == "ucap" else dict(config)
 
@@ -127,6 +140,7 @@ RECIPES = {
     "il": lambda config, inputs, out: _il_config(config, inputs, out).to_dict(),
     "finetune": lambda config, inputs, out: dict(config),
     "evaluate": _evaluate_recipe,
+    "dynamics": lambda config, inputs, out: _dynamics_config(config, inputs, out).to_dict(),
     # Few-shot (experiments/fewshot.py). The IVD's accuracy is also measured on the data stage's
     # ``<agent>-val`` (never trained or selected on).
     "fewshot-data": _fewshot_data_recipe,
@@ -149,7 +163,9 @@ CODE = {
     **_MODEL,
     "finetune planner": ("finetune.py", *_MODEL["planner"]),
     "finetune il": ("finetune.py", *_MODEL["il"]),
-    "evaluate ucap": (*_EVALUATION, "planner/", "grounding.py", "ivd.py", "text.py", "training.py"),
+    "evaluate ucap": (*_EVALUATION, "dynamics.py", "planner/", "grounding.py", "ivd.py", "text.py", "training.py"),
+    "evaluate grounded-path": (*_EVALUATION, "planner/", "grounding.py", "text.py", "training.py"),
+    "dynamics": (*_BASE, "dynamics.py", "plans.py", "data/store.py"),
     "evaluate il": (*_EVALUATION, "baselines.py", "grounding.py", "augment.py", "text.py", "training.py"),
     # The few-shot episodes are generation's alone (not the preset's sizes: data/presets.py only names the file).
     "fewshot-data": (*_BASE, "envs/", "expert.py", "data/generate.py", "data/seeds.py", "data/store.py"),
@@ -232,7 +248,10 @@ def evaluate(config: dict, inputs: dict, out: Path) -> dict:
     if config["method"] == "ucap":
         examples = str(inputs["data"] / config["level"] / "examples.zarr") if config["examples"] else None
         inference = _inference(config).with_overrides(examples=examples)
-        method = build_method(config["level"], planner=model, ivd=ivds, inference=inference)
+        method = build_method(config["level"], planner=model, ivd=ivds, inference=inference,
+                              dynamics_model=inputs.get("dynamics"))
+    elif config["method"] == "grounded-path":
+        method = build_method(config["level"], planner=model, grounded_path=True, inference=_inference(config))
     else:
         method = build_method(config["level"], policy=model, inference=_inference(config))  # on its device
     report = run(config["level"], config["agents"], method.make, method.name, episodes=config["episodes"],
@@ -283,7 +302,16 @@ def fewshot_finetune(config: dict, inputs: dict, out: Path) -> dict:
     return run_budget(path, CHECKPOINT_FORMAT)
 
 
+def dynamics(config: dict, inputs: dict, out: Path) -> dict:
+    """Learn the dynamics model into ``out``; its next-pose accuracy per agent on the validation sets."""
+    from ucap.dynamics import train_dynamics
+
+    _, accuracy = train_dynamics(_dynamics_config(config, inputs, out), progress=False)
+    return {"accuracy": accuracy}
+
+
 JOBS = {"data": data, "ivd": ivd, "planner": planner, "il": il, "finetune": finetune, "evaluate": evaluate,
+        "dynamics": dynamics,
         "fewshot-data": fewshot_data, "fewshot-ivd": fewshot_ivd, "fewshot-finetune": fewshot_finetune}
 #: Stages that continue from their own partial output (generation blocks, training checkpoints).
 RESUMABLE = {"data", "ivd", "planner", "il", "fewshot-data", "fewshot-ivd"}

@@ -12,19 +12,28 @@ Rows and how each cell is measured, per seed (the paper):
   data; the unseen column is each agent with its own finetuned model, the
   in-distribution column the mean over both finetuned models (forgetting).
 
-Rows beyond the paper (marked "ours") separate where the gains come from:
+Every UCAP row above is fully learned: its plans are snapped with the
+learned dynamics model (:mod:`ucap.dynamics`). Rows beyond the paper (marked
+"ours") separate where the gains come from:
 
 * IL-CA-Union without its grounding stage (the paper's network; every IL row
   above has the grounding stage, as the planner has);
-* UCAP with its learned parts alone: the paper's inference (no snapping of
-  plans, 3 planned actions run per plan);
-* UCAP with the earlier default snapping: each planned frame snapped to the
-  nearest one-action successor (``snap="feasible"``) instead of the agent's
-  shortest chain to where the plan ends (``reach``, the presets' default);
+* UCAP with its plans executed as sampled: no search or projection, the IVD
+  labels the planned frames and 3 planned actions run per plan (the paper's
+  inference, at the presets' sampler and NFE);
+* UCAP with one-step snapping: each planned frame snapped to the nearest
+  one-action successor (``snap="feasible"``) instead of the agent's shortest
+  chain to where the plan ends (``reach``, the presets' default);
 * UCAP whose planner trained on procedurally generated embodiments
   (``procedural-train``: the training agents and random action spaces, as
   many episodes in all as the pooled set; :mod:`ucap.procedural`), so agents
-  6-7 are a new point among many rather than beyond six.
+  6-7 are a new point among many rather than beyond six;
+* the pooled and the procedural planner with the hand-coded primitive table
+  (``dynamics="true"``) instead of the learned dynamics;
+* an oracle ceiling: the shortest path on the true dynamics to the cell the
+  pooled planner's learned grounding stage picks, with no plans at all.
+
+The ``knowledge`` column says what each row knows (:data:`KNOWLEDGE`).
 
 A cell is the mean over agents; the table shows mean (standard error) over
 seeds next to the paper's numbers. Each row also carries its training budget
@@ -58,11 +67,27 @@ PAPER = {
 #: Rows beyond the paper: what they change against the row they ablate.
 OURS = {
     "IL-CA-Union, no grounding stage (ours)": {"il": {"goal_loss": 0.0}},
-    "UCAP, learned parts alone (ours)": {"inference": {"snap": "none", "execute": 3}},
+    "UCAP, plans executed as sampled, no search (ours)": {"inference": {"snap": "none", "execute": 3}},
     "UCAP, one-step snapping (ours)": {"inference": {"snap": "feasible"}},
     "UCAP, procedural embodiments (ours)": {"planner": {"dataset": "procedural-train"}},
+    "UCAP (action-space), true dynamics (ours)": {"inference": {"dynamics": "true"}},
+    "UCAP, procedural embodiments, true dynamics (ours)": {"planner": {"dataset": "procedural-train"},
+                                                           "inference": {"dynamics": "true"}},
 }
-ROWS = [*PAPER, *OURS]
+#: The oracle ceiling row (:meth:`Builder.grounded_path` on the pooled planner).
+ORACLE = "Oracle: learned grounding + shortest path on the true dynamics, no planner"
+ROWS = [*PAPER, *OURS, ORACLE]
+#: What a row knows: ``learned`` (every step at inference is learned), ``learned + true dynamics`` (learned
+#: models, plans snapped with the hand-coded primitive table) or ``oracle`` (a ceiling, not a method).
+KNOWLEDGE = {row: "learned" for row in ROWS} | {
+    "UCAP (action-space), true dynamics (ours)": "learned + true dynamics",
+    "UCAP, procedural embodiments, true dynamics (ours)": "learned + true dynamics",
+    ORACLE: "oracle",
+}
+KNOWLEDGE_NOTE = ("Knowledge: learned = every step at inference is learned (the plans are snapped with the learned "
+                  "dynamics model, `ucap train dynamics`); learned + true dynamics = learned models, plans snapped "
+                  "with the hand-coded primitive table, which a user without a simulator does not have; oracle = "
+                  "a ceiling that uses the true dynamics to plan, not a method.")
 
 
 def table1_stages(builder: Builder, seeds: int) -> dict:
@@ -78,14 +103,15 @@ def table1_stages(builder: Builder, seeds: int) -> dict:
         pooled = {"IL-CA-Union": builder.il(seed, "union"), "IL-CA-AH": builder.il(seed, "heads"),
                   "UCAP (action-space)": builder.planner(seed)}
         for row, change in OURS.items():
-            if "il" in change or "planner" in change:
-                model = (builder.il(seed, "union", **change["il"]) if "il" in change
-                         else builder.planner(seed, **change["planner"]))
-                plan[row].append({"id": [builder.evaluate(model, train)], "ood": [builder.evaluate(model, heldout)]})
+            if "il" in change:
+                model, inference = builder.il(seed, "union", **change["il"]), {}
             else:
-                plan[row].append({column: [builder.evaluate(pooled["UCAP (action-space)"], agents,
-                                                            **change["inference"])]
-                                  for column, agents in (("id", train), ("ood", heldout))})
+                model = builder.planner(seed, **change.get("planner", {}))
+                inference = change.get("inference", {})
+            plan[row].append({column: [builder.evaluate(model, agents, **inference)]
+                              for column, agents in (("id", train), ("ood", heldout))})
+        plan[ORACLE].append({column: [builder.grounded_path(pooled["UCAP (action-space)"], agents)]
+                             for column, agents in (("id", train), ("ood", heldout))})
         for row, model in pooled.items():
             plan[row].append({"id": [builder.evaluate(model, train)], "ood": [builder.evaluate(model, heldout)]})
             kind = "planner" if model.kind == "planner" else "il"
@@ -102,7 +128,7 @@ def curve_stages(builder: Builder, plan: dict) -> dict:
     snapshot of each model (the preset's ``snapshot_steps``) on ``preset.curve_episodes`` per agent."""
     curves = {}
     for row, runs in plan.items():
-        if "Finetuned" in row or row in OURS and "il" not in OURS[row]:
+        if "Finetuned" in row or row == ORACLE or row in OURS and "il" not in OURS[row]:
             continue
         curves[row] = []
         for run in runs:
@@ -197,7 +223,7 @@ def _budget(runs: list[dict], root: Path) -> dict:
 def summarize(plan: dict, root: Path) -> list[dict]:
     rows = []
     for row, runs in plan.items():
-        out = {"method": row, "seeds": len(runs), **_budget(runs, root)}
+        out = {"method": row, "knowledge": KNOWLEDGE[row], "seeds": len(runs), **_budget(runs, root)}
         for column in ("id", "ood"):
             values = [_cell(run[column], root) for run in runs]
             out[column] = float(np.mean(values))
@@ -221,20 +247,22 @@ def _budget_cells(r: dict) -> str:
 
 def write_table(rows: list[dict], out: Path, title: str) -> tuple[Path, Path]:
     out.mkdir(parents=True, exist_ok=True)
-    md = [f"# {title}", "", "| method | ID agents (0-5) | paper | unseen agents (6-7) | paper | "
-                            "CPU-min | steps | samples | best step |", "|---|---|---|---|---|---|---|---|---|"]
+    md = [f"# {title}", "", "| method | knowledge | ID agents (0-5) | paper | unseen agents (6-7) | paper | "
+                            "CPU-min | steps | samples | best step |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        md.append(f"| {r['method']} | {_fmt(r['id'], r['id_se'])} | {_fmt(r['paper_id'], r['paper_id_se'])} | "
+        md.append(f"| {r['method']} | {r['knowledge']} | {_fmt(r['id'], r['id_se'])} | "
+                  f"{_fmt(r['paper_id'], r['paper_id_se'])} | "
                   f"{_fmt(r['ood'], r['ood_se'])} | {_fmt(r['paper_ood'], r['paper_ood_se'])} | {_budget_cells(r)} |")
     ivd = [r["ivd_cpu_minutes"] for r in rows if r.get("ivd_cpu_minutes") is not None]
     md += ["", "Mean success rate (standard error over seeds; none with one seed). Paper: GoToDistractor, 4 seeds.",
            "Budget per model: training CPU-minutes (every thread), optimisation steps, samples seen, and the step "
            "of the checkpoint kept by validation loss (below the steps: the run had reached its best); a "
            "finetuned row adds its pooled model's."
-           + (f" UCAP also uses one IVD per agent ({np.mean(ivd):.1f} CPU-min each)." if ivd else "")]
+           + (f" UCAP also uses one IVD per agent ({np.mean(ivd):.1f} CPU-min each)." if ivd else ""),
+           KNOWLEDGE_NOTE]
     (out / "table1.md").write_text("\n".join(md) + "\n")
     with open(out / "table1.csv", "w", newline="") as f:
-        fields = ["method", "seeds", "id", "id_se", "ood", "ood_se", "paper_id", "paper_id_se", "paper_ood",
+        fields = ["method", "knowledge", "seeds", "id", "id_se", "ood", "ood_se", "paper_id", "paper_id_se", "paper_ood",
                   "paper_ood_se", *BUDGET, "ivd_cpu_minutes"]
         writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()

@@ -7,14 +7,22 @@ with the agents' own IVDs (held-out agents only: they need the agent's data)
 and with the universal IVD (trained on the training agents' pooled data; it
 labels any agent, so a new agent needs nothing but its action list):
 
-* UCAP, paper protocol: the pooled planner with its learned parts alone
-  (no snapping to feasible successors, 3 planned actions run per plan);
-* UCAP (action-space): the pooled planner with the presets' inference, and
-  with the earlier default snapping (each planned frame to its nearest
-  one-action successor);
+* UCAP, plans executed as sampled: the pooled planner with no search or
+  projection (the IVD labels its frames, 3 planned actions run per plan);
+* UCAP (action-space): the pooled planner with the presets' inference (its
+  plans snapped with the learned dynamics), with one-step snapping (each
+  planned frame to its nearest one-action successor), and with the true
+  dynamics (the hand-coded primitive table) instead of the learned;
 * UCAP, procedural embodiments: the planner trained on the training agents
   plus random embodiments (:mod:`ucap.procedural`), the presets' inference,
-  and with its learned parts alone.
+  with the true dynamics, and with its plans executed as sampled;
+* the oracle ceiling of Table 1: shortest paths on the true dynamics to the
+  cell the pooled planner's grounding picks (no IVD).
+
+A new agent with a primitive no training agent has (reverser's
+``turn_around``) gives the learned dynamics its first
+:data:`ucap.experiments.graph.NEW_PRIMITIVE_EPISODES` episodes; nothing else
+learns from it.
 
 The own-IVD cells are the same stages as Table 1's, so a ``table1`` run in the
 same ``--out`` shares them.
@@ -29,7 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from ucap.embodiments import register_embodiment
-from ucap.experiments.graph import Builder
+from ucap.experiments.graph import NEW_PRIMITIVE_EPISODES, Builder
+from ucap.experiments.table1 import KNOWLEDGE_NOTE, ORACLE
 
 _INTERACTIONS = ["pickup", "drop", "toggle", "done"]
 #: Three new agents: their moves and turns (plus the interactions every paper agent has).
@@ -40,12 +49,18 @@ NEW_AGENTS = {
 }
 #: Row -> (planner training set, inference changes).
 DESIGNS = {
-    "UCAP, paper protocol (learned parts alone)": ("pooled-train", {"snap": "none", "execute": 3}),
+    "UCAP, plans executed as sampled, no search": ("pooled-train", {"snap": "none", "execute": 3}),
     "UCAP (action-space)": ("pooled-train", {}),
     "UCAP (action-space), one-step snapping": ("pooled-train", {"snap": "feasible"}),
+    "UCAP (action-space), true dynamics": ("pooled-train", {"dynamics": "true"}),
     "UCAP, procedural embodiments": ("procedural-train", {}),
-    "UCAP, procedural embodiments, learned parts alone": ("procedural-train", {"snap": "none", "execute": 3}),
+    "UCAP, procedural embodiments, true dynamics": ("procedural-train", {"dynamics": "true"}),
+    "UCAP, procedural embodiments, plans executed as sampled": ("procedural-train", {"snap": "none", "execute": 3}),
 }
+
+def knowledge(row: str) -> str:
+    """What a row knows (Table 1's ``knowledge`` column)."""
+    return "oracle" if row == ORACLE else "learned + true dynamics" if "true dynamics" in row else "learned"
 
 
 def new_agents() -> list[str]:
@@ -71,6 +86,9 @@ def zeroshot_stages(builder: Builder, seeds: int, extra_agents: list[str]) -> di
             plan.setdefault((row, "own"), []).append(builder.evaluate(model, builder.heldout_agents, **inference))
             plan.setdefault((row, "universal"), []).append(builder.evaluate(
                 model, [*builder.heldout_agents, *extra_agents], ivd="universal", **inference))
+    for seed in range(seeds):
+        plan.setdefault((ORACLE, "none"), []).append(builder.grounded_path(
+            builder.planner(seed), [*builder.heldout_agents, *extra_agents]))
     return plan
 
 
@@ -82,8 +100,8 @@ def summarize(plan: dict, root: Path) -> list[dict]:
         for agent in results[0]:
             values = [r[agent] for r in results]
             se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else None
-            records.append({"method": row, "ivd": ivd, "agent": agent, "success": float(np.mean(values)),
-                            "se": se, "seeds": len(values)})
+            records.append({"method": row, "knowledge": knowledge(row), "ivd": ivd, "agent": agent,
+                            "success": float(np.mean(values)), "se": se, "seeds": len(values)})
     return records
 
 
@@ -91,18 +109,22 @@ def write_zeroshot(records: list[dict], out: Path, title: str) -> tuple[Path, Pa
     """``zeroshot.csv`` (one line per cell) and ``zeroshot.md`` (rows x agents)."""
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "zeroshot.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=["method", "ivd", "agent", "success", "se", "seeds"])
+        writer = csv.DictWriter(f, fieldnames=["method", "knowledge", "ivd", "agent", "success", "se", "seeds"])
         writer.writeheader()
         writer.writerows(records)
     agents = list(dict.fromkeys(r["agent"] for r in records))
     cells = {(r["method"], r["ivd"], r["agent"]): r for r in records}
-    md = [f"# {title}", "", "| method | IVD | " + " | ".join(agents) + " |", "|---|---|" + "---|" * len(agents)]
+    md = [f"# {title}", "", "| method | knowledge | IVD | " + " | ".join(agents) + " |",
+          "|---|---|---|" + "---|" * len(agents)]
     for method, ivd in dict.fromkeys((r["method"], r["ivd"]) for r in records):
         row = [cells.get((method, ivd, a)) for a in agents]
-        md.append(f"| {method} | {ivd} | " + " | ".join(
+        md.append(f"| {method} | {knowledge(method)} | {ivd} | " + " | ".join(
             "-" if c is None else f"{c['success']:.3f}" + (f" ({c['se']:.3f})" if c["se"] is not None else "")
             for c in row) + " |")
     md += ["", "Test success per agent (standard error over seeds; none with one seed). No planner trained on these "
-               "agents; 'own' IVDs trained on each agent's data, the universal IVD on the training agents' only."]
+               "agents; 'own' IVDs trained on each agent's data, the universal IVD on the training agents' only. "
+               "The learned dynamics learned from the training agents' data, plus the first "
+               f"{NEW_PRIMITIVE_EPISODES} episodes of an agent with a primitive none of them has (reverser).",
+           KNOWLEDGE_NOTE]
     (out / "zeroshot.md").write_text("\n".join(md) + "\n")
     return out / "zeroshot.md", out / "zeroshot.csv"

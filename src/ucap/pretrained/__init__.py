@@ -1,14 +1,16 @@
 """Pretrained models shipped inside the package, named ``pretrained:<name>``.
 
-``pretrained:goto-distractor`` is a planner, a directory of IVDs and an IL
-policy, so every loader that takes one of those paths
-(:meth:`ucap.planner.planner.Planner.load`, :func:`ucap.ivd.load_ivds`,
-:meth:`ucap.ivd.IVD.load`, :meth:`ucap.baselines.Policy.load`) calls
-:func:`resolve` first and reads the shipped files like a run directory.
+``pretrained:goto-distractor`` is a planner, a directory of IVDs, an IL
+policy and a learned dynamics model, so every loader that takes one of those
+paths (:meth:`ucap.planner.planner.Planner.load`, :func:`ucap.ivd.load_ivds`,
+:meth:`ucap.ivd.IVD.load`, :meth:`ucap.baselines.Policy.load`,
+:meth:`ucap.dynamics.LearnedDynamics.load`) calls :func:`resolve` first and
+reads the shipped files like a run directory.
 
 Each set is a directory ``<name>/`` beside this file holding ``planner/best.pt``,
 ``ivd/<agent>/best.pt``, ``policy/best.pt`` (the EMA sampling weights of the
-runs' ``best.pt`` in fp16, with the metadata the loaders read) and
+runs' ``best.pt`` in fp16, with the metadata the loaders read),
+``dynamics/dynamics.json`` and
 ``manifest.json`` (how they were built and every file's SHA-256, checked on
 every load, so a corrupted or edited file never loads silently). They are
 built by ``python -m ucap.pretrained build`` (:mod:`ucap.pretrained.build`).
@@ -27,7 +29,7 @@ from ucap.errors import UcapError
 PREFIX = "pretrained:"
 ROOT = Path(__file__).parent
 #: What each loader asks for -> the part of a pretrained set it reads.
-KINDS = {"planner": "planner", "ivd": "ivd", "policy": "policy"}
+KINDS = {"planner": "planner", "ivd": "ivd", "policy": "policy", "dynamics": "dynamics"}
 MANIFEST = "manifest.json"
 
 
@@ -76,7 +78,7 @@ def verify(name: str, part: str | None = None) -> Path:
 
 def resolve(path, kind: str):
     """``pretrained:<name>`` -> the checked directory of its ``kind`` model (``planner``, ``ivd`` or
-    ``policy``); any other path is returned unchanged."""
+    ``policy``, ``dynamics``); any other path is returned unchanged."""
     if isinstance(path, Path) or not is_pretrained(path):
         return path
     if kind not in KINDS:

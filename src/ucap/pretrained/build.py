@@ -3,10 +3,12 @@
 The models are the stages ``ucap reproduce table1 --preset quick`` trains
 (:class:`ucap.experiments.graph.Builder`), so the same ``--work`` directory is
 that pipeline's stage cache both ways: the data, the pooled action-space
-planner (seed 0), one IVD per paper agent and the IL-CA-Union policy (seed 0).
+planner (seed 0), one IVD per paper agent, the IL-CA-Union policy (seed 0)
+and the learned dynamics model the default inference snaps plans with.
 Each run's ``best.pt`` is then cut to what inference reads (the EMA weights
-and the metadata, no optimiser state) in fp16, and the manifest records every
-file's SHA-256 and the stages it came from.
+and the metadata, no optimiser state) in fp16, the dynamics model is copied
+as it is (a small JSON table), and the manifest records every file's SHA-256
+and the stages it came from.
 """
 
 from __future__ import annotations
@@ -34,8 +36,10 @@ def stages(level: str, preset: str = "quick") -> dict:
     from ucap.experiments.presets import get_preset
 
     builder = Builder(level, get_preset(preset).for_level(level))
+    agents = builder.train_agents + builder.heldout_agents
     return {"planner/best.pt": builder.planner(0), "policy/best.pt": builder.il(0, "union"),
-            **{f"ivd/{agent}/best.pt": builder.ivd(agent) for agent in builder.train_agents + builder.heldout_agents}}
+            "dynamics/dynamics.json": builder.dynamics(agents),
+            **{f"ivd/{agent}/best.pt": builder.ivd(agent) for agent in agents}}
 
 
 def half(tensors: dict) -> dict:
@@ -68,7 +72,12 @@ def write_set(runs: dict[str, Path], out: str | Path, **record) -> Path:
         shutil.rmtree(out)
     files = {}
     for file, run in runs.items():
-        convert(Path(run) / "best.pt", out / file, file.split("/")[0])
+        kind = file.split("/")[0]
+        if kind == "dynamics":
+            (out / file).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(Path(run) / Path(file).name, out / file)
+        else:
+            convert(Path(run) / "best.pt", out / file, kind)
         files[file] = {"sha256": sha256(out / file), "bytes": (out / file).stat().st_size}
     total = sum(f["bytes"] for f in files.values())
     if total > LIMIT:

@@ -1,0 +1,173 @@
+"""The learned dynamics model (ucap.dynamics): what it learns, what it does not claim, and that the default
+inference runs on it alone."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_main
+from ucap import dynamics, plans
+from ucap.data import GenerationConfig, generate
+from ucap.data.seeds import split_seeds
+from ucap.dynamics import TRUE_DYNAMICS, LearnedDynamics, _with_pose
+from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, PAPER_AGENTS, get_embodiment
+from ucap.envs import make_env
+from ucap.errors import UcapError
+from ucap.evaluate import evaluate
+from ucap.methods import InferenceConfig, PlanningController, build_method, method_dynamics, oracle_frames
+
+LEVEL = "goto-distractor"
+REVERSER = ("reverser", ["right", "backward", "turn_around", "pickup", "drop", "toggle", "done"])
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """Small train sets of the training agents (0-5), val sets of all 8, and 10 episodes of reverser."""
+    root = tmp_path_factory.mktemp("dynamics-data")
+    paths = {}
+    for agent in PAPER_AGENTS:
+        name = get_embodiment(agent).name
+        if agent in IN_DISTRIBUTION:
+            paths[f"{name}-train"] = generate(GenerationConfig(LEVEL, name, 80), root / f"{name}-train.zarr", workers=1)
+        paths[f"{name}-val"] = generate(GenerationConfig(LEVEL, name, 20, split="val"), root / f"{name}-val.zarr",
+                                        workers=1)
+    spec = f"{REVERSER[0]}={','.join(REVERSER[1])}"
+    paths["reverser-train"] = generate(GenerationConfig(LEVEL, spec, 10), root / "reverser-train.zarr", workers=1)
+    return paths
+
+
+@pytest.fixture(scope="module")
+def model(data):
+    return LearnedDynamics.fit([data[f"{get_embodiment(a).name}-train"] for a in IN_DISTRIBUTION])
+
+
+def test_learned_from_the_training_agents_alone_it_predicts_every_agents_next_pose(model, data):
+    assert model.meta["sources"][0]["agents"] == [get_embodiment(IN_DISTRIBUTION[0]).name]
+    assert {s["agents"][0] for s in model.meta["sources"]} == {get_embodiment(a).name for a in IN_DISTRIBUTION}
+    for agent in PAPER_AGENTS:  # agents 6-7 included: none of their transitions was learned from
+        name = get_embodiment(agent).name
+        assert model.accuracy(data[f"{name}-val"])[name] >= 0.99, name
+    for agent in OUT_OF_DISTRIBUTION:  # their moves and turns all occur in the training agents' data
+        assert all(model.known(a) for a in get_embodiment(agent).actions if a not in (3, 4, 5, 6))
+
+
+def test_wherever_it_claims_to_know_it_agrees_with_the_true_table(model):
+    """Every pose of every layout, every primitive of every paper agent: an answer is the true one."""
+    answered = 0
+    for seed in split_seeds(LEVEL, "val", 6):
+        env = make_env(LEVEL, "standard")
+        frame = env.reset(seed=seed)[0]["image"]
+        stopped = model.stopped
+        for x, y in np.argwhere(model.enterable(frame) | (frame[..., 0] == 10)):
+            for heading in range(4):
+                posed = _with_pose(frame, (int(x), int(y), heading))
+                layout = posed.copy()
+                layout[x, y] = plans._under_agent(posed, x, y)
+                for action in sorted({a for agent in PAPER_AGENTS for a in get_embodiment(agent).actions}):
+                    predicted = model.next_pose(layout, (int(x), int(y), heading), action, stopped)
+                    truth = TRUE_DYNAMICS.successor(posed, action)
+                    if predicted is not None and truth is not None:
+                        answered += 1
+                        assert predicted == plans._pose(truth), (seed, x, y, heading, action)
+    assert answered > 1000
+
+
+def test_a_new_primitive_is_unknown_until_a_few_episodes_of_its_agent(model, data):
+    assert "turn_around" in model.unknown_actions(REVERSER[0]) and not model.known(13)
+    with_reverser = LearnedDynamics.fit([*(data[f"{get_embodiment(a).name}-train"] for a in IN_DISTRIBUTION),
+                                         data["reverser-train"]])
+    assert with_reverser.known(13) and "turn_around" not in with_reverser.unknown_actions(REVERSER[0])
+    # The search never goes where the model does not know: reverser's unknown turn_around is never proposed.
+    frame = make_env(LEVEL, REVERSER[0]).reset(seed=0)[0]["image"]
+    step = model.pose_steps(frame, get_embodiment(REVERSER[0]))
+    assert all(action != 13 for action, _ in step(plans._pose(frame)))
+    assert any(action == 13 for action, _ in with_reverser.pose_steps(frame, get_embodiment(REVERSER[0]))(
+        plans._pose(frame)))
+
+
+def test_reach_with_the_learned_dynamics_takes_only_legal_steps_on_random_and_teleporting_plans(model):
+    rng = np.random.default_rng(0)
+    for agent in PAPER_AGENTS:
+        emb = get_embodiment(agent)
+        env = make_env(LEVEL, emb)
+        for seed in split_seeds(LEVEL, "val", 3):
+            current = env.reset(seed=seed)[0]["image"]
+            free = np.argwhere(current[..., 0] == 1)
+            teleport = _with_pose(current, (*map(int, free[rng.integers(len(free))]), int(rng.integers(4))))
+            noise = rng.integers(0, 11, size=current.shape).astype(np.uint8)
+            for plan in (np.stack([teleport] * 3), np.stack([noise] * 3)):
+                reached = plans.reach_plan(plan, current, emb, model)
+                chain = [current, *reached]
+                for before, after in zip(chain, chain[1:]):
+                    assert plans.feasible(before, after, emb, TRUE_DYNAMICS) or np.array_equal(before, after)
+
+
+def test_saved_and_loaded_it_is_the_same_model_and_a_damaged_file_is_one_clear_error(model, data, tmp_path):
+    path = model.save(tmp_path / "run")
+    again = LearnedDynamics.load(tmp_path / "run")
+    assert again.to_dict() == model.to_dict()
+    name = get_embodiment(OUT_OF_DISTRIBUTION[0]).name
+    assert again.accuracy(data[f"{name}-val"]) == model.accuracy(data[f"{name}-val"])
+    path.write_text(json.dumps({"format": "ucap-dynamics", "motion": [[1, 2]]}))
+    with pytest.raises(UcapError, match="damaged dynamics model"):
+        LearnedDynamics.load(path)
+    path.write_text("{")
+    with pytest.raises(UcapError, match="not readable as a dynamics model"):
+        LearnedDynamics.load(path)
+    with pytest.raises(UcapError, match="no dynamics model"):
+        LearnedDynamics.load(tmp_path / "nowhere")
+
+
+def test_train_dynamics_command_reports_accuracy_and_keeps_other_directories(data, tmp_path):
+    train = ",".join(str(data[f"{get_embodiment(a).name}-train"]) for a in IN_DISTRIBUTION)
+    val = data[f"{get_embodiment(OUT_OF_DISTRIBUTION[1]).name}-val"]
+    done = run_main(["train", "dynamics", "--data", train, "--val-data", val, "--out", tmp_path / "dyn", "--quiet"])
+    assert done.returncode in (0, None), done.stderr
+    assert "all_diagonal" in done.stdout and "next-pose accuracy" in done.stdout
+    assert LearnedDynamics.load(tmp_path / "dyn").meta["accuracy"]["all_diagonal"] >= 0.99
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    refused = run_main(["train", "dynamics", "--data", train, "--out", mine, "--quiet"])
+    assert refused.returncode == 1 and "not an empty directory" in refused.stderr
+    assert (mine / "notes.txt").read_text() == "keep me" and len(list(mine.iterdir())) == 1
+
+
+def _raise(*args, **kwargs):
+    raise AssertionError("the hand-coded transition table was used")
+
+
+def test_the_default_method_runs_with_the_hand_coded_transition_functions_disabled(monkeypatch):
+    for name in ("step_frame", "_pose_steps", "move_offset"):
+        monkeypatch.setattr(plans, name, _raise)
+    for name in ("enterable", "pose_steps", "successor"):
+        monkeypatch.setattr(dynamics.TrueDynamics, name, _raise)
+    method = build_method(LEVEL, planner="pretrained:goto-distractor", ivd="pretrained:goto-distractor")
+    assert method.config["dynamics"] == "learned" and method.config["inference"]["snap"] == "reach"
+    report = evaluate(LEVEL, ["standard", "left_right"], method.make, method.name, episodes=4, split="val")
+    for result in report["results"].values():
+        assert result["success_rate"] > 0 and result["plan_diagnostics"]["feasible_rate"] is not None
+    with pytest.raises(AssertionError, match="hand-coded transition table"):  # the flag away does use it
+        true = build_method(LEVEL, planner="pretrained:goto-distractor", ivd="pretrained:goto-distractor",
+                            inference=InferenceConfig(dynamics="true"))
+        evaluate(LEVEL, ["standard"], true.make, true.name, episodes=1, split="val")
+
+
+def test_snapping_without_a_dynamics_model_says_how_to_get_one():
+    with pytest.raises(UcapError, match="learned dynamics model: give --dynamics-model"):
+        method_dynamics(InferenceConfig())
+    assert method_dynamics(InferenceConfig(snap="none")) is None  # plans as sampled need none
+    with pytest.raises(UcapError, match="needs a dynamics model"):
+        PlanningController("ucap", oracle_frames(), {}, InferenceConfig())
+
+
+def test_the_oracle_ceiling_walks_to_where_the_grounding_points():
+    method = build_method(LEVEL, planner="pretrained:goto-distractor", grounded_path=True)
+    assert method.config["knowledge"] == "oracle"
+    report = evaluate(LEVEL, ["standard", "wsad"], method.make, method.name, episodes=8, split="val")
+    assert all(r["success_rate"] >= 0.85 for r in report["results"].values()), report["results"]
+    with pytest.raises(UcapError, match="give --planner"):
+        build_method(LEVEL, grounded_path=True)
