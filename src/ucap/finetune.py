@@ -50,8 +50,8 @@ def _same_level(init: dict, source, dataset) -> dict:
 
 
 REPLAY_SOURCE = "source"  # replay the data the source model was trained on (its run's recorded --data)
-#: The replayed share of each finetuning batch, per model kind, chosen on validation layouts (README,
-#: "Finetuning: the learning rate and the replayed share"): replaying half, the planner forgot the turning agents.
+#: The replayed share of each finetuning batch, per model kind, chosen on validation layouts (docs/experiments/
+#: finetuning.md): replaying half, the planner forgot the turning agents.
 REPLAY_FRACTION = {"planner": 0.75, "il": 0.5}
 #: The finetuning peak learning rate as a share of the source run's, per model kind, chosen there too: at its own
 #: peak the planner forgot the turning agents even while replaying them; at 0.05 of theirs the IL policies

@@ -4,14 +4,14 @@
   (tiny data and training: numbers are a smoke test, not results);
 * ``quick`` -- meaningful numbers on 2 CPU cores in about 2 hours for its 2
   seeds (85 minutes measured before planner finetuning took 4,000 steps
-  instead of 1,000, README "The `quick` table");
+  instead of 1,000; docs/experiments/table1-history.md);
 * ``paper`` -- the reference's data sizes, training length and 4 seeds
   (the paper and the authors' code), with the reference-faithful planner; for GPUs.
 
 ``demo`` and ``quick`` use the efficient planner (field codec, stacked 2D
-U-Net, grounding stage) and its inference (10-NFE DPM-Solver++, plans snapped
-to feasible successors, replanning after every action); see README "Planner
-quality per CPU-minute".
+U-Net, grounding stage) and its inference (10-NFE DPM-Solver++, 20 in the maze; plans replaced by the
+agent's own shortest legal chain to where they end, replanning after every action); see
+docs/experiments/planner-ablations.md and docs/experiments/snapping.md.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ class ReproducePreset:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-#: The maze in the quick preset (README "The maze"): planners start from the 8x8 planners of the same recipe,
+#: The maze in the quick preset (docs/experiments/maze.md): planners start from the 8x8 planners of the same recipe,
 #: learn routes (``--route input``) and plan a 9x9 window around the agent (``--window 9``), 6,000 steps (the
 #: measured run made 6,302 steps in its first 60 minutes on 2 cores, at 0.9 to 1.4 CPU-seconds each).
 #: IL, which has not learned to act in the maze by 2,000 steps, may train 4x longer: a CPU budget close to the
