@@ -666,6 +666,23 @@ def _add_listing_commands(sub) -> None:
     p.set_defaults(func=cmd_agents)
 
 
+def cmd_info(args) -> None:
+    from ucap.info import describe, format_info
+
+    info = describe(args.path)
+    print(json.dumps(info, indent=2, default=str) if args.json else format_info(info))
+
+
+def _add_info_command(sub) -> None:
+    p = sub.add_parser("info", help=COMMANDS["info"],
+                       description="What PATH holds: its kind, level, agents, config, steps and budget. PATH is a "
+                                   "dataset (.zarr), a run directory, a checkpoint (.pt), a stage directory of "
+                                   "`ucap reproduce`, a directory of IVDs, or pretrained:NAME.")
+    p.add_argument("path", metavar="PATH")
+    _add_json(p, "print it as JSON")
+    p.set_defaults(func=cmd_info)
+
+
 def _add_levels_command(sub) -> None:
     p = sub.add_parser("levels", help=COMMANDS["levels"],
                        description="The GoTo levels with their gymnasium ids, grid sizes and step budgets.")
@@ -699,6 +716,7 @@ def _add_expert_command(sub) -> None:
 COMMANDS = {
     "agents": "list the embodiments and their legal actions",
     "levels": "list the levels",
+    "info": "what a dataset, run directory, checkpoint, stage or pretrained bundle holds",
     "expert": "run the shortest-path expert and report success and lengths",
     "data": "expert datasets: generate, merge, mix, examples, info, export, import",
     "train": "train models (planner, ivd, il)",
@@ -708,7 +726,7 @@ COMMANDS = {
     "finetune": "continue training a pooled model on one agent's data",
     "reproduce": "reproduce the paper: Table 1, Figure 1, success against NFE; and the few-shot curve",
 }
-_BUILDERS = {"agents": _add_listing_commands, "levels": _add_levels_command, "expert": _add_expert_command,
+_BUILDERS = {"agents": _add_listing_commands, "levels": _add_levels_command, "info": _add_info_command, "expert": _add_expert_command,
              "data": _add_data_commands, "train": _add_train_commands, "sample": _add_sample_command,
              "evaluate": _add_evaluate_command, "render": _add_render_command, "finetune": _add_finetune_command,
              "reproduce": _add_reproduce_command}
