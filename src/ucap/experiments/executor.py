@@ -170,9 +170,23 @@ STAGE_COST = {"data": 5, "planner": 4, "finetune": 3, "il": 2, "ivd": 2, "evalua
               "fewshot-data": 3, "fewshot-finetune": 3, "fewshot-ivd": 2}
 
 
+def progress_line(done: int, total: int, elapsed: float, width: int = 20) -> str:
+    """``[#####-----] 5/20 stages, 3 min so far, about 9 min left``: the time left is the mean time of the stages
+    done so far times the stages left (stages differ in cost, so it is a rough guide)."""
+    filled = width * done // total if total else width
+    left = elapsed / done * (total - done) if done else None
+    estimate = f", about {_minutes(left)} left" if left is not None and done < total else ""
+    return f"[{'#' * filled}{'-' * (width - filled)}] {done}/{total} stages, {_minutes(elapsed)} so far{estimate}"
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 60 else f"{seconds / 60:.0f} min"
+
+
 def run_pipeline(targets: list[Stage], root: str | Path, executor,
                  report: Callable[[str], None] = print) -> dict[str, dict]:
-    """Run every stage ``targets`` need that is not done yet; results by stage key."""
+    """Run every stage ``targets`` need that is not done yet; results by stage key. ``report`` gets a line per
+    stage queued and per stage done, the latter with the progress over the stages to run (:func:`progress_line`)."""
     root = Path(root)
     stages = closure(targets)
     todo = [s for s in stages if not s.done(root)]
@@ -180,7 +194,7 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
            f"({type(executor).__name__})")
     running: dict = {}
     finished = {s.key for s in stages if s.done(root)}
-    started = time.perf_counter()
+    started, total, ran = time.perf_counter(), len(todo), 0
     try:
         while todo or running:
             ready = [s for s in todo if all(d.key in finished for d in s.inputs.values())]
@@ -198,7 +212,9 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
                     raise UcapError(f"stage {stage.label or stage.kind} failed: {error} "
                                     f"(its directory: {stage.path(root)})") from error
                 finished.add(stage.key)
-                report(f"  done   {stage.label or stage.kind} (at {time.perf_counter() - started:.0f} s)")
+                ran += 1
+                report(f"  done   {stage.label or stage.kind}  "
+                       f"{progress_line(ran, total, time.perf_counter() - started)}")
     finally:
         executor.close()
     return {s.key: s.result(root) for s in stages}
