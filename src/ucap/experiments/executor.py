@@ -96,8 +96,13 @@ class LocalExecutor:
         return future.result()
 
     def close(self) -> None:
-        """Stop the workers now, also those still running a stage (a failed stage or Ctrl-C ends the pipeline
-        without waiting for the others; training stages resume from their checkpoints next time)."""
+        """Idle workers exit on their own; workers still running a stage are stopped now (a failed stage or
+        Ctrl-C ends the pipeline without waiting for the others; training stages resume from their checkpoints
+        next time). Terminating an idle worker would skip its exit handlers, leaking the semaphores its data
+        generation pool made (Python then warns at exit)."""
+        if all(item.future.done() for item in self.pool._pending_work_items.values()):
+            self.pool.shutdown(wait=True)
+            return
         processes = list((self.pool._processes or {}).values())
         self.pool.shutdown(wait=False, cancel_futures=True)
         for process in processes:
