@@ -457,12 +457,15 @@ def cmd_render(args) -> None:
 
 
 def _add_inference_options(p, exclude: tuple[str, ...] = ()) -> None:
-    from ucap.methods import INFERENCE_PRESETS, InferenceConfig
+    from ucap.methods import EFFICIENT_BY_LEVEL, INFERENCE_PRESETS, InferenceConfig
 
     p.add_argument("--inference", choices=tuple(INFERENCE_PRESETS), default="efficient",
                    help="inference preset, before the options below: efficient = the measured best, reference = "
                         "the paper's protocol (64 Heun steps, no snapping, the whole plan run) (default: efficient)")
     add_options(p, InferenceConfig, exclude=exclude)
+    per_level = ", ".join(f"{v['nfe']} on {level}" for level, v in EFFICIENT_BY_LEVEL.items() if "nfe" in v)
+    nfe = next(a for a in p._actions if a.dest == "nfe")
+    nfe.help += f" on the 8x8 levels; --inference efficient plans with {per_level} (the maze), its measured best"
 
 
 def _add_method_options(p) -> None:
@@ -494,10 +497,12 @@ def _add_finetune_command(sub) -> None:
     _add_agent(p, help="the agent to finetune for", required=True)
     _add_out(p, "run directory")
     p.add_argument("--steps", type=_positive, help="finetuning steps (default: the preset's finetuning samples in the "
-                                                     "model's batches: quick 256,000 windows = 1,000 IL steps of 256 "
-                                                     "or 4,000 planner steps of 64)")
-    _add_scale(p, "finetuning budget: the run scale's finetuning samples (the same for IL and the planner)",
-               default="quick")
+                                                     "model's batches: demo 19,200 windows = 150 IL steps of 128 or "
+                                                     "300 planner steps of 64; quick 256,000 windows = 1,000 IL steps "
+                                                     "of 256 or 4,000 planner steps of 64)")
+    _add_scale(p, "finetuning budget: the run scale's finetuning samples (the same for IL and the planner); demo, "
+                  "as in every command, is a smoke test: give --preset quick to finetune a quick-scale model",
+               default="demo")
     p.add_argument("--replay", default=REPLAY_SOURCE, metavar="PATH|source|none",
                    help="data replayed in every batch so the model keeps what it knew: source = the data the "
                         "model was trained on (its run's --data), a dataset path, or none (the agent's data "
@@ -641,7 +646,8 @@ def _add_reproduce_command(sub) -> None:
                         "new ones), with their own IVDs and with the universal IVD")
     p.add_argument("--level", default="goto-distractor",
                    help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
-    _add_scale(p, "run scale", default="demo")
+    _add_scale(p, "run scale (demo, as in every command, is a smoke test; quick gives meaningful numbers)",
+               default="demo")
     p.add_argument("--seeds", type=_positive, help="training seeds (default: the preset's)")
     _add_out(p, "results directory (also holds the stage cache)")
     cores = os.cpu_count() or 1

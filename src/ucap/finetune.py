@@ -60,11 +60,11 @@ LR_SCALE = {"planner": 0.05, "il": 1.0}
 
 
 def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | Path, steps: int | None = None,
-             preset: str = "quick", progress: bool = True, device: str = "auto",
+             preset: str = "demo", progress: bool = True, device: str = "auto",
              replay: str | Path | None = REPLAY_SOURCE, replay_fraction: float | None = None,
              lr: float | None = None) -> Path:
     """Continue training the model at ``source`` on ``agent``'s episodes of ``data`` into ``out``, for
-    ``steps`` (default: the run scale ``preset``'s finetuning budget in the source's batches, the same
+    ``steps`` (default: the run scale ``preset``'s finetuning budget, ``demo`` as in every command, in the source's batches, the same
     number of samples for IL and the planner), on
     ``device`` (this machine's choice, not the device the source run was trained on), replaying
     ``replay`` (a dataset, the source's own training data, or None) as ``replay_fraction`` of each batch
