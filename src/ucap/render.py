@@ -93,8 +93,18 @@ def sample_figure(planner, level, agent, seed: int, inference, tile_size: int = 
     return np.concatenate([top, np.full((6, top.shape[1], 3), 255, np.uint8), bottom], axis=0), obs["mission"]
 
 
+def caption(image: np.ndarray, text: str, height: int = 16) -> np.ndarray:
+    """``image`` under a white band holding ``text`` (PIL's built-in font: no font files needed)."""
+    from PIL import Image, ImageDraw
+
+    band = Image.new("RGB", (image.shape[1], height), "white")
+    ImageDraw.Draw(band).text((4, 2), text, fill="black")
+    return np.concatenate([np.asarray(band), image], axis=0)
+
+
 def render_episode(level, agent, seed: int, controller, budget: int | None = None, tile_size: int = 16):
-    """Run one episode and draw each step: the real grid, then the plan being executed (if any).
+    """Run one episode and draw each step: the real grid, then the plan being executed (if any), under a caption
+    with the instruction and the step; the last frame's caption says how the episode ended.
 
     Returns (list of RGB images, success).
     """
@@ -108,16 +118,20 @@ def render_episode(level, agent, seed: int, controller, budget: int | None = Non
     images, success = [], False
     blank = np.zeros_like(obs["image"])
     horizon = getattr(controller, "horizon", HORIZON)  # blank plans as wide as the real ones
-    for _ in range(budget or spec.eval_steps):
+    budget = budget or spec.eval_steps
+    mission = obs["mission"]
+    for step in range(budget):
         action = int(controller.act([env], [obs], np.array([True]))[0])
         plan = controller.plans_log[0][-1] if getattr(controller, "plans_log", None) and controller.plans_log[0] \
             else [blank] * horizon
-        images.append(render_strip([obs["image"], *plan], tile_size))
+        images.append(caption(render_strip([obs["image"], *plan], tile_size), f"{mission} | step {step} of {budget}"))
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             success = info["success"]
             break
-    images.append(render_strip([obs["image"], *[blank] * horizon], tile_size))
+    steps = len(images)
+    outcome = f"success after {steps} steps" if success else f"failure: {steps} of {budget} steps, target not reached"
+    images.append(caption(render_strip([obs["image"], *[blank] * horizon], tile_size), f"{mission} | {outcome}"))
     return images, success
 
 

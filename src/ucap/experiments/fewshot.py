@@ -70,6 +70,7 @@ from pathlib import Path
 import numpy as np
 
 from ucap.errors import UcapError
+from ucap.experiments.figure1 import error_bars
 from ucap.experiments.graph import ID_AGENTS, Builder
 from ucap.experiments.stages import Stage, recipe
 
@@ -235,7 +236,8 @@ def summarize(plan: dict, root: Path) -> tuple[list[dict], list[dict]]:
 def fewshot_title(builder: Builder, preset: str, seeds: int) -> str:
     pooled = "" if builder.train_agents == ID_AGENTS else f"; training agents {', '.join(builder.train_agents)}"
     return (f"Few-shot: success against the new agent's episodes ({builder.level}, preset {preset}, {seeds} "
-            f"seed(s), held-out agents {', '.join(builder.heldout_agents)}{pooled})")
+            f"seed(s), {builder.preset.episodes} test episodes per agent, held-out agents "
+            f"{', '.join(builder.heldout_agents)}{pooled})")
 
 
 def _fmt(mean: float, se: float | None) -> str:
@@ -288,14 +290,14 @@ def _plot(rows: list[dict], ivd_rows: list[dict], path: Path, title: str) -> Non
     for method in dict.fromkeys(r["method"] for r in rows):
         mine = [r for r in rows if r["method"] == method]
         left.errorbar([r["episodes"] for r in mine], [r["success"] for r in mine],
-                      yerr=[r["success_se"] or 0.0 for r in mine], marker="o", capsize=3, label=method)
+                      yerr=error_bars([r["success_se"] for r in mine]), marker="o", capsize=3, label=method)
     left.set_ylabel("test success, held-out agents")
     left.legend(fontsize=8)
     n = [r["episodes"] for r in ivd_rows]
-    right.errorbar(n, [r["val_accuracy"] for r in ivd_rows], yerr=[r["val_accuracy_se"] or 0.0 for r in ivd_rows],
+    right.errorbar(n, [r["val_accuracy"] for r in ivd_rows], yerr=error_bars([r["val_accuracy_se"] for r in ivd_rows]),
                    marker="o", capsize=3, label="on <agent>-val")
     right.errorbar(n, [r["heldout_accuracy"] for r in ivd_rows],
-                   yerr=[r["heldout_accuracy_se"] or 0.0 for r in ivd_rows], marker=".", capsize=3, linestyle="--",
+                   yerr=error_bars([r["heldout_accuracy_se"] for r in ivd_rows]), marker=".", capsize=3, linestyle="--",
                    label="on its held-out 1/20 of N (chose best.pt)")
     right.set_ylabel("new IVD accuracy")
     right.legend(fontsize=8)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +54,13 @@ def _mean_se(values: list[float]) -> tuple[float, float | None]:
     return float(np.mean(values)), se
 
 
-def write_figure1(plan: dict, transfer: dict, root: Path, out: Path, level: str) -> list[Path]:
+def error_bars(errors: list[float | None]) -> list[float] | None:
+    """Standard errors to draw, or None (no bars) where they are missing: with one seed there are none, and a
+    zero-width bar would claim a certainty nobody measured."""
+    return None if any(e is None for e in errors) else errors
+
+
+def write_figure1(plan: dict, transfer: dict, root: Path, out: Path, title: str) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -67,13 +74,12 @@ def write_figure1(plan: dict, transfer: dict, root: Path, out: Path, level: str)
             writer.writerow([bar, f"{mean:.4f}", "" if se is None else f"{se:.4f}", len(plan[bar])])
     fig, ax = plt.subplots(figsize=(8, 4))
     means = [m for m, _ in bars.values()]
-    errors = [se or 0.0 for _, se in bars.values()]
-    ax.bar(range(len(bars)), means, yerr=errors, capsize=4,
+    ax.bar(range(len(bars)), means, yerr=error_bars([se for _, se in bars.values()]), capsize=4,
            color=["#999999", "#666666", "#9ecae1", "#6baed6", "#2171b5", "#08519c"])
     ax.set_xticks(range(len(bars)), [b.replace(", ", ",\n") for b in bars], fontsize=8)
     ax.set_ylim(0, 1)
     ax.set_ylabel("success rate, standard agent")
-    ax.set_title(f"Figure 1 ({level}): agent conditioning of the planner")
+    ax.set_title(textwrap.fill(title, 90), fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "figure1.png", dpi=120)
     plt.close(fig)
@@ -106,7 +112,7 @@ def nfe_stages(builder: Builder, seeds: int, agents: list[str]) -> dict:
     return plan
 
 
-def write_nfe(plan: dict, root: Path, out: Path, level: str) -> list[Path]:
+def write_nfe(plan: dict, root: Path, out: Path, title: str) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -121,14 +127,14 @@ def write_nfe(plan: dict, root: Path, out: Path, level: str) -> list[Path]:
             for n, stages in sorted(by_nfe.items()):
                 mean, se = _mean_se([float(np.mean(list(s.result(root).values()))) for s in stages])
                 writer.writerow([sampler, n, f"{mean:.4f}", "" if se is None else f"{se:.4f}", len(stages)])
-                points.append((n, mean, se or 0.0))
+                points.append((n, mean, se))
             xs, ys, es = zip(*points)
-            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=sampler)
+            ax.errorbar(xs, ys, yerr=error_bars(list(es)), marker="o", capsize=3, label=sampler)
     ax.set_xscale("log")
     ax.set_ylim(0, 1)
     ax.set_xlabel("network evaluations per plan")
     ax.set_ylabel("success rate")
-    ax.set_title(f"UCAP success against NFE ({level})")
+    ax.set_title(textwrap.fill(title, 70), fontsize=9)
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "nfe.png", dpi=120)

@@ -110,13 +110,23 @@ def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int
         split = "" if (builder.train_agents, builder.heldout_agents) == (ID_AGENTS, OOD_AGENTS) else (
             f"; training agents {', '.join(builder.train_agents)}, held out {', '.join(builder.heldout_agents)}")
         title = f"Table 1 ({level}, preset {preset}, {seeds} seed(s){split})"
-        return [*write_table(rows, out, title), *write_curves(curve_points(curves, out), out, title)]
+        curves_title = (f"Learning curves ({scale_text(level, preset, seeds)}, "
+                        f"{builder.preset.curve_episodes} validation episodes per agent and snapshot{split})")
+        return [*write_table(rows, out, title), *write_curves(curve_points(curves, out), out, curves_title)]
     if what == "zeroshot":
         from ucap.experiments.zeroshot import summarize as summarize_zeroshot, write_zeroshot
         return list(write_zeroshot(summarize_zeroshot(plan, out), out, f"Zero-shot agents ({level}, preset {preset}, "
                                                                         f"{seeds} seed(s))"))
     if what == "fewshot":
         return write_fewshot(*summarize_fewshot(plan, out), out, fewshot_title(builder, preset, seeds))
+    scale = f"{scale_text(level, preset, seeds)}, {builder.preset.episodes} test episodes per agent"
     if what == "figure1":
-        return write_figure1(*plan, out, out, level)
-    return write_nfe(plan, out, out, level)
+        return write_figure1(*plan, out, out, f"Figure 1 ({scale}, the standard agent): agent conditioning of the "
+                                                f"planner")
+    return write_nfe(plan, out, out, f"UCAP success against NFE ({scale}, agents "
+                                     f"{', '.join(builder.train_agents)})")
+
+
+def scale_text(level: str, preset: str, seeds: int) -> str:
+    """What a plot's title says of its run: level, scale and seeds."""
+    return f"{level}, preset {preset}, {seeds} seed{'s' if seeds > 1 else ''}"
