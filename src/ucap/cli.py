@@ -471,12 +471,15 @@ def cmd_render(args) -> None:
 
 
 def _add_inference_options(p, exclude: tuple[str, ...] = ()) -> None:
-    from ucap.methods import INFERENCE_PRESETS, InferenceConfig
+    from ucap.methods import EFFICIENT_BY_LEVEL, INFERENCE_PRESETS, InferenceConfig
 
     p.add_argument("--inference", choices=tuple(INFERENCE_PRESETS), default="efficient",
                    help="inference preset, before the options below: efficient = the measured best, reference = "
                         "the paper's protocol (64 Heun steps, no snapping, the whole plan run) (default: efficient)")
     add_options(p, InferenceConfig, exclude=exclude)
+    per_level = ", ".join(f"{v['nfe']} on {level}" for level, v in EFFICIENT_BY_LEVEL.items() if "nfe" in v)
+    nfe = next(a for a in p._actions if a.dest == "nfe")
+    nfe.help += f" on the 8x8 levels; --inference efficient plans with {per_level} (the maze), its measured best"
 
 
 def _add_method_options(p) -> None:
@@ -514,10 +517,12 @@ def _add_finetune_command(sub) -> None:
     _add_agent(p, help="the agent to finetune for", required=True)
     _add_out(p, "run directory")
     p.add_argument("--steps", type=_positive, help="finetuning steps (default: the preset's finetuning samples in the "
-                                                     "model's batches: quick 256,000 windows = 1,000 IL steps of 256 "
-                                                     "or 4,000 planner steps of 64)")
-    _add_scale(p, "finetuning budget: the run scale's finetuning samples (the same for IL and the planner)",
-               default="quick")
+                                                     "model's batches: demo 19,200 windows = 150 IL steps of 128 or "
+                                                     "300 planner steps of 64; quick 256,000 windows = 1,000 IL steps "
+                                                     "of 256 or 4,000 planner steps of 64)")
+    _add_scale(p, "finetuning budget: the run scale's finetuning samples (the same for IL and the planner); demo, "
+                  "as in every command, is a smoke test: give --preset quick to finetune a quick-scale model",
+               default="demo")
     p.add_argument("--replay", default=REPLAY_SOURCE, metavar="PATH|source|none",
                    help="data replayed in every batch so the model keeps what it knew: source = the data the "
                         "model was trained on (its run's --data), a dataset path, or none (the agent's data "
@@ -675,7 +680,8 @@ def _add_reproduce_command(sub) -> None:
                         "new ones), with their own IVDs and with the universal IVD")
     p.add_argument("--level", default="goto-distractor",
                    help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
-    _add_scale(p, "run scale", default="demo")
+    _add_scale(p, "run scale (demo, as in every command, is a smoke test; quick gives meaningful numbers)",
+               default="demo")
     p.add_argument("--seeds", type=_positive, help="training seeds (default: the preset's)")
     _add_out(p, "results directory (also holds the stage cache)")
     cores = os.cpu_count() or 1
@@ -698,6 +704,23 @@ def _add_listing_commands(sub) -> None:
                        description="The embodiment registry: id, name and legal primitive actions.")
     _add_json(p, "print the table as JSON")
     p.set_defaults(func=cmd_agents)
+
+
+def cmd_info(args) -> None:
+    from ucap.info import describe, format_info
+
+    info = describe(args.path)
+    print(json.dumps(info, indent=2, default=str) if args.json else format_info(info))
+
+
+def _add_info_command(sub) -> None:
+    p = sub.add_parser("info", help=COMMANDS["info"],
+                       description="What PATH holds: its kind, level, agents, config, steps and budget. PATH is a "
+                                   "dataset (.zarr), a run directory, a checkpoint (.pt), a stage directory of "
+                                   "`ucap reproduce`, a directory of IVDs, or pretrained:NAME.")
+    p.add_argument("path", metavar="PATH")
+    _add_json(p, "print it as JSON")
+    p.set_defaults(func=cmd_info)
 
 
 def _add_levels_command(sub) -> None:
@@ -733,6 +756,7 @@ def _add_expert_command(sub) -> None:
 COMMANDS = {
     "agents": "list the embodiments and their legal actions",
     "levels": "list the levels",
+    "info": "what a dataset, run directory, checkpoint, stage or pretrained bundle holds",
     "expert": "run the shortest-path expert and report success and lengths",
     "data": "expert datasets: generate, merge, mix, examples, info, export, import",
     "train": "train models (planner, ivd, il)",
@@ -742,7 +766,7 @@ COMMANDS = {
     "finetune": "continue training a pooled model on one agent's data",
     "reproduce": "reproduce the paper: Table 1, Figure 1, success against NFE; and the few-shot curve",
 }
-_BUILDERS = {"agents": _add_listing_commands, "levels": _add_levels_command, "expert": _add_expert_command,
+_BUILDERS = {"agents": _add_listing_commands, "levels": _add_levels_command, "info": _add_info_command, "expert": _add_expert_command,
              "data": _add_data_commands, "train": _add_train_commands, "sample": _add_sample_command,
              "evaluate": _add_evaluate_command, "render": _add_render_command, "finetune": _add_finetune_command,
              "reproduce": _add_reproduce_command}
