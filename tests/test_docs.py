@@ -64,7 +64,7 @@ def _rewrite(csv_path: Path, add: str | None = None) -> None:
     rows = docs.read_csv(csv_path)
     columns = [c for c in rows[0] if c != "knowledge"] + (["knowledge"] if add else [])
     if add:
-        rows.append({**rows[0], "method": "Oracle planner"})
+        rows.append({**rows[0], "method": "Oracle planner", "knowledge": add})
     lines = [",".join(columns)] + [",".join(f'"{r.get(c) or add}"' if c == "knowledge" else f'"{r.get(c, "")}"'
                                             for c in columns) for r in rows]
     csv_path.write_text("\n".join(lines) + "\n")
