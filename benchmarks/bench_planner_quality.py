@@ -10,7 +10,8 @@ The planner configurations train **at the same time, one CPU core each**
 (a conservative stand-in for "30 minutes on 2 cores": each gets half the
 machine), saving their sampling weights at --snapshots minutes. Then, with
 the machine otherwise idle, each snapshot is evaluated with the evaluation
-harness (same test episodes for both), and the last one of each config over
+harness (the same validation episodes for all: --split val; choices are never
+made on test layouts, --split test is for reporting), and the last one of each config over
 an NFE grid of every sampler. The efficient configs plan as `ucap reproduce`'s
 demo and quick presets do (--nfe 3 DPM-Solver++, --snap feasible, --execute 1);
 the reference config as the paper does (no snapping, 3 actions per plan), with
@@ -98,7 +99,8 @@ def evaluate(planner: Path, args, sampler: str, nfe: int | None, episodes: int, 
     # --inference reference first: its unset values (nfe, execute) stand for "none" where these are None
     cmd = _ucap() + ["evaluate", "--level", args.level, "--agent", args.agents, "--planner", str(planner),
                      "--ivd", args.ivd, "--inference", "reference", "--sampler", sampler, "--episodes", str(episodes),
-                     "--json", "--quiet", "--precision", precision, "--snap", snap, "--execute", str(execute)]
+                     "--json", "--quiet", "--precision", precision, "--snap", snap, "--execute", str(execute),
+                     "--split", args.split]
     if nfe:
         cmd += ["--nfe", str(nfe)]
     started = time.perf_counter()
@@ -133,9 +135,11 @@ def main() -> None:
     parser.add_argument("--efficient-steps", type=int, default=15000,
                         help="length of the efficient run's cosine schedule for 30 minutes at 1 core "
                              "(scaled to --minutes)")
-    parser.add_argument("--episodes", type=int, default=512, help="test episodes per agent (efficient config)")
+    parser.add_argument("--episodes", type=int, default=512, help="episodes per agent (efficient config)")
     parser.add_argument("--reference-episodes", type=int, default=32,
-                        help="test episodes per agent for the reference config (its network is 5x slower)")
+                        help="episodes per agent for the reference config (its network is 5x slower)")
+    parser.add_argument("--split", choices=("val", "test"), default="val",
+                        help="layouts to evaluate on: val (the default: what choices are made on) or test (to report)")
     add_options(parser, InferenceConfig, exclude=("precision", "examples", "device"))  # the efficient configs' inference
     parser.add_argument("--reference-sampler", default="dpmpp_2m")
     parser.add_argument("--reference-nfe", type=int, default=10)

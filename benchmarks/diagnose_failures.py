@@ -1,6 +1,6 @@
 """Why does a method fail? Per-step progress toward the target, and how each failed episode ended.
 
-Runs the evaluation harness's episodes (the shared test seeds, or --split val,
+Runs the evaluation harness's episodes (validation layouts by default, --split test to report,
 with the level's step budget) for one agent with a UCAP planner + IVDs or an
 IL policy and measures, with the shortest-path expert as the yardstick:
 
@@ -163,7 +163,8 @@ def main() -> None:
     parser.add_argument("--inference", choices=tuple(INFERENCE_PRESETS), default="efficient")
     add_options(parser, InferenceConfig)
     parser.add_argument("--episodes", type=int, default=256)
-    parser.add_argument("--split", choices=("val", "test"), default="test")
+    parser.add_argument("--split", choices=("val", "test"), default="val",
+                        help="layouts: val (the default: diagnoses inform choices) or test (to report)")
     parser.add_argument("--window", type=int, help="steps that judge how a failure ended (default: the level's "
                                                    "step budget / 10, at least 4)")
     parser.add_argument("--json", help="also write every agent's report to this file")

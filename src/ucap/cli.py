@@ -487,9 +487,9 @@ def _add_method_options(p) -> None:
     p.add_argument("--ivd", help="IVD directory (from `ucap train ivd --agent all`), or pretrained:goto-distractor")
     p.add_argument("--policy", help="imitation-learning policy run directory (from `ucap train il`), or "
                                     "pretrained:goto-distractor")
-    p.add_argument("--expert", action="store_true", help="the shortest-path expert")
+    p.add_argument("--expert", action="store_true", help="the shortest-path expert (an oracle: the true dynamics)")
     p.add_argument("--oracle-planner", action="store_true",
-                   help="plan with the expert's true next frames (validates the IVDs and the harness)")
+                   help="plan with the expert's true next frames (an oracle: validates the IVDs and the harness)")
     p.add_argument("--grounded-path", action="store_true",
                    help="an oracle ceiling with --planner: the shortest path on the true dynamics (hand-written "
                         "knowledge) to face the cell the planner's learned grounding stage picks; no plans")

@@ -64,7 +64,7 @@ class InferenceConfig:
                                 "nearest valid grid; feasible: snap the plan to the nearest chain of states the "
                                 "agent reaches one legal action at a time; reach: replace it by the agent's "
                                 "shortest chain of legal actions to the pose nearest the plan's last frame "
-                                "(feasible and reach use the agent's action semantics)",
+                                "(project, feasible and reach ask --dynamics what the agent's actions do)",
                        choices=SNAPS)
     dynamics: str = option("learned", "what project, feasible and reach know of the agent's actions: learned = "
                                       "a dynamics model learned from the training agents' transitions "
