@@ -38,7 +38,8 @@ from ucap.grounding import CellGrounding, grounding_loss, heat_plane
 from ucap.options import option
 from ucap.pretrained import resolve
 from ucap.text import ENCODER_HELP, MissionTable
-from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
+from ucap.training import (RUN_DIR_HELP, LoopConfig, Run, fit, load_checkpoint, load_weights, open_run,
+                           resumable_batches)
 
 CHECKPOINT_FORMAT = "ucap-il"
 VARIANTS = ("sa", "union", "heads")
@@ -192,7 +193,7 @@ def borrowed_head(config: PolicyConfig, emb) -> str:
 @dataclass(kw_only=True)
 class ILTrainConfig(LoopConfig):
     data: str = option(help="training dataset (plain or pooled)", metavar="PATH")
-    out: str = option(help="run directory", metavar="DIR")
+    out: str = option(help=RUN_DIR_HELP, metavar="DIR")
     variant: str = option("union", "sa = one agent's own action space; union = all 19 primitives with the agent "
                                    "as input (masked to its legal actions when acting); heads = a shared trunk "
                                    "with one head per agent", choices=VARIANTS)

@@ -62,6 +62,10 @@ def _add_out(p, help: str, required: bool = True) -> None:
     p.add_argument("--out", required=required, help=help)
 
 
+def _add_force(p, what: str) -> None:
+    p.add_argument("--force", action="store_true", help=f"replace an existing {what} at --out (never another file)")
+
+
 def _add_seed(p, help: str) -> None:
     p.add_argument("--seed", type=_non_negative, default=0, help=f"{help} (default: 0)")
 
@@ -331,7 +335,8 @@ def _add_data_commands(sub) -> None:
 
 def _add_run_flags(p) -> None:
     """Flags of a training command that are not part of the run's config."""
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out (a new or empty --out starts "
+                   "one); without it an --out holding a run is refused")
     _add_quiet(p)
 
 
@@ -370,16 +375,24 @@ def _inference(args):
     return get_inference(args.inference, getattr(args, "level", None)).with_overrides(**explicit(args, InferenceConfig))
 
 
-def _check_out(path: str, suffix: str | None = None) -> None:
-    """Refuse an --out that cannot be written (or, with ``suffix``, is not of the format written) before any
-    work, rather than fail after it."""
+#: How each file an --out names begins (what ``--force`` may replace), by suffix.
+_SIGNATURES = {".png": b"\x89PNG\r\n\x1a\n", ".gif": b"GIF8"}
+
+
+def _check_out(path: str, force: bool, suffix: str | None = None) -> None:
+    """Refuse an --out that cannot be written, that is an existing file without ``--force`` or not an output
+    of this command, or (with ``suffix``) is not of the format written, before any work."""
     from pathlib import Path
 
-    from ucap.locks import check_output
+    from ucap.evaluate import is_report
+    from ucap.locks import check_file_output, starts_with
 
     if suffix is not None and Path(path).suffix.lower() != suffix:
         raise UcapError(f"--out {path}: this command writes a {suffix[1:].upper()} image; name the file *{suffix}")
-    check_output(path)
+    if suffix is None:
+        check_file_output(path, force, is_report, "ucap evaluation report")
+    else:
+        check_file_output(path, force, starts_with(_SIGNATURES[suffix]), f"{suffix[1:].upper()} image")
 
 
 def cmd_sample(args) -> None:
@@ -387,7 +400,7 @@ def cmd_sample(args) -> None:
     from ucap.methods import load_planner
     from ucap.render import sample_figure, save_png
 
-    _check_out(args.out, ".png")
+    _check_out(args.out, args.force, ".png")
     inference = _inference(args)
     planner = load_planner(args.planner, inference)
     agent = get_embodiment(args.agent)
@@ -419,7 +432,7 @@ def cmd_evaluate(args) -> None:
     from ucap.evaluate import evaluate, write_report
 
     if args.out:
-        _check_out(args.out)
+        _check_out(args.out, args.force)
     method = _method(args)
     agents = parse_agents(args.agent)  # after the models, which register the agents they were trained on
     budget = args.budget or get_level(args.level).eval_steps
@@ -447,7 +460,7 @@ def cmd_render(args) -> None:
     from ucap.embodiments import get_embodiment
     from ucap.render import render_episode, save_gif
 
-    _check_out(args.out, ".gif")
+    _check_out(args.out, args.force, ".gif")
     method = _method(args)
     agent = get_embodiment(args.agent)
     images, success = render_episode(args.level, agent, args.seed, method.make(), args.budget)
@@ -523,7 +536,8 @@ def _add_render_command(sub) -> None:
     _add_level(p)
     _add_agent(p, "standard", help=AGENT_HELP)
     _add_seed(p, "layout seed")
-    _add_out(p, "GIF file")
+    _add_out(p, "GIF file (new, or a GIF with --force)")
+    _add_force(p, "GIF")
     _add_method_options(p)
     p.set_defaults(func=cmd_render)
 
@@ -545,7 +559,8 @@ def _add_evaluate_command(sub) -> None:
                    help="layouts to evaluate on: val for choosing options, budgets and NFE, test for the numbers "
                         "you report (default: test)")
     _add_json(p, "print the report as JSON")
-    _add_out(p, "also write the JSON report to this file", required=False)
+    _add_out(p, "also write the JSON report to this file (new, or a report with --force)", required=False)
+    _add_force(p, "report")
     _add_quiet(p)
     p.set_defaults(func=cmd_evaluate)
 
@@ -593,7 +608,8 @@ def _add_sample_command(sub) -> None:
     _add_level(p, required=False, help="level (default: the planner's)")
     _add_agent(p, "standard", help=AGENT_HELP)
     _add_seed(p, "layout seed")
-    _add_out(p, "PNG file")
+    _add_out(p, "PNG file (new, or a PNG with --force)")
+    _add_force(p, "PNG")
     _add_inference_options(p, exclude=("snap", "execute"))
     p.set_defaults(func=cmd_sample)
 
@@ -643,7 +659,8 @@ def _add_reproduce_command(sub) -> None:
                    help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
     _add_scale(p, "run scale", default="demo")
     p.add_argument("--seeds", type=_positive, help="training seeds (default: the preset's)")
-    _add_out(p, "results directory (also holds the stage cache)")
+    _add_out(p, "results directory (also holds the stage cache): new or empty, or an earlier reproduce --out, "
+               "whose finished stages are reused")
     cores = os.cpu_count() or 1
     p.add_argument("--workers", type=_positive, default=cores,
                    help=f"local worker processes for independent stages, each with cores/workers torch threads "

@@ -102,7 +102,19 @@ def write_report(report: dict, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2))
-    tmp.replace(path)
+    try:
+        tmp.write_text(json.dumps(report, indent=2))
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)  # after a failed replace: nothing left behind
     return path
+
+
+def is_report(path: str | Path) -> bool:
+    """Whether ``path`` holds an evaluation report (what ``evaluate --out --force`` may replace)."""
+    try:
+        report = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(report, dict) and {"level", "results"} <= report.keys()
 

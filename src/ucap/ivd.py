@@ -39,7 +39,8 @@ from ucap.errors import UcapError
 from ucap.grid import agent_pose_normalized, normalize
 from ucap.options import option
 from ucap.pretrained import resolve
-from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
+from ucap.training import (RUN_DIR_HELP, LoopConfig, Run, fit, load_checkpoint, load_weights, open_run,
+                           resumable_batches)
 
 CHECKPOINT_FORMAT = "ucap-ivd"
 UNIVERSAL = "universal"  # --agent: one IVD for every agent
@@ -178,7 +179,7 @@ def load_ivds(path: str | Path) -> dict[int, IVD]:
 @dataclass(kw_only=True)
 class IVDTrainConfig(LoopConfig):
     data: str = option(help="dataset (plain or pooled)", metavar="PATH")
-    out: str = option(help="run directory (with --agent all: one sub-directory per agent)", metavar="DIR")
+    out: str = option(help=RUN_DIR_HELP + " (with --agent all: one sub-directory per agent)", metavar="DIR")
     agent: str = option("all", "agent name, id or definition NAME=PRIMITIVE,..., 'all' (one IVD per agent in "
                                "the data) or 'universal' (one IVD for every agent, masked to each one's actions, "
                                "trained on all the data's agents)")

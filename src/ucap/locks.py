@@ -26,7 +26,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -55,6 +55,31 @@ def check_output(out: str | Path, directory: bool = False) -> Path:
     if not os.access(parent, os.W_OK | os.X_OK):
         raise UcapError(f"cannot write {out}: {parent} is not writable")
     return out
+
+
+def check_file_output(out: str | Path, force: bool, same_kind: Callable[[Path], bool], what: str) -> Path:
+    """:func:`check_output` for a file ``out``: a new one, or with ``force`` an existing ``what`` that
+    ``same_kind`` recognises; never a directory or a file of the user's (replaced silently)."""
+    out = check_output(out)
+    if out.is_dir():
+        raise UcapError(f"--out {out} is a directory; name a file (e.g. {out / ('out' + out.suffix)})")
+    if out.exists():
+        if not force:
+            raise UcapError(f"--out {out} exists; pass --force to replace it")
+        if not same_kind(out):
+            raise UcapError(f"--out {out} is not a {what}; --force replaces only a {what}: choose another --out")
+    return out
+
+
+def starts_with(magic: bytes) -> Callable[[Path], bool]:
+    """Whether a file begins with ``magic`` (a PNG's or GIF's signature)."""
+    def check(path: Path) -> bool:
+        try:
+            with open(path, "rb") as f:
+                return f.read(len(magic)) == magic
+        except OSError:
+            return False
+    return check
 
 
 def lock_path(out: str | Path) -> Path:

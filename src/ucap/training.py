@@ -202,16 +202,66 @@ def _truncate_log(path: Path, step: int) -> None:
     os.replace(tmp, path)
 
 
+def read_run_config(out: Path) -> dict:
+    """``out/config.json`` ({} when there is none); an unreadable one is an error, so that resuming never
+    replaces a record it could not read."""
+    path = out / "config.json"
+    if not path.exists():
+        return {}
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise UcapError(f"{path} cannot be read ({type(error).__name__}); restore it, or move the run away and "
+                        "start a new one") from None
+    if not isinstance(saved, dict):
+        raise UcapError(f"{path} is not a run's config (a JSON object); restore it, or move the run away")
+    return saved
+
+
+#: What ``--out`` of every training command accepts (:func:`check_run_dir`).
+RUN_DIR_HELP = ("run directory: new or empty; a run of the same kind only with --resume (ucap never writes into "
+                "a directory holding other files, a kept model or --data)")
+
+
+def check_run_dir(out: Path, kind: str, resume: bool) -> None:
+    """A run writes only into a directory that is new, empty, or its own kind's run and ``resume`` asks to
+    continue it: never into the user's files, a kept model (``best.pt`` without ``last.pt``) or another run."""
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if (out / "last.pt").exists():
+        if not resume:
+            raise UcapError(f"{out} already holds a run; use --resume to continue it or choose another --out")
+        read_run_config(out)
+        return  # load_checkpoint checks that last.pt is a run of this kind
+    if (out / "best.pt").exists():
+        raise UcapError(f"{out} holds a kept model (best.pt, no last.pt to resume from); ucap never writes over "
+                        "it: choose another --out")
+    try:
+        started = read_run_config(out).get("format") == kind
+    except UcapError:
+        started = False
+    if not started:
+        raise UcapError(f"{out} is not empty and holds no {kind} run; ucap never writes into other files: "
+                        "choose a new or empty directory for --out")
+    if not resume:
+        raise UcapError(f"{out} holds a run stopped before its first checkpoint; use --resume to start it again "
+                        "or choose another --out")
+
+
+def check_not_inside(out: Path, inputs: dict[str, str | None]) -> None:
+    """Refuse an ``--out`` that is one of the inputs (flag -> path) or inside one: the run would write into it."""
+    for flag, path in inputs.items():
+        if path and (out == Path(path).resolve() or Path(path).resolve() in out.resolve().parents):
+            raise UcapError(f"--out {out} is inside {flag} {path}; choose a directory outside it")
+
+
 def _write_run_config(out: Path, record: dict, start: int) -> None:
     """``config.json``: the settings the run started with; a resumed run (``start`` > 0) keeps them and
     appends the settings it changed, so the file never claims the whole run used the new ones."""
     path, record = out / "config.json", json.loads(json.dumps(record, default=str))
     if start and path.exists():
-        try:
-            saved = json.loads(path.read_text())
-        except ValueError:
-            saved = None
-        if isinstance(saved, dict) and isinstance(saved.get("train"), dict):
+        saved = read_run_config(out)
+        if isinstance(saved.get("train"), dict):
             changed = {k: v for k, v in record["train"].items() if saved["train"].get(k) != v}
             saved.setdefault("resumed", []).append({
                 "step": start, "train": changed, **{k: record[k] for k in ("world_size", "precision", "device")}})
@@ -316,6 +366,8 @@ def fit(run: Run, config: LoopConfig, state: dict | None = None, progress: bool 
         if state is None and (out / "last.pt").exists():
             raise UcapError(f"{out} already holds a run (another process wrote it meanwhile); use --resume to "
                             "continue it or choose another --out")
+        if state is None:  # again under the lock: another process may have written into it meanwhile
+            check_run_dir(out, run.kind, resume=True)
         created = not out.exists()
         try:
             return _train(run, config, state, progress, stop_at)
@@ -359,7 +411,7 @@ def _train(run: Run, config: LoopConfig, state: dict | None, progress: bool, sto
     if ddp.main:
         out.mkdir(parents=True, exist_ok=True)
         _write_run_config(out, {
-            **{k: v for k, v in run.meta.items() if isinstance(v, (str, int, float, dict, list))},
+            "format": run.kind, **{k: v for k, v in run.meta.items() if isinstance(v, (str, int, float, dict, list))},
             "train": config.to_dict(), "parameters": sum(p.numel() for p in model.parameters()),
             "world_size": ddp.world, "precision": str(amp).replace("torch.", "") if amp else "float32",
             "device": str(device)}, start)
@@ -551,8 +603,10 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
     resolve_device(config.device)
     out, (rank, world) = Path(config.out), rank_and_world()
     check_output(out, directory=True)
+    check_not_inside(out, {"--data": config.data, "--val-data": getattr(config, "val_data", None)})
     if rank == 0:  # the process that writes the run and holds its lock (the others may already see it)
         refuse_if_locked(out)
+        check_run_dir(out, kind, resume)
     data = open_dataset(config.data)
     val = open_dataset(config.val_data) if config.val_data else None
     if val is not None and val.level != data.level:

@@ -38,6 +38,17 @@ def check_preset(scale) -> None:
         validate(apply_preset(config, set(values)) if config_class is TrainConfig else config)
 
 
+def check_results_dir(out: Path) -> None:
+    """A pipeline writes into a new or empty directory, or into one of its own (``stages/``, the cache that a
+    run of the same pipelines resumes from), never among the user's files."""
+    from ucap.locks import check_output
+
+    check_output(out, directory=True)
+    if out.is_dir() and any(out.iterdir()) and not (out / "stages").is_dir():
+        raise UcapError(f"--out {out} is not empty and is not a ucap reproduce directory (no stages/); choose a new "
+                        "or empty directory")
+
+
 PIPELINES = ("table1", "figure1", "nfe", "fewshot", "zeroshot")
 
 
@@ -68,6 +79,7 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
     if "figure1" in whats and "standard" not in builder.train_agents:
         raise UcapError("figure1 is about the standard agent: keep it in --train-agents")
     out = Path(out)
+    check_results_dir(out)
     plans = {w: _plan(w, builder, seeds) for w in whats}
     run_pipeline([s for _, targets in plans.values() for s in targets], out, make_executor(ray, workers), report=report)
     paths = []

@@ -38,7 +38,8 @@ from ucap.grounding import grounding_loss
 from ucap.planner.route import ROUTES, descent_accuracy, route_loss, route_targets
 from ucap.options import option
 from ucap.text import ENCODER_HELP, MissionTable
-from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
+from ucap.training import (RUN_DIR_HELP, LoopConfig, Run, fit, load_checkpoint, load_weights, open_run,
+                           resumable_batches)
 from ucap.planner.checkpoint import CHECKPOINT_FORMAT, OLD_RUN_DEFAULTS, saved_planner_config
 from ucap.planner.conditioning import Conditioner, load_examples
 from ucap.planner.edm import EDMConfig
@@ -60,7 +61,7 @@ class TrainConfig(LoopConfig):
     """A planner training run. Defaults are the efficient planner (sized for CPUs)."""
 
     data: str = option(help="training dataset (e.g. pooled-train.zarr)", metavar="PATH")
-    out: str = option(help="run directory", metavar="DIR")
+    out: str = option(help=RUN_DIR_HELP, metavar="DIR")
     conditioning: str = option("action-space", "agent conditioning", choices=CONDITIONINGS)
     codec: str = option("field", "frame representation: field or onehot = generate only the agent's pose and the "
                                  "doors, the layout is copied from the current grid; raw = every cell's codes (the "
