@@ -15,6 +15,7 @@ import math
 import os
 import re
 import shutil
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -94,10 +95,57 @@ def init_distributed(device: torch.device) -> Dist:
     return Dist(dist.get_rank(), dist.get_world_size())
 
 
+#: The checkpoint key holding :func:`tensor_digest` of the rest of the payload.
+DIGEST_KEY = "tensor_sha256"
+#: Checkpoints without a digest that this process has already warned about.
+_UNVERIFIED: set[Path] = set()
+
+
+def tensor_digest(payload) -> str:
+    """SHA-256 over every tensor of ``payload`` (at any depth, in key order): name, dtype, shape and bytes, so
+    that flipped, swapped or re-typed weights never load as if saved."""
+    import hashlib
+
+    digest = hashlib.sha256()
+
+    def visit(name: str, value) -> None:
+        if isinstance(value, torch.Tensor):
+            t = value.detach().cpu().contiguous()
+            digest.update(f"{name}:{t.dtype}:{tuple(t.shape)}\n".encode())
+            digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        elif isinstance(value, dict):
+            for key in sorted(value, key=str):
+                if key != DIGEST_KEY:
+                    visit(f"{name}/{key}", value[key])
+        elif isinstance(value, (list, tuple)):
+            for k, item in enumerate(value):
+                visit(f"{name}/{k}", item)
+
+    visit("", payload)
+    return digest.hexdigest()
+
+
 def save_checkpoint(path: Path, payload: dict) -> None:
+    """Write ``payload`` with its :func:`tensor_digest`, atomically (a kill leaves the old file or the new)."""
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
+    torch.save({**payload, DIGEST_KEY: tensor_digest(payload)}, tmp)
     os.replace(tmp, path)
+
+
+def _check_digest(path: Path, payload: dict) -> None:
+    """The tensors must be those saved. A checkpoint from before digests (no :data:`DIGEST_KEY`) loads with a
+    note, once per file: nothing can check it, except the pretrained set's manifest (checked, so no note)."""
+    from ucap.pretrained import ROOT
+
+    if DIGEST_KEY not in payload:
+        resolved = path.resolve()
+        if ROOT.resolve() not in resolved.parents and resolved not in _UNVERIFIED:
+            _UNVERIFIED.add(resolved)
+            print(f"ucap: note: {path} predates tensor checksums; its weights cannot be verified", file=sys.stderr)
+        return
+    if payload[DIGEST_KEY] != tensor_digest(payload):
+        raise UcapError(f"{path} is corrupted: its tensors do not match the checksum saved with them; use another "
+                        "copy or retrain it")
 
 
 CHECKPOINT_VERSION = 1
@@ -135,6 +183,7 @@ def load_checkpoint(path: str | Path, kind: str) -> dict:
         raise UcapError(f"{path} is not a {kind} checkpoint" + (f" (it is a {found} checkpoint)" if found else ""))
     if payload.get("version") != CHECKPOINT_VERSION:
         raise UcapError(f"{path} has checkpoint version {payload.get('version')}, expected {CHECKPOINT_VERSION}")
+    _check_digest(path, payload)
     try:  # the agents the model was trained on, so that a process that never defined them can use it
         register_definitions(payload.get("embodiments", ()))
     except UcapError as error:

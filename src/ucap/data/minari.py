@@ -60,7 +60,7 @@ MISSION_MAX_LENGTH = 512
 BATCH_FRAMES = 1 << 16
 #: Attributes that :class:`DatasetWriter` sets itself; the rest of a dataset's attributes travel in the export.
 _WRITER_ATTRS = {"format", "format_version", "kind", "ucap_version", "embodiments", "checksums", "content_hash",
-                 "complete"}
+                 "attrs_sha256", "complete"}
 _EPISODE_KEYS = ("seed", "agent", "agent_name", "start_hash")
 
 

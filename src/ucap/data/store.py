@@ -69,6 +69,23 @@ ARRAY_NAMES = ("frames", "directions", *STEP_ARRAYS, *EPISODE_ARRAYS)
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
 
 
+#: The attribute holding :func:`attrs_digest` of all the others.
+ATTRS_DIGEST = "attrs_sha256"
+
+
+def attrs_digest(attrs: dict) -> str:
+    """SHA-256 of a dataset's attributes (its level, grid, missions, checksum table, agents...), so that an
+    edited attribute is found when the dataset is opened, as a changed array is by its checksum."""
+    kept = {k: v for k, v in attrs.items() if k not in (ATTRS_DIGEST, "complete")}
+    return hashlib.sha256(json.dumps(kept, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _finish(group, attrs: dict) -> None:
+    """Write ``attrs`` with their digest, then ``complete`` (last: only now is the dataset finished)."""
+    group.attrs.update({**attrs, ATTRS_DIGEST: attrs_digest(attrs)})
+    group.attrs["complete"] = True
+
+
 def frames_per_chunk(width: int, height: int) -> int:
     """About 1 MB of raw frames per chunk."""
     return max(64, (1 << 20) // (width * height * 3))
@@ -131,13 +148,12 @@ class DatasetWriter:
         checksums = {name: h.hexdigest() for name, h in self.hashers.items()}
         content = hashlib.sha256(json.dumps(
             [checksums, self.attrs.get("missions"), self.attrs.get("levels")], sort_keys=True).encode())
-        self.group.attrs.update({
+        _finish(self.group, {
             **self.attrs,
             "format": FORMAT, "format_version": FORMAT_VERSION, "kind": "episodes",
             "ucap_version": __version__, "embodiments": json.loads(embodiment_table()),
             "checksums": checksums, "content_hash": content.hexdigest(),
         })
-        self.group.attrs["complete"] = True  # last: only now is the dataset finished
         _atomic_replace_dir(self.tmp, self.path)
         return self.path
 
@@ -160,7 +176,44 @@ def _open_group(path: Path):
                         f"version {FORMAT_VERSION}; regenerate it")
     if attrs.get("complete") is not True:
         raise UcapError(f"{path} is incomplete (its generation did not finish); re-run the command")
+    if ATTRS_DIGEST in attrs and attrs[ATTRS_DIGEST] != attrs_digest(attrs):
+        raise UcapError(f"{path} is corrupted: its attributes (zarr.json) do not match their checksum "
+                        f"{ATTRS_DIGEST}; regenerate it")
+    _check_fields(path, attrs, _FIELDS[attrs.get("kind")] if attrs.get("kind") in _FIELDS else {"kind": _is(str)})
     return group, attrs
+
+
+def _is(*types):
+    return lambda value: isinstance(value, types) and not isinstance(value, bool)
+
+
+def _list_of(check):
+    return lambda value: isinstance(value, list) and all(check(v) for v in value)
+
+
+def _table_of(check):
+    return lambda value: isinstance(value, dict) and all(isinstance(k, str) and check(v) for k, v in value.items())
+
+
+_AGENT = lambda d: isinstance(d, dict) and _is(int)(d.get("id")) and _is(str)(d.get("name")) \
+    and _list_of(_is(int))(d.get("actions"))  # noqa: E731
+_SOURCE = lambda d: isinstance(d, dict) and _is(str)(d.get("path")) and _is(str)(d.get("content_hash"))  # noqa: E731
+#: The attributes each kind of dataset must hold, and what each must be (else one clear error, not a KeyError).
+_FIELDS = {
+    "episodes": {"level": _is(str), "grid": lambda g: _list_of(_is(int))(g) and len(g) == 2,
+                 "missions": _list_of(_is(str)), "num_episodes": _is(int), "num_frames": _is(int),
+                 "checksums": _table_of(_is(str)), "content_hash": _is(str), "embodiments": _list_of(_AGENT)},
+    "mix": {"level": _is(str), "sources": _list_of(_SOURCE), "num_episodes": _is(int), "content_hash": _is(str)},
+}
+
+
+def _check_fields(path: Path, attrs: dict, fields: dict) -> None:
+    for name, check in fields.items():
+        if name not in attrs:
+            raise UcapError(f"{path} is damaged: attribute {name!r} is missing from its zarr.json; regenerate it")
+        if not check(attrs[name]):
+            raise UcapError(f"{path} is damaged: attribute {name!r} of its zarr.json is {attrs[name]!r:.60}, "
+                            "not what ucap writes; regenerate it")
 
 
 @dataclass
@@ -223,9 +276,14 @@ class _Source:
             raise UcapError(f"{self.path} is truncated or corrupted: {'; '.join(problems)}")
 
     def verify_checksums(self) -> list[str]:
-        """Recompute every array's SHA-256 (reads the whole dataset once); returns the bad arrays."""
-        bad = []
-        for name, expected in self.attrs["checksums"].items():
+        """Recompute every array's SHA-256 (reads the whole dataset once); returns the bad arrays, those
+        without a checksum among them (an emptied or partial table proves nothing)."""
+        table = self.attrs["checksums"]
+        bad = [f"{name} (no checksum)" for name in ARRAY_NAMES if name not in table]
+        for name, expected in table.items():
+            if name not in ARRAY_NAMES:
+                bad.append(f"{name} (not an array of the format)")
+                continue
             array = self.group[name]
             h = hashlib.sha256()
             step = array.chunks[0] * 8
@@ -431,7 +489,7 @@ def _write_mix(datasets: list[Dataset], sources: list[_Source], level: str, spli
     counts = {}
     for a in agents.tolist():
         counts[a] = counts.get(a, 0) + 1
-    group.attrs.update({
+    _finish(group, {
         "format": FORMAT, "format_version": FORMAT_VERSION, "kind": "mix", "level": level,
         "split": splits.pop() if len(splits) == 1 else "mixed",
         "sources": [{"path": os.path.relpath(s.path.resolve(), out.resolve()),
@@ -441,6 +499,5 @@ def _write_mix(datasets: list[Dataset], sources: list[_Source], level: str, spli
         "command": command, "ucap_version": __version__,
         "content_hash": hashlib.sha256("".join(s.attrs["content_hash"] for s in sources).encode()).hexdigest(),
     })
-    group.attrs["complete"] = True
     _atomic_replace_dir(tmp, out)
     return out

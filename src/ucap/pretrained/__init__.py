@@ -46,7 +46,16 @@ def manifest(name: str) -> dict:
     if not name or "/" in name or not file.is_file():
         known = ", ".join(PREFIX + n for n in available()) or "none (build them: python -m ucap.pretrained build)"
         raise UcapError(f"unknown pretrained model {PREFIX + name!r}; shipped: {known}")
-    return json.loads(file.read_text())
+    try:
+        record = json.loads(file.read_text())
+    except (OSError, ValueError) as error:
+        raise UcapError(f"{PREFIX + name}: {MANIFEST} cannot be read ({type(error).__name__}); reinstall ucap") from None
+    files = record.get("files") if isinstance(record, dict) else None
+    if not isinstance(files, dict) or not all(isinstance(e, dict) and isinstance(e.get("sha256"), str)
+                                              for e in files.values()):
+        raise UcapError(f"{PREFIX + name}: {MANIFEST} is damaged (no table of files and their sha256); "
+                        "reinstall ucap")
+    return record
 
 
 def sha256(path: Path) -> str:

@@ -20,7 +20,7 @@ import torch
 
 from ucap.errors import UcapError
 from ucap.pretrained import MANIFEST, sha256
-from ucap.training import load_checkpoint
+from ucap.training import load_checkpoint, save_checkpoint
 
 #: The checkpoint format of each part of a set.
 FORMATS = {"planner": "ucap-planner", "ivd": "ucap-ivd", "policy": "ucap-il"}
@@ -57,7 +57,7 @@ def convert(source: Path, target: Path, kind: str) -> None:
     if "text" in ckpt:
         ckpt["text"] = ckpt["text"].to(DTYPE)
     target.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(ckpt, target)
+    save_checkpoint(target, ckpt)  # with the digest of the fp16 tensors
 
 
 def write_set(runs: dict[str, Path], out: str | Path, **record) -> Path:
