@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ucap.data.windows import WindowLoader
-from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
+from ucap.embodiments import NUM_PRIMITIVES, UNION, get_embodiment
 from ucap.augment import AUGMENT_HELP, AUGMENTATIONS, TaskPermutation
 from ucap.errors import UcapError
 from ucap.grid import agent_pose, normalize
@@ -108,7 +108,8 @@ class PolicyNet(nn.Module):
         h = self.stem(torch.cat(planes, dim=1))
         cond = text
         if self.config.variant == "union":
-            cond = torch.cat([text, F.one_hot(agents.long(), AGENT_SLOTS).float()], dim=1)
+            rows = torch.tensor([agent_row(self.config, a) for a in agents.tolist()], device=agents.device)
+            cond = torch.cat([text, F.one_hot(rows, AGENT_SLOTS).float()], dim=1)
         for film in self.films:
             h = film(h, cond)
         return self.trunk(h.amax(dim=(2, 3)))
@@ -120,6 +121,24 @@ class PolicyNet(nn.Module):
         """Every head's logits for every sample (so DDP sees all parameters used)."""
         features = self.features(frames, text, agents)
         return {name: head(features) for name, head in self.heads.items()}
+
+
+def agent_row(config: PolicyConfig, agent_id: int) -> int:
+    """The row of an agent in the union policy's agent one-hot (:data:`AGENT_SLOTS` rows). An id below it is
+    its own row (the built-in agents, and user agents recorded with an older small id), so every trained
+    policy computes as before. A larger id (a user agent's name hash) takes the rows from the top down, in
+    the order the policy met those agents (training, then finetuning, which appends), so a trained row
+    never moves; an agent the policy never met takes the next row, untrained as an unseen agent's row is."""
+    if agent_id < AGENT_SLOTS:
+        return agent_id
+    wide = [int(a) for a in config.agents if int(a) >= AGENT_SLOTS]
+    k = wide.index(agent_id) if agent_id in wide else len(wide)
+    row = AGENT_SLOTS - 1 - k
+    small = {int(a) for a in config.agents if int(a) < AGENT_SLOTS}
+    if row <= UNION.id or row in small:  # the built-in rows, or an older user agent's own
+        raise UcapError(f"the union policy's agent input has {AGENT_SLOTS} rows and no free one for agent "
+                        f"{get_embodiment(agent_id).name!r}; train on fewer agents (or use --variant heads)")
+    return row
 
 
 def head_of(config: PolicyConfig, agent_id: int) -> str:

@@ -27,9 +27,11 @@ IVDs, planners and ``ucap reproduce``. (The command line reads the file and
 **Ids.** Datasets store each episode's agent as an int, so an id must mean
 the same agent in every process and session, whatever order agents were
 defined in: a new agent's id is derived from its name (:func:`user_id`, a
-hash into :data:`USER_IDS`). Conflicting definitions are a
-:class:`UcapError`: a name already defined with other actions, or two names
-that get the same id (rename one). **Definitions travel**: datasets
+60-bit hash into :data:`USER_IDS`, so any number of names never clash in
+practice). Conflicting definitions are a :class:`UcapError`: a name already
+defined with other actions, or (astronomically unlikely) two names that get
+the same id (rename one). Agents recorded with an older small id (9-31)
+keep it wherever their dataset or checkpoint is opened. **Definitions travel**: datasets
 (``attrs["embodiments"]``) and checkpoints (``"embodiments"``) record them
 and register those of their agents when opened or loaded, and worker
 processes (data generation, ``ucap reproduce``'s local and Ray executors),
@@ -187,15 +189,17 @@ _ALIASES: dict[str, int] = {}
 PAPER_AGENTS = tuple(range(8))
 IN_DISTRIBUTION = tuple(range(6))
 OUT_OF_DISTRIBUTION = (6, 7)
-#: ids of new agents: below 32, the size of the union IL policy's agent input and of the planner's agent-id
-#: table, so that a new agent can be trained on by every method.
-USER_IDS = range(9, 32)
+#: ids of new agents: 60-bit hashes of their names above 2**32, past the built-in (0-8), procedural (1000-31999)
+#: and older user ids (9-31, which datasets and checkpoints recorded and keep), so that any number of them never
+#: clash in practice (1,000 names: a clash once in about 10**12 sets). Models with a fixed agent table map
+#: them to rows (:func:`ucap.baselines.agent_row`).
+USER_IDS = range(1 << 32, (1 << 32) + (1 << 60))
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")  # also a file and directory name (crab-train.zarr, ivd/crab)
 
 
 def user_id(name: str) -> int:
     """The id of a new agent named ``name``: a hash of the name, the same in every process and session."""
-    return USER_IDS[int(hashlib.sha256(name.encode()).hexdigest()[:8], 16) % len(USER_IDS)]
+    return USER_IDS[int(hashlib.sha256(name.encode()).hexdigest()[:15], 16)]
 
 
 def _names(actions: Iterable[int]) -> str:

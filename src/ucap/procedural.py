@@ -28,7 +28,7 @@ from ucap.errors import UcapError
 #: Moves and turns a drawn embodiment picks from, and the interactions it always has.
 NAVIGATION = tuple(p.id for p in PRIMITIVES if p.is_navigation)
 INTERACTIONS = (3, 4, 5, 6)
-#: Ids of drawn embodiments: past the user ids (< 32), within the datasets' int16 agent column.
+#: Ids of drawn embodiments: past the older user ids (< 32), within the datasets' int16 agent column.
 PROCEDURAL_IDS = range(1000, 32000)
 #: Sizes of the navigation subsets drawn (uniformly), and layouts the expert must solve.
 SIZES = range(2, 9)

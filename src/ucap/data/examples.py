@@ -83,7 +83,7 @@ def write_episodes(episodes: list[dict], out: str | Path, level: str, attrs: dic
         counts[str(e["agent"])] = counts.get(str(e["agent"]), 0) + 1
     writer = DatasetWriter(out, num_episodes=len(episodes), num_frames=num_frames, grid=grid, attrs={
         **attrs, "level": level, "grid": list(grid), "num_episodes": len(episodes), "num_frames": num_frames,
-        "missions": missions, "levels": [level], "agent_counts": counts})
+        "missions": missions, "levels": [level], "agent_counts": counts}, agents=[e["agent"] for e in episodes])
     try:
         for name in ("frames", "directions", "actions", "rewards"):
             writer.append(name, np.concatenate([e[name] for e in episodes]))

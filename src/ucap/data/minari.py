@@ -360,7 +360,8 @@ def import_minari(source: str | Path, out_path: str | Path) -> Path:
     with output_lock(out):  # one writer per output, as every other dataset writer
         if out.exists():
             raise UcapError(f"{out} already exists; remove it or choose another --out")
-        writer = DatasetWriter(out, num_episodes=num_episodes, num_frames=num_frames, grid=grid, attrs=attrs)
+        writer = DatasetWriter(out, num_episodes=num_episodes, num_frames=num_frames, grid=grid, attrs=attrs,
+                               agents=[int(em["agent"]) for em in episode_meta])
         try:
             with _minari_errors(f"{source} is not a readable Minari dataset"):
                 _copy_episodes(md, episode_meta, mission_id, writer, source)

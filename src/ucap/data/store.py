@@ -15,7 +15,7 @@ Layout of a dataset ``NAME.zarr`` (``E`` episodes, ``F`` frames, ``A = F - E`` a
     rewards              (A,)         float32 reward of each step
     episode_frame_start  (E,)         int64   first frame of each episode
     episode_length       (E,)         int32   actions per episode (frames = length + 1)
-    episode_agent        (E,)         int16   embodiment id
+    episode_agent        (E,)         int16   embodiment id (int64 when a user agent's id needs it)
     episode_mission      (E,)         int16   index into attrs["missions"]
     episode_level        (E,)         int16   index into attrs["levels"]
     episode_seed         (E,)         int64   layout seed (``env.reset(seed=...)``)
@@ -42,6 +42,7 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 import zarr
@@ -106,7 +107,9 @@ class DatasetWriter:
     """
 
     def __init__(self, path: str | Path, *, num_episodes: int, num_frames: int, grid: tuple[int, int],
-                 attrs: dict):
+                 attrs: dict, agents: Iterable[int] = ()):
+        """``agents``: the ids of the episodes' agents; ids beyond int16 (user agents, named by a hash) make
+        ``episode_agent`` int64, others keep the int16 column of every earlier dataset (the same bytes)."""
         self.path = Path(path)
         self.tmp = self.path.with_name(self.path.name + ".tmp")
         if self.tmp.exists():
@@ -118,7 +121,9 @@ class DatasetWriter:
                              (frames_per_chunk(width, height), width, height, 3)),
                   "directions": ((num_frames,), np.uint8, (1 << 18,))}
         shapes.update({k: ((num_actions,), t, (1 << 18,)) for k, t in STEP_ARRAYS.items()})
-        shapes.update({k: ((num_episodes,), t, (1 << 16,)) for k, t in EPISODE_ARRAYS.items()})
+        wide = any(not -(1 << 15) <= int(a) < (1 << 15) for a in agents)
+        shapes.update({k: ((num_episodes,), np.int64 if wide and k == "episode_agent" else t, (1 << 16,))
+                       for k, t in EPISODE_ARRAYS.items()})
         self.arrays, self.offsets, self.hashers = {}, {}, {}
         for name, (shape, dtype, chunks) in shapes.items():
             chunks = tuple(max(1, min(c, s)) for c, s in zip(chunks, shape))
@@ -130,6 +135,10 @@ class DatasetWriter:
         self.attrs = dict(attrs)
 
     def append(self, name: str, values: np.ndarray) -> None:
+        if name in EPISODE_ARRAYS and len(values):  # a value the column cannot hold is a bug, never wrapped
+            given = np.asarray(values)
+            if not np.array_equal(given.astype(self.arrays[name].dtype), given):
+                raise AssertionError(f"{name}: values outside {self.arrays[name].dtype}")
         values = np.ascontiguousarray(values, dtype=self.arrays[name].dtype)
         start = self.offsets[name]
         if len(values):

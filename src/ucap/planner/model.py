@@ -277,7 +277,9 @@ def agent_condition(config: PlannerConfig, agents) -> torch.Tensor | None:
     if config.conditioning == "agent-id":
         ids = [e.id for e in embodiments]
         if max(ids) >= config.num_agent_ids:
-            raise UcapError(f"agent id {max(ids)} exceeds the planner's agent-id table ({config.num_agent_ids})")
+            raise UcapError(f"agent id {max(ids)} exceeds the planner's agent-id table ({config.num_agent_ids} rows: "
+                            "the built-in agents and older user agents); use --conditioning action-space for a "
+                            "new agent")
         return torch.tensor(ids, dtype=torch.long)
     if config.conditioning == "action-space":
         return torch.from_numpy(np.stack([e.action_vector() for e in embodiments]))
