@@ -9,9 +9,12 @@ command line (the line points at ``--help``), 1 for an error while running.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import signal
 import sys
+import threading
 
 from tqdm import tqdm
 
@@ -755,13 +758,41 @@ def _command_of(argv: list[str]) -> str | None:
                 None)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, a scheduler ending a job), raised where the process is, so that it unwinds as
+    Ctrl-C does: locks released, a run's directory as its last checkpoint left it, one line."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM raises :class:`Terminated` while a command runs (in the main thread: signals go there only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command. Exit status: 0 done, 1 an error while running, 2 a usage error (both one
-    ``ucap: error:`` line; a usage error ends with a pointer to ``--help``), 130 interrupted; a closed
-    output pipe (``ucap agents | head``) ends quietly. A file-system error that no check caught (a full
-    disk, a permission) is one line too, as a last resort."""
+    ``ucap: error:`` line; a usage error ends with a pointer to ``--help``), 130 interrupted (Ctrl-C), 143
+    terminated (SIGTERM); a closed output pipe (``ucap agents | head``) ends quietly. A file-system error
+    that no check caught (a full disk, a permission) is one line too, as a last resort."""
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(_command_of(argv)).parse_args(argv)
+    with _sigterm_as_interrupt():
+        return _run(args)
+
+
+def _run(args) -> int:
+    """:func:`main` after parsing."""
     try:
         embodiments = getattr(args, "embodiments", None) or os.environ.get("UCAP_EMBODIMENTS")
         if embodiments:
@@ -771,6 +802,9 @@ def main(argv: list[str] | None = None) -> int:
     except UcapError as error:
         print(f"ucap: error: {error}", file=sys.stderr)
         return 1
+    except Terminated:
+        print("ucap: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("ucap: interrupted", file=sys.stderr)
         return 130

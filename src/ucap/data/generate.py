@@ -33,6 +33,7 @@ import hashlib
 import json
 import math
 import multiprocessing as mp
+import signal
 import os
 import shutil
 from dataclasses import asdict, dataclass, field
@@ -231,8 +232,12 @@ _counter = None
 
 
 def _init_worker(counter, embodiments: list[dict]) -> None:
-    """A worker's progress counter, and the parent's own agents (a spawned worker starts without them)."""
+    """A worker's progress counter, and the parent's own agents (a spawned worker starts without them).
+    Ctrl-C and SIGTERM are the parent's to handle: it stops the pool, whose workers then end quietly
+    (no ``Process ForkPoolWorker-1:`` traceback each)."""
     global _counter
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _counter = counter
     register_definitions(embodiments)
 
@@ -354,7 +359,7 @@ def assemble(config: GenerationConfig, parts_dirs: list[Path], out: Path, attrs:
         "num_episodes": config.episodes, "num_frames": num_frames, "missions": missions,
         "levels": [config.level], "agent_counts": {str(agent.id): config.episodes},
         "config": config.to_dict(), "generator_version": GENERATOR_VERSION,
-    })
+    }, agents=[agent.id])
     try:
         for b, keep in chosen:
             block = Block.load(paths[b], fingerprint, b)
