@@ -41,6 +41,10 @@ class _Parser(argparse.ArgumentParser):
 
 _non_negative = number(int, 0)
 _positive = number(int, 1)
+#: Bounds of the counts of a command line (episodes per agent at the longest level's budget take minutes
+#: each on a CPU; each worker is a process with its own copy of the models and data).
+_episodes = number(int, 1, 100_000)
+_workers = number(int, 1, 512)
 _fraction = number(float, above=0, below=1)
 
 
@@ -74,7 +78,7 @@ def _add_seed(p, help: str) -> None:
 
 
 def _add_episodes(p, default: int, help: str) -> None:
-    p.add_argument("--episodes", type=_positive, default=default, help=f"{help} (default: {default})")
+    p.add_argument("--episodes", type=_episodes, default=default, help=f"{help} (default: {default}, at most 100000)")
 
 
 def _add_json(p, help: str = "print the result as JSON") -> None:
@@ -278,7 +282,7 @@ def _add_data_commands(sub) -> None:
     add_options(p, GenerationConfig, required={"level"},
                 defaults={"agent": "none, give it without --preset", "episodes": "none, give it without --preset"})
     _add_out(p, "dataset path (NAME.zarr), or a directory with --preset")
-    p.add_argument("--workers", type=_positive, default=None, help="processes (default: all cores)")
+    p.add_argument("--workers", type=_workers, default=None, help="processes (default: all cores, at most 512)")
     p.add_argument("--shard", help="i/n: make only shard i of n (join them with `ucap data merge`)")
     _add_scale(p, "build every agent's train/val/large datasets, the pooled mixes and examples")
     _add_quiet(p)
@@ -665,14 +669,14 @@ def _add_reproduce_command(sub) -> None:
     _add_out(p, "results directory (also holds the stage cache): new or empty, or an earlier reproduce --out, "
                "whose finished stages are reused")
     cores = os.cpu_count() or 1
-    p.add_argument("--workers", type=_positive, default=cores,
+    p.add_argument("--workers", type=_workers, default=cores,
                    help=f"local worker processes for independent stages, each with cores/workers torch threads "
                         f"(default: all cores, {cores} here)")
     p.add_argument("--ray", metavar="ADDRESS",
                    help="run stages on a Ray cluster instead ('auto', 'ray://host:10001', or 'local'); needs "
                         "pip install 'ucap[ray]' and a file system every node sees")
     p.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda (default: auto)")
-    p.add_argument("--episodes", type=_positive, help="test episodes per agent (default: the preset's)")
+    p.add_argument("--episodes", type=_episodes, help="test episodes per agent (default: the preset's)")
     p.add_argument("--train-agents", help="the agents of the pooled training data, as --agent names them "
                                           "(default: the paper's, 0-5)")
     p.add_argument("--heldout-agents", help="the unseen agents, as --agent names them (default: the paper's, 6-7)")

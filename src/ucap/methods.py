@@ -49,6 +49,12 @@ from ucap.training import PRECISIONS, resolve_device
 CHOICES = ("vote", "route")
 
 
+#: Bounds of a plan's cost: network evaluations per plan (the reference's heun 64 is 127) and candidate plans
+#: per replanning (each one more batch of the planner's memory), past which a request never finishes or fits.
+MAX_NFE = 1000
+MAX_CANDIDATES = 64
+
+
 @dataclass(frozen=True)
 class InferenceConfig:
     """How a planning method turns a planner and IVDs into actions."""
@@ -56,7 +62,7 @@ class InferenceConfig:
     sampler: str = option("dpmpp_2m", "diffusion sampler of each plan", choices=SAMPLERS)
     # 10 against 3: +0.04-0.05 success on validation layouts (agents 0-5, two seed roots), 3x the network time.
     nfe: int | None = option(10, "network evaluations per plan (none: the sampler's default steps, heun 64 = "
-                                "127 NFE)", minimum=1)
+                                "127 NFE)", minimum=1, maximum=MAX_NFE)
     # reach against feasible: +0.05 success on agents 0-5 and +0.44 on the unseen agents 6-7 (validation layouts).
     snap: str = option("reach", "none: round the planned codes; project: snap each planned frame to the "
                                 "nearest valid grid; feasible: snap the plan to the nearest chain of states the "
@@ -67,7 +73,7 @@ class InferenceConfig:
     execute: int | None = option(1, "planned actions run open loop before replanning (none: the whole plan, "
                                     "the reference)", minimum=1, maximum=HORIZON)
     candidates: int = option(1, "plans sampled at each replanning, each from its own noise; --choose says "
-                                "which one runs", minimum=1)
+                                "which one runs", minimum=1, maximum=MAX_CANDIDATES)
     choose: str = option("vote", "which of several candidate plans runs: vote = the executed frames most of them "
                                  "agree on (the planner's own mode); route = the one whose frames bring the agent "
                                  "nearest the instruction's object by the planner's learned route map (planners "

@@ -322,12 +322,16 @@ def _write_run_config(out: Path, record: dict, start: int) -> None:
 
 # --- the loop -------------------------------------------------------------------------------
 
+#: The largest batch: past it the windows of one step alone outgrow a machine's memory.
+MAX_BATCH = 1 << 16
+
+
 @dataclass(kw_only=True)
 class LoopConfig:
     """The fields :func:`fit` reads; each trainer's config extends it and sets its own defaults."""
 
     steps: int = option(2000, "total optimisation steps of the run (--resume continues to this step)", minimum=1)
-    batch_size: int = option(64, "samples per optimisation step", minimum=1)
+    batch_size: int = option(64, "samples per optimisation step", minimum=1, maximum=MAX_BATCH)
     lr: float = option(1e-3, "peak learning rate (AdamW)", above=0)
     warmup: int = option(100, "steps of linear learning-rate warm-up", minimum=0)
     schedule: str = option("cosine", "learning-rate schedule after warm-up: cosine decay to 5%, or constant",
