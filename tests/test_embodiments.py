@@ -1,8 +1,9 @@
 """The embodiment registry: lookups, action-space vectors, custom agents, their ids, definitions and files,
 errors."""
 
-import itertools
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -92,8 +93,32 @@ def test_a_new_agents_id_comes_from_its_name(fresh_registry):
     first = [register_embodiment(n, ["forward"]).id for n in ("test_a", "test_b")]
     fresh_registry()
     assert [register_embodiment(n, ["forward"]).id for n in ("test_b", "test_a")] == first[::-1]
-    assert user_id("crab") == 18  # a stored id must never change: this pins the hash
+    assert user_id("crab") == 230979434360656066  # a stored id must never change: this pins the hash
     assert all(e.id in USER_IDS for e in map(get_embodiment, ("test_a", "test_b")))
+
+
+def _random_names(count: int, seed: int) -> list[str]:
+    rng = np.random.default_rng(seed)
+    letters = np.array(list("abcdefghijklmnopqrstuvwxyz_"))
+    return sorted({"u" + "".join(rng.choice(letters, size=rng.integers(1, 12))) for _ in range(count * 2)})[:count]
+
+
+def test_a_thousand_user_agents_register_without_a_clash(fresh_registry):
+    """23 slots made two of three names clash; a 60-bit hash of the name keeps any number apart, the same
+    ids in a spawned process as here."""
+    names = _random_names(1000, seed=36)
+    ids = [register_embodiment(n, ["forward", "right"]).id for n in names]
+    assert len(set(ids)) == 1000 and all(i in USER_IDS for i in ids)
+    spawned = subprocess.run([sys.executable, "-c", "import sys; from ucap.embodiments import user_id; "
+                              "print(*[user_id(n) for n in sys.argv[1:]])", *names[:50]],
+                             capture_output=True, text=True, check=True)
+    assert [int(i) for i in spawned.stdout.split()] == ids[:50]
+
+
+def test_an_agent_recorded_with_an_older_small_id_keeps_it(fresh_registry):
+    """Datasets and checkpoints of the 23-slot scheme recorded their agents' ids: those stay theirs."""
+    register_definitions([{"id": 18, "name": "crab", "actions": [2, 1]}])
+    assert get_embodiment("crab").id == 18 and register_embodiment("crab", ["forward", "right"]).id == 18
 
 
 def test_definitions_on_the_command_line(fresh_registry):
@@ -118,13 +143,16 @@ def test_malformed_definitions(fresh_registry, spec, message):
         parse_agents(spec)
 
 
-def test_conflicting_definitions(fresh_registry):
+def test_conflicting_definitions(fresh_registry, monkeypatch):
+    import ucap.embodiments
+
     crab = register_embodiment("crab", CRAB)
     with pytest.raises(UcapError, match="'crab' is already defined as left_move_no_turn"):
         get_embodiment("crab=forward,backward")  # the same name, other actions
-    twin = next(f"n{i}" for i in itertools.count() if user_id(f"n{i}") == crab.id)
-    with pytest.raises(UcapError, match=f"id {crab.id} of '{twin}' is taken by 'crab'; rename one"):
-        register_embodiment(twin, ["forward"])  # another name, the same id
+    with monkeypatch.context() as patch:  # two names of one 60-bit hash: never seen, still one clear line
+        patch.setattr(ucap.embodiments, "user_id", lambda name: crab.id)
+        with pytest.raises(UcapError, match=f"id {crab.id} of 'twin' is taken by 'crab'; rename one"):
+            register_embodiment("twin", ["forward"])  # another name, the same id
     with pytest.raises(UcapError, match="already defined"):
         register_definitions([{**crab.to_dict(), "id": crab.id + 1}])  # a table where crab has another id
     register_definitions([crab.to_dict(), get_embodiment("wsad").to_dict()])  # what is known: a no-op
