@@ -21,6 +21,7 @@ import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import zarr
@@ -87,10 +88,43 @@ def build_world(root: Path) -> dict[str, str]:
     raw = bytearray(chunk.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     chunk.write_bytes(bytes(raw))
+    damage_world(root, w)
     for name in ("ds.zarr", "preset/goto/standard-train.zarr", "shard", "mix.zarr", "merged.zarr",
                  "examples.zarr", "il", "ivd", "planner", "finetune"):
         hold_lock(w["locked"] / name)
     return {k: str(v) for k, v in w.items()}
+
+
+def edit_attrs(path: Path, change) -> None:
+    """``change(attributes)`` applied to a dataset's zarr.json in place (as a hand edit would)."""
+    meta = json.loads((path / "zarr.json").read_text())
+    change(meta["attributes"])
+    (path / "zarr.json").write_text(json.dumps(meta))
+
+
+def damage_world(root: Path, w: dict) -> None:
+    """Damaged datasets, checkpoints and runs: what verified loading and the run directory check refuse."""
+    def copy(name, source):
+        w[name] = root / name
+        shutil.copytree(w[source], w[name])
+        return w[name]
+
+    # an action changed and the checksum table emptied, as if no checksum had ever been written
+    zarr.open_group(str(copy("emptied", "goto")), mode="r+")["actions"][0] = 2
+    edit_attrs(w["emptied"], lambda a: (a.update(checksums={}), a.pop("attrs_sha256")))
+    edit_attrs(copy("relevelled", "goto"), lambda a: a.update(level="goto-distractor"))
+    edit_attrs(copy("no_level", "goto"), lambda a: (a.pop("level"), a.pop("attrs_sha256")))
+    edit_attrs(copy("bad_grid", "goto"), lambda a: (a.update(grid="8x8"), a.pop("attrs_sha256")))
+    ckpt = torch.load(copy("flipped_il", "il_run") / "best.pt", weights_only=True)
+    first = next(iter(ckpt["ema"]))
+    ckpt["ema"][first] = -ckpt["ema"][first]  # weights changed, the saved checksum kept
+    torch.save(ckpt, w["flipped_il"] / "best.pt")
+    (copy("kept_il", "il_run") / "last.pt").unlink()  # kept as the pretrained bundle is: best.pt + config.json
+    (copy("bad_config_il", "il_run") / "config.json").write_text("{not json")
+    w["user_dir"] = root / "user-dir"
+    w["user_dir"].mkdir()
+    (w["user_dir"] / "config.json").write_text('{"mine": true}')
+    (w["user_dir"] / "mine.gif").write_text("not a picture")
 
 
 @dataclass(frozen=True)
@@ -164,6 +198,54 @@ CASES = {
     "execute-past-the-plan": Case(["evaluate", "--level", "goto", "--expert", "--execute", "4"], "--execute", 2),
     "corrupted-actions": Case(with_out(IL) + ["--data", "{corrupt_actions}"], "checksum mismatch in actions"),
     "corrupted-frames": Case(with_out(IL) + ["--data", "{corrupt_frames}"], "checksum mismatch in frames"),
+    # -- never write over what the user has -------------------------------------------------------------
+    "train-il-into-user-files": Case(with_out(IL, "{user_dir}"), "holds no ucap-il run"),
+    "train-il-resume-into-user-files": Case(with_out(IL, "{user_dir}") + ["--resume"], "holds no ucap-il run"),
+    "train-il-over-a-kept-model": Case(with_out(IL, "{kept_il}"), "holds a kept model"),
+    "train-il-resume-a-kept-model": Case(with_out(IL, "{kept_il}") + ["--resume"], "holds a kept model"),
+    "train-ivd-over-a-kept-model": Case(with_out(IVD, "{kept_il}"), "holds a kept model"),
+    "train-planner-into-user-files": Case(with_out(PLANNER, "{user_dir}"), "holds no ucap-planner run"),
+    "train-il-out-inside-data": Case(with_out(IL, "{goto}/run"), "is inside --data"),
+    "train-il-out-is-data": Case(with_out(IL, "{goto}"), "is inside --data"),
+    "train-il-out-inside-val-data": Case(with_out(IL, "{goto_val}/run") + ["--val-data", "{goto_val}"],
+                                         "is inside --val-data"),
+    "finetune-into-user-files": Case(["finetune", "il", "--from", "{il_run}", "--data", "{goto}", "--agent",
+                                      "standard", "--steps", "1", "--out", "{user_dir}", "--quiet"],
+                                     "holds no ucap-il run"),
+    "resume-with-an-unreadable-config": Case(with_out(IL, "{bad_config_il}") + ["--resume"], "cannot be read"),
+    "evaluate-out-exists": Case(["evaluate", "--level", "goto", "--expert", "--episodes", "1", "--out",
+                                 "{user_dir}/config.json", "--quiet"], "exists; pass --force"),
+    "evaluate-force-over-a-users-file": Case(["evaluate", "--level", "goto", "--expert", "--episodes", "1", "--out",
+                                              "{user_dir}/config.json", "--force", "--quiet"],
+                                             "is not a ucap evaluation report"),
+    "render-over-a-users-file": Case(["render", "--level", "goto", "--expert", "--out", "{user_dir}/mine.gif"],
+                                      "exists; pass --force"),
+    "render-force-over-a-users-file": Case(["render", "--level", "goto", "--expert", "--out", "{user_dir}/mine.gif",
+                                            "--force"], "is not a GIF image"),
+    "evaluate-out-is-a-directory": Case(["evaluate", "--level", "goto", "--expert", "--episodes", "1", "--out",
+                                         "{user_dir}", "--quiet"], "is a directory; name a file"),
+    "reproduce-into-user-files": Case(["reproduce", "table1", "--preset", "demo", "--out", "{user_dir}"],
+                                      "not a ucap reproduce directory"),
+    # -- what is loaded is what was saved -------------------------------------------------------------
+    "checkpoint-flipped-by-path": Case(["evaluate", "--level", "goto", "--policy", "{flipped_il}", "--episodes",
+                                        "1", "--quiet"], "do not match the checksum saved with them"),
+    "finetune-from-a-flipped-checkpoint": Case(["finetune", "il", "--from", "{flipped_il}", "--data", "{goto}",
+                                                "--agent", "standard", "--steps", "1", "--out", "{out}", "--quiet"],
+                                               "do not match the checksum"),
+    "dataset-checksum-table-emptied": Case(with_out(IL) + ["--data", "{emptied}"], "actions (no checksum)"),
+    "dataset-level-edited": Case(with_out(IL) + ["--data", "{relevelled}"], "attributes (zarr.json) do not match"),
+    "dataset-level-edited-info": Case(["data", "info", "{relevelled}"], "attributes (zarr.json) do not match"),
+    "dataset-level-missing": Case(["data", "info", "{no_level}"], "attribute 'level' is missing"),
+    "dataset-grid-ill-typed": Case(with_out(IL) + ["--data", "{bad_grid}"], "attribute 'grid'"),
+    # -- bounded requests, the limit in the error -------------------------------------------------------
+    "evaluate-episodes-huge": Case(["evaluate", "--level", "goto", "--expert", "--episodes", "999999999999"],
+                                   "<= 100000", 2),
+    "candidates-huge": Case(["evaluate", "--level", "goto", "--planner", "{planner_run}", "--ivd", "{ivd_run}",
+                             "--candidates", "100000"], "<= 64", 2),
+    "sample-nfe-huge": Case(["sample", "--planner", "{planner_run}", "--nfe", "99999999", "--out",
+                             "{cases}/p.png"], "<= 1000", 2),
+    "batch-size-huge": Case(with_out(IL) + ["--batch-size", "100000000"], "<= 65536", 2),
+    "workers-huge": Case(GENERATE + ["--workers", "100000", "--out", "{out}"], "<= 512", 2),
     # -- what used to end in a traceback: one line, exit 1 --------------------------------------------------
     "corrupted-frames-no-verify": Case(with_out(IL) + ["--data", "{corrupt_frames}", "--no-verify"],
                                        "array 'frames' cannot be read"),
@@ -236,6 +318,12 @@ def test_bad_input_is_one_clear_line_and_leaves_nothing(name, world, monkeypatch
         assert not leftover.exists(), leftover
     locked = Path(world["locked"])
     assert all(json.loads(p.read_text())["pid"] == 1 for p in locked.rglob("*.lock"))  # never taken from a live pid
+    assert sorted(p.name for p in Path(world["user_dir"]).iterdir()) == ["config.json", "mine.gif"]
+    assert json.loads((Path(world["user_dir"]) / "config.json").read_text()) == {"mine": True}
+    assert sorted(p.name for p in Path(world["kept_il"]).iterdir()) == sorted(
+        p.name for p in Path(world["il_run"]).iterdir() if p.name != "last.pt")
+    assert (Path(world["bad_config_il"]) / "config.json").read_text() == "{not json"
+    assert not list(Path(world["goto"]).glob("run")) and not Path(world["user_dir"] + ".tmp").exists()
 
 
 # --- the same checks for library calls -------------------------------------------------------------------
@@ -403,3 +491,169 @@ def test_a_bad_ray_address_is_one_line(tmp_path):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot connect to a Ray cluster" in lines[0], result.stderr[-2000:]
     assert result.returncode == error_exit_code(lines[0]) == 1
+
+
+# --- no writer replaces what the user has: pre-populated outputs, random files ------------------------
+
+#: Each writer's command line, writing to ``{target}`` (a directory of the user's) or a file in it, and the
+#: names of its own outputs that the user's directory holds too.
+WRITERS = {
+    "train-il": (with_out(IL, "{target}"), ["config.json", "log.jsonl", "best.pt"]),
+    "train-il-out-dot": (with_out(IL, "."), ["config.json", "best.pt"]),
+    "train-ivd": (with_out(IVD, "{target}"), ["config.json", "best.pt"]),
+    "train-planner": (with_out(PLANNER, "{target}"), ["log.jsonl", "best.pt"]),
+    "finetune": (["finetune", "il", "--from", "{il_run}", "--data", "{goto}", "--agent", "standard", "--steps", "1",
+                  "--out", "{target}", "--quiet"], ["config.json"]),
+    "data-generate": (GENERATE + ["--out", "{target}"], ["zarr.json"]),
+    "data-mix": (["data", "mix", "{goto}", "--out", "{target}"], ["zarr.json"]),
+    "data-merge": (["data", "merge", "{shard0}", "{shard1}", "--out", "{target}"], ["zarr.json"]),
+    "data-examples": (["data", "examples", "--level", "goto", "--out", "{target}"], ["zarr.json"]),
+    "evaluate": (["evaluate", "--level", "goto", "--expert", "--episodes", "1", "--out", "{target}/report.json",
+                  "--force", "--quiet"], ["report.json"]),
+    "render": (["render", "--level", "goto", "--expert", "--out", "{target}/episode.gif", "--force"], ["episode.gif"]),
+    "sample": (["sample", "--planner", "{planner_run}", "--out", "{target}/plan.png", "--force"], ["plan.png"]),
+    "reproduce": (["reproduce", "table1", "--preset", "demo", "--out", "{target}"], ["table1-config.json"]),
+}
+POOL = ("config.json", "log.jsonl", "best.pt", "last.txt", "notes.md", "zarr.json", "report.json", "tb/events",
+        "data/0.bin", "results.csv")
+
+
+def snapshot(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("seed", range(2))
+@pytest.mark.parametrize("writer", WRITERS)
+def test_no_writer_replaces_the_users_files(writer, seed, world, tmp_path, monkeypatch):
+    """Every writer, pointed at a directory of the user's (random files, some with the writer's own names),
+    refuses with one line and leaves every file as it was, with nothing beside it."""
+    args, own = WRITERS[writer]
+    rng = np.random.default_rng([seed, *writer.encode()])
+    target = tmp_path / "mine"
+    for name in {*own, *rng.choice(POOL, size=int(rng.integers(1, 5)), replace=False)}:
+        (target / name).parent.mkdir(parents=True, exist_ok=True)
+        (target / name).write_bytes(rng.bytes(int(rng.integers(0, 300))))
+    before = snapshot(target)
+    if writer == "train-il-out-dot":
+        monkeypatch.chdir(target)
+    result = run_main([a.format(**world, target=target) for a in args])
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 1 and len(lines) == 1 and lines[0].startswith("ucap: error:"), result.stderr[-2000:]
+    assert snapshot(target) == before
+    assert [p.name for p in tmp_path.iterdir()] == ["mine"]  # no lock, .tmp or .parts beside it
+
+
+def test_evaluate_out_a_directory_names_it_and_leaves_no_tmp(world, tmp_path):
+    result = run_main(["evaluate", "--level", "goto", "--expert", "--episodes", "1", "--out", tmp_path, "--quiet"])
+    assert result.returncode == 1 and f"--out {tmp_path} is a directory" in result.stderr
+    assert list(tmp_path.iterdir()) == [] and not list(tmp_path.parent.glob(f"{tmp_path.name}*.tmp"))
+
+
+def test_force_replaces_the_commands_own_output(world, tmp_path):
+    report = tmp_path / "report.json"
+    args = ["evaluate", "--level", "goto", "--expert", "--episodes", "1", "--out", report, "--quiet"]
+    assert run_main(args).returncode == 0
+    assert run_main(args).returncode == 1  # exists: refused without --force
+    assert run_main([*args, "--force"]).returncode == 0 and json.loads(report.read_text())["level"] == "goto"
+
+
+# --- verified loading ------------------------------------------------------------------------------------
+
+def test_every_load_path_checks_the_tensors(world):
+    with pytest.raises(UcapError, match="do not match the checksum saved with them"):
+        load_checkpoint(Path(world["flipped_il"]) / "best.pt", "ucap-il")
+    with pytest.raises(UcapError, match="do not match the checksum"):
+        build_method("goto", policy=world["flipped_il"])
+
+
+def test_a_checkpoint_from_before_checksums_loads_with_one_note(world, tmp_path, capsys):
+    ckpt = torch.load(Path(world["il_run"]) / "best.pt", weights_only=True)
+    ckpt.pop("tensor_sha256")
+    torch.save(ckpt, tmp_path / "old.pt")
+    for _ in range(2):
+        load_checkpoint(tmp_path / "old.pt", "ucap-il")
+    assert capsys.readouterr().err.count("predates tensor checksums") == 1
+
+
+@pytest.mark.parametrize("text,needle", [("{", "cannot be read"), ('{"files": {"planner/best.pt": 1}}', "damaged"),
+                                         ('["files"]', "damaged")])
+def test_a_damaged_pretrained_manifest_is_one_line(tmp_path, monkeypatch, text, needle):
+    import ucap.pretrained
+
+    (tmp_path / "set").mkdir()
+    (tmp_path / "set" / "manifest.json").write_text(text)
+    monkeypatch.setattr(ucap.pretrained, "ROOT", tmp_path)
+    with pytest.raises(UcapError, match=needle):
+        ucap.pretrained.resolve("pretrained:set", "planner")
+
+
+def test_an_unfinished_ivd_is_named_when_used(world, tmp_path, capsys):
+    out = train_ivd(IVDTrainConfig(data=world["goto"], out=str(tmp_path / "ivd"), steps=40, batch_size=16,
+                                   channels=8, precision="fp32", max_minutes=1e-9), "standard", progress=False)
+    capsys.readouterr()
+    build_method("goto", oracle_planner=True, ivd=str(out))
+    assert "is unfinished (step 1 of 40)" in capsys.readouterr().err
+
+
+# --- the Python API checks what it is given ------------------------------------------------------------------
+
+def _observation(level: str = "goto", seed: int = 1) -> dict:
+    from ucap.envs import make_env
+
+    return make_env(level).reset(seed=seed)[0]
+
+
+def _absent_object(obs: dict) -> str:
+    """A GoTo instruction naming no object of ``obs``'s grid."""
+    from ucap.agent import MISSION
+
+    return next(m for m in (f"go to the {c} {t}" for c in ("red", "green", "blue", "purple", "yellow", "grey")
+                            for t in ("ball", "box", "key")) if MISSION.fullmatch(m) and m != obs["mission"]
+                and not _names_object(obs, m))
+
+
+def _names_object(obs: dict, mission: str) -> bool:
+    from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX
+
+    colour, kind = mission.split()[-2:]
+    image = obs["image"]
+    return bool(((image[..., 0] == OBJECT_TO_IDX[kind]) & (image[..., 1] == COLOR_TO_IDX[colour])).any())
+
+
+def _with_code(obs: dict, value: int) -> dict:
+    image = obs["image"].copy()
+    image[0, 0, 0] = value
+    return {**obs, "image": image}
+
+
+BAD_OBSERVATIONS = {
+    "not-a-dict": (lambda o: o["image"], "a dict with image, direction and mission"),
+    "missing-key": (lambda o: {k: v for k, v in o.items() if k != "direction"}, "a dict with image"),
+    "wrong-dtype": (lambda o: {**o, "image": o["image"].astype(np.float32)}, "uint8 array"),
+    "wrong-rank": (lambda o: {**o, "image": o["image"][..., 0]}, r"\(width, height, 3\)"),
+    "direction-out-of-range": (lambda o: {**o, "direction": 4}, "int 0-3"),
+    "direction-not-the-agents": (lambda o: {**o, "direction": (o["direction"] + 1) % 4}, "not the direction"),
+    "object-code-out-of-range": (lambda o: _with_code(o, 200), "object code 200"),
+    "another-grid": (lambda o: _observation("goto-distractor-large"), "19x19, but goto is 8x8"),
+    "another-level": (lambda o: _observation("goto-distractor"), "it is another level's"),
+    "mission-outside-the-language": (lambda o: {**o, "mission": "pick up the red ball"}, "GoTo instruction"),
+    "mission-naming-no-object": (lambda o: {**o, "mission": _absent_object(o)}, "names no object of the grid"),
+}
+
+
+@pytest.fixture(scope="module")
+def api_agent(world):
+    from ucap.agent import load_agent
+
+    return load_agent(policy=world["il_run"], embodiment="standard")
+
+
+@pytest.mark.parametrize("name", BAD_OBSERVATIONS)
+def test_act_refuses_a_malformed_observation(name, api_agent):
+    change, needle = BAD_OBSERVATIONS[name]
+    with pytest.raises(UcapError, match=needle):
+        api_agent.act(change(_observation()))
+
+
+def test_act_takes_the_levels_observations(api_agent):
+    assert 0 <= api_agent.act(_observation()) < 19

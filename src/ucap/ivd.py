@@ -24,6 +24,7 @@ was seen in some training agent: a new agent then needs no data at all.
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -133,6 +134,8 @@ class IVD:
         if emb.actions != config.actions:
             raise UcapError(f"{path}: agent {config.agent!r} now has actions {list(emb.actions)}, the IVD was "
                             f"trained for {list(config.actions)}")
+        if path.is_dir():
+            _note_if_unfinished(path)
         return cls(net, emb, ckpt["level"], ckpt.get("metrics"))
 
     @torch.no_grad()
@@ -143,6 +146,19 @@ class IVD:
         if self._legal is not None:
             logits = logits.masked_fill(~self._legal.to(logits.device), -torch.inf)
         return self._global[logits.argmax(dim=1).cpu()].numpy()
+
+
+def _note_if_unfinished(run: Path) -> None:
+    """A note when the run's ``last.pt`` stopped before its ``--steps`` without a plateau (interrupted, or
+    ``--max-minutes``): its IVD may label plans badly, and nothing else would say why."""
+    last = run / "last.pt"
+    if not last.exists():
+        return  # a kept model (e.g. pretrained): finished by how it was kept
+    state = load_checkpoint(last, CHECKPOINT_FORMAT)
+    steps = json.loads(state["train_config"]).get("steps")
+    if isinstance(steps, int) and state["step"] < steps and not state.get("plateau"):
+        print(f"ucap: note: the IVD in {run} is unfinished (step {state['step']} of {steps}); continue it with "
+              "`ucap train ivd ... --resume`", file=sys.stderr)
 
 
 class AnyAgentIVDs(dict):

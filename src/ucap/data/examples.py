@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ucap.data.seeds import candidate_seed, layout_hash, split_of
-from ucap.data.store import DatasetWriter
+from ucap.data.store import DatasetWriter, check_replaceable
 from ucap.embodiments import PRIMITIVES, get_embodiment, move_offset
 from ucap.envs import get_level, make_env
 from ucap.errors import UcapError
@@ -106,6 +106,7 @@ def generate_examples(level, agents, out: str | Path, per_agent: int = 1, seed: 
     spec = get_level(level)
     if per_agent < 1:
         raise UcapError(f"--per-agent must be >= 1, got {per_agent}")
+    check_replaceable(Path(out))  # before the work
     with output_lock(out):
         episodes = [e for agent in agents for e in example_episodes(spec, agent, per_agent, seed)]
         return write_episodes(episodes, out, spec.name, {

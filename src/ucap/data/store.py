@@ -93,9 +93,23 @@ def frames_per_chunk(width: int, height: int) -> int:
 
 
 def _atomic_replace_dir(tmp: Path, final: Path) -> None:
+    check_replaceable(final)
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
+
+
+def check_replaceable(path: Path) -> None:
+    """A dataset writer replaces only nothing, an empty directory or a ucap dataset: never the user's files."""
+    if not path.exists() or (path.is_dir() and not any(path.iterdir())):
+        return
+    try:
+        ours = path.is_dir() and json.loads((path / "zarr.json").read_text())["attributes"]["format"] == FORMAT
+    except (OSError, ValueError, KeyError, TypeError):
+        ours = False
+    if not ours:
+        raise UcapError(f"{path} exists and is not a ucap dataset; ucap never writes over other files: choose "
+                        "another --out")
 
 
 class DatasetWriter:
@@ -111,6 +125,7 @@ class DatasetWriter:
         """``agents``: the ids of the episodes' agents; ids beyond int16 (user agents, named by a hash) make
         ``episode_agent`` int64, others keep the int16 column of every earlier dataset (the same bytes)."""
         self.path = Path(path)
+        check_replaceable(self.path)
         self.tmp = self.path.with_name(self.path.name + ".tmp")
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
