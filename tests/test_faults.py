@@ -234,3 +234,52 @@ def test_a_pipeline_stage_is_locked_and_its_trainer_may_lock_the_same_directory(
             assert lock_path(stage).exists()
         assert lock_path(stage).exists()
     assert not lock_path(stage).exists()
+
+
+# --- signals: SIGTERM ends a run as Ctrl-C does; Ctrl-C is one line, workers included -------------------------
+
+def _signal_when(command: list, ready, sig: int) -> subprocess.CompletedProcess:
+    """Run ``command`` in its own session, send ``sig`` to its process group once ``ready()``, and wait."""
+    proc = subprocess.Popen([str(a) for a in command], start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120  # a safety net against a hang, not a timing requirement
+    while not ready() and proc.poll() is None:
+        assert time.monotonic() < deadline, "the command never got ready"
+        time.sleep(0.01)
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, sig)
+    out, err = proc.communicate(timeout=120)
+    return subprocess.CompletedProcess(command, proc.returncode, out, err)
+
+
+def test_sigterm_ends_a_training_run_like_ctrl_c(tmp_path, monkeypatch):
+    """It used to kill the process where it stood and leave the lock; now the run unwinds: one line, exit
+    143, no lock, its last checkpoint whole, and --resume continues it."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    data = generate(SMALL, tmp_path / "data.zarr", workers=1)
+    run = tmp_path / "run"
+    args = [sys.executable, "-m", "ucap.cli", "train", "il", "--data", data, "--out", run, "--steps", "100000",
+            "--batch-size", "16", "--channels", "8", "--encoder", "hash", "--precision", "fp32", "--ckpt-every", "2",
+            "--val-every", "2", "--patience", "1000", "--quiet"]
+    result = _signal_when(args, lambda: (run / "last.pt").exists(), signal.SIGTERM)
+    assert result.returncode == 143 and result.stderr == "ucap: terminated\n", result.stderr[-2000:]
+    assert not lock_path(run).exists()
+    step = load_checkpoint(run / "last.pt", "ucap-il")["step"]
+    resumed = train_il(ILTrainConfig(data=str(data), out=str(run), steps=step + 2, batch_size=16, channels=8,
+                                     encoder="hash", precision="fp32", ckpt_every=2, val_every=2, patience=1000),
+                       resume=True, progress=False)
+    assert load_checkpoint(resumed / "last.pt", "ucap-il")["step"] == step + 2
+
+
+@pytest.mark.parametrize("sig,code,line", [(signal.SIGINT, 130, "ucap: interrupted\n"),
+                                           (signal.SIGTERM, 143, "ucap: terminated\n")])
+def test_a_signal_during_parallel_generation_is_one_line(tmp_path, sig, code, line):
+    """Ctrl-C reaches every process of the group: the workers used to print ``Process ForkPoolWorker-1:`` and
+    a traceback each; they leave it to the parent now."""
+    out = tmp_path / "ds.zarr"
+    parts = out.with_name(out.name + ".parts")
+    args = [sys.executable, "-m", "ucap.cli", "data", "generate", "--level", "goto", "--agent", "standard",
+            "--episodes", "20000", "--block-size", "20", "--workers", "2", "--out", out, "--quiet"]
+    result = _signal_when(args, lambda: parts.exists() and any(parts.glob("block-*.npz")), sig)
+    assert result.returncode == code and result.stderr == line, result.stderr[-2000:]
+    assert not lock_path(out).exists()
