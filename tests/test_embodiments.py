@@ -217,3 +217,26 @@ def test_a_new_agent_in_the_env(fresh_registry):
     *_, info = env.step(0)  # left: not a crab action
     assert not info["legal"] and (env.agent_pos, env.agent_dir) == before
     assert np.array_equal(info["action_mask"], expected)
+
+
+def test_a_user_agent_with_a_wide_id_trains_and_acts_with_the_union_policy(fresh_registry, tmp_path):
+    """Its id is far past the policy's 32-row agent input: it takes a row of its own, which the saved
+    policy gives it again in a process that never defined it."""
+    import torch
+
+    from ucap.baselines import AGENT_SLOTS, ILTrainConfig, Policy, agent_row, train_il
+    from ucap.data.generate import GenerationConfig, generate
+    from ucap.data.store import open_dataset
+
+    torch.set_num_threads(1)
+    crab = register_embodiment("crab", CRAB)
+    data = generate(GenerationConfig("goto", "crab", 20, block_size=20), tmp_path / "crab.zarr", workers=1)
+    assert open_dataset(data).agents.dtype == np.int64 and set(open_dataset(data).agents.tolist()) == {crab.id}
+    run = train_il(ILTrainConfig(data=str(data), out=str(tmp_path / "il"), steps=2, batch_size=8, channels=8,
+                                 encoder="hash", precision="fp32"), progress=False)
+    fresh_registry()
+    policy = Policy.load(run)
+    assert get_embodiment("crab").id == crab.id
+    assert agent_row(policy.net.config, crab.id) == AGENT_SLOTS - 1 and agent_row(policy.net.config, 5) == 5
+    frame = make_env("goto", "crab").reset(seed=0)[0]
+    assert policy.act(frame["image"][None], [frame["mission"]], "crab")[0] in crab.actions
