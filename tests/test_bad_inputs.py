@@ -111,10 +111,10 @@ def damage_world(root: Path, w: dict) -> None:
 
     # an action changed and the checksum table emptied, as if no checksum had ever been written
     zarr.open_group(str(copy("emptied", "goto")), mode="r+")["actions"][0] = 2
-    edit_attrs(w["emptied"], lambda a: (a.update(checksums={}), a.pop("attrs_sha256")))
+    edit_attrs(w["emptied"], lambda a: (a.update(checksums={}), a.pop("attrs_sha256", None)))
     edit_attrs(copy("relevelled", "goto"), lambda a: a.update(level="goto-distractor"))
-    edit_attrs(copy("no_level", "goto"), lambda a: (a.pop("level"), a.pop("attrs_sha256")))
-    edit_attrs(copy("bad_grid", "goto"), lambda a: (a.update(grid="8x8"), a.pop("attrs_sha256")))
+    edit_attrs(copy("no_level", "goto"), lambda a: (a.pop("level"), a.pop("attrs_sha256", None)))
+    edit_attrs(copy("bad_grid", "goto"), lambda a: (a.update(grid="8x8"), a.pop("attrs_sha256", None)))
     ckpt = torch.load(copy("flipped_il", "il_run") / "best.pt", weights_only=True)
     first = next(iter(ckpt["ema"]))
     ckpt["ema"][first] = -ckpt["ema"][first]  # weights changed, the saved checksum kept

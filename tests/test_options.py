@@ -23,9 +23,9 @@ COMMANDS = [
     (("train", "il"), ILTrainConfig, {"--resume", "--quiet"}),
     (("evaluate",), InferenceConfig, {"--level", "--agent", "--episodes", "--planner", "--ivd", "--policy", "--expert",
                                       "--oracle-planner", "--inference", "--budget", "--seed", "--split", "--json", "--out",
-                                      "--quiet"}),
+                                      "--force", "--quiet"}),
     (("render",), InferenceConfig, {"--level", "--agent", "--seed", "--out", "--planner", "--ivd", "--policy",
-                                    "--expert", "--oracle-planner", "--inference", "--budget"}),
+                                    "--expert", "--oracle-planner", "--inference", "--budget", "--force"}),
     (("data", "generate"), GenerationConfig, {"--out", "--workers", "--shard", "--preset", "--quiet"}),
 ]
 

@@ -233,13 +233,19 @@ _counter = None
 
 def _init_worker(counter, embodiments: list[dict]) -> None:
     """A worker's progress counter, and the parent's own agents (a spawned worker starts without them).
-    Ctrl-C and SIGTERM are the parent's to handle: it stops the pool, whose workers then end quietly
-    (no ``Process ForkPoolWorker-1:`` traceback each)."""
+    Ctrl-C is the parent's to handle: it stops the pool, whose workers then end quietly (no
+    ``Process ForkPoolWorker-1:`` traceback each). SIGTERM (the pool's own, or a whole group's) exits a
+    worker through ``SystemExit``, which releases the pool's queue lock that an idle worker holds (dying
+    with it held would hang the parent's cleanup) and prints nothing."""
     global _counter
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, _exit_quietly)
     _counter = counter
     register_definitions(embodiments)
+
+
+def _exit_quietly(signum, frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 def _progress_in_worker(n: int) -> None:
