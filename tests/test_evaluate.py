@@ -514,8 +514,10 @@ def test_render_draws_an_episode_with_its_plans(ivd_data, tmp_path):
     path = save_gif(images, tmp_path / "episode.gif")
     gif = Image.open(path)
     assert gif.n_frames == len(images) and gif.size == (images[0].shape[1], images[0].shape[0])
-    # The plan shown beside the first real frame is the oracle's true next frame, not a blank.
-    assert images[0][:, images[0].shape[1] // 4 + 8:].any()
+    # The plan shown beside the first real frame is the oracle's true next frame, not the blanks the last
+    # image (the outcome, no plan) shows there; the caption band (16 rows) is left out.
+    plans = [image[16:, image.shape[1] // 4:] for image in (images[0], images[-1])]
+    assert plans[0].any() and not np.array_equal(plans[0], plans[1])
 
 
 def test_val_and_test_evaluations_use_disjoint_layouts_of_their_own_split():

@@ -25,10 +25,10 @@ COMMANDS = [
     (("train", "dynamics"), DynamicsTrainConfig, {"--quiet"}),
     (("evaluate",), InferenceConfig, {"--level", "--agent", "--episodes", "--planner", "--ivd", "--policy", "--expert",
                                       "--oracle-planner", "--grounded-path", "--dynamics-model", "--inference",
-                                      "--budget", "--seed", "--split", "--json", "--out", "--quiet"}),
+                                      "--budget", "--seed", "--split", "--json", "--out", "--force", "--quiet"}),
     (("render",), InferenceConfig, {"--level", "--agent", "--seed", "--out", "--planner", "--ivd", "--policy",
                                     "--expert", "--oracle-planner", "--grounded-path", "--dynamics-model",
-                                    "--inference", "--budget"}),
+                                    "--inference", "--budget", "--force"}),
     (("data", "generate"), GenerationConfig, {"--out", "--workers", "--shard", "--preset", "--quiet"}),
 ]
 

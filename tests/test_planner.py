@@ -71,6 +71,43 @@ def test_forward_backward_shapes(conditioning, grid, codec, layout, text):
     assert all(g is not None for g in grads)
 
 
+@pytest.mark.parametrize("design", [
+    dict(conditioning="action-space", codec="field", layout="stacked", text="planes", goal_head=True, route="input"),
+    dict(conditioning="agent-id", codec="raw", layout="time", text="bias"),
+    dict(conditioning="example", codec="onehot", layout="time", text="planes", goal_head=True),
+    dict(conditioning="action-space", codec="field", layout="stacked", text="planes", goal_head=True, route="input",
+         window=5, action_encoding="primitives"),
+])
+@pytest.mark.parametrize("autocast", [False, True])
+def test_prepared_conditioning_gives_the_same_denoiser_output(design, autocast):
+    """Sampling prepares the conditioning once per plan (PlannerNet.prepare): every network evaluation then
+    returns exactly what computing it from the raw conditioning would, in fp32 and under bf16 autocast."""
+    from ucap.planner.codec import get_codec
+    torch.manual_seed(0)
+    grid = (8, 8)
+    config = PlannerConfig(grid=grid, unet=PLANNER_PRESETS["tiny"].unet, text_dim=16, **design)
+    c = get_codec(config.codec)
+    denoiser = build_denoiser(config).eval()
+    size = config.window or grid[0]
+    cond = {"x0": torch.randn(2, c.context_channels, size, size), "text": torch.randn(2, 16)}
+    if config.window:
+        cond.update(scene=torch.randn(2, c.context_channels, *grid), origin=torch.tensor([[0, 1], [3, 2]]))
+    agent = agent_condition(config, [0, 7])
+    if agent is not None:
+        cond["agent"] = agent
+    if config.conditioning == "example":
+        cond["example"] = torch.randn(2, c.channels, 10, *grid)
+    x = torch.randn(2, c.channels, 3, size, size)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        prepared = denoiser.net.prepare(**cond)
+        for sigma in (80.0, 1.0, 0.01):
+            sigmas = torch.full((2,), sigma)
+            direct = denoiser(x, sigmas, **cond)
+            maps = (denoiser.net.goal_logits, denoiser.net.route_pred)
+            assert torch.equal(denoiser(x, sigmas, **prepared), direct)
+    assert all(m is None or torch.isfinite(m).all() for m in maps)
+
+
 def test_unseen_agents_accepted_by_action_space_and_example():
     crab = register_embodiment("test_planner_crab", ["left_move_no_turn", "right_move_no_turn", "right", "done"])
     config = PlannerConfig(grid=(8, 8), conditioning="action-space", unet=PLANNER_PRESETS["tiny"].unet, text_dim=8)

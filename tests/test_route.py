@@ -49,6 +49,23 @@ def test_objects_block_and_unreachable_cells_are_marked():
     assert (free_distances(grid, goal=-1) == -1).all()  # no goal (off the grid): nothing to learn
 
 
+def test_distances_are_searched_once_per_layout_and_goal():
+    """Training asks for the same episode's layout at every step and epoch: one search, a read-only answer;
+    the agent moving or an object appearing is a different question with its own answer."""
+    from ucap.planner.route import _distances
+    grid = _corridor()
+    first = free_distances(grid, goal=6)
+    before = _distances.cache_info()
+    moved = grid.copy()
+    moved[5, 3], moved[4, 3] = moved[4, 3].copy(), moved[5, 3].copy()  # the agent one cell to the left
+    again = free_distances(moved, goal=6)
+    assert _distances.cache_info().hits == before.hits + 1 and np.array_equal(first, again)
+    assert not first.flags.writeable
+    blocked = grid.copy()
+    blocked[2, 1] = (BALL, 1, 0)
+    assert free_distances(blocked, goal=6)[2, 1] == -1 and first[2, 1] == 1
+
+
 def test_route_loss_counts_only_reachable_cells():
     grids = np.stack([_corridor(), _corridor()])
     dist = route_targets(grids, np.array([6, 6]))

@@ -9,9 +9,12 @@ command line (the line points at ``--help``), 1 for an error while running.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import signal
 import sys
+import threading
 
 from tqdm import tqdm
 
@@ -38,6 +41,10 @@ class _Parser(argparse.ArgumentParser):
 
 _non_negative = number(int, 0)
 _positive = number(int, 1)
+#: Bounds of the counts of a command line (episodes per agent at the longest level's budget take minutes
+#: each on a CPU; each worker is a process with its own copy of the models and data).
+_episodes = number(int, 1, 100_000)
+_workers = number(int, 1, 512)
 _fraction = number(float, above=0, below=1)
 
 
@@ -62,12 +69,16 @@ def _add_out(p, help: str, required: bool = True) -> None:
     p.add_argument("--out", required=required, help=help)
 
 
+def _add_force(p, what: str) -> None:
+    p.add_argument("--force", action="store_true", help=f"replace an existing {what} at --out (never another file)")
+
+
 def _add_seed(p, help: str) -> None:
     p.add_argument("--seed", type=_non_negative, default=0, help=f"{help} (default: 0)")
 
 
 def _add_episodes(p, default: int, help: str) -> None:
-    p.add_argument("--episodes", type=_positive, default=default, help=f"{help} (default: {default})")
+    p.add_argument("--episodes", type=_episodes, default=default, help=f"{help} (default: {default}, at most 100000)")
 
 
 def _add_json(p, help: str = "print the result as JSON") -> None:
@@ -271,7 +282,7 @@ def _add_data_commands(sub) -> None:
     add_options(p, GenerationConfig, required={"level"},
                 defaults={"agent": "none, give it without --preset", "episodes": "none, give it without --preset"})
     _add_out(p, "dataset path (NAME.zarr), or a directory with --preset")
-    p.add_argument("--workers", type=_positive, default=None, help="processes (default: all cores)")
+    p.add_argument("--workers", type=_workers, default=None, help="processes (default: all cores, at most 512)")
     p.add_argument("--shard", help="i/n: make only shard i of n (join them with `ucap data merge`)")
     _add_scale(p, "build every agent's train/val/large datasets, the pooled mixes and examples")
     _add_quiet(p)
@@ -331,7 +342,8 @@ def _add_data_commands(sub) -> None:
 
 def _add_run_flags(p) -> None:
     """Flags of a training command that are not part of the run's config."""
-    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out (a new or empty --out starts "
+                   "one); without it an --out holding a run is refused")
     _add_quiet(p)
 
 
@@ -380,16 +392,24 @@ def _inference(args):
     return get_inference(args.inference, getattr(args, "level", None)).with_overrides(**explicit(args, InferenceConfig))
 
 
-def _check_out(path: str, suffix: str | None = None) -> None:
-    """Refuse an --out that cannot be written (or, with ``suffix``, is not of the format written) before any
-    work, rather than fail after it."""
+#: How each file an --out names begins (what ``--force`` may replace), by suffix.
+_SIGNATURES = {".png": b"\x89PNG\r\n\x1a\n", ".gif": b"GIF8"}
+
+
+def _check_out(path: str, force: bool, suffix: str | None = None) -> None:
+    """Refuse an --out that cannot be written, that is an existing file without ``--force`` or not an output
+    of this command, or (with ``suffix``) is not of the format written, before any work."""
     from pathlib import Path
 
-    from ucap.locks import check_output
+    from ucap.evaluate import is_report
+    from ucap.locks import check_file_output, starts_with
 
     if suffix is not None and Path(path).suffix.lower() != suffix:
         raise UcapError(f"--out {path}: this command writes a {suffix[1:].upper()} image; name the file *{suffix}")
-    check_output(path)
+    if suffix is None:
+        check_file_output(path, force, is_report, "ucap evaluation report")
+    else:
+        check_file_output(path, force, starts_with(_SIGNATURES[suffix]), f"{suffix[1:].upper()} image")
 
 
 def cmd_sample(args) -> None:
@@ -397,7 +417,7 @@ def cmd_sample(args) -> None:
     from ucap.methods import load_planner
     from ucap.render import sample_figure, save_png
 
-    _check_out(args.out, ".png")
+    _check_out(args.out, args.force, ".png")
     inference = _inference(args)
     planner = load_planner(args.planner, inference)
     agent = get_embodiment(args.agent)
@@ -430,7 +450,7 @@ def cmd_evaluate(args) -> None:
     from ucap.evaluate import evaluate, write_report
 
     if args.out:
-        _check_out(args.out)
+        _check_out(args.out, args.force)
     method = _method(args)
     agents = parse_agents(args.agent)  # after the models, which register the agents they were trained on
     budget = args.budget or get_level(args.level).eval_steps
@@ -461,7 +481,7 @@ def cmd_render(args) -> None:
     from ucap.embodiments import get_embodiment
     from ucap.render import render_episode, save_gif
 
-    _check_out(args.out, ".gif")
+    _check_out(args.out, args.force, ".gif")
     method = _method(args)
     agent = get_embodiment(args.agent)
     images, success = render_episode(args.level, agent, args.seed, method.make(), args.budget)
@@ -548,7 +568,8 @@ def _add_render_command(sub) -> None:
     _add_level(p)
     _add_agent(p, "standard", help=AGENT_HELP)
     _add_seed(p, "layout seed")
-    _add_out(p, "GIF file")
+    _add_out(p, "GIF file (new, or a GIF with --force)")
+    _add_force(p, "GIF")
     _add_method_options(p)
     p.set_defaults(func=cmd_render)
 
@@ -570,7 +591,8 @@ def _add_evaluate_command(sub) -> None:
                    help="layouts to evaluate on: val for choosing options, budgets and NFE, test for the numbers "
                         "you report (default: test)")
     _add_json(p, "print the report as JSON")
-    _add_out(p, "also write the JSON report to this file", required=False)
+    _add_out(p, "also write the JSON report to this file (new, or a report with --force)", required=False)
+    _add_force(p, "report")
     _add_quiet(p)
     p.set_defaults(func=cmd_evaluate)
 
@@ -632,7 +654,8 @@ def _add_sample_command(sub) -> None:
     _add_level(p, required=False, help="level (default: the planner's)")
     _add_agent(p, "standard", help=AGENT_HELP)
     _add_seed(p, "layout seed")
-    _add_out(p, "PNG file")
+    _add_out(p, "PNG file (new, or a PNG with --force)")
+    _add_force(p, "PNG")
     _add_inference_options(p, exclude=("snap", "execute"))
     p.set_defaults(func=cmd_sample)
 
@@ -683,16 +706,17 @@ def _add_reproduce_command(sub) -> None:
     _add_scale(p, "run scale (demo, as in every command, is a smoke test; quick gives meaningful numbers)",
                default="demo")
     p.add_argument("--seeds", type=_positive, help="training seeds (default: the preset's)")
-    _add_out(p, "results directory (also holds the stage cache)")
+    _add_out(p, "results directory (also holds the stage cache): new or empty, or an earlier reproduce --out, "
+               "whose finished stages are reused")
     cores = os.cpu_count() or 1
-    p.add_argument("--workers", type=_positive, default=cores,
+    p.add_argument("--workers", type=_workers, default=cores,
                    help=f"local worker processes for independent stages, each with cores/workers torch threads "
                         f"(default: all cores, {cores} here)")
     p.add_argument("--ray", metavar="ADDRESS",
                    help="run stages on a Ray cluster instead ('auto', 'ray://host:10001', or 'local'); needs "
                         "pip install 'ucap[ray]' and a file system every node sees")
     p.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda (default: auto)")
-    p.add_argument("--episodes", type=_positive, help="test episodes per agent (default: the preset's)")
+    p.add_argument("--episodes", type=_episodes, help="test episodes per agent (default: the preset's)")
     p.add_argument("--train-agents", help="the agents of the pooled training data, as --agent names them "
                                           "(default: the paper's, 0-5)")
     p.add_argument("--heldout-agents", help="the unseen agents, as --agent names them (default: the paper's, 6-7)")
@@ -796,13 +820,41 @@ def _command_of(argv: list[str]) -> str | None:
                 None)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (``kill``, a scheduler ending a job), raised where the process is, so that it unwinds as
+    Ctrl-C does: locks released, a run's directory as its last checkpoint left it, one line."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM raises :class:`Terminated` while a command runs (in the main thread: signals go there only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command. Exit status: 0 done, 1 an error while running, 2 a usage error (both one
-    ``ucap: error:`` line; a usage error ends with a pointer to ``--help``), 130 interrupted; a closed
-    output pipe (``ucap agents | head``) ends quietly. A file-system error that no check caught (a full
-    disk, a permission) is one line too, as a last resort."""
+    ``ucap: error:`` line; a usage error ends with a pointer to ``--help``), 130 interrupted (Ctrl-C), 143
+    terminated (SIGTERM); a closed output pipe (``ucap agents | head``) ends quietly. A file-system error
+    that no check caught (a full disk, a permission) is one line too, as a last resort."""
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(_command_of(argv)).parse_args(argv)
+    with _sigterm_as_interrupt():
+        return _run(args)
+
+
+def _run(args) -> int:
+    """:func:`main` after parsing."""
     try:
         embodiments = getattr(args, "embodiments", None) or os.environ.get("UCAP_EMBODIMENTS")
         if embodiments:
@@ -812,6 +864,9 @@ def main(argv: list[str] | None = None) -> int:
     except UcapError as error:
         print(f"ucap: error: {error}", file=sys.stderr)
         return 1
+    except Terminated:
+        print("ucap: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("ucap: interrupted", file=sys.stderr)
         return 130

@@ -13,8 +13,8 @@ uses the agent's slot of its agent input.
 (the planner 3/4, IL half: :data:`REPLAY_FRACTION`)
 from the data the model was trained on and the rest from the new agent's, so
 the model keeps what it knew (finetuning on the new agent alone, the authors'
-protocol and ``replay=None`` here, made the pooled models forget the training
-agents: down to 0.11-0.55 from 0.51-0.89 in the quick Table 1). The two
+protocol and ``replay=None`` here, makes the pooled models forget the training
+agents: docs/experiments/finetuning.md). The two
 datasets are mixed without copying frames, next to the run
 (``OUT-replay.zarr``); validation holds out every 20th episode of the mix, so
 ``best.pt`` is chosen on both.

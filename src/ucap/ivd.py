@@ -24,6 +24,7 @@ was seen in some training agent: a new agent then needs no data at all.
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -39,7 +40,8 @@ from ucap.errors import UcapError
 from ucap.grid import agent_pose_normalized, normalize
 from ucap.options import option
 from ucap.pretrained import resolve
-from ucap.training import LoopConfig, Run, fit, load_checkpoint, load_weights, open_run, resumable_batches
+from ucap.training import (RUN_DIR_HELP, LoopConfig, Run, fit, load_checkpoint, load_weights, open_run,
+                           resumable_batches)
 
 CHECKPOINT_FORMAT = "ucap-ivd"
 UNIVERSAL = "universal"  # --agent: one IVD for every agent
@@ -132,6 +134,8 @@ class IVD:
         if emb.actions != config.actions:
             raise UcapError(f"{path}: agent {config.agent!r} now has actions {list(emb.actions)}, the IVD was "
                             f"trained for {list(config.actions)}")
+        if path.is_dir():
+            _note_if_unfinished(path)
         return cls(net, emb, ckpt["level"], ckpt.get("metrics"))
 
     @torch.no_grad()
@@ -142,6 +146,19 @@ class IVD:
         if self._legal is not None:
             logits = logits.masked_fill(~self._legal.to(logits.device), -torch.inf)
         return self._global[logits.argmax(dim=1).cpu()].numpy()
+
+
+def _note_if_unfinished(run: Path) -> None:
+    """A note when the run's ``last.pt`` stopped before its ``--steps`` without a plateau (interrupted, or
+    ``--max-minutes``): its IVD may label plans badly, and nothing else would say why."""
+    last = run / "last.pt"
+    if not last.exists():
+        return  # a kept model (e.g. pretrained): finished by how it was kept
+    state = load_checkpoint(last, CHECKPOINT_FORMAT)
+    steps = json.loads(state["train_config"]).get("steps")
+    if isinstance(steps, int) and state["step"] < steps and not state.get("plateau"):
+        print(f"ucap: note: the IVD in {run} is unfinished (step {state['step']} of {steps}); continue it with "
+              "`ucap train ivd ... --resume`", file=sys.stderr)
 
 
 class AnyAgentIVDs(dict):
@@ -178,7 +195,7 @@ def load_ivds(path: str | Path) -> dict[int, IVD]:
 @dataclass(kw_only=True)
 class IVDTrainConfig(LoopConfig):
     data: str = option(help="dataset (plain or pooled)", metavar="PATH")
-    out: str = option(help="run directory (with --agent all: one sub-directory per agent)", metavar="DIR")
+    out: str = option(help=RUN_DIR_HELP + " (with --agent all: one sub-directory per agent)", metavar="DIR")
     agent: str = option("all", "agent name, id or definition NAME=PRIMITIVE,..., 'all' (one IVD per agent in "
                                "the data) or 'universal' (one IVD for every agent, masked to each one's actions, "
                                "trained on all the data's agents)")
@@ -186,7 +203,7 @@ class IVDTrainConfig(LoopConfig):
                                   metavar="PATH")
     channels: int = option(64, "convolution width", minimum=1)
     blocks: int = option(1, "residual blocks", minimum=1)
-    # Validation accuracy 1.0000 for every agent on goto-distractor after 600 steps (README "IVDs and the harness").
+    # Enough for every agent's validation accuracy to plateau (docs/performance.md, "IVDs and the harness").
     steps: int = 600
     batch_size: int = 256
     lr: float = 2e-3

@@ -3,7 +3,7 @@
 :class:`InferenceConfig` is the one source of the planner's inference options
 (``ucap evaluate``, ``ucap render``, the controllers and the reproduction
 presets all take it). Its defaults are the measured best on 8x8 levels
-(README "Planner quality per CPU-minute"); :data:`INFERENCE_PRESETS` keeps the
+(docs/experiments/planner-ablations.md); :data:`INFERENCE_PRESETS` keeps the
 paper's protocol one flag away (``--inference reference``).
 
 A controller (:class:`Controller`) drives a batch of environments of one agent::
@@ -51,6 +51,12 @@ from ucap.training import PRECISIONS, resolve_device
 CHOICES = ("vote", "route")
 
 
+#: Bounds of a plan's cost: network evaluations per plan (the reference's heun 64 is 127) and candidate plans
+#: per replanning (each one more batch of the planner's memory), past which a request never finishes or fits.
+MAX_NFE = 1000
+MAX_CANDIDATES = 64
+
+
 @dataclass(frozen=True)
 class InferenceConfig:
     """How a planning method turns a planner and IVDs into actions."""
@@ -58,7 +64,7 @@ class InferenceConfig:
     sampler: str = option("dpmpp_2m", "diffusion sampler of each plan", choices=SAMPLERS)
     # 10 against 3: +0.04-0.05 success on validation layouts (agents 0-5, two seed roots), 3x the network time.
     nfe: int | None = option(10, "network evaluations per plan (none: the sampler's default steps, heun 64 = "
-                                "127 NFE)", minimum=1)
+                                "127 NFE)", minimum=1, maximum=MAX_NFE)
     # reach against feasible: +0.05 success on agents 0-5 and +0.44 on the unseen agents 6-7 (validation layouts).
     snap: str = option("reach", "none: round the planned codes; project: snap each planned frame to the "
                                 "nearest valid grid; feasible: snap the plan to the nearest chain of states the "
@@ -74,7 +80,7 @@ class InferenceConfig:
     execute: int | None = option(1, "planned actions run open loop before replanning (none: the whole plan, "
                                     "the reference)", minimum=1, maximum=HORIZON)
     candidates: int = option(1, "plans sampled at each replanning, each from its own noise; --choose says "
-                                "which one runs", minimum=1)
+                                "which one runs", minimum=1, maximum=MAX_CANDIDATES)
     choose: str = option("vote", "which of several candidate plans runs: vote = the executed frames most of them "
                                  "agree on (the planner's own mode); route = the one whose frames bring the agent "
                                  "nearest the instruction's object by the planner's learned route map (planners "
@@ -104,8 +110,8 @@ INFERENCE_PRESETS = {
 }
 
 
-#: What ``efficient`` changes on a level: the measured best on that level's validation layouts (README, "The
-#: maze: inference"). The maze's plans take 20 network evaluations, not 10.
+#: What ``efficient`` changes on a level: the measured best on that level's validation layouts
+#: (docs/experiments/maze.md, "The maze: inference"). The maze's plans take 20 network evaluations, not 10.
 EFFICIENT_BY_LEVEL = {"goto-distractor-large": {"nfe": 20}}
 
 
@@ -431,15 +437,16 @@ def _check_level(what: str, path, trained_on: str, level: str | None) -> None:
         raise UcapError(f"{what} ({path}) was trained on {trained_on}, not {level}")
 
 
-def _planner_training_data(planner) -> str | None:
-    """The dataset a planner run trained on (its ``config.json``), where it still exists."""
+def _run_training_data(run) -> str | None:
+    """The dataset a planner or IVD run trained on (its ``config.json``), where it still exists."""
     import json
     from pathlib import Path
 
-    path = Path(str(planner))
+    path = Path(str(run))
     config = (path if path.is_dir() else path.parent) / "config.json"
     try:
-        data = json.loads(config.read_text()).get("data")
+        saved = json.loads(config.read_text())
+        data = saved.get("data") or saved.get("train", {}).get("data")
     except (OSError, ValueError, AttributeError):
         return None
     return data if data and Path(data).exists() else None
@@ -449,18 +456,22 @@ def method_dynamics(inference: InferenceConfig, model=None, planner=None, ivd=No
                     level: str | None = None) -> Dynamics | None:
     """The dynamics a planning method snaps with: the hand-coded table (``--dynamics true``), or a learned
     model: ``model``; else the pretrained set's, when the planner or an IVD is ``pretrained:NAME``; else one
-    learned now from the planner's training data (the training agents' transitions; seconds). None where the
-    method needs none and has none (``--snap none``: the feasibility diagnostic is then not measured)."""
+    learned now from the planner's training data (the training agents' transitions; seconds), or, without a
+    planner run (the oracle planner), from the IVDs'. None where the method needs none and has none (``--snap
+    none``: the feasibility diagnostic is then not measured)."""
     if inference.dynamics == "learned" and model is None:
         from ucap.dynamics import LearnedDynamics
         from ucap.pretrained import is_pretrained
 
         sets = [p for p in [planner, *(ivd if isinstance(ivd, (list, tuple)) else [ivd])] if is_pretrained(p)]
-        data = None if sets or planner is None else _planner_training_data(planner)
+        runs = [("planner", planner)] + [("IVD", p) for p in (ivd if isinstance(ivd, (list, tuple)) else [ivd])]
+        found = [(kind, data) for kind, run in runs if run is not None and not sets
+                 for data in [_run_training_data(run)] if data is not None]
+        kind, data = found[0] if found else (None, None)
         if sets:
             model = sets[0]
         elif data is not None and SNAPPERS[inference.snap] is not None:
-            print(f"learning the dynamics model from the planner's training data {data} (save it for next time: "
+            print(f"learning the dynamics model from the {kind}'s training data {data} (save it for next time: "
                   f"ucap train dynamics --data {data} --out DIR, then --dynamics-model DIR)", file=sys.stderr)
             model = LearnedDynamics.fit([data])
         elif SNAPPERS[inference.snap] is None:

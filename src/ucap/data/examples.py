@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ucap.data.seeds import candidate_seed, layout_hash, split_of
-from ucap.data.store import DatasetWriter
+from ucap.data.store import DatasetWriter, check_replaceable
 from ucap.embodiments import PRIMITIVES, get_embodiment, move_offset
 from ucap.envs import get_level, make_env
 from ucap.errors import UcapError
@@ -83,7 +83,7 @@ def write_episodes(episodes: list[dict], out: str | Path, level: str, attrs: dic
         counts[str(e["agent"])] = counts.get(str(e["agent"]), 0) + 1
     writer = DatasetWriter(out, num_episodes=len(episodes), num_frames=num_frames, grid=grid, attrs={
         **attrs, "level": level, "grid": list(grid), "num_episodes": len(episodes), "num_frames": num_frames,
-        "missions": missions, "levels": [level], "agent_counts": counts})
+        "missions": missions, "levels": [level], "agent_counts": counts}, agents=[e["agent"] for e in episodes])
     try:
         for name in ("frames", "directions", "actions", "rewards"):
             writer.append(name, np.concatenate([e[name] for e in episodes]))
@@ -106,6 +106,7 @@ def generate_examples(level, agents, out: str | Path, per_agent: int = 1, seed: 
     spec = get_level(level)
     if per_agent < 1:
         raise UcapError(f"--per-agent must be >= 1, got {per_agent}")
+    check_replaceable(Path(out))  # before the work
     with output_lock(out):
         episodes = [e for agent in agents for e in example_episodes(spec, agent, per_agent, seed)]
         return write_episodes(episodes, out, spec.name, {

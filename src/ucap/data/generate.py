@@ -33,6 +33,7 @@ import hashlib
 import json
 import math
 import multiprocessing as mp
+import signal
 import os
 import shutil
 from dataclasses import asdict, dataclass, field
@@ -231,10 +232,20 @@ _counter = None
 
 
 def _init_worker(counter, embodiments: list[dict]) -> None:
-    """A worker's progress counter, and the parent's own agents (a spawned worker starts without them)."""
+    """A worker's progress counter, and the parent's own agents (a spawned worker starts without them).
+    Ctrl-C is the parent's to handle: it stops the pool, whose workers then end quietly (no
+    ``Process ForkPoolWorker-1:`` traceback each). SIGTERM (the pool's own, or a whole group's) exits a
+    worker through ``SystemExit``, which releases the pool's queue lock that an idle worker holds (dying
+    with it held would hang the parent's cleanup) and prints nothing."""
     global _counter
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _exit_quietly)
     _counter = counter
     register_definitions(embodiments)
+
+
+def _exit_quietly(signum, frame) -> None:
+    raise SystemExit(128 + signum)
 
 
 def _progress_in_worker(n: int) -> None:
@@ -354,7 +365,7 @@ def assemble(config: GenerationConfig, parts_dirs: list[Path], out: Path, attrs:
         "num_episodes": config.episodes, "num_frames": num_frames, "missions": missions,
         "levels": [config.level], "agent_counts": {str(agent.id): config.episodes},
         "config": config.to_dict(), "generator_version": GENERATOR_VERSION,
-    })
+    }, agents=[agent.id])
     try:
         for b, keep in chosen:
             block = Block.load(paths[b], fingerprint, b)

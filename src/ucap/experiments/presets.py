@@ -2,15 +2,13 @@
 
 * ``demo`` -- the whole Table 1 pipeline in 10 to 20 minutes on 2 CPU cores
   (tiny data and training: numbers are a smoke test, not results);
-* ``quick`` -- meaningful numbers on 2 CPU cores in about 2 hours for its 2
-  seeds (85 minutes measured before planner finetuning took 4,000 steps
-  instead of 1,000; docs/experiments/table1-history.md);
+* ``quick`` -- meaningful numbers on 2 CPU cores in about 2 hours (what a
+  run cost is in docs/results.md);
 * ``paper`` -- the reference's data sizes, training length and 4 seeds
   (the paper and the authors' code), with the reference-faithful planner; for GPUs.
 
 ``demo`` and ``quick`` use the efficient planner (field codec, stacked 2D
-U-Net, grounding stage) and its inference (10-NFE DPM-Solver++, 20 in the maze; plans replaced by the
-agent's own shortest legal chain to where they end, replanning after every action); see
+U-Net, grounding stage) and its inference (:func:`ucap.methods.get_inference`, the same as every command's); see
 docs/experiments/planner-ablations.md and docs/experiments/snapping.md.
 """
 

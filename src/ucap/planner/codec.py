@@ -142,7 +142,7 @@ class FieldCodec:
     the grid (as it once was) a maze cell was 2.4x smaller against the
     diffusion noise, so a third of the maze plans put the agent two or more
     cells from where it stood, and 8x8 weights warm-started in the maze read
-    every offset 2.4x too short (README, "The maze: diagnosis").
+    every offset 2.4x too short (docs/experiments/maze.md, "The maze: diagnosis").
     """
 
     name = "field"

@@ -156,8 +156,8 @@ class PlannerNet(nn.Module):
         example = config.conditioning == "example"
         emb = config.unet.emb_dim
         planes = TEXT_PLANES if config.text == "planes" else 0
-        if config.goal_head:  # a grounding stage (ucap.grounding) over the encoded current grid
-            self.grounding = Grounding(cc, config.text_dim)
+        if config.goal_head:  # a grounding stage (ucap.grounding) over the encoded current grid (and text planes)
+            self.grounding = Grounding(cc + planes, config.text_dim)
             self._register_load_state_dict_pre_hook(_legacy_grounding_keys)
         cc += planes + int(config.goal_head)
         if config.route == "input":  # distances from the grid and the goal map, one more input plane
@@ -184,11 +184,14 @@ class PlannerNet(nn.Module):
         elif config.conditioning == "action-space":
             self.agent = nn.Linear(NUM_PRIMITIVES, emb)
 
-    def forward(self, x_in: torch.Tensor, c_noise: torch.Tensor, *, x0: torch.Tensor, text: torch.Tensor,
-                agent: torch.Tensor | None = None, example: torch.Tensor | None = None,
-                scene: torch.Tensor | None = None, origin: torch.Tensor | None = None) -> torch.Tensor:
-        """With a window, ``x0`` is the encoded window, ``scene`` the whole encoded grid (what the grounding
-        and route stages read) and ``origin (B, 2)`` the window's corner in it."""
+    def prepare(self, *, x0: torch.Tensor, text: torch.Tensor, agent: torch.Tensor | None = None,
+                example: torch.Tensor | None = None, scene: torch.Tensor | None = None,
+                origin: torch.Tensor | None = None) -> dict:
+        """What :meth:`forward` computes from the conditioning alone (the grounding and route maps, the text
+        and agent embeddings), as the keyword arguments of ``forward(..., prepared=)``: a sampler calls the
+        network at every noise level with the same conditioning, so it is computed once per plan. With a
+        window, ``x0`` is the encoded window, ``scene`` the whole encoded grid (what the grounding and route
+        stages read) and ``origin (B, 2)`` the window's corner in it."""
         if self.config.text == "planes":
             text = self.text_norm(text)
             planes = self.text_planes(text)[:, :, None, None]
@@ -196,9 +199,17 @@ class PlannerNet(nn.Module):
             if scene is not None:
                 scene = torch.cat([scene, planes.expand(-1, -1, *scene.shape[-2:])], dim=1)
         x0 = torch.cat([x0, self._maps(x0 if scene is None else scene, text, origin)], dim=1)
-        emb = self.noise_mlp(noise_embedding(c_noise, self.config.unet.emb_dim)) + self.text(text)
-        if self.config.conditioning in ("agent-id", "action-space"):
-            emb = emb + self.agent(agent)
+        agent_emb = self.agent(agent) if self.config.conditioning in ("agent-id", "action-space") else None
+        return {"prepared": Prepared(x0, self.text(text), agent_emb, example)}
+
+    def forward(self, x_in: torch.Tensor, c_noise: torch.Tensor, *, prepared: "Prepared | None" = None,
+                **cond) -> torch.Tensor:
+        """``cond`` are :meth:`prepare`'s arguments, or ``prepared`` what it returned for them."""
+        p = prepared if prepared is not None else self.prepare(**cond)["prepared"]
+        x0, example = p.x0, p.example
+        emb = self.noise_mlp(noise_embedding(c_noise, self.config.unet.emb_dim)) + p.text
+        if p.agent is not None:
+            emb = emb + p.agent
         emb = F.silu(emb)
         b, c, horizon = x_in.shape[:3]
         if self.config.layout == "stacked":  # (B, T*C [+ Cc + E*C], 1, X, Y): a 2D U-Net
@@ -239,6 +250,16 @@ class PlannerNet(nn.Module):
         return crop_maps(maps, origin, self.config.window, torch.stack(outside, dim=1).detach())
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """The conditioning of one batch of plans as the network consumes it (:meth:`PlannerNet.prepare`)."""
+
+    x0: torch.Tensor  # the encoded current grid (or window) with its text, goal and route planes
+    text: torch.Tensor  # (B, emb) the instruction's embedding
+    agent: torch.Tensor | None  # (B, emb) the agent's, for agent-id and action-space conditioning
+    example: torch.Tensor | None  # the example trajectory, for example conditioning
+
+
 class PrimitiveSetEncoder(nn.Module):
     """Legal-action vectors ``(B, 19)`` -> ``(B, emb)``: the mean over the legal primitives of an MLP of
     what each does (DeepSets), then a linear layer."""
@@ -277,7 +298,9 @@ def agent_condition(config: PlannerConfig, agents) -> torch.Tensor | None:
     if config.conditioning == "agent-id":
         ids = [e.id for e in embodiments]
         if max(ids) >= config.num_agent_ids:
-            raise UcapError(f"agent id {max(ids)} exceeds the planner's agent-id table ({config.num_agent_ids})")
+            raise UcapError(f"agent id {max(ids)} exceeds the planner's agent-id table ({config.num_agent_ids} rows: "
+                            "the built-in agents and older user agents); use --conditioning action-space for a "
+                            "new agent")
         return torch.tensor(ids, dtype=torch.long)
     if config.conditioning == "action-space":
         return torch.from_numpy(np.stack([e.action_vector() for e in embodiments]))

@@ -65,6 +65,7 @@ class Planner:
         shape = (len(frames), codec.channels, self.config.horizon, *((size, size) if size else self.config.grid))
         generator = torch.Generator(device=self.device).manual_seed(seed)
         with torch.autocast(self.device.type, dtype=self.amp, enabled=self.amp is not None):
+            cond = self.denoiser.net.prepare(**cond)  # once per plan, not at every network evaluation
             x = sample(self.denoiser, shape, sampler=sampler, nfe=nfe, num_steps=num_steps, generator=generator,
                        config=self.config.edm, device=self.device, **cond)  # the noise levels it was trained with
         if not size:

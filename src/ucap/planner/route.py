@@ -3,7 +3,7 @@
 In the 19x19 maze a plan of three frames has to start down the right corridor
 and through the right door, tens of cells from the target. Learned from the
 denoising loss alone, the planner's steps go toward and away from the target
-about equally often (README, "The maze: diagnosis"). The route head is one
+about equally often (docs/experiments/maze.md). The route head is one
 more output of the U-Net's last features: for every cell, the number of moves
 (through free cells; a closed door counts as free, the agent opens it) to the
 object the episode ends facing. Its targets come from the layout during
@@ -15,6 +15,7 @@ denoising loss gives one agent cell per frame.
 from __future__ import annotations
 
 from collections import deque
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -35,21 +36,30 @@ _PASSABLE[[*FREE_OBJECTS, DOOR]] = True
 
 def free_distances(grid: np.ndarray, goal: int) -> np.ndarray:
     """``(X, Y)`` int16 moves from each cell to the flat ``goal`` cell (``x * Y + y``) through passable cells
-    (free cells and doors; the goal is 0, its passable neighbours 1); -1 where blocked or unreachable."""
-    width, height = grid.shape[:2]
-    dist = np.full((width, height), -1, dtype=np.int16)
-    if goal < 0:
-        return dist
+    (free cells and doors; the goal is 0, its passable neighbours 1); -1 where blocked or unreachable.
+    Read-only: the same layout and goal give the same (cached) array."""
     passable = _PASSABLE[grid[..., 0]]
-    gx, gy = divmod(int(goal), height)
-    dist[gx, gy] = 0
-    queue = deque([(gx, gy)])
-    while queue:
-        x, y = queue.popleft()
-        for nx, ny in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
-            if 0 <= nx < width and 0 <= ny < height and dist[nx, ny] < 0 and passable[nx, ny]:
-                dist[nx, ny] = dist[x, y] + 1
-                queue.append((nx, ny))
+    return _distances(passable.tobytes(), passable.shape, int(goal))
+
+
+@lru_cache(maxsize=1 << 15)
+def _distances(passable: bytes, shape: tuple[int, int], goal: int) -> np.ndarray:
+    """Breadth-first search from ``goal``, once per layout and goal: training asks again for every step of
+    every episode at every epoch, and the agent moving keeps the passable cells (the agent's is one of them)."""
+    width, height = shape
+    dist = np.full((width, height), -1, dtype=np.int16)
+    if goal >= 0:
+        free = np.frombuffer(passable, dtype=bool).reshape(shape)
+        gx, gy = divmod(goal, height)
+        dist[gx, gy] = 0
+        queue = deque([(gx, gy)])
+        while queue:
+            x, y = queue.popleft()
+            for nx, ny in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+                if 0 <= nx < width and 0 <= ny < height and dist[nx, ny] < 0 and free[nx, ny]:
+                    dist[nx, ny] = dist[x, y] + 1
+                    queue.append((nx, ny))
+    dist.flags.writeable = False
     return dist
 
 
