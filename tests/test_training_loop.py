@@ -54,3 +54,36 @@ def test_without_patience_every_step_runs_and_cpu_time_adds_up_over_resumes(tmp_
     last = load_checkpoint(out / "last.pt", "toy")
     assert last["step"] == 40 and not last["plateau"]
     assert last["cpu_seconds"] >= first["cpu_seconds"] > 0
+
+
+def test_the_fused_step_is_adamw_with_clipping_and_ema_as_written_out():
+    """make_optimizer + optimize (fused AdamW, foreach clipping, foreach EMA) take the same steps as the
+    per-tensor loop they replace: AdamW, clip_grad_norm_, then EMA with its warm-up, tensor by tensor."""
+    import copy
+
+    from ucap.training import make_optimizer, optimize
+
+    torch.manual_seed(0)
+    config = _config(None, lr=1e-2, weight_decay=0.1, grad_clip=0.5, ema=0.9)
+    # no bias before the batch norm: its gradient is rounding noise, which Adam would scale up to whole steps
+    model = torch.nn.Sequential(torch.nn.Linear(3, 8, bias=False), torch.nn.BatchNorm1d(8), torch.nn.Linear(8, 1))
+    reference, ema, ref_ema = copy.deepcopy(model), copy.deepcopy(model), copy.deepcopy(model)
+    optimizer = make_optimizer(model, config)
+    ref_opt = torch.optim.AdamW(reference.parameters(), lr=1e-2, weight_decay=0.1, foreach=False)
+    for step in range(6):
+        x = torch.randn(16, 3)
+        optimize(model, ema, optimizer, model(x).pow(2).mean() * 50, step, config)
+        ref_opt.zero_grad()
+        (reference(x).pow(2).mean() * 50).backward()
+        torch.nn.utils.clip_grad_norm_(reference.parameters(), 0.5, foreach=False)
+        ref_opt.step()
+        decay = min(0.9, (1 + step) / (10 + step))
+        with torch.no_grad():
+            for p_ema, p in zip(ref_ema.parameters(), reference.parameters()):
+                p_ema.lerp_(p, 1 - decay)
+            for b_ema, b in zip(ref_ema.buffers(), reference.buffers()):
+                b_ema.copy_(b)
+    for got, want in ((model, reference), (ema, ref_ema)):
+        for a, b in zip(got.state_dict().values(), want.state_dict().values()):
+            assert torch.allclose(a.float(), b.float(), atol=1e-6, rtol=1e-5)
+    assert optimizer.param_groups[0]["fused"] or optimizer.param_groups[0]["foreach"]

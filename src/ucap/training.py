@@ -442,12 +442,12 @@ def _train(run: Run, config: LoopConfig, state: dict | None, progress: bool, sto
     ddp = init_distributed(device)
     model = run.model.to(device)
     ema = copy.deepcopy(model).requires_grad_(False)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = make_optimizer(model, config)
     start, best, cpu_before = 0, float("inf"), 0.0
     if state is not None:
         model.load_state_dict(state["model"])
         ema.load_state_dict(state["ema"])
-        optimizer.load_state_dict(state["optimizer"])
+        load_optimizer(optimizer, state["optimizer"])
         start, best = int(state["step"]), float(state["best"])
         cpu_before = float(state.get("cpu_seconds", 0.0))
     stale = int(state.get("stale", 0)) if state is not None else 0  # validations since the best one
@@ -507,17 +507,7 @@ def _train(run: Run, config: LoopConfig, state: dict | None, progress: bool, sto
         if not torch.isfinite(loss):
             raise UcapError(f"the training loss became {loss.item()} at step {step}; stopping without "
                             "writing a checkpoint (lower --lr?)")
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if config.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-        optimizer.step()
-        with torch.no_grad():
-            decay = min(config.ema, (1 + step) / (10 + step))  # EMA warm-up: early weights fade fast
-            for p_ema, p in zip(ema.parameters(), model.parameters()):
-                p_ema.lerp_(p, 1.0 - decay)
-            for b_ema, b in zip(ema.buffers(), model.buffers()):  # e.g. batch-norm statistics
-                b_ema.copy_(b)
+        optimize(model, ema, optimizer, loss, step, config)
         losses.append(loss.item())
         done = step + 1
         bar.update(1)
@@ -572,6 +562,48 @@ def _train(run: Run, config: LoopConfig, state: dict | None, progress: bool, sto
     if ddp.world > 1:
         dist.barrier()
     return out
+
+
+def make_optimizer(model: torch.nn.Module, config: LoopConfig) -> torch.optim.AdamW:
+    """AdamW updating every parameter in one fused kernel (torch's CPU default loops over the tensors in
+    Python); ``foreach`` on a torch without a fused CPU AdamW (before 2.4)."""
+    settings = {"lr": config.lr, "weight_decay": config.weight_decay}
+    try:
+        return torch.optim.AdamW(model.parameters(), fused=True, **settings)
+    except RuntimeError:
+        return torch.optim.AdamW(model.parameters(), foreach=True, **settings)
+
+
+def load_optimizer(optimizer: torch.optim.Optimizer, saved: dict) -> None:
+    """Load a saved optimizer state but keep this optimizer's implementation (``load_state_dict`` would
+    bring back the saved run's, e.g. the per-tensor loop of a checkpoint from before :func:`make_optimizer`)."""
+    implementation = {k: optimizer.param_groups[0][k] for k in ("fused", "foreach")}
+    optimizer.load_state_dict(saved)
+    for group in optimizer.param_groups:
+        group.update(implementation)
+
+
+def optimize(model: torch.nn.Module, ema: torch.nn.Module, optimizer: torch.optim.Optimizer, loss: torch.Tensor,
+             step: int, config: LoopConfig) -> None:
+    """One optimisation step from ``loss``: backward, gradient clipping, AdamW and the EMA of the weights,
+    each over all tensors at once."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if config.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip, foreach=True)
+    optimizer.step()
+    decay = min(config.ema, (1 + step) / (10 + step))  # EMA warm-up: early weights fade fast
+    update_ema(ema, model, 1.0 - decay)
+
+
+@torch.no_grad()
+def update_ema(ema: torch.nn.Module, model: torch.nn.Module, weight: float) -> None:
+    """``ema``'s parameters move ``weight`` of the way to ``model``'s; its buffers (e.g. batch-norm
+    statistics) are copied."""
+    torch._foreach_lerp_(list(ema.parameters()), list(model.parameters()), weight)
+    buffers = list(ema.buffers())
+    if buffers:
+        torch._foreach_copy_(buffers, list(model.buffers()))
 
 
 def resumable_batches(make_loader, start_step: int):
