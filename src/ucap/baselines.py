@@ -243,6 +243,12 @@ class ILTrainConfig(LoopConfig):
 def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True, stop_at: int | None = None,
              init: dict | None = None) -> Path:
     """Train an IL policy on every transition of the data; ``init`` starts from another run's weights."""
+    run, state = il_run(config, resume, init)
+    return fit(run, config, state=state, progress=progress, stop_at=stop_at)
+
+
+def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None) -> tuple[Run, dict | None]:
+    """What :func:`train_il` hands :func:`ucap.training.fit`: the run and the state it resumes from."""
     agents = None if config.agent is None else [config.agent]  # train on that agent's episodes only
     training = open_run(config, CHECKPOINT_FORMAT, agents=agents, resume=resume, defaults=OLD_RUN_DEFAULTS)
     data, val, present = training.data, training.val, training.agents
@@ -317,4 +323,4 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
                   **training.meta, "policy_config": json.dumps(asdict(policy_config)),
                   "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(text.vectors),
                   "encoder": config.encoder})
-    return fit(run, config, state=training.state, progress=progress, stop_at=stop_at)
+    return run, training.state

@@ -250,6 +250,12 @@ def accuracy(net: IVDNet, ds: Dataset, episodes: np.ndarray, batch_size: int = 1
 def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: bool = True,
               stop_at: int | None = None) -> Path:
     """Train one agent's IVD (``agent`` ``universal``: one for every agent of the data) into ``config.out``."""
+    run, state = ivd_run(config, agent, resume)
+    return fit(run, config, state=state, progress=progress, stop_at=stop_at)
+
+
+def ivd_run(config: IVDTrainConfig, agent, resume: bool = False) -> tuple[Run, dict | None]:
+    """What :func:`train_ivd` hands :func:`ucap.training.fit`: the run and the state it resumes from."""
     universal = agent == UNIVERSAL
     emb = get_embodiment("union" if universal else agent)
     training = open_run(config, CHECKPOINT_FORMAT, agents=None if universal else [emb], resume=resume,
@@ -280,7 +286,7 @@ def train_ivd(config: IVDTrainConfig, agent, resume: bool = False, progress: boo
               validate=validate, desc=f"train ivd {emb.name}", meta={
                   **training.meta, "agent": emb.name,
                   "ivd_config": json.dumps(asdict(ivd_config)), "train_config": json.dumps(config.to_dict())})
-    return fit(run, config, state=training.state, progress=progress, stop_at=stop_at)
+    return run, training.state
 
 
 def train_ivds(config: IVDTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Path]:

@@ -162,6 +162,13 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
     interruption would (the run is still ``config.steps`` long). ``init`` (a
     planner checkpoint) starts from its EMA weights and network: finetuning.
     """
+    run, state = planner_run(config, resume, init)
+    return fit(run, config, state=state, progress=progress, stop_at=stop_at)
+
+
+def planner_run(config: TrainConfig, resume: bool = False, init: dict | None = None) -> tuple[Run, dict | None]:
+    """What :func:`train_planner` hands :func:`ucap.training.fit`: the run (model, loss, batches) and the
+    state it resumes from (``benchmarks/roofline.py`` times its steps)."""
     training = open_run(config, CHECKPOINT_FORMAT, resume=resume, defaults=OLD_RUN_DEFAULTS)
     data, episodes, val, val_episodes = training.data, training.episodes, training.val, training.val_episodes
     if init is None and config.warm_start and training.state is None:  # resuming: the run's own weights
@@ -248,7 +255,7 @@ def train_planner(config: TrainConfig, resume: bool = False, progress: bool = Tr
                   "planner_config": json.dumps(planner_config.to_dict()),
                   "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(texts.vectors),
                   "encoder": config.encoder})
-    return fit(run, config, state=state, progress=progress, stop_at=stop_at)
+    return run, state
 
 
 def with_route_plane(weights: dict, model: torch.nn.Module) -> dict:
