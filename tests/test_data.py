@@ -440,7 +440,7 @@ def test_merge_rejects_incomplete_or_mismatched_shards(tmp_path, shards):
     with pytest.raises(UcapError, match="different settings"):
         merge([dirs[0], foreign, dirs[2]], tmp_path / "c.zarr")
     half = generate(replace(STD, episodes=60), tmp_path / "half", workers=1, shard="0/2")
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="different settings"):
         merge([*dirs, half], tmp_path / "d.zarr")
     unfinished = tmp_path / "unfinished"
     shutil.copytree(dirs[1], unfinished)
@@ -467,7 +467,7 @@ def test_merge_with_a_damaged_shard_block_is_a_clear_error(tmp_path, shards):
     shutil.copytree(dirs[1], damaged)
     f = block_path(damaged, 1)
     f.write_bytes(f.read_bytes()[:500])
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="block 1 of 10 is missing"):
         merge([dirs[0], damaged, dirs[2]], tmp_path / "m.zarr")
 
 
@@ -547,7 +547,7 @@ def test_corrupted_episode_table_is_a_clear_error(copy_of_std):
     raw = bytearray(chunk.read_bytes())
     raw[20] ^= 0xFF  # inside the compressed stream: blosc cannot decode it
     chunk.write_bytes(bytes(raw))
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="is corrupted: array 'episode_length' cannot be read"):
         open_dataset(copy_of_std)
 
 
@@ -604,7 +604,7 @@ def test_mix_rejects_bad_sources(tmp_path, data, mix):
         write_mix([mix.path, data.dir8.path], tmp_path / "twice3.zarr")
     with pytest.raises(UcapError, match="no dataset at"):
         write_mix([data.std.path, tmp_path / "missing.zarr"], tmp_path / "missing-src.zarr")
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="at least one dataset"):
         write_mix([], tmp_path / "empty.zarr")
     for name in ("levels", "twice", "twice2", "twice3", "missing-src", "empty"):
         assert not (tmp_path / f"{name}.zarr").exists()
@@ -636,7 +636,7 @@ def test_mix_refuses_to_overwrite_a_source(tmp_path, data):
     a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
     shutil.copytree(data.std.path, a)
     shutil.copytree(data.dir8.path, b)
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="would overwrite one of the datasets being mixed"):
         write_mix([a, b], a)
     assert open_dataset(a).content_hash == data.std.content_hash
 

@@ -374,7 +374,7 @@ def test_kill_during_assembly_then_resume(point, tmp_path, base):
         with pytest.raises(UcapError, match="unfinished generation"):
             open_dataset(out)
         if point == "mid-write":  # a half-written directory is never taken for a dataset
-            with pytest.raises(UcapError):
+            with pytest.raises(UcapError, match=r"is not a ucap dataset"):
                 open_dataset(tmp)
     resumed = ucap_cli(*args)
     assert resumed.returncode == 0, resumed.stderr

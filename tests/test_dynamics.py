@@ -744,7 +744,7 @@ def test_success_on_last_step_is_rewarded_and_truncated():
 @pytest.mark.parametrize("action", (19, -1, 100))
 def test_out_of_range_action_raises(action):
     env = make(grid_layout(0))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"is not a primitive action id \(0\.\.18\)"):
         env.step(action)
     assert env.step_count == 0
     assert state(env) == (CENTER, 0)

@@ -207,7 +207,7 @@ def test_karras_sigmas():
     root = karras_sigmas(10, 0.002, 80.0, 7.0)[:-1] ** (1 / 7)
     torch.testing.assert_close(root.diff(), root.diff()[:1].expand(9))
     torch.testing.assert_close(karras_sigmas(1), torch.tensor([80.0, 0.0]))
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="at least one step"):
         karras_sigmas(0)
 
 
@@ -219,9 +219,9 @@ def test_nfe_and_steps_for_nfe_agree():
             n = steps_for_nfe(name, budget)
             assert nfe(name, n) <= budget < nfe(name, n + 1)
     assert steps_for_nfe("heun", 127) == 64 and steps_for_nfe("heun", 10) == 5
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="unknown sampler 'ddim'"):
         nfe("ddim", 10)
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="NFE budget must be at least 1"):
         steps_for_nfe("heun", 0)
 
 
@@ -318,9 +318,9 @@ def test_sample_is_reproducible_with_a_generator():
     latents = torch.randn(16, 2, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(sample(D, latents, sampler="heun", num_steps=6), a)
     assert not a.requires_grad
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="either nfe or num_steps"):
         sample(D, (16, 2), "heun", nfe=10, num_steps=5)
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="unknown sampler 'ddpm'"):
         sample(D, (16, 2), sampler="ddpm")
 
 

@@ -80,7 +80,7 @@ def test_bad_custom_embodiments(fresh_registry, actions, message):
 
 
 def test_bad_names_and_ids(fresh_registry):
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="invalid embodiment name '12'"):
         register_embodiment("12", [1])
     with pytest.raises(UcapError, match="taken"):
         register_embodiment("test_clash", [1], id=0)

@@ -295,7 +295,7 @@ def test_damaged_and_foreign_checkpoints(datasets, tmp_path):
     # A checkpoint that would run code when unpickled is refused, not executed.
     evil = tmp_path / "evil.pt"
     torch.save({"format": "ucap-planner", "payload": _Evil()}, evil)
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match=r"is not a readable ucap checkpoint \(UnpicklingError\)"):
         load_checkpoint(evil)
     assert not (tmp_path / "pwned").exists()
 

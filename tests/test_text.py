@@ -156,7 +156,7 @@ def test_words_encoder_counts_each_babyai_word_on_its_own_axis():
 @pytest.mark.parametrize("spec", ["", "bert", "MiniLM", "minilm:x", "hash:", "hash:abc", "hash:0",
                                   "t5", "t5-smallx", "t5-small", "t5-small:"])
 def test_get_encoder_rejects_bad_specs(spec):
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match=r"unknown instruction encoder|encoder dimension must be positive|needs a local directory"):
         get_encoder(spec)
 
 
@@ -214,7 +214,7 @@ def test_cache_encodes_only_new_strings():
     cache.embed(["c", "a"])
     assert len(enc.calls) == 2 and len(cache) == 3 and "c" in cache
     assert cache.embed([]).shape == (0, 16)
-    with pytest.raises(UcapError):
+    with pytest.raises(UcapError, match="takes a list of strings"):
         cache.embed("a single string")
 
 
