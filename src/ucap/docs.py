@@ -29,6 +29,8 @@ LABELS = {"method": "method", "knowledge": "knowledge", "seeds": "seeds", "id": 
           "ood": "agents 6-7", "paper_id": "paper 0-5", "paper_ood": "paper 6-7", "cpu_minutes": "CPU-min",
           "steps": "steps", "samples": "samples", "best_step": "best step", "ivd_cpu_minutes": "IVD CPU-min",
           "ivd": "IVD"}
+#: Columns that hold success rates (or their standard errors, ``X_se``, read as ``X``).
+RATES = {"id", "ood", "paper_id", "paper_ood", "success", "val_success"}
 README_COLUMNS = ("method", "knowledge", "id", "ood", "paper_id", "paper_ood")
 
 
@@ -50,6 +52,8 @@ def number(value: str, column: str = "") -> str:
         return f"{x / 1e6:.2f}M"
     if "cpu_minutes" in column:
         return f"{x:.1f}"
+    if column in RATES:  # 1.0 is a success rate of 1.000, not a count of 1
+        return f"{x:.3f}"
     if x == int(x) and abs(x) >= 1:
         return f"{int(x):,}"
     return f"{x:.3f}"
@@ -133,7 +137,7 @@ def curves(meta: dict, rows: list[dict], table1_rows: list[dict]) -> str:
     """Which Table 1 rows the learning curves show, their last point, and the plot."""
     methods = list(dict.fromkeys(r["method"] for r in rows))
     last = {r["method"]: r for r in rows}
-    body = [[m, number(last[m]["cpu_minutes"], "cpu_minutes"), number(last[m]["val_success"])] for m in methods]
+    body = [[m, number(last[m]["cpu_minutes"], "cpu_minutes"), number(last[m]["val_success"], "val_success")] for m in methods]
     return (f"Success on validation layouts ({meta['episodes']} episodes per agent and snapshot, agents 0-5) "
             f"against training CPU-minutes, from snapshots of each model; commit `{meta['commit']}`, "
             f"`{meta['command']}`. The curves show {len(methods)} of the {len(table1_rows)} Table 1 rows: "
