@@ -192,14 +192,23 @@ def test_finetuning_with_replay_trains_on_the_source_data_and_the_new_agent(trai
     assert not (tmp_path / "ft2-replay.zarr").exists()
 
 
-def test_finetuning_a_policy_saved_before_the_grounding_stage(tmp_path):
-    """The shipped IL policy predates --goal-loss and --augment: it finetunes as the network it is."""
+def test_finetuning_a_policy_saved_before_the_grounding_stage(data, tmp_path):
+    """A policy saved before --goal-loss and --augment existed (the paper's network, its train_config without
+    those keys) finetunes as the network it is, not with today's defaults."""
     from ucap.finetune import finetune
+    from ucap.training import save_checkpoint
 
+    old = train_il(_config(data, tmp_path / "old", steps=2, channels=64, goal_loss=0.0, val_every=2, ckpt_every=2),
+                   progress=False)
+    ckpt = load_checkpoint(old / "best.pt", "ucap-il")
+    saved = json.loads(ckpt["train_config"])
+    for key in ("goal_loss", "augment", "patience"):
+        del saved[key]
+    save_checkpoint(old / "best.pt", {**{k: v for k, v in ckpt.items() if k != "tensor_sha256"},
+                                      "train_config": json.dumps(saved)})
     lr_data = generate(GenerationConfig("goto-distractor", "left_right", 60, block_size=60),
                        tmp_path / "left_right.zarr", workers=1)
-    out = finetune("il", "pretrained:goto-distractor", lr_data, "left_right", tmp_path / "ft", steps=2,
-                   progress=False, replay=None)
+    out = finetune("il", str(old), lr_data, "left_right", tmp_path / "ft", steps=2, progress=False, replay=None)
     policy = Policy.load(out)
     assert not policy.net.config.grounding and policy.net.config.channels == 64
     config = json.loads(load_checkpoint(out / "last.pt", "ucap-il")["train_config"])

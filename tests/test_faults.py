@@ -238,8 +238,9 @@ def test_a_pipeline_stage_is_locked_and_its_trainer_may_lock_the_same_directory(
 
 # --- signals: SIGTERM ends a run as Ctrl-C does; Ctrl-C is one line, workers included -------------------------
 
-def _signal_when(command: list, ready, sig: int) -> subprocess.CompletedProcess:
-    """Run ``command`` in its own session, send ``sig`` to its process group once ``ready()``, and wait."""
+def _signal_when(command: list, ready, sig: int, group: bool = True) -> subprocess.CompletedProcess:
+    """Run ``command`` in its own session, send ``sig`` to its process group (or to it alone) once
+    ``ready()``, and wait."""
     proc = subprocess.Popen([str(a) for a in command], start_new_session=True, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120  # a safety net against a hang, not a timing requirement
@@ -247,7 +248,7 @@ def _signal_when(command: list, ready, sig: int) -> subprocess.CompletedProcess:
         assert time.monotonic() < deadline, "the command never got ready"
         time.sleep(0.01)
     with contextlib.suppress(ProcessLookupError):
-        os.killpg(proc.pid, sig)
+        os.killpg(proc.pid, sig) if group else os.kill(proc.pid, sig)
     out, err = proc.communicate(timeout=120)
     return subprocess.CompletedProcess(command, proc.returncode, out, err)
 
@@ -283,3 +284,18 @@ def test_a_signal_during_parallel_generation_is_one_line(tmp_path, sig, code, li
     result = _signal_when(args, lambda: parts.exists() and any(parts.glob("block-*.npz")), sig)
     assert result.returncode == code and result.stderr == line, result.stderr[-2000:]
     assert not lock_path(out).exists()
+
+
+def test_ctrl_c_sent_to_the_generating_process_alone_stops_its_workers(tmp_path):
+    """``kill -INT`` of the parent alone reaches no worker: the parent stops them before the pool's cleanup,
+    which would otherwise wait forever for the queue lock an idle worker holds."""
+    out = tmp_path / "ds.zarr"
+    parts = out.with_name(out.name + ".parts")
+    args = [sys.executable, "-m", "ucap.cli", "data", "generate", "--level", "goto", "--agent", "standard",
+            "--episodes", "20000", "--block-size", "20", "--workers", "2", "--out", out, "--quiet"]
+    result = _signal_when(args, lambda: parts.exists() and any(parts.glob("block-*.npz")), signal.SIGINT,
+                          group=False)
+    assert result.returncode == 130 and result.stderr == "ucap: interrupted\n", result.stderr[-2000:]
+    assert not lock_path(out).exists()
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
+    assert left == [], "workers outlived the command"

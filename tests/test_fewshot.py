@@ -128,7 +128,7 @@ def test_fewshot_reuses_table1s_pooled_stages(fewshot):
         assert sources == {METHODS[1]: {builder.planner(0).key}, METHODS[2]: {builder.il(0, "union").key},
                            METHODS[3]: {builder.il(0, "heads").key}}
     kinds = {p.name.rsplit("-", 1)[0] for p in (out / "stages").iterdir()}
-    assert kinds == {"data", "planner", "il", "fewshot-data", "fewshot-ivd", "fewshot-finetune", "evaluate"}
+    assert kinds == {"data", "planner", "il", "dynamics", "fewshot-data", "fewshot-ivd", "fewshot-finetune", "evaluate"}
 
 
 def test_a_second_fewshot_run_is_all_cached(fewshot):

@@ -233,12 +233,11 @@ _counter = None
 
 def _init_worker(counter, embodiments: list[dict]) -> None:
     """A worker's progress counter, and the parent's own agents (a spawned worker starts without them).
-    Ctrl-C is the parent's to handle: it stops the pool, whose workers then end quietly (no
-    ``Process ForkPoolWorker-1:`` traceback each). SIGTERM (the pool's own, or a whole group's) exits a
-    worker through ``SystemExit``, which releases the pool's queue lock that an idle worker holds (dying
-    with it held would hang the parent's cleanup) and prints nothing."""
+    Ctrl-C and SIGTERM are the parent's to report: a worker that gets either (a whole group's, or the pool's
+    own SIGTERM) exits through ``SystemExit``, printing nothing (no ``Process ForkPoolWorker-1:`` traceback)
+    and releasing the pool's queue lock that an idle worker holds: the parent's cleanup waits for that lock."""
     global _counter
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, _exit_quietly)
     signal.signal(signal.SIGTERM, _exit_quietly)
     _counter = counter
     register_definitions(embodiments)
@@ -287,16 +286,23 @@ def run_blocks(config: GenerationConfig, parts: Path, blocks: list[int], workers
     counter = ctx.Value("q", 0)
     with ctx.Pool(min(workers, len(todo)), initializer=_init_worker,
                   initargs=(counter, user_embodiments())) as pool:
-        results = [pool.apply_async(_block_job, (job,)) for job in jobs]
-        reported = 0
-        while results:
-            results[0].wait(0.2)
-            for result in [r for r in results if r.ready()]:
-                result.get()  # re-raise a worker's error at once (leaving the pool stops the others)
-                results.remove(result)
-            if progress is not None and counter.value > reported:
-                progress(counter.value - reported)
-                reported = counter.value
+        try:
+            results = [pool.apply_async(_block_job, (job,)) for job in jobs]
+            reported = 0
+            while results:
+                results[0].wait(0.2)
+                for result in [r for r in results if r.ready()]:
+                    result.get()  # re-raise a worker's error at once (leaving the pool stops the others)
+                    results.remove(result)
+                if progress is not None and counter.value > reported:
+                    progress(counter.value - reported)
+                    reported = counter.value
+        except BaseException:
+            # Stop the workers before the pool's own cleanup, which first takes the queue lock that an idle
+            # worker holds while it waits for a task (a signal sent to this process alone reaches no worker).
+            for worker in mp.active_children():
+                worker.terminate()
+            raise
 
 
 # --- assembly ------------------------------------------------------------------
