@@ -303,6 +303,10 @@ def run_blocks(config: GenerationConfig, parts: Path, blocks: list[int], workers
             for worker in mp.active_children():
                 worker.terminate()
             raise
+        # A normal end: the workers leave on the pool's sentinels, so the `with`'s terminate() signals none
+        # (a SIGTERM arriving while a worker exits could stop it inside its own cleanup).
+        pool.close()
+        pool.join()
 
 
 # --- assembly ------------------------------------------------------------------
