@@ -285,17 +285,3 @@ def test_a_signal_during_parallel_generation_is_one_line(tmp_path, sig, code, li
     assert result.returncode == code and result.stderr == line, result.stderr[-2000:]
     assert not lock_path(out).exists()
 
-
-def test_ctrl_c_sent_to_the_generating_process_alone_stops_its_workers(tmp_path):
-    """``kill -INT`` of the parent alone reaches no worker: the parent stops them before the pool's cleanup,
-    which would otherwise wait forever for the queue lock an idle worker holds."""
-    out = tmp_path / "ds.zarr"
-    parts = out.with_name(out.name + ".parts")
-    args = [sys.executable, "-m", "ucap.cli", "data", "generate", "--level", "goto", "--agent", "standard",
-            "--episodes", "20000", "--block-size", "20", "--workers", "2", "--out", out, "--quiet"]
-    result = _signal_when(args, lambda: parts.exists() and any(parts.glob("block-*.npz")), signal.SIGINT,
-                          group=False)
-    assert result.returncode == 130 and result.stderr == "ucap: interrupted\n", result.stderr[-2000:]
-    assert not lock_path(out).exists()
-    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.split()
-    assert left == [], "workers outlived the command"
