@@ -233,11 +233,11 @@ _counter = None
 
 def _init_worker(counter, embodiments: list[dict]) -> None:
     """A worker's progress counter, and the parent's own agents (a spawned worker starts without them).
-    Ctrl-C is the parent's to handle: it kills the workers (:func:`_stop_workers`), so none prints a
-    ``Process ForkPoolWorker-1:`` traceback. SIGTERM (a whole group's) exits a worker quietly through
-    ``SystemExit``."""
+    Ctrl-C and SIGTERM are the parent's to report: a worker that gets either (a whole group's, or the pool's
+    own SIGTERM) exits through ``SystemExit``, printing nothing (no ``Process ForkPoolWorker-1:`` traceback)
+    and releasing the pool's queue lock that an idle worker holds: the parent's cleanup waits for that lock."""
     global _counter
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, _exit_quietly)
     signal.signal(signal.SIGTERM, _exit_quietly)
     _counter = counter
     register_definitions(embodiments)
@@ -256,20 +256,6 @@ def _block_job(args) -> int:
     config, block, path, fingerprint = args
     generate_block(config, block, progress=_progress_in_worker).save(Path(path), fingerprint, block)
     return block
-
-
-def _stop_workers(pool) -> None:
-    """Kill the pool's workers at once (a worker already unwinding from a signal could hang in its own exit)
-    and free the task queue's read lock if a killed worker held it: the pool's cleanup takes that lock first,
-    and an idle worker holds it while it waits for a task."""
-    workers = list(mp.active_children())
-    for worker in workers:
-        worker.kill()
-    for worker in workers:
-        worker.join()
-    lock = pool._inqueue._rlock  # (CPython's Pool; a plain semaphore, so any process may release it)
-    lock.acquire(block=False)  # ours now, or still a killed worker's: either way, free it
-    lock.release()
 
 
 def block_path(parts: Path, block: int) -> Path:
@@ -312,7 +298,10 @@ def run_blocks(config: GenerationConfig, parts: Path, blocks: list[int], workers
                     progress(counter.value - reported)
                     reported = counter.value
         except BaseException:
-            _stop_workers(pool)
+            # Stop the workers before the pool's own cleanup, which first takes the queue lock that an idle
+            # worker holds while it waits for a task (a signal sent to this process alone reaches no worker).
+            for worker in mp.active_children():
+                worker.terminate()
             raise
         # A normal end: the workers leave on the pool's sentinels, so the `with`'s terminate() signals none
         # (a SIGTERM arriving while a worker exits could stop it inside its own cleanup).
