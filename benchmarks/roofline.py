@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench_planner import time_it  # (benchmarks/ is on the path when a benchmark runs)
 from ucap.training import autocast_dtype, make_optimizer, optimize, step_seed
 
 CATEGORIES = (
@@ -46,17 +47,6 @@ CATEGORIES = (
     ("autocast casts", ("aten::to", "_to_copy", "aten::copy_")),
     ("optimizer", ("adamw", "_foreach", "_fused")),
 )
-
-
-def median_time(fn, repeats: int, inner: int = 1) -> float:
-    fn()  # warm-up (allocations, oneDNN kernel choice)
-    runs = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        runs.append((time.perf_counter() - start) / inner)
-    return statistics.median(runs)
 
 
 def count_flops(fn) -> int:
@@ -69,7 +59,7 @@ def count_flops(fn) -> int:
 
 def peak(fn, repeats: int) -> float:
     """GFLOP/s of ``fn`` (a kernel of known shape: the practical peak for it)."""
-    return count_flops(fn) / median_time(fn, repeats, inner=3) / 1e9
+    return count_flops(fn) / time_it(fn, repeats, inner=3) / 1e9
 
 
 def matmul_peak(amp: torch.dtype | None, repeats: int, n: int = 1024) -> float:
@@ -218,9 +208,9 @@ def grid_of(config) -> tuple[int, int]:
 def bench_training(name: str, config, run, repeats: int, steps: int) -> dict:
     step, amp = step_function(config, run)
     flops = count_flops(step)
-    seconds = median_time(step, repeats, inner=steps)
+    seconds = time_it(step, repeats, inner=steps)
     legacy, _ = step_function(config, replace(run, model=model_copy(run.model)), legacy=True)
-    legacy_seconds = median_time(legacy, repeats, inner=steps)
+    legacy_seconds = time_it(legacy, repeats, inner=steps)
     channels, grid = widest_conv(run.model), grid_of(config)
     peaks = {"matmul": matmul_peak(amp, repeats), "conv3x3": conv_peak(channels, grid, config.batch_size, amp,
                                                                        repeats)}
@@ -246,8 +236,8 @@ def bench_route_targets(data: str, repeats: int) -> dict:
     def search():
         return [uncached(_PASSABLE[g[..., 0]].tobytes(), g.shape[:2], int(c)) for g, c in zip(frames, goals)]
 
-    return {"batch": len(frames), "searched_s": median_time(search, repeats),
-            "cached_s": median_time(lambda: route_targets(frames, goals), repeats)}
+    return {"batch": len(frames), "searched_s": time_it(search, repeats, inner=1),
+            "cached_s": time_it(lambda: route_targets(frames, goals), repeats, inner=1)}
 
 
 def bench_plan(level: str, data: str, repeats: int) -> dict:
@@ -288,8 +278,8 @@ def bench_plan(level: str, data: str, repeats: int) -> dict:
                           generator=torch.Generator().manual_seed(0), config=config.edm, **c)
 
     return {"level": level, "agents": 16, "nfe": inference.nfe,
-            "prepared_s": median_time(lambda: plan(True), repeats),
-            "recomputed_s": median_time(lambda: plan(False), repeats),
+            "prepared_s": time_it(lambda: plan(True), repeats, inner=1),
+            "recomputed_s": time_it(lambda: plan(False), repeats, inner=1),
             "gflop_per_plan": count_flops(lambda: plan(True, grad=True)) / 1e9}
 
 
