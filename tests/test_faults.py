@@ -285,3 +285,24 @@ def test_a_signal_during_parallel_generation_is_one_line(tmp_path, sig, code, li
     assert result.returncode == code and result.stderr == line, result.stderr[-2000:]
     assert not lock_path(out).exists()
 
+
+
+def test_a_killed_generation_worker_is_one_line_and_keeps_the_blocks_written(tmp_path):
+    """kill -9 of one worker (the OOM killer's way): the parent reports it and stops the others, instead of
+    waiting forever for blocks that will never come; the blocks written survive for the re-run."""
+    out = tmp_path / "ds.zarr"
+    parts = out.with_name(out.name + ".parts")
+    args = [sys.executable, "-m", "ucap.cli", "data", "generate", "--level", "goto", "--agent", "standard",
+            "--episodes", "20000", "--block-size", "20", "--workers", "2", "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(args, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120  # a safety net against a hang, not a timing requirement
+    while not (parts.exists() and any(parts.glob("block-*.npz"))):
+        assert proc.poll() is None and time.monotonic() < deadline, "the command never got ready"
+        time.sleep(0.01)
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    assert len(children) == 2, children
+    os.kill(int(children[0]), signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert err.count("\n") == 1 and proc.returncode == 1 and err.startswith("ucap: error: a data-generation worker died (exit code -9)"), err[-2000:]
+    assert not lock_path(out).exists() and any(parts.glob("block-*.npz"))
+    assert subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True).returncode == 1  # none left

@@ -35,8 +35,10 @@ import math
 import multiprocessing as mp
 import signal
 import os
+import pickle
 import shutil
 from dataclasses import asdict, dataclass, field
+from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Callable
 
@@ -227,35 +229,63 @@ def generate_block(config: GenerationConfig, block: int, count: int | None = Non
 
 
 # --- running blocks in parallel ------------------------------------------------
+#
+# Plain processes, not a multiprocessing.Pool: a Pool's cleanup takes the task queue's lock, which an idle
+# worker holds while it waits for a task, so Ctrl-C could hang it (seen under load). Here the workers take
+# jobs from a shared index, write their blocks themselves and report once, on a pipe of their own; the parent
+# waits on their sentinels and touches no lock a worker may hold.
 
-_counter = None
 
-
-def _init_worker(counter, embodiments: list[dict]) -> None:
-    """A worker's progress counter, and the parent's own agents (a spawned worker starts without them).
-    Ctrl-C and SIGTERM are the parent's to report: a worker that gets either (a whole group's, or the pool's
-    own SIGTERM) exits through ``SystemExit``, printing nothing (no ``Process ForkPoolWorker-1:`` traceback)
-    and releasing the pool's queue lock that an idle worker holds: the parent's cleanup waits for that lock."""
-    global _counter
+def _worker(jobs: list, next_job, done_counts, slot: int, conn, embodiments: list[dict]) -> None:
+    """Generate blocks until none is left. Ctrl-C and SIGTERM are the parent's to report: a worker that gets
+    either leaves at once, printing nothing (no ``Process ForkProcess-1:`` traceback)."""
     signal.signal(signal.SIGINT, _exit_quietly)
     signal.signal(signal.SIGTERM, _exit_quietly)
-    _counter = counter
-    register_definitions(embodiments)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # the parent blocked them around the start
+
+    def progress(n: int) -> None:
+        done_counts[slot] += n  # this worker's own slot: no lock
+
+    try:
+        register_definitions(embodiments)
+        while True:
+            with next_job.get_lock():
+                index = next_job.value
+                next_job.value += 1
+            if index >= len(jobs):
+                break
+            config, block, path, fingerprint = jobs[index]
+            generate_block(config, block, progress=progress).save(Path(path), fingerprint, block)
+        conn.send(None)
+    except Exception as error:  # the parent re-raises it
+        conn.send(_picklable(error))
+    conn.close()
+
+
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 def _exit_quietly(signum, frame) -> None:
-    raise SystemExit(128 + signum)
+    os._exit(128 + signum)  # no cleanup to wait in: a half-written block is a *.tmp file the next run removes
 
 
-def _progress_in_worker(n: int) -> None:
-    with _counter.get_lock():
-        _counter.value += n
+def _picklable(error: Exception) -> Exception:
+    try:
+        pickle.loads(pickle.dumps(error))
+        return error
+    except Exception:
+        return RuntimeError(f"{type(error).__name__}: {error}")
 
 
-def _block_job(args) -> int:
-    config, block, path, fingerprint = args
-    generate_block(config, block, progress=_progress_in_worker).save(Path(path), fingerprint, block)
-    return block
+def _stop(workers: list) -> None:
+    for worker in workers:
+        if worker.is_alive():
+            worker.terminate()
+    for worker in workers:
+        worker.join(5)
+        if worker.is_alive():
+            worker.kill()
+            worker.join()
 
 
 def block_path(parts: Path, block: int) -> Path:
@@ -282,31 +312,46 @@ def run_blocks(config: GenerationConfig, parts: Path, blocks: list[int], workers
         for config_, b, path, fp in jobs:
             generate_block(config_, b, progress=progress).save(Path(path), fp, b)
         return
+    _run_in_processes(jobs, min(workers, len(todo)), progress)
+
+
+def _run_in_processes(jobs: list, n: int, progress: Callable[[int], None] | None) -> None:
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-    counter = ctx.Value("q", 0)
-    with ctx.Pool(min(workers, len(todo)), initializer=_init_worker,
-                  initargs=(counter, user_embodiments())) as pool:
+    next_job, done_counts = ctx.Value("q", 0), ctx.Array("q", n, lock=False)
+    pipes = [ctx.Pipe(duplex=False) for _ in range(n)]
+    procs = [ctx.Process(target=_worker, args=(jobs, next_job, done_counts, i, send, user_embodiments()),
+                         daemon=True) for i, (_, send) in enumerate(pipes)]
+    try:
+        # A signal that arrives between a fork and the worker's own handlers would run the parent's in it.
+        signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
         try:
-            results = [pool.apply_async(_block_job, (job,)) for job in jobs]
-            reported = 0
-            while results:
-                results[0].wait(0.2)
-                for result in [r for r in results if r.ready()]:
-                    result.get()  # re-raise a worker's error at once (leaving the pool stops the others)
-                    results.remove(result)
-                if progress is not None and counter.value > reported:
-                    progress(counter.value - reported)
-                    reported = counter.value
-        except BaseException:
-            # Stop the workers before the pool's own cleanup, which first takes the queue lock that an idle
-            # worker holds while it waits for a task (a signal sent to this process alone reaches no worker).
-            for worker in mp.active_children():
-                worker.terminate()
-            raise
-        # A normal end: the workers leave on the pool's sentinels, so the `with`'s terminate() signals none
-        # (a SIGTERM arriving while a worker exits could stop it inside its own cleanup).
-        pool.close()
-        pool.join()
+            for proc in procs:
+                proc.start()
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+        for _, send in pipes:
+            send.close()
+        # Wait on the sentinels, not the pipes: a forked worker holds the others' write ends as well, so a
+        # killed worker's pipe would not read as closed until every worker is gone.
+        running, reported = {proc.sentinel: (proc, recv) for proc, (recv, _) in zip(procs, pipes)}, 0
+        while running:
+            for sentinel in wait(list(running), timeout=0.2):
+                proc, recv = running.pop(sentinel)
+                proc.join()
+                if not recv.poll():  # it died without a word (killed)
+                    raise UcapError(f"a data-generation worker died (exit code {proc.exitcode}); the blocks it "
+                                    "finished are kept: the same command goes on from them")
+                error = recv.recv()
+                if error is not None:
+                    raise error
+            if progress is not None and sum(done_counts) > reported:
+                total = sum(done_counts)
+                progress(total - reported)
+                reported = total
+        if progress is not None and sum(done_counts) > reported:
+            progress(sum(done_counts) - reported)
+    finally:
+        _stop(procs)
 
 
 # --- assembly ------------------------------------------------------------------
