@@ -18,9 +18,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from ucap.embodiments import parse_agents  # noqa: E402
-from ucap.envs import LEVELS, make_env  # noqa: E402
-from ucap.expert import expert_plan  # noqa: E402
+from ucap.core.embodiments import parse_agents  # noqa: E402
+from ucap.world.envs import LEVELS, make_env  # noqa: E402
+from ucap.world.expert import expert_plan  # noqa: E402
 
 
 def random_steps_per_s(level: str, steps: int) -> float:

@@ -13,11 +13,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from ucap.embodiments import parse_agents
-from ucap.evaluate import evaluate
-from ucap.ivd import load_ivds
-from ucap.methods import INFERENCE_PRESETS, PlanningController, planner_frames
-from ucap.planner.planner import Planner
+from ucap.act.methods import INFERENCE_PRESETS, PlanningController, planner_frames
+from ucap.act.planner import Planner
+from ucap.core.embodiments import parse_agents
+from ucap.eval.evaluate import evaluate
+from ucap.models.ivd import load_ivds
 
 
 def main() -> None:

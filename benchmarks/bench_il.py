@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from ucap.baselines import ILTrainConfig, train_il
+from ucap.train.il import ILTrainConfig, train_il
 
 CONFIGS = {
     "64 ch, no grounding, no relabelling (old default)": {"channels": 64, "goal_loss": 0.0, "augment": "none"},

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_planner.py [--repeats 5] [--configs default:agent:stacked,reference:raw:time] [--grid 8]
 
-Each config is ``network preset:codec:layout`` (ucap.planner.model). For each config and precision (fp32, bf16 autocast), it times a full
+Each config is ``network preset:codec:layout`` (ucap.models.planner.model). For each config and precision (fp32, bf16 autocast), it times a full
 training step (forward, EDM loss, backward, AdamW) at batch 64 and one
 denoiser evaluation at batch 512 (no grad), on synthetic inputs of the right
 shapes, after warm-up. Figures are medians over --repeats timed runs;
@@ -17,8 +17,15 @@ import time
 
 import torch
 
-from ucap.planner.model import (
-    PLANNER_PRESETS, PlannerConfig, agent_condition, build_denoiser, build_loss, count_parameters, get_codec)
+from ucap.models.planner.model import (
+    PLANNER_PRESETS,
+    PlannerConfig,
+    agent_condition,
+    build_denoiser,
+    build_loss,
+    count_parameters,
+    get_codec,
+)
 
 
 def _inputs(config: PlannerConfig, batch: int) -> tuple[torch.Tensor, dict]:

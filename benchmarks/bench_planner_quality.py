@@ -33,8 +33,8 @@ import sys
 import time
 from pathlib import Path
 
-from ucap.methods import InferenceConfig
-from ucap.options import add_options, default_of, explicit
+from ucap.act.methods import InferenceConfig
+from ucap.core.options import add_options, default_of, explicit
 
 EFFICIENT = ["--preset", "default", "--codec", "field", "--layout", "stacked", "--noise-mean", "0.8", "--film",
              "--text", "bias", "--goal-loss", "0.1"]

@@ -17,11 +17,12 @@ import time
 
 import numpy as np
 
-from ucap import plans
-from ucap.embodiments import parse_agents
-from ucap.envs import make_env
-from ucap.grid import AGENT, EMPTY
-from ucap.methods import snap_plans
+from ucap.act.snap import SNAPS, snap_plans
+from ucap.core.embodiments import parse_agents
+from ucap.core.grid import AGENT, EMPTY
+from ucap.models.dynamics import TRUE_DYNAMICS
+from ucap.world import frames
+from ucap.world.envs import make_env
 
 
 def random_plans(level: str, agent, layouts: int, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -33,7 +34,7 @@ def random_plans(level: str, agent, layouts: int, rng) -> tuple[np.ndarray, np.n
         grid = obs["image"]
         free = np.argwhere(grid[..., 0] == EMPTY)
         goal = grid.copy()
-        (x, y), = plans.agent_cells(grid)
+        (x, y), = frames.agent_cells(grid)
         goal[x, y] = (EMPTY, 0, 0)
         gx, gy = free[rng.integers(len(free))]
         goal[gx, gy] = (AGENT, 0, rng.integers(4))
@@ -50,16 +51,16 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
     rng = np.random.default_rng(0)
-    print(f"{'level':24s} {'agent':14s} " + " ".join(f"{m:>10s}" for m in plans.SNAPS) + "   (ms per plan)")
+    print(f"{'level':24s} {'agent':14s} " + " ".join(f"{m:>10s}" for m in SNAPS) + "   (ms per plan)")
     for level in args.levels.split(","):
         for agent in parse_agents(args.agents):
             planned, current = random_plans(level, agent, args.layouts, rng)
             cells = []
-            for snap in plans.SNAPS:
+            for name in SNAPS:
                 times = []
                 for _ in range(args.repeats):
                     start = time.perf_counter()
-                    snap_plans(planned, current, snap, agent)
+                    snap_plans(planned, current, name, agent, TRUE_DYNAMICS)
                     times.append((time.perf_counter() - start) / len(planned) * 1000)
                 cells.append(statistics.median(times))
             print(f"{level:24s} {agent.name:14s} " + " ".join(f"{c:10.3f}" for c in cells))

@@ -19,10 +19,10 @@ import json
 import time
 from dataclasses import fields
 
-from ucap.embodiments import parse_agents
-from ucap.evaluate import evaluate
+from ucap.act.methods import InferenceConfig, build_method, get_inference
+from ucap.core.embodiments import parse_agents
+from ucap.eval.evaluate import evaluate
 from ucap.experiments.validation import validation_embodiments
-from ucap.methods import InferenceConfig, build_method, get_inference
 
 
 def _variant(spec: str) -> dict:

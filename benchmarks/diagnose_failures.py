@@ -36,12 +36,12 @@ import json
 
 import numpy as np
 
-from ucap.data.seeds import split_seeds
-from ucap.embodiments import PRIMITIVES, get_embodiment
-from ucap.envs import get_level, make_env
-from ucap.expert import shortest_plan
-from ucap.methods import INFERENCE_PRESETS, InferenceConfig, build_method, get_inference
-from ucap.options import add_options, explicit
+from ucap.act.methods import INFERENCE_PRESETS, InferenceConfig, build_method, get_inference
+from ucap.core.embodiments import PRIMITIVES, get_embodiment
+from ucap.core.options import add_options, explicit
+from ucap.world.envs import get_level, make_env
+from ucap.world.expert import shortest_plan
+from ucap.world.seeds import split_seeds
 
 OBJECT_TYPES = ("ball", "box", "key")
 ENDINGS = ("at a closed door", "at a wrong object", "stuck, turning", "stuck, moving into a wall", "stuck, interacting",

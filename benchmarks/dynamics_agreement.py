@@ -15,11 +15,11 @@ import argparse
 
 import numpy as np
 
-from ucap import methods
-from ucap.dynamics import TRUE_DYNAMICS
-from ucap.embodiments import parse_agents
-from ucap.evaluate import evaluate
-from ucap.methods import build_method, get_inference
+from ucap.act import methods
+from ucap.act.methods import build_method, get_inference
+from ucap.core.embodiments import parse_agents
+from ucap.eval.evaluate import evaluate
+from ucap.models.dynamics import TRUE_DYNAMICS
 
 
 def main() -> None:

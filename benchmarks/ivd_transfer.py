@@ -2,7 +2,7 @@
 
     python benchmarks/ivd_transfer.py --ivd runs/ivd-universal --data DATA/left_right-val.zarr DATA/all_diagonal-val.zarr
 
-``--ivd`` is any IVD location :func:`ucap.ivd.load_ivds` reads (one run, a
+``--ivd`` is any IVD location :func:`ucap.models.ivd.load_ivds` reads (one run, a
 directory of per-agent runs, a universal IVD, ``pretrained:<name>``). Each
 agent of each dataset is labelled by its own IVD, or by the universal IVD
 masked to its actions: for an agent the IVD never saw, zero-shot.
@@ -14,9 +14,9 @@ import argparse
 
 import numpy as np
 
+from ucap.core.embodiments import get_embodiment
 from ucap.data import open_dataset
-from ucap.embodiments import get_embodiment
-from ucap.ivd import accuracy, load_ivds
+from ucap.models.ivd import accuracy, load_ivds
 
 
 def main() -> None:

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import statistics
 import tempfile
 import time
 from dataclasses import replace
@@ -36,9 +35,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from bench_planner import time_it  # (benchmarks/ is on the path when a benchmark runs)
-from ucap.training import autocast_dtype, make_optimizer, optimize, step_seed
+
+from ucap.core.runtime import autocast_dtype
+from ucap.train.loop import make_optimizer, optimize, step_seed
 
 CATEGORIES = (
     ("convolution", ("conv", "mkldnn_convolution")),
@@ -117,7 +117,7 @@ def datasets(root: Path) -> dict[str, str]:
 
 
 def planner_setup(data: str, out: Path, **settings):
-    from ucap.planner.train import TrainConfig, apply_preset, planner_run
+    from ucap.train.planner import TrainConfig, apply_preset, planner_run
 
     config = apply_preset(TrainConfig(data=data, out=str(out), encoder="hash", device="cpu", **settings),
                           set(settings) | {"device"})
@@ -126,11 +126,11 @@ def planner_setup(data: str, out: Path, **settings):
 
 def runs(data: dict[str, str], root: Path, parts: set[str]):
     """``name -> (config, Run)`` for each trained model asked for."""
-    from ucap.baselines import ILTrainConfig, il_run
-    from ucap.experiments.presets import MAZE_QUICK
-    from ucap.ivd import IVDTrainConfig, ivd_run
+    from ucap.world.envs.levels import level_settings
+    from ucap.train.il import ILTrainConfig, il_run
+    from ucap.train.ivd import IVDTrainConfig, ivd_run
 
-    maze = {k: v for k, v in MAZE_QUICK["planner"].items() if k in ("route", "window")}
+    maze = {k: v for k, v in level_settings("goto-distractor-large", "quick")["planner"].items() if k in ("route", "window")}
     made = {}
     if "planner" in parts:
         made["planner 8x8"] = planner_setup(data["pooled"], root / "planner")
@@ -163,7 +163,7 @@ def legacy_optimize(model, ema, optimizer, loss, step, config) -> None:
 
 
 def step_function(config, run, legacy: bool = False):
-    """One training step of ``run`` as :func:`ucap.training.fit` takes it (a fresh batch each call)."""
+    """One training step of ``run`` as :func:`ucap.train.loop.fit` takes it (a fresh batch each call)."""
     model = run.model
     ema = copy.deepcopy(model).requires_grad_(False)
     optimizer = (torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay,
@@ -226,7 +226,7 @@ def bench_training(name: str, config, run, repeats: int, steps: int) -> dict:
 def bench_route_targets(data: str, repeats: int) -> dict:
     """The maze's route targets for one batch of 64 windows: searched every time, against the cache."""
     from ucap.data.store import open_dataset
-    from ucap.planner.route import _PASSABLE, _distances, route_targets
+    from ucap.models.planner.route import _PASSABLE, _distances, route_targets
 
     ds = open_dataset(data)
     frames = np.stack([ds.episode(e)["frames"][0] for e in range(min(ds.num_episodes, 64))])
@@ -242,14 +242,14 @@ def bench_route_targets(data: str, repeats: int) -> dict:
 
 def bench_plan(level: str, data: str, repeats: int) -> dict:
     """One replanning of 16 agents: plan (prepared conditioning, then recomputed per evaluation) + IVD."""
+    from ucap.act.methods import get_inference
+    from ucap.core.embodiments import get_embodiment
     from ucap.data.store import open_dataset
-    from ucap.embodiments import get_embodiment
-    from ucap.methods import get_inference
-    from ucap.planner.conditioning import Conditioner
-    from ucap.planner.edm import sample
-    from ucap.planner.model import PLANNER_PRESETS, PlannerConfig, build_denoiser, get_codec
-    from ucap.planner.train import TrainConfig
-    from ucap.text import MissionTable
+    from ucap.models.planner.conditioning import Conditioner
+    from ucap.models.planner.edm import sample
+    from ucap.models.planner.model import PLANNER_PRESETS, PlannerConfig, build_denoiser, get_codec
+    from ucap.models.text import MissionTable
+    from ucap.train.planner import TrainConfig
 
     inference = get_inference("efficient", level)
     train = TrainConfig(data=data, out="-")

@@ -23,7 +23,7 @@ def error_exit_code(line: str) -> int:
     ``--help``), 1 for an error while running."""
     return 2 if line.rstrip().endswith("--help')") else 1
 
-from ucap.embodiments import PAPER_AGENTS
+from ucap.core.embodiments import PAPER_AGENTS
 
 
 @pytest.fixture(params=PAPER_AGENTS, ids=lambda a: f"agent{a}")
@@ -35,7 +35,7 @@ def paper_agent(request):
 def fresh_registry(monkeypatch):
     """Only the built-in agents, as in a new process; the agents a test defines are gone after it. The
     fixture's value starts afresh again when called (a new session)."""
-    from ucap import embodiments
+    from ucap.core import embodiments
 
     def reset():
         built_in = embodiments._BUILT_IN

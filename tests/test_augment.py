@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 import torch
-
-from ucap.augment import TaskPermutation
-from ucap.data import GenerationConfig, generate, open_dataset, write_mix
-from ucap.data.windows import FocusLoader, WindowLoader
-from ucap.embodiments import DIR_VECTORS, get_embodiment
-from ucap.errors import UcapError
-from ucap.grid import AGENT, BALL, BOX, DOOR, KEY
-from ucap.grounding import CellGrounding
 from minigrid.core.constants import COLOR_TO_IDX, IDX_TO_COLOR, IDX_TO_OBJECT
+
+from ucap.core.embodiments import DIR_VECTORS, get_embodiment
+from ucap.core.errors import UcapError
+from ucap.core.grid import AGENT, BALL, BOX, DOOR, KEY
+from ucap.data import GenerationConfig, generate, open_dataset, write_mix
+from ucap.data.augment import TaskPermutation
+from ucap.data.windows import FocusLoader, WindowLoader
+from ucap.models.grounding import CellGrounding
 
 
 @pytest.fixture(scope="module")

@@ -27,15 +27,15 @@ import torch
 import zarr
 from conftest import error_exit_code, run_main
 
-from ucap.baselines import ILTrainConfig, train_il
+from ucap.act.methods import InferenceConfig, build_method
+from ucap.core.errors import UcapError
+from ucap.core.locks import lock_path
+from ucap.core.runtime import load_checkpoint
 from ucap.data.generate import Block, GenerationConfig, block_path, check_resources, generate, run_blocks
 from ucap.data.store import open_dataset
-from ucap.errors import UcapError
-from ucap.ivd import IVDTrainConfig, train_ivd
-from ucap.locks import lock_path
-from ucap.methods import InferenceConfig, build_method
-from ucap.planner.train import TrainConfig, apply_preset, train_planner
-from ucap.training import load_checkpoint
+from ucap.train.il import ILTrainConfig, train_il
+from ucap.train.ivd import IVDTrainConfig, train_ivd
+from ucap.train.planner import TrainConfig, apply_preset, train_planner
 
 torch.set_num_threads(1)
 
@@ -395,9 +395,9 @@ def test_an_unexpected_file_system_error_is_one_line(monkeypatch, world):
 
 
 def test_evaluate_checks_its_out_before_evaluating(monkeypatch, world):
-    import ucap.evaluate
+    import ucap.eval.evaluate
 
-    monkeypatch.setattr(ucap.evaluate, "evaluate", lambda *a, **k: pytest.fail("evaluated before checking --out"))
+    monkeypatch.setattr(ucap.eval.evaluate, "evaluate", lambda *a, **k: pytest.fail("evaluated before checking --out"))
     result = run_main(["evaluate", "--level", "goto", "--expert", "--out", f"{world['file']}/r.json", "--quiet"])
     assert result.returncode == 1 and "is a file" in result.stderr
 
@@ -424,17 +424,18 @@ def _logged_steps(out: Path) -> list[int]:
 
 
 def test_a_resumed_run_logs_each_step_once_and_keeps_its_first_config(world, tmp_path, monkeypatch):
-    import ucap.training
 
     out = tmp_path / "run"
-    log = ucap.training.Logger.log
+    import ucap.train.loop
+
+    log = ucap.train.loop.Logger.log
 
     def interrupted_after_step_3(self, record):  # the log is one step ahead of the checkpoint at step 2
         log(self, record)
         if record["step"] == 3:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(ucap.training.Logger, "log", interrupted_after_step_3)
+    monkeypatch.setattr(ucap.train.loop.Logger, "log", interrupted_after_step_3)
     with pytest.raises(KeyboardInterrupt):
         train_il(_il(world, tmp_path, steps=4, log_every=1, ckpt_every=2, val_every=2), progress=False)
     monkeypatch.undo()
@@ -578,13 +579,13 @@ def test_a_checkpoint_from_before_checksums_loads_with_one_note(world, tmp_path,
 @pytest.mark.parametrize("text,needle", [("{", "cannot be read"), ('{"files": {"planner/best.pt": 1}}', "damaged"),
                                          ('["files"]', "damaged")])
 def test_a_damaged_pretrained_manifest_is_one_line(tmp_path, monkeypatch, text, needle):
-    import ucap.pretrained
+    import ucap.core.pretrained
 
     (tmp_path / "set").mkdir()
     (tmp_path / "set" / "manifest.json").write_text(text)
-    monkeypatch.setattr(ucap.pretrained, "ROOT", tmp_path)
+    monkeypatch.setattr(ucap.core.pretrained, "ROOT", tmp_path)
     with pytest.raises(UcapError, match=needle):
-        ucap.pretrained.resolve("pretrained:set", "planner")
+        ucap.core.pretrained.resolve("pretrained:set", "planner")
 
 
 def test_an_unfinished_ivd_is_named_when_used(world, tmp_path, capsys):
@@ -598,14 +599,14 @@ def test_an_unfinished_ivd_is_named_when_used(world, tmp_path, capsys):
 # --- the Python API checks what it is given ------------------------------------------------------------------
 
 def _observation(level: str = "goto", seed: int = 1) -> dict:
-    from ucap.envs import make_env
+    from ucap.world.envs import make_env
 
     return make_env(level).reset(seed=seed)[0]
 
 
 def _absent_object(obs: dict) -> str:
     """A GoTo instruction naming no object of ``obs``'s grid."""
-    from ucap.agent import MISSION
+    from ucap.act.agent import MISSION
 
     return next(m for m in (f"go to the {c} {t}" for c in ("red", "green", "blue", "purple", "yellow", "grey")
                             for t in ("ball", "box", "key")) if MISSION.fullmatch(m) and m != obs["mission"]
@@ -643,7 +644,7 @@ BAD_OBSERVATIONS = {
 
 @pytest.fixture(scope="module")
 def api_agent(world):
-    from ucap.agent import load_agent
+    from ucap.act.agent import load_agent
 
     return load_agent(policy=world["il_run"], embodiment="standard")
 

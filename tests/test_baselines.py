@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from ucap.baselines import ILTrainConfig, Policy, train_il
-from ucap.data import GenerationConfig, generate, write_mix
-from ucap.embodiments import get_embodiment
-from ucap.errors import UcapError
-from ucap.data import open_dataset
-from ucap.evaluate import evaluate_agent
-from ucap.methods import Controller, PolicyController, build_method
-from ucap.training import load_checkpoint
+from ucap.act.methods import Controller, PolicyController, build_method
+from ucap.core.embodiments import get_embodiment
+from ucap.core.errors import UcapError
+from ucap.core.runtime import load_checkpoint
+from ucap.data import GenerationConfig, generate, open_dataset, write_mix
+from ucap.eval.evaluate import evaluate_agent
+from ucap.models.il import Policy
+from ucap.train.il import ILTrainConfig, train_il
 
 torch.set_num_threads(1)
 AGENTS = ("standard", "wsad", "dir8")
@@ -74,7 +74,7 @@ def test_every_variant_beats_a_random_policy_on_its_training_layouts(trained, da
 @pytest.mark.parametrize("variant", ["union", "heads"])
 def test_each_agent_gets_only_its_own_actions(trained, data, variant):
     policy = Policy.load(trained[variant])
-    from ucap.envs import make_env
+    from ucap.world.envs import make_env
     for name in AGENTS:
         env = make_env("goto-distractor", name)
         frames, missions = [], []
@@ -87,7 +87,7 @@ def test_each_agent_gets_only_its_own_actions(trained, data, variant):
 
 
 def test_heads_policy_borrows_the_closest_head_for_an_unseen_agent(trained):
-    from ucap.baselines import borrowed_head
+    from ucap.models.il import borrowed_head
     policy = Policy.load(trained["heads"])
     unseen = get_embodiment("left_right")  # not among the trained agents
     head = borrowed_head(policy.net.config, unseen)
@@ -149,7 +149,7 @@ def test_policy_load_refuses_weights_that_do_not_fit_its_config(trained, tmp_pat
 
 
 def test_finetuning_a_heads_policy_without_replay_adds_only_the_new_agents_head(trained, tmp_path):
-    from ucap.finetune import finetune
+    from ucap.train.finetune import finetune
 
     lr_data = generate(GenerationConfig("goto-distractor", "left_right", 120, block_size=120),
                        tmp_path / "left_right.zarr", workers=1)
@@ -172,7 +172,7 @@ def test_finetuning_a_heads_policy_without_replay_adds_only_the_new_agents_head(
 
 def test_finetuning_with_replay_trains_on_the_source_data_and_the_new_agent(trained, data, tmp_path):
     from ucap.data import open_dataset
-    from ucap.finetune import finetune
+    from ucap.train.finetune import finetune
 
     lr_data = generate(GenerationConfig("goto-distractor", "left_right", 60, block_size=60),
                        tmp_path / "left_right.zarr", workers=1)
@@ -184,7 +184,7 @@ def test_finetuning_with_replay_trains_on_the_source_data_and_the_new_agent(trai
     after = load_checkpoint(out / "best.pt", "ucap-il")["ema"]
     assert not torch.equal(before["heads.0.weight"], after["heads.0.weight"])  # the replayed agents train too
     config = json.loads(load_checkpoint(out / "last.pt", "ucap-il")["train_config"])
-    assert (config["focus"], config["focus_fraction"]) == ("left_right", 0.5)
+    assert (config["focus"], config["replay_fraction"]) == ("left_right", 0.5)
     # replaying the agent's own data keeps nothing more: the run finetunes on that data alone
     again = finetune("il", trained["heads"], lr_data, "left_right", tmp_path / "ft2", steps=2, progress=False,
                      replay=lr_data)
@@ -195,8 +195,8 @@ def test_finetuning_with_replay_trains_on_the_source_data_and_the_new_agent(trai
 def test_finetuning_a_policy_saved_before_the_grounding_stage(data, tmp_path):
     """A policy saved before --goal-loss and --augment existed (the paper's network, its train_config without
     those keys) finetunes as the network it is, not with today's defaults."""
-    from ucap.finetune import finetune
-    from ucap.training import save_checkpoint
+    from ucap.core.runtime import save_checkpoint
+    from ucap.train.finetune import finetune
 
     old = train_il(_config(data, tmp_path / "old", steps=2, channels=64, goal_loss=0.0, val_every=2, ckpt_every=2),
                    progress=False)
@@ -216,9 +216,9 @@ def test_finetuning_a_policy_saved_before_the_grounding_stage(data, tmp_path):
 
 
 def test_finetuning_a_planner(data, tmp_path):
-    from ucap.finetune import LR_SCALE, finetune
-    from ucap.planner.checkpoint import load_checkpoint as load_planner
-    from ucap.planner.train import TrainConfig, train_planner
+    from ucap.models.planner.checkpoint import load_checkpoint as load_planner
+    from ucap.train.finetune import LR_SCALE, finetune
+    from ucap.train.planner import TrainConfig, train_planner
 
     pooled = train_planner(TrainConfig(data=str(data["pooled"]), out=str(tmp_path / "p"), preset="tiny", steps=3,
                                        batch_size=16, encoder="hash", precision="fp32", ckpt_every=3,
@@ -234,7 +234,7 @@ def test_finetuning_a_planner(data, tmp_path):
         finetune("planner", pooled, data["pooled"], "wsad", tmp_path / "pft2", steps=2, progress=False, replay=None)
     # with replay, a training agent's own dataset is already in the replayed data: the run focuses on it there
     config = json.loads(load_planner(out / "last.pt")["train_config"])
-    assert (config["data"], config["focus"], config["focus_fraction"]) == (str(data["pooled"]), "wsad", 0.25)
+    assert (config["data"], config["focus"], config["replay_fraction"]) == (str(data["pooled"]), "wsad", 0.75)
     # at a small share of the pooled run's peak learning rate, unless told otherwise
     pooled_lr = json.loads(load_planner(pooled / "last.pt")["train_config"])["lr"]
     assert config["lr"] == pytest.approx(LR_SCALE["planner"] * pooled_lr) and LR_SCALE["planner"] < 1
@@ -244,7 +244,7 @@ def test_finetuning_a_planner(data, tmp_path):
 
 
 def test_policy_works_on_the_maze_grid():
-    from ucap.baselines import PolicyConfig, PolicyNet
+    from ucap.models.il import PolicyConfig, PolicyNet
 
     net = PolicyNet(PolicyConfig(variant="union", grid=(19, 19), text_dim=8, channels=8))
     feats = net.features(torch.zeros(2, 19, 19, 3, dtype=torch.uint8) + 1, torch.zeros(2, 8), torch.tensor([0, 7]))

@@ -4,22 +4,22 @@ learned route map rates nearest, runs."""
 import numpy as np
 import pytest
 
-from ucap import plans
-from ucap.embodiments import get_embodiment
-from ucap.envs import make_env
-from ucap.errors import UcapError
-from ucap.grid import EMPTY
-from ucap.methods import InferenceConfig, PlanningController, nearest_candidate, planner_frames, voted_candidate
+from ucap.act.methods import InferenceConfig, PlanningController, nearest_candidate, planner_frames, voted_candidate
+from ucap.core.embodiments import get_embodiment
+from ucap.core.errors import UcapError
+from ucap.core.grid import EMPTY
+from ucap.world import frames
+from ucap.world.envs import make_env
 
 
 def _frame_after(frame, action):
-    return plans.step_frame(frame, action)
+    return frames.step_frame(frame, action)
 
 
 def test_the_candidate_nearest_by_the_route_map_is_chosen():
     obs, _ = make_env("goto-distractor", "standard").reset(seed=0)
     grid = obs["image"]
-    (ax, ay), = plans.agent_cells(grid)
+    (ax, ay), = frames.agent_cells(grid)
     far = np.full(grid.shape[:2], 9.0)
     near = far.copy()
     near[ax, ay] = 1.0
@@ -55,7 +55,7 @@ class _Proposer:
     def distances(self):
         maps = np.full(self.frames.shape[:3], 5.0)
         for m, frame in zip(maps, self.frames):
-            ahead = plans.agent_cells(_frame_after(frame, 2))[0]
+            ahead = frames.agent_cells(_frame_after(frame, 2))[0]
             m[tuple(ahead)] = 0.0
         return maps
 
@@ -65,8 +65,8 @@ class _TrueLabels:  # an "IVD" that labels a transition with the action that mak
         self.emb = emb
 
     def predict(self, before, after):
-        return np.array([next(a for a in self.emb.actions if (n := plans.step_frame(b, a)) is not None
-                              and plans.same_ignoring_hidden(n, c)) for b, c in zip(before, after)])
+        return np.array([next(a for a in self.emb.actions if (n := frames.step_frame(b, a)) is not None
+                              and frames.same_ignoring_hidden(n, c)) for b, c in zip(before, after)])
 
 
 def test_the_controller_runs_the_chosen_candidate():

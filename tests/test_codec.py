@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from ucap import plans
+from ucap.core.errors import UcapError
 from ucap.data import GenerationConfig, generate, open_dataset
 from ucap.data.windows import WindowLoader
-from ucap.errors import UcapError
-from ucap.planner.codec import get_codec
-from ucap.planner.unet import FrameConv, UNet3D, UNetConfig
+from ucap.models.planner.codec import get_codec
+from ucap.models.planner.unet import FrameConv, UNet3D, UNetConfig
+from ucap.world import frames
 
 torch.set_num_threads(1)
 
@@ -34,7 +34,7 @@ def test_round_trip_is_exact_on_real_episodes(windows, name):
     if name == "raw":
         assert np.array_equal(decoded, windows[:, 1:])
     else:  # exact, except the colour of a door the agent stood in at the start (frames hide it)
-        assert all(plans.same_ignoring_hidden(a, b) for a, b in zip(decoded.reshape(-1, *decoded.shape[2:]),
+        assert all(frames.same_ignoring_hidden(a, b) for a, b in zip(decoded.reshape(-1, *decoded.shape[2:]),
                                                                      windows[:, 1:].reshape(-1, *decoded.shape[2:])))
 
 
@@ -45,7 +45,7 @@ def test_any_generated_tensor_decodes_to_a_valid_grid_with_the_real_layout(windo
     noise = torch.randn(32, codec.channels, 3, *current.shape[1:3]) * 3
     for plan, start in zip(codec.decode(noise, current), current):
         for frame in plan:
-            assert plans.is_valid(frame) and plans.static_layout_kept(frame, start)
+            assert frames.is_valid(frame) and frames.static_layout_kept(frame, start)
 
 
 def test_field_decoding_averages_noise_away(windows):
@@ -98,7 +98,7 @@ def test_field_codec_encodes_padding_frames_of_examples_as_no_pose(windows):
 def test_field_offsets_are_in_the_same_units_on_every_grid(windows):
     """A one-cell offset is 1/8 in the maze as on 8x8: the maze's cells are as far apart against the noise,
     and 8x8 weights warm-started there read offsets at the scale they learned."""
-    from ucap.grid import AGENT
+    from ucap.core.grid import AGENT
     codec = get_codec("field")
     frame = windows[:1, 1:2]
     target = codec.encode_target(frame)[0, :, 0]
@@ -109,7 +109,7 @@ def test_field_offsets_are_in_the_same_units_on_every_grid(windows):
 
 
 def test_planners_saved_with_the_grid_scaled_field_refuse_to_load_in_the_maze():
-    from ucap.planner.model import PLANNER_PRESETS, PlannerConfig
+    from ucap.models.planner.model import PLANNER_PRESETS, PlannerConfig
     saved = PlannerConfig(grid=(19, 19), unet=PLANNER_PRESETS["tiny"].unet, codec="field").to_dict()
     assert PlannerConfig.from_dict(saved).field_scale == 8.0
     del saved["field_scale"]  # a run from before the fixed scale
@@ -122,7 +122,7 @@ def test_planners_saved_with_the_grid_scaled_field_refuse_to_load_in_the_maze():
 
 @pytest.mark.parametrize("grid", [(8, 8), (19, 19)])
 def test_the_planners_goal_map_peaks_at_the_same_value_on_every_grid(grid):
-    from ucap.grounding import PLANNER_HEAT_PEAK, heat_plane
+    from ucap.models.grounding import PLANNER_HEAT_PEAK, heat_plane
     sure = torch.full((1, *grid), -1e9)
     sure[0, 2, 3] = 0.0
     assert heat_plane(sure, PLANNER_HEAT_PEAK)[0, 0, 2, 3].item() == pytest.approx(16.0)

@@ -19,14 +19,14 @@ import numpy as np
 import pytest
 import zarr
 
+from ucap.core.embodiments import PAPER_AGENTS, PRIMITIVES, get_embodiment, move_offset
+from ucap.core.errors import UcapError
 from ucap.data.examples import example_episodes, generate_examples, pad_front
-from ucap.data.generate import GenerationConfig, Block, block_path, generate, merge, run_blocks
-from ucap.data.seeds import SPLITS, layout_hash, split_of, split_seeds
+from ucap.data.generate import Block, GenerationConfig, block_path, generate, merge, run_blocks
 from ucap.data.store import ARRAY_NAMES, FORMAT_VERSION, open_dataset, write_mix
 from ucap.data.windows import WindowLoader, _groups
-from ucap.embodiments import PAPER_AGENTS, PRIMITIVES, get_embodiment, move_offset
-from ucap.envs import make_env
-from ucap.errors import UcapError
+from ucap.world.envs import make_env
+from ucap.world.seeds import SPLITS, layout_hash, split_of, split_seeds
 
 # Not `import ucap.data.generate as gen`: the package re-exports the function `generate`,
 # which shadows the submodule as an attribute of `ucap.data`.

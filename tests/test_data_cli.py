@@ -22,10 +22,10 @@ import numpy as np
 import pytest
 from conftest import error_exit_code, run_main
 
+from ucap.core.embodiments import get_embodiment
+from ucap.core.errors import UcapError
 from ucap.data.generate import GenerationConfig, generate, run_blocks
 from ucap.data.store import FORMAT_VERSION, open_dataset
-from ucap.embodiments import get_embodiment
-from ucap.errors import UcapError
 
 # The CLI's datasets: 6 blocks of 20 episodes.
 BASE = GenerationConfig("goto-distractor", "standard", 120, block_size=20)

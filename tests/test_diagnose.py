@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ucap.methods import ExpertController
+from ucap.act.methods import ExpertController
 
 spec = importlib.util.spec_from_file_location(
     "diagnose_failures", Path(__file__).parents[1] / "benchmarks" / "diagnose_failures.py")

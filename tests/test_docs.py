@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from ucap import docs
+from ucap.experiments import docs
 
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", ROOT / "ARCHITECTURE.md", *sorted((ROOT / "docs").rglob("*.md"))]
@@ -27,7 +27,7 @@ def anchors(page: Path) -> set[str]:
 
 def test_committed_pages_equal_what_the_csvs_give():
     for path, text in docs.pages().items():
-        assert path.read_text() == text, f"{path.name} is stale: run python -m ucap.docs"
+        assert path.read_text() == text, f"{path.name} is stale: run python -m ucap.experiments.docs"
 
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))

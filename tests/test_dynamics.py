@@ -1,7 +1,7 @@
 """Semantics of the 19 primitive actions on hand-built grids (REFERENCE.md sections 1-3).
 
 Expected outcomes are written here from the reference definitions; nothing is
-computed with the library's own offset table (``ucap.embodiments.move_offset``).
+computed with the library's own offset table (``ucap.core.embodiments.move_offset``).
 Coordinates are (x, y) = (column, row); directions 0 east, 1 south, 2 west, 3 north.
 """
 
@@ -12,8 +12,8 @@ import pytest
 from minigrid.core.world_object import Ball, Key
 from minigrid.wrappers import FullyObsWrapper
 
-from ucap.embodiments import Embodiment, get_embodiment
-from ucap.envs.layout import LayoutEnv
+from ucap.core.embodiments import Embodiment, get_embodiment
+from ucap.world.envs.layout import LayoutEnv
 
 # --- reference definitions (REFERENCE.md) ------------------------------------
 

@@ -12,8 +12,8 @@ import pytest
 import torch
 from torch import nn
 
-from ucap.errors import UcapError
-from ucap.planner.edm import (
+from ucap.core.errors import UcapError
+from ucap.models.planner.edm import (
     SAMPLERS,
     EDMConfig,
     EDMLoss,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import run_main
 
-from ucap.embodiments import (
+from ucap.core.embodiments import (
     NUM_PRIMITIVES,
     PRIMITIVES,
     USER_IDS,
@@ -22,8 +22,8 @@ from ucap.embodiments import (
     user_embodiments,
     user_id,
 )
-from ucap.envs import make_env
-from ucap.errors import UcapError
+from ucap.core.errors import UcapError
+from ucap.world.envs import make_env
 
 CRAB = ["left_move_no_turn", "right_move_no_turn", "forward", "done"]  # the issue's example
 
@@ -109,7 +109,7 @@ def test_a_thousand_user_agents_register_without_a_clash(fresh_registry):
     names = _random_names(1000, seed=36)
     ids = [register_embodiment(n, ["forward", "right"]).id for n in names]
     assert len(set(ids)) == 1000 and all(i in USER_IDS for i in ids)
-    spawned = subprocess.run([sys.executable, "-c", "import sys; from ucap.embodiments import user_id; "
+    spawned = subprocess.run([sys.executable, "-c", "import sys; from ucap.core.embodiments import user_id; "
                               "print(*[user_id(n) for n in sys.argv[1:]])", *names[:50]],
                              capture_output=True, text=True, check=True)
     assert [int(i) for i in spawned.stdout.split()] == ids[:50]
@@ -144,13 +144,13 @@ def test_malformed_definitions(fresh_registry, spec, message):
 
 
 def test_conflicting_definitions(fresh_registry, monkeypatch):
-    import ucap.embodiments
+    import ucap.core.embodiments
 
     crab = register_embodiment("crab", CRAB)
     with pytest.raises(UcapError, match="'crab' is already defined as left_move_no_turn"):
         get_embodiment("crab=forward,backward")  # the same name, other actions
     with monkeypatch.context() as patch:  # two names of one 60-bit hash: never seen, still one clear line
-        patch.setattr(ucap.embodiments, "user_id", lambda name: crab.id)
+        patch.setattr(ucap.core.embodiments, "user_id", lambda name: crab.id)
         with pytest.raises(UcapError, match=f"id {crab.id} of 'twin' is taken by 'crab'; rename one"):
             register_embodiment("twin", ["forward"])  # another name, the same id
     with pytest.raises(UcapError, match="already defined"):
@@ -224,9 +224,10 @@ def test_a_user_agent_with_a_wide_id_trains_and_acts_with_the_union_policy(fresh
     policy gives it again in a process that never defined it."""
     import torch
 
-    from ucap.baselines import AGENT_SLOTS, ILTrainConfig, Policy, agent_row, train_il
     from ucap.data.generate import GenerationConfig, generate
     from ucap.data.store import open_dataset
+    from ucap.models.il import AGENT_SLOTS, Policy, agent_row
+    from ucap.train.il import ILTrainConfig, train_il
 
     torch.set_num_threads(1)
     crab = register_embodiment("crab", CRAB)

@@ -8,19 +8,32 @@ import numpy as np
 import pytest
 import torch
 
-from ucap import plans
-from ucap.dynamics import TRUE_DYNAMICS as TRUE
+from ucap.act import snap
+from ucap.act.methods import (
+    DONE,
+    INFERENCE_PRESETS,
+    Controller,
+    ExpertController,
+    InferenceConfig,
+    PlanningController,
+    PlanSource,
+    PolicyController,
+    build_method,
+    oracle_frames,
+    planner_frames,
+)
+from ucap.core.embodiments import PAPER_AGENTS, get_embodiment
+from ucap.core.errors import UcapError
 from ucap.data import GenerationConfig, generate, write_mix
-from ucap.data.seeds import layout_hash, split_of, split_seeds
-from ucap.embodiments import PAPER_AGENTS, get_embodiment
-from ucap.envs import make_env
-from ucap.errors import UcapError
-from ucap.evaluate import evaluate
-from ucap.expert import expert_plan
-from ucap.ivd import IVD, IVDTrainConfig, load_ivds, train_ivd, train_ivds
-from ucap.methods import (DONE, INFERENCE_PRESETS, Controller, ExpertController, InferenceConfig, PlanningController,
-                          PlanSource, PolicyController, build_method, oracle_frames, planner_frames)
-from ucap.planner.model import HORIZON
+from ucap.eval.evaluate import evaluate
+from ucap.models.dynamics import TRUE_DYNAMICS as TRUE
+from ucap.models.ivd import IVD, load_ivds
+from ucap.models.planner.model import HORIZON
+from ucap.train.ivd import IVDTrainConfig, train_ivd, train_ivds
+from ucap.world import frames
+from ucap.world.envs import make_env
+from ucap.world.expert import expert_plan
+from ucap.world.seeds import layout_hash, split_of, split_seeds
 
 torch.set_num_threads(1)
 REFERENCE = INFERENCE_PRESETS["reference"]  # rounded plans, every planned action run
@@ -42,11 +55,11 @@ def test_frame_dynamics_match_the_environment(level, paper_agent):
             # follow the expert part of the way (through doors in the maze), else act at random
             action = plan[t] if t < len(plan) - 1 else int(rng.choice(emb.actions))
             before = obs["image"]
-            predicted = plans.step_frame(before, action)
+            predicted = frames.step_frame(before, action)
             obs, _, terminated, _, _ = env.step(action)
             if predicted is not None:
-                assert plans.same_ignoring_hidden(predicted, obs["image"]), (seed, t, action)
-                assert plans.feasible(before, obs["image"], emb, TRUE) or action in (3, 4)
+                assert frames.same_ignoring_hidden(predicted, obs["image"]), (seed, t, action)
+                assert snap.feasible(before, obs["image"], emb, TRUE) or action in (3, 4)
                 checked += 1
             if terminated:
                 break
@@ -63,44 +76,44 @@ def _real_transition(agent="standard"):
 
 def test_diagnostics_on_hand_made_plans():
     before, after, standard = _real_transition()
-    assert plans.is_valid(after) and plans.static_layout_kept(after, before) and plans.feasible(before, after,
+    assert frames.is_valid(after) and frames.static_layout_kept(after, before) and snap.feasible(before, after,
                                                                                                    standard, TRUE)
     # Infeasible: the agent jumps two cells (valid grid, layout kept, but no single action does it).
-    (x, y), = plans.agent_cells(before)
+    (x, y), = frames.agent_cells(before)
     jump = before.copy()
     free = [(i, j) for i in range(8) for j in range(8)
             if before[i, j, 0] == 1 and abs(i - x) + abs(j - y) >= 3]
     jump[x, y] = (1, 0, 0)
     jump[free[0]] = (10, 0, before[x, y, 2])
-    assert plans.is_valid(jump) and plans.static_layout_kept(jump, before)
-    assert not plans.feasible(before, jump, standard, TRUE)
+    assert frames.is_valid(jump) and frames.static_layout_kept(jump, before)
+    assert not snap.feasible(before, jump, standard, TRUE)
     # Sideways: feasible for dir8 (right_move_no_turn), not for the standard agent.
     d = int(before[x, y, 2])
     rx, ry = [(1, 0), (0, 1), (-1, 0), (0, -1)][(d + 1) % 4]
     if before[x + rx, y + ry, 0] == 1:
         side = before.copy()
         side[x, y], side[x + rx, y + ry] = (1, 0, 0), (10, 0, d)
-        assert plans.feasible(before, side, get_embodiment("dir8"), TRUE)
-        assert not plans.feasible(before, side, standard, TRUE)
+        assert snap.feasible(before, side, get_embodiment("dir8"), TRUE)
+        assert not snap.feasible(before, side, standard, TRUE)
     # Invalid: two agents, or an unknown object code; a moved object breaks the static layout.
     two = after.copy()
     two[free[1]] = (10, 0, 1)
-    assert not plans.is_valid(two) and not plans.feasible(before, two, standard, TRUE)
+    assert not frames.is_valid(two) and not snap.feasible(before, two, standard, TRUE)
     bad = after.copy()
     bad[free[1]] = (13, 0, 0)
-    assert not plans.is_valid(bad)
+    assert not frames.is_valid(bad)
     moved = after.copy()
     obj = np.argwhere(np.isin(after[..., 0], (5, 6, 7)))[0]
     moved[tuple(free[2])], moved[tuple(obj)] = after[tuple(obj)], (1, 0, 0)
-    assert plans.is_valid(moved) and not plans.static_layout_kept(moved, before)
+    assert frames.is_valid(moved) and not frames.static_layout_kept(moved, before)
 
 
 def test_projection_gives_a_valid_grid_with_the_current_layout():
     before, after, _ = _real_transition()
     noisy = after.copy()
     noisy[0, 0] = (3, 4, 1)  # garbage on a wall cell
-    projected = plans.project(noisy, before, TRUE)
-    assert plans.is_valid(projected) and plans.static_layout_kept(projected, before)
+    projected = snap.project(noisy, before, TRUE)
+    assert frames.is_valid(projected) and frames.static_layout_kept(projected, before)
     assert np.array_equal(projected, after)
 
 
@@ -114,40 +127,40 @@ def _expert_frames(agent):
 @pytest.mark.parametrize("agent", PAPER_AGENTS)
 def test_feasible_projection_keeps_expert_plans_and_makes_any_plan_one_action_per_step(agent):
     emb, current, truth = _expert_frames(agent)
-    np.testing.assert_array_equal(plans.project_feasible(truth, current, emb, TRUE), truth)  # feasible plans unchanged
+    np.testing.assert_array_equal(snap.project_feasible(truth, current, emb, TRUE), truth)  # feasible plans unchanged
     # A plan that teleports the agent: each projected frame is one legal action from the previous one,
     # the one nearest the planned pose among those that change the state.
-    (x, y), = plans.agent_cells(current)
+    (x, y), = frames.agent_cells(current)
     free = [(i, j) for i in range(8) for j in range(8) if current[i, j, 0] == 1 and abs(i - x) + abs(j - y) >= 4]
     far = current.copy()
     far[x, y], far[free[0]] = (1, 0, 0), (10, 0, 0)
-    projected = plans.project_feasible(np.stack([far] * 3), current, emb, TRUE)
+    projected = snap.project_feasible(np.stack([far] * 3), current, emb, TRUE)
     chain = [current, *projected]
     for before, after in zip(chain, chain[1:]):
-        assert plans.feasible(before, after, emb, TRUE) and plans.static_layout_kept(after, current)
+        assert snap.feasible(before, after, emb, TRUE) and frames.static_layout_kept(after, current)
     for before, after in zip(chain, chain[1:]):
-        moves = [n for a in emb.actions if (n := plans.step_frame(before, a)) is not None
-                 and not np.array_equal(n, before) and plans.static_layout_kept(n, before)]
+        moves = [n for a in emb.actions if (n := frames.step_frame(before, a)) is not None
+                 and not np.array_equal(n, before) and frames.static_layout_kept(n, before)]
         assert not np.array_equal(after, before)
-        assert plans._pose_distance(after, far) == min(plans._pose_distance(n, far) for n in moves)
+        assert snap._pose_distance(after, far) == min(snap._pose_distance(n, far) for n in moves)
     # Invalid planned frames (two agents) are projected onto valid grids first.
     two = far.copy()
     two[free[1]] = (10, 0, 1)
-    assert plans.feasible(current, plans.project_feasible(two[None], current, emb, TRUE)[0], emb, TRUE)
+    assert snap.feasible(current, snap.project_feasible(two[None], current, emb, TRUE)[0], emb, TRUE)
 
 
 @pytest.mark.parametrize("agent", PAPER_AGENTS)
 def test_reach_snap_ends_where_the_plan_ends_by_the_agents_own_legal_moves(agent):
     emb, current, truth = _expert_frames(agent)
-    reached = plans.reach_plan(truth, current, emb, TRUE)
-    assert reached.shape == truth.shape and plans._pose(reached[-1]) == plans._pose(truth[-1])
+    reached = snap.reach_plan(truth, current, emb, TRUE)
+    assert reached.shape == truth.shape and frames.pose_of(reached[-1]) == frames.pose_of(truth[-1])
     chain = [current, *reached]
     for before, after in zip(chain, chain[1:]):  # legal one action at a time (a short chain is padded)
-        assert plans.feasible(before, after, emb, TRUE) or np.array_equal(before, after)
+        assert snap.feasible(before, after, emb, TRUE) or np.array_equal(before, after)
     # A plan that stays put falls back to the one-step snapping, which never stands still.
     still = np.stack([current] * 3)
-    np.testing.assert_array_equal(plans.reach_plan(still, current, emb, TRUE),
-                                  plans.project_feasible(still, current, emb, TRUE))
+    np.testing.assert_array_equal(snap.reach_plan(still, current, emb, TRUE),
+                                  snap.project_feasible(still, current, emb, TRUE))
 
 
 def test_reach_snap_gets_a_new_motion_where_a_forward_plan_goes():
@@ -157,13 +170,13 @@ def test_reach_snap_gets_a_new_motion_where_a_forward_plan_goes():
     for seed in range(20):
         obs, _ = env.reset(seed=seed)
         current = obs["image"]
-        ahead = plans.step_frame(current, get_embodiment("standard").actions[2])  # the standard agent's forward
-        if plans._pose(ahead)[:2] != plans._pose(current)[:2]:
+        ahead = frames.step_frame(current, get_embodiment("standard").actions[2])  # the standard agent's forward
+        if frames.pose_of(ahead)[:2] != frames.pose_of(current)[:2]:
             break
-    reached = plans.reach_plan(np.stack([ahead] * 3), current, emb, TRUE)
-    x, y, heading = plans._pose(current)
-    assert plans._pose(reached[0]) == (x, y, (heading + 1) % 4)  # turn right,
-    assert plans._pose(reached[1])[:2] == plans._pose(ahead)[:2]  # step left: there after two actions
+    reached = snap.reach_plan(np.stack([ahead] * 3), current, emb, TRUE)
+    x, y, heading = frames.pose_of(current)
+    assert frames.pose_of(reached[0]) == (x, y, (heading + 1) % 4)  # turn right,
+    assert frames.pose_of(reached[1])[:2] == frames.pose_of(ahead)[:2]  # step left: there after two actions
 
 
 def test_feasible_snap_and_execute_one_action_per_plan():
@@ -179,8 +192,8 @@ def test_feasible_snap_and_execute_one_action_per_plan():
             self.emb = emb
 
         def predict(self, before, after):
-            return np.array([next(a for a in self.emb.actions if (n := plans.step_frame(b, a)) is not None
-                                  and plans.same_ignoring_hidden(n, c)) for b, c in zip(before, after)])
+            return np.array([next(a for a in self.emb.actions if (n := frames.step_frame(b, a)) is not None
+                                  and frames.same_ignoring_hidden(n, c)) for b, c in zip(before, after)])
 
     source = PlanSource(oracle.horizon, counting)
     ivds = {0: Replay(get_embodiment("standard"))}
@@ -283,9 +296,9 @@ def test_oracle_planner_with_ivds_nearly_always_succeeds(ivd_data):
 
 def test_a_universal_ivd_labels_agents_it_never_saw(ivd_data, tmp_path):
     """Trained on agents 0-5 only, masked to each agent's actions, it labels agents 6 and 7 zero-shot."""
+    from ucap.core.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION
     from ucap.data import open_dataset
-    from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION
-    from ucap.ivd import AnyAgentIVDs, accuracy
+    from ucap.models.ivd import AnyAgentIVDs, accuracy
 
     seen = write_mix([ivd_data["root"] / f"{a}.zarr" for a in IN_DISTRIBUTION], tmp_path / "seen.zarr")
     config = IVDTrainConfig(data=str(seen), out=str(tmp_path / "universal"), agent="universal", steps=800,
@@ -332,11 +345,12 @@ def test_ivd_resume_and_errors(ivd_data, tmp_path):
 
 def test_ivd_training_shards_the_agents_episodes_by_rank(ivd_data, tmp_path, monkeypatch):
     """Under torchrun (RANK, WORLD_SIZE) each rank trains on its own shard of the agent's training episodes."""
-    import ucap.ivd
     from ucap.data import open_dataset
 
     runs = []
-    monkeypatch.setattr(ucap.ivd, "fit", lambda run, config, **kw: runs.append(run))  # no process group needed
+    import ucap.train.ivd
+
+    monkeypatch.setattr(ucap.train.ivd, "fit", lambda run, config, **kw: runs.append(run))  # no process group needed
     monkeypatch.setenv("WORLD_SIZE", "2")
     for rank in (0, 1):
         monkeypatch.setenv("RANK", str(rank))
@@ -408,10 +422,10 @@ def test_budget_limits_steps():
 
 
 def test_ucap_path_runs_for_an_unseen_agent(ivd_data, tmp_path):
-    from ucap.planner.planner import Planner
-    from ucap.planner.train import TrainConfig, train_planner
-    from ucap.render import sample_figure
-    from ucap.training import resolve_device
+    from ucap.act.planner import Planner
+    from ucap.core.runtime import resolve_device
+    from ucap.eval.render import sample_figure
+    from ucap.train.planner import TrainConfig, train_planner
 
     out = train_planner(TrainConfig(data=str(ivd_data["root"] / "0.zarr"), out=str(tmp_path / "p"), preset="tiny",
                                     steps=2, batch_size=8, encoder="hash", precision="fp32", ckpt_every=2),
@@ -446,8 +460,8 @@ def test_every_network_of_a_method_runs_on_the_inference_device(ivd_data, monkey
     """IVDs and IL policies follow --device like the planner (a fake device: there is no GPU here)."""
     from types import SimpleNamespace
 
-    from ucap import methods
-    from ucap.baselines import Policy
+    from ucap.act import methods
+    from ucap.models.il import Policy
 
     placed = []
     monkeypatch.setattr(methods, "resolve_device", lambda name: f"<{name}>")
@@ -505,7 +519,7 @@ def test_evaluate_cli_expert_json(tmp_path):
 def test_render_draws_an_episode_with_its_plans(ivd_data, tmp_path):
     from PIL import Image
 
-    from ucap.render import render_episode, save_gif
+    from ucap.eval.render import render_episode, save_gif
 
     ivds = load_ivds(ivd_data["ivds"])
     images, success = render_episode("goto-distractor", get_embodiment("wsad"), 5,
@@ -521,7 +535,7 @@ def test_render_draws_an_episode_with_its_plans(ivd_data, tmp_path):
 
 
 def test_val_and_test_evaluations_use_disjoint_layouts_of_their_own_split():
-    from ucap.envs import get_level
+    from ucap.world.envs import get_level
 
     spec = get_level("goto-distractor")
     starts = {}

@@ -10,9 +10,9 @@ from collections import deque
 import numpy as np
 import pytest
 
-from ucap.embodiments import get_embodiment, register_embodiment
-from ucap.envs import LayoutEnv, make_env
-from ucap.expert import expert_plan, run_expert, shortest_plan
+from ucap.core.embodiments import get_embodiment, register_embodiment
+from ucap.world.envs import LayoutEnv, make_env
+from ucap.world.expert import expert_plan, run_expert, shortest_plan
 
 PICKUP, DROP, TOGGLE = 3, 4, 5
 

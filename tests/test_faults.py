@@ -23,12 +23,12 @@ import pytest
 import torch
 from test_data_cli import BASE, config_args, ucap_cli
 
-from ucap.baselines import ILTrainConfig, train_il
+from ucap.core.errors import UcapError
+from ucap.core.locks import lock_path, output_lock
+from ucap.core.runtime import load_checkpoint
 from ucap.data.generate import GenerationConfig, generate
 from ucap.data.store import open_dataset
-from ucap.errors import UcapError
-from ucap.locks import lock_path, output_lock
-from ucap.training import load_checkpoint
+from ucap.train.il import ILTrainConfig, train_il
 
 torch.set_num_threads(1)
 SMALL = GenerationConfig("goto", "standard", 40, block_size=20)
@@ -76,18 +76,19 @@ def test_two_writers_of_one_dataset_one_wins_and_the_dataset_is_whole(tmp_path):
 
 
 def test_two_writers_of_one_run_one_wins_and_the_run_is_whole(tmp_path, monkeypatch):
-    import ucap.training
 
     data = generate(SMALL, tmp_path / "data.zarr", workers=1)
     config = ILTrainConfig(data=str(data), out=str(tmp_path / "run"), steps=4, batch_size=16, channels=8,
                            encoder="hash", precision="fp32", log_every=1)
-    log = ucap.training.Logger.log
+    import ucap.train.loop
+
+    log = ucap.train.loop.Logger.log
 
     def first(hold):
         def held_log(self, record):
             hold()
             log(self, record)
-        monkeypatch.setattr(ucap.training.Logger, "log", held_log)
+        monkeypatch.setattr(ucap.train.loop.Logger, "log", held_log)
         return train_il(config, progress=False)
 
     winner, loser = race(first, lambda: train_il(replace(config, lr=0.5), progress=False))

@@ -9,18 +9,24 @@ import numpy as np
 import pytest
 from test_reproduce import TINY, _stage_times
 
+from ucap.core.embodiments import get_embodiment
+from ucap.core.errors import UcapError
 from ucap.data.presets import dataset_path
 from ucap.data.store import open_dataset
-from ucap.embodiments import get_embodiment
-from ucap.errors import UcapError
-from ucap.experiments.fewshot import (METHODS, fewshot_stages, new_agent_share, summarize, training_episodes,
-                                      write_fewshot)
+from ucap.experiments.fewshot import (
+    METHODS,
+    fewshot_stages,
+    new_agent_share,
+    summarize,
+    training_episodes,
+    write_fewshot,
+)
 from ucap.experiments.graph import OOD_AGENTS, Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import reproduce
 from ucap.experiments.stages import closure
 from ucap.experiments.table1 import table1_stages
-from ucap.finetune import REPLAY_FRACTION
+from ucap.train.finetune import REPLAY_FRACTION
 
 #: N = 2 leaves one episode to train on: every finetuning batch then has less of the new agent's windows than
 #: the library's share (the adapted share); 12 fits in the smoke data's 40 training episodes (the prefix check).

@@ -1,12 +1,12 @@
-"""ucap.grid: the codes are minigrid's, and the IVD and the IL policy see the same agent pose."""
+"""ucap.core.grid: the codes are minigrid's, and the IVD and the IL policy see the same agent pose."""
 
 import numpy as np
 import torch
 from minigrid.core.actions import Actions
 from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
 
-from ucap import grid
-from ucap.envs import make_env
+from ucap.core import grid
+from ucap.world.envs import make_env
 
 
 def test_codes_are_minigrids():

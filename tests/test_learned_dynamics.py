@@ -1,4 +1,4 @@
-"""The learned dynamics model (ucap.dynamics): what it learns, what it does not claim, and that the default
+"""The learned dynamics model (ucap.models.dynamics): what it learns, what it does not claim, and that the default
 inference runs on it alone."""
 
 from __future__ import annotations
@@ -7,17 +7,19 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import run_main
-from ucap import dynamics, plans
+
+from ucap.act.methods import InferenceConfig, PlanningController, build_method, method_dynamics, oracle_frames
+from ucap.core.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, PAPER_AGENTS, get_embodiment
+from ucap.core.errors import UcapError
 from ucap.data import GenerationConfig, generate
-from ucap.data.seeds import split_seeds
-from ucap.dynamics import TRUE_DYNAMICS, LearnedDynamics, _with_pose
-from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, PAPER_AGENTS, get_embodiment
-from ucap.envs import make_env
-from ucap.errors import UcapError
-from ucap.evaluate import evaluate
-from ucap.methods import InferenceConfig, PlanningController, build_method, method_dynamics, oracle_frames
+from ucap.eval.evaluate import evaluate
+from ucap.act import snap
+from ucap.models import dynamics
+from ucap.models.dynamics import TRUE_DYNAMICS, LearnedDynamics, _with_pose
+from ucap.world import frames
+from ucap.world.envs import make_env
+from ucap.world.seeds import split_seeds
 
 LEVEL = "goto-distractor"
 REVERSER = ("reverser", ["right", "backward", "turn_around", "pickup", "drop", "toggle", "done"])
@@ -65,13 +67,13 @@ def test_wherever_it_claims_to_know_it_agrees_with_the_true_table(model):
             for heading in range(4):
                 posed = _with_pose(frame, (int(x), int(y), heading))
                 layout = posed.copy()
-                layout[x, y] = plans._under_agent(posed, x, y)
+                layout[x, y] = frames.under_agent(posed, x, y)
                 for action in sorted({a for agent in PAPER_AGENTS for a in get_embodiment(agent).actions}):
                     predicted = model.next_pose(layout, (int(x), int(y), heading), action, stopped)
                     truth = TRUE_DYNAMICS.successor(posed, action)
                     if predicted is not None and truth is not None:
                         answered += 1
-                        assert predicted == plans._pose(truth), (seed, x, y, heading, action)
+                        assert predicted == frames.pose_of(truth), (seed, x, y, heading, action)
     assert answered > 1000
 
 
@@ -83,9 +85,9 @@ def test_a_new_primitive_is_unknown_until_a_few_episodes_of_its_agent(model, dat
     # The search never goes where the model does not know: reverser's unknown turn_around is never proposed.
     frame = make_env(LEVEL, REVERSER[0]).reset(seed=0)[0]["image"]
     step = model.pose_steps(frame, get_embodiment(REVERSER[0]))
-    assert all(action != 13 for action, _ in step(plans._pose(frame)))
+    assert all(action != 13 for action, _ in step(frames.pose_of(frame)))
     assert any(action == 13 for action, _ in with_reverser.pose_steps(frame, get_embodiment(REVERSER[0]))(
-        plans._pose(frame)))
+        frames.pose_of(frame)))
 
 
 def test_reach_with_the_learned_dynamics_takes_only_legal_steps_on_random_and_teleporting_plans(model):
@@ -99,10 +101,10 @@ def test_reach_with_the_learned_dynamics_takes_only_legal_steps_on_random_and_te
             teleport = _with_pose(current, (*map(int, free[rng.integers(len(free))]), int(rng.integers(4))))
             noise = rng.integers(0, 11, size=current.shape).astype(np.uint8)
             for plan in (np.stack([teleport] * 3), np.stack([noise] * 3)):
-                reached = plans.reach_plan(plan, current, emb, model)
+                reached = snap.reach_plan(plan, current, emb, model)
                 chain = [current, *reached]
                 for before, after in zip(chain, chain[1:]):
-                    assert plans.feasible(before, after, emb, TRUE_DYNAMICS) or np.array_equal(before, after)
+                    assert snap.feasible(before, after, emb, TRUE_DYNAMICS) or np.array_equal(before, after)
 
 
 def test_saved_and_loaded_it_is_the_same_model_and_a_damaged_file_is_one_clear_error(model, data, tmp_path):
@@ -141,8 +143,10 @@ def _raise(*args, **kwargs):
 
 
 def test_the_default_method_runs_with_the_hand_coded_transition_functions_disabled(monkeypatch):
-    for name in ("step_frame", "_pose_steps", "move_offset"):
-        monkeypatch.setattr(plans, name, _raise)
+    for name in ("step_frame", "pose_steps", "move_offset"):
+        monkeypatch.setattr(frames, name, _raise)
+    for name in ("step_frame", "pose_steps"):
+        monkeypatch.setattr(dynamics, name, _raise)
     for name in ("enterable", "pose_steps", "successor"):
         monkeypatch.setattr(dynamics.TrueDynamics, name, _raise)
     method = build_method(LEVEL, planner="pretrained:goto-distractor", ivd="pretrained:goto-distractor")

@@ -7,10 +7,10 @@ from gymnasium.utils.env_checker import check_env
 from minigrid.wrappers import FullyObsWrapper
 
 import ucap  # noqa: F401  (registers the ucap/ ids)
-from ucap.embodiments import PAPER_AGENTS
-from ucap.envs import INSTRUCTIONS, LEVELS, get_level, make_env
-from ucap.errors import UcapError
-from ucap.expert import expert_plan
+from ucap.core.embodiments import PAPER_AGENTS
+from ucap.core.errors import UcapError
+from ucap.world.envs import INSTRUCTIONS, LEVELS, get_level, make_env
+from ucap.world.expert import expert_plan
 
 LEVEL_NAMES = list(LEVELS)
 #: The paper's agents, the union and an agent defined where it is used (registered by the env).
@@ -27,7 +27,7 @@ def test_check_env(level, agent):
 
 @pytest.mark.parametrize("agent", AGENTS)
 def test_info_carries_the_legal_action_mask(agent):
-    from ucap.embodiments import NUM_PRIMITIVES, get_embodiment
+    from ucap.core.embodiments import NUM_PRIMITIVES, get_embodiment
 
     env = gymnasium.make("ucap/GoToDistractor-v0", agent=agent)
     _, info = env.reset(seed=0)

@@ -16,12 +16,12 @@ from conftest import run_main as run_cli
 from gymnasium import spaces
 
 import ucap.data.minari as ucap_minari
+from ucap.core.embodiments import get_embodiment
+from ucap.core.errors import UcapError
 from ucap.data.examples import generate_examples
 from ucap.data.generate import GenerationConfig, generate
 from ucap.data.minari import action_space, export_minari, import_minari, observation_space
 from ucap.data.store import open_dataset, write_mix
-from ucap.embodiments import get_embodiment
-from ucap.errors import UcapError
 
 
 @pytest.fixture(scope="module")

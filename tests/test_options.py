@@ -6,16 +6,17 @@ import argparse
 
 import pytest
 
-from ucap.baselines import VARIANTS, ILTrainConfig
+from ucap.act.methods import INFERENCE_PRESETS, InferenceConfig
+from ucap.act.snap import SNAPS
 from ucap.cli import build_parser, main
+from ucap.core.options import cli_fields, default_text, flag_name
 from ucap.data.generate import GenerationConfig
-from ucap.dynamics import DynamicsTrainConfig
-from ucap.ivd import IVDTrainConfig
-from ucap.methods import INFERENCE_PRESETS, InferenceConfig
-from ucap.options import cli_fields, default_text, flag_name
-from ucap.planner.edm import SAMPLERS
-from ucap.planner.train import TrainConfig
-from ucap.plans import SNAPS
+from ucap.models.dynamics import DynamicsTrainConfig
+from ucap.models.il import VARIANTS
+from ucap.models.planner.edm import SAMPLERS
+from ucap.train.il import ILTrainConfig
+from ucap.train.ivd import IVDTrainConfig
+from ucap.train.planner import TrainConfig
 
 #: (sub-command path, the config it is generated from, options of the command that are not config fields)
 COMMANDS = [
@@ -65,7 +66,7 @@ def test_help_shows_the_dataclass_defaults(path, config, extra):
 def test_choices_are_the_module_constants():
     evaluate = options_of(subparser(("evaluate",)))
     assert tuple(evaluate["--sampler"].choices) == tuple(SAMPLERS)
-    assert tuple(evaluate["--snap"].choices) == SNAPS
+    assert tuple(evaluate["--snap"].choices) == tuple(SNAPS)
     assert tuple(options_of(subparser(("train", "il")))["--variant"].choices) == VARIANTS
 
 
@@ -75,7 +76,7 @@ def parse(*argv):
 
 def test_unset_options_keep_the_dataclass_defaults():
     from ucap.cli import _inference
-    from ucap.options import explicit
+    from ucap.core.options import explicit
 
     args = parse("train", "il", "--data", "d", "--out", "o")
     assert ILTrainConfig(**explicit(args, ILTrainConfig)) == ILTrainConfig(data="d", out="o")
@@ -125,7 +126,7 @@ def test_every_run_scale_builds_valid_configs(name):
 
 
 def test_a_preset_with_a_wrong_field_fails_before_any_stage():
-    from ucap.errors import UcapError
+    from ucap.core.errors import UcapError
     from ucap.experiments.presets import get_preset
     from ucap.experiments.reproduce import check_preset
 

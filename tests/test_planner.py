@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 import torch
 
+from ucap.act.planner import Planner
+from ucap.core.embodiments import get_embodiment, register_embodiment
+from ucap.core.errors import UcapError
+from ucap.core.grid import denormalize, normalize
 from ucap.data import GenerationConfig, generate, write_mix
 from ucap.data.examples import generate_examples
-from ucap.embodiments import get_embodiment, register_embodiment
-from ucap.errors import UcapError
-from ucap.grid import denormalize, normalize
-from ucap.planner.checkpoint import load_checkpoint, saved_planner_config
-from ucap.planner.model import PLANNER_PRESETS, PlannerConfig, agent_condition, build_denoiser
-from ucap.planner.planner import Planner
-from ucap.planner.train import TrainConfig, apply_preset, train_planner
+from ucap.models.planner.checkpoint import load_checkpoint, saved_planner_config
+from ucap.models.planner.model import PLANNER_PRESETS, PlannerConfig, agent_condition, build_denoiser
+from ucap.train.planner import TrainConfig, apply_preset, train_planner
 
 torch.set_num_threads(1)
 
@@ -52,7 +52,7 @@ def _config(datasets, out, **overrides):
 @pytest.mark.parametrize("codec,layout,text", [("raw", "time", "bias"), ("field", "stacked", "planes"),
                                                ("onehot", "time", "planes")])
 def test_forward_backward_shapes(conditioning, grid, codec, layout, text):
-    from ucap.planner.codec import get_codec
+    from ucap.models.planner.codec import get_codec
     config = PlannerConfig(grid=grid, conditioning=conditioning, unet=PLANNER_PRESETS["tiny"].unet, text_dim=16,
                            codec=codec, layout=layout, text=text)
     c = get_codec(codec)
@@ -82,7 +82,7 @@ def test_forward_backward_shapes(conditioning, grid, codec, layout, text):
 def test_prepared_conditioning_gives_the_same_denoiser_output(design, autocast):
     """Sampling prepares the conditioning once per plan (PlannerNet.prepare): every network evaluation then
     returns exactly what computing it from the raw conditioning would, in fp32 and under bf16 autocast."""
-    from ucap.planner.codec import get_codec
+    from ucap.models.planner.codec import get_codec
     torch.manual_seed(0)
     grid = (8, 8)
     config = PlannerConfig(grid=grid, unet=PLANNER_PRESETS["tiny"].unet, text_dim=16, **design)
@@ -118,8 +118,8 @@ def test_unseen_agents_accepted_by_action_space_and_example():
 
 
 def test_primitive_encoding_describes_actions_by_what_they_do(datasets, tmp_path):
-    from ucap.embodiments import PRIMITIVE_BY_NAME, primitive_features
-    from ucap.planner.model import PrimitiveSetEncoder
+    from ucap.core.embodiments import PRIMITIVE_BY_NAME, primitive_features
+    from ucap.models.planner.model import PrimitiveSetEncoder
 
     features = primitive_features()
     assert len({tuple(row) for row in features}) == 19  # every primitive has its own description
@@ -202,7 +202,7 @@ def test_example_conditioning_trains_and_plans(datasets, tmp_path):
 @pytest.mark.parametrize("layout", ["stacked", "time"])
 def test_goal_loss_learns_where_the_instruction_points(datasets, tmp_path, layout):
     from ucap.data import open_dataset
-    from ucap.planner.codec import get_codec
+    from ucap.models.planner.codec import get_codec
 
     out = train_planner(_config(datasets, tmp_path / layout, codec="field", layout=layout, goal_loss=1.0, steps=60,
                                 lr=3e-3, val_every=1000), progress=False)
@@ -226,7 +226,7 @@ def test_goal_loss_learns_where_the_instruction_points(datasets, tmp_path, layou
 
 def test_final_front_cells_are_the_instructions_objects(datasets):
     from ucap.data import open_dataset
-    from ucap.envs import make_env
+    from ucap.world.envs import make_env
 
     ds = open_dataset(datasets["pooled"])
     cells = ds.final_front_cells(block=100)  # several blocks
@@ -239,7 +239,7 @@ def test_final_front_cells_are_the_instructions_objects(datasets):
 
 
 def generate_examples_frame():
-    from ucap.envs import make_env
+    from ucap.world.envs import make_env
     return make_env("goto-distractor").reset(seed=1)[0]["image"]
 
 
@@ -269,13 +269,13 @@ def test_warm_start_carries_8x8_weights_to_the_maze(datasets, tmp_path):
 
 
 def _maze_observation():
-    from ucap.envs import make_env
+    from ucap.world.envs import make_env
     obs, _ = make_env("goto-distractor-large", "dir8").reset(seed=3)
     return obs["image"][None], [obs["mission"]], ["dir8"]
 
 
 def test_loading_a_planner_does_not_import_the_trainer():
-    code = "import sys, ucap.planner.planner; assert 'ucap.planner.train' not in sys.modules"
+    code = "import sys, ucap.act.planner; assert 'ucap.train.planner' not in sys.modules"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
 
@@ -333,7 +333,7 @@ def test_time_budget_stops_with_a_checkpoint_and_snapshots_load(datasets, tmp_pa
     assert last["step"] == 1  # out of time after the first step, and a resumable checkpoint was written
     snap = run / f"snapshot-{1e-9:g}min.pt"
     planner = Planner.load(snap)
-    from ucap.envs import make_env
+    from ucap.world.envs import make_env
     obs, _ = make_env("goto-distractor", "standard").reset(seed=0)
     plan = planner.plan(obs["image"][None], [obs["mission"]], ["standard"], sampler="euler", nfe=2)
     assert plan.shape == (1, 3, 8, 8, 3)

@@ -5,8 +5,8 @@ import matplotlib.axes
 import numpy as np
 import pytest
 
-from ucap.experiments.figure1 import PAPER_TRANSFER, error_bars, write_figure1
 from ucap.experiments.fewshot import fewshot_title, write_fewshot
+from ucap.experiments.figure1 import PAPER_TRANSFER, error_bars, write_figure1
 from ucap.experiments.graph import Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import scale_text
@@ -73,18 +73,18 @@ def test_scale_text_says_level_scale_and_seeds():
 
 
 def test_gif_frames_show_the_instruction_the_step_and_the_outcome(monkeypatch):
-    from ucap.embodiments import get_embodiment
-    from ucap.methods import build_method
-    from ucap.render import caption, render_episode
+    from ucap.act.methods import build_method
+    from ucap.core.embodiments import get_embodiment
+    from ucap.eval.render import caption, render_episode
 
     image = np.zeros((32, 200, 3), np.uint8)
     captioned = caption(image, "go to the red ball | step 0 of 18")
     assert captioned.shape == (48, 200, 3) and (captioned[:16] < 255).any()  # text drawn on the white band
 
-    import ucap.render
+    import ucap.eval.render
 
     shown = []
-    monkeypatch.setattr(ucap.render, "caption", lambda img, text, **k: shown.append(text) or caption(img, text, **k))
+    monkeypatch.setattr(ucap.eval.render, "caption", lambda img, text, **k: shown.append(text) or caption(img, text, **k))
     images, success = render_episode("goto", get_embodiment("standard"), 0, build_method("goto", expert=True).make())
     assert success and len(images) == len(shown)
     assert shown[0].endswith("| step 0 of 18") and shown[0].startswith("go to the")

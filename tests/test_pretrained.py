@@ -9,17 +9,19 @@ import pytest
 import torch
 
 import ucap
-import ucap.pretrained as pretrained
-from ucap.baselines import ILTrainConfig, Policy, train_il
+import ucap.core.pretrained as pretrained
+from ucap.act.planner import Planner
+from ucap.core.embodiments import get_embodiment
+from ucap.core.errors import UcapError
+from ucap.core.runtime import load_checkpoint
 from ucap.data import GenerationConfig, generate, write_mix
-from ucap.data.seeds import split_seeds
-from ucap.embodiments import get_embodiment
-from ucap.errors import UcapError
-from ucap.ivd import IVD, IVDTrainConfig, load_ivds, train_ivds
-from ucap.planner.planner import Planner
-from ucap.planner.train import TrainConfig, apply_preset, train_planner
-from ucap.pretrained.build import LIMIT, stages, write_set
-from ucap.training import load_checkpoint
+from ucap.experiments.pretrained import LIMIT, stages, write_set
+from ucap.models.il import Policy
+from ucap.models.ivd import IVD, load_ivds
+from ucap.train.il import ILTrainConfig, train_il
+from ucap.train.ivd import IVDTrainConfig, train_ivds
+from ucap.train.planner import TrainConfig, apply_preset, train_planner
+from ucap.world.seeds import split_seeds
 
 torch.set_num_threads(1)
 SHIPPED = "pretrained:goto-distractor"
@@ -95,7 +97,7 @@ def test_unknown_names_and_damaged_files_are_clear_errors(tiny_set):
 
 
 def test_a_set_over_the_size_limit_is_refused(runs, tmp_path, monkeypatch):
-    monkeypatch.setattr("ucap.pretrained.build.LIMIT", 1000)
+    monkeypatch.setattr("ucap.experiments.pretrained.LIMIT", 1000)
     with pytest.raises(UcapError, match="over the"):
         write_set({"policy/best.pt": runs / "policy"}, tmp_path / "big")
 

@@ -3,10 +3,10 @@ agent whatever the draw; and the procedural-train pool beside the paper's."""
 
 import pytest
 
+from ucap.core.embodiments import get_embodiment
 from ucap.data.presets import build_preset, dataset_path, preset_sizes
 from ucap.data.store import open_dataset
-from ucap.embodiments import get_embodiment
-from ucap.procedural import INTERACTIONS, NAVIGATION, draw_embodiments, set_id, set_name, solves
+from ucap.world.procedural import INTERACTIONS, NAVIGATION, draw_embodiments, set_id, set_name, solves
 
 LEVEL = "goto-distractor"
 
@@ -27,7 +27,7 @@ def test_draws_are_deterministic_distinct_and_solve_the_level(fresh_registry):
 
 
 def test_an_agent_that_cannot_reach_objects_is_never_drawn():
-    from ucap.embodiments import Embodiment
+    from ucap.core.embodiments import Embodiment
 
     turner = Embodiment(id=set_id((0, 1)), name=set_name((0, 1)), actions=(0, 1, *INTERACTIONS))
     assert not solves(LEVEL, turner, layouts=4)
@@ -35,7 +35,7 @@ def test_an_agent_that_cannot_reach_objects_is_never_drawn():
 
 def test_held_out_action_sets_are_never_drawn(monkeypatch):
     """With the sizes of left_right's moves only, and left_right excluded, its set never comes up."""
-    from ucap import procedural
+    from ucap.world import procedural
 
     left_right = get_embodiment("left_right")
     monkeypatch.setattr(procedural, "NAVIGATION", tuple(a for a in left_right.actions if a not in INTERACTIONS)

@@ -9,16 +9,16 @@ from dataclasses import replace
 import pytest
 import torch
 
-from ucap.embodiments import get_embodiment
-from ucap.errors import UcapError
+from ucap.act.methods import INFERENCE_PRESETS, InferenceConfig
+from ucap.core.embodiments import get_embodiment
+from ucap.core.errors import UcapError
 from ucap.experiments.executor import LocalExecutor, run_pipeline
 from ucap.experiments.graph import Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import reproduce
 from ucap.experiments.stages import Stage, recipe
 from ucap.experiments.table1 import KNOWLEDGE, ROWS
-from ucap.methods import INFERENCE_PRESETS, InferenceConfig
-from ucap.planner.train import TrainConfig, apply_preset
+from ucap.train.planner import TrainConfig, apply_preset
 
 TINY = {
     "data": "smoke", "episodes": 4, "finetune_steps": 4,
@@ -142,7 +142,7 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     assert len(universal) == len(DESIGNS) and all(len(r["config"]["ivd"]) == 1 for r in universal)  # one IVD
     own_row = next(line for line in (out / "zeroshot.md").read_text().splitlines() if "| own |" in line)
     assert own_row.endswith("| - | - | - |")  # a new agent has no data, so no IVD of its own
-    from ucap.embodiments import register_embodiment
+    from ucap.core.embodiments import register_embodiment
     crab = register_embodiment("test_planner_crab", ["left", "forward"])  # a user agent with reverser's hash id
     assert crab.id not in {get_embodiment(a).id for a in NEW_AGENTS}
 
@@ -236,7 +236,7 @@ def _changed(before: dict, after: dict) -> set[str]:
 def test_stage_keys_hash_the_resolved_defaults(monkeypatch):
     """Editing a config default or a dataset size rebuilds the stages it reaches, and only those."""
     from ucap.data import presets as data_presets
-    from ucap.ivd import IVDTrainConfig
+    from ucap.train.ivd import IVDTrainConfig
 
     before = _keys()
     monkeypatch.setitem(IVDTrainConfig.__init__.__kwdefaults__, "lr", 3e-3)  # not set by the demo scale
@@ -264,13 +264,14 @@ def test_stage_keys_leave_out_where_and_how_verbosely_a_stage_runs():
 
 
 @pytest.mark.parametrize("module,changed", [
-    ("ivd.py", {"ivd", "evaluate ucap"}),
-    ("baselines.py", {"il", "finetune il", "evaluate il"}),
-    ("planner/unet.py", {"planner", "finetune planner", "evaluate ucap"}),
-    ("finetune.py", {"finetune planner", "finetune il"}),
-    ("methods.py", {"evaluate ucap", "evaluate il"}),
-    ("expert.py", {"data", "ivd", "planner", "il", "finetune planner", "finetune il", "evaluate ucap",
-                   "evaluate il"}),
+    ("models/ivd.py", {"ivd", "evaluate ucap", "evaluate il"}),
+    # finetuning imports both trainers and evaluation every loader: the import graph over-approximates, never misses
+    ("models/il.py", {"il", "finetune il", "finetune planner", "evaluate ucap", "evaluate il"}),
+    ("models/planner/unet.py", {"planner", "finetune planner", "finetune il", "evaluate ucap", "evaluate il"}),
+    ("train/finetune.py", {"finetune planner", "finetune il"}),
+    ("act/methods.py", {"evaluate ucap", "evaluate il"}),
+    ("world/expert.py", {"data", "ivd", "planner", "il", "finetune planner", "finetune il", "evaluate ucap",
+                         "evaluate il"}),
 ])
 def test_stage_keys_follow_the_code_each_kind_runs(monkeypatch, module, changed):
     from ucap.experiments import stages
@@ -297,7 +298,7 @@ def test_stage_keys_are_the_same_in_another_process(tmp_path):
 
 
 def test_a_stage_that_does_not_resolve_is_a_clear_error():
-    from ucap.errors import UcapError
+    from ucap.core.errors import UcapError
 
     with pytest.raises(UcapError, match="config of a planner stage does not resolve"):
         Stage("planner", {"steps": 1}).key
@@ -488,7 +489,7 @@ def test_ray_tasks_ask_for_a_gpu_when_their_stage_runs_on_cuda(monkeypatch, tmp_
 def test_ray_refuses_cuda_on_a_cluster_without_gpus(monkeypatch, tmp_path):
     import sys
 
-    from ucap.errors import UcapError
+    from ucap.core.errors import UcapError
     from ucap.experiments.executor import RayExecutor
 
     monkeypatch.setitem(sys.modules, "ray", _FakeRay(0))

@@ -5,16 +5,15 @@ import json
 import numpy as np
 import pytest
 import torch
-
-from ucap.errors import UcapError
-from ucap.grid import AGENT, BALL, DOOR, DOOR_CLOSED, EMPTY, WALL
-from ucap.planner.checkpoint import load_checkpoint, saved_planner_config
-from ucap.planner.model import PLANNER_PRESETS, PlannerConfig, build_denoiser
-from ucap.planner.planner import Planner
-from ucap.planner.train import train_planner
-from ucap.planner.route import ROUTE_SCALE, descent_accuracy, free_distances, route_loss, route_targets
-
 from test_planner import _config, _maze_observation, datasets  # noqa: F401  (the module's data fixture)
+
+from ucap.act.planner import Planner
+from ucap.core.errors import UcapError
+from ucap.core.grid import AGENT, BALL, DOOR, DOOR_CLOSED, EMPTY, WALL
+from ucap.models.planner.checkpoint import load_checkpoint, saved_planner_config
+from ucap.models.planner.model import PLANNER_PRESETS, PlannerConfig, build_denoiser
+from ucap.models.planner.route import ROUTE_SCALE, descent_accuracy, free_distances, route_loss, route_targets
+from ucap.train.planner import train_planner
 
 torch.set_num_threads(1)
 
@@ -52,7 +51,7 @@ def test_objects_block_and_unreachable_cells_are_marked():
 def test_distances_are_searched_once_per_layout_and_goal():
     """Training asks for the same episode's layout at every step and epoch: one search, a read-only answer;
     the agent moving or an object appearing is a different question with its own answer."""
-    from ucap.planner.route import _distances
+    from ucap.models.planner.route import _distances
     grid = _corridor()
     first = free_distances(grid, goal=6)
     before = _distances.cache_info()
@@ -87,7 +86,7 @@ def test_the_head_predicts_a_map_and_leaves_the_plan_unchanged(grid):  # the "he
     plain, routed = build_denoiser(config), build_denoiser(PlannerConfig(**{**config.__dict__, "route": "head"}))
     missing = routed.load_state_dict(plain.state_dict(), strict=False).missing_keys
     assert sorted(missing) == ["net.route.bias", "net.route.weight"]
-    from ucap.planner.codec import get_codec
+    from ucap.models.planner.codec import get_codec
     codec = get_codec("field")
     x = torch.randn(2, codec.channels, 3, *grid)
     kwargs = dict(x0=torch.randn(2, codec.context_channels, *grid), text=torch.randn(2, 16),
@@ -132,9 +131,9 @@ def test_the_route_stage_starts_as_the_source_planner(datasets, tmp_path):  # no
     config = PlannerConfig(grid=(19, 19), unet=PLANNER_PRESETS["tiny"].unet, text_dim=16, codec="field",
                            layout="stacked", goal_head=True)
     plain, routed = build_denoiser(config), build_denoiser(PlannerConfig(**{**config.__dict__, "route": "input"}))
-    from ucap.planner.train import with_route_plane
+    from ucap.train.planner import with_route_plane
     routed.load_state_dict(with_route_plane(plain.state_dict(), routed), strict=False)
-    from ucap.planner.codec import get_codec
+    from ucap.models.planner.codec import get_codec
     codec = get_codec("field")
     x = torch.randn(2, codec.channels, 3, 19, 19)
     kwargs = dict(x0=torch.randn(2, codec.context_channels, 19, 19), text=torch.randn(2, 16), agent=torch.ones(2, 19))

@@ -4,7 +4,8 @@ import itertools
 
 import torch
 
-from ucap.training import LoopConfig, Run, fit, load_checkpoint, run_budget
+from ucap.core.runtime import load_checkpoint, run_budget
+from ucap.train.loop import LoopConfig, Run, fit
 
 
 def _toy_run(out, scores):
@@ -61,7 +62,7 @@ def test_the_fused_step_is_adamw_with_clipping_and_ema_as_written_out():
     per-tensor loop they replace: AdamW, clip_grad_norm_, then EMA with its warm-up, tensor by tensor."""
     import copy
 
-    from ucap.training import make_optimizer, optimize
+    from ucap.train.loop import make_optimizer, optimize
 
     torch.manual_seed(0)
     config = _config(None, lr=1e-2, weight_decay=0.1, grad_clip=0.5, ema=0.9)

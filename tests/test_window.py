@@ -3,18 +3,17 @@
 import numpy as np
 import pytest
 import torch
-
-from ucap.envs import make_env
-from ucap.errors import UcapError
-from ucap.grid import AGENT, WALL
-from ucap.plans import agent_cells, static_layout_kept
-from ucap.planner.checkpoint import load_checkpoint, saved_planner_config
-from ucap.planner.model import PLANNER_PRESETS, PlannerConfig
-from ucap.planner.planner import Planner
-from ucap.planner.train import train_planner
-from ucap.planner.window import crop, crop_maps, origins, paste
-
 from test_planner import _config, datasets  # noqa: F401  (the module's data fixture)
+
+from ucap.act.planner import Planner
+from ucap.core.errors import UcapError
+from ucap.core.grid import AGENT, WALL
+from ucap.models.planner.checkpoint import load_checkpoint, saved_planner_config
+from ucap.models.planner.model import PLANNER_PRESETS, PlannerConfig
+from ucap.models.planner.window import crop, crop_maps, origins, paste
+from ucap.train.planner import train_planner
+from ucap.world.envs import make_env
+from ucap.world.frames import agent_cells, static_layout_kept
 
 torch.set_num_threads(1)
 

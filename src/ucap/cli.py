@@ -18,10 +18,9 @@ import threading
 
 from tqdm import tqdm
 
-from ucap.embodiments import PRIMITIVES, all_embodiments, load_embodiments, parse_agents
-from ucap.errors import UcapError
-from ucap.options import add_options, explicit, number
-
+from ucap.core.embodiments import PRIMITIVES, all_embodiments, load_embodiments, parse_agents
+from ucap.core.errors import UcapError
+from ucap.core.options import add_options, explicit, number
 
 EMBODIMENTS_HELP = ("a TOML or JSON file of new agents, one NAME = [PRIMITIVE, ...] each, that every agent option "
                     "then accepts by name (default: $UCAP_EMBODIMENTS)")
@@ -112,7 +111,7 @@ def cmd_agents(args) -> None:
 
 
 def cmd_levels(args) -> None:
-    from ucap.envs import LEVELS, make_env
+    from ucap.world.envs import LEVELS, make_env
 
     rows = []
     for spec in LEVELS.values():
@@ -132,8 +131,8 @@ def cmd_levels(args) -> None:
 
 
 def cmd_expert(args) -> None:
-    from ucap.envs import parse_levels
-    from ucap.expert import run_expert
+    from ucap.world.envs import parse_levels
+    from ucap.world.expert import run_expert
 
     levels = parse_levels(args.level)
     agents = parse_agents(args.agent)
@@ -352,7 +351,7 @@ _RUN_REQUIRED = {"data", "out"}
 
 
 def cmd_train_planner(args) -> None:
-    from ucap.planner.train import TrainConfig, apply_preset, train_planner
+    from ucap.train.planner import TrainConfig, apply_preset, train_planner
 
     given = explicit(args, TrainConfig)
     print(train_planner(apply_preset(TrainConfig(**given), set(given)), resume=args.resume,
@@ -360,7 +359,8 @@ def cmd_train_planner(args) -> None:
 
 
 def cmd_train_ivd(args) -> None:
-    from ucap.ivd import IVD, IVDTrainConfig, train_ivds
+    from ucap.models.ivd import IVD
+    from ucap.train.ivd import IVDTrainConfig, train_ivds
 
     runs = train_ivds(IVDTrainConfig(**explicit(args, IVDTrainConfig)), resume=args.resume, progress=not args.quiet)
     for name, path in runs.items():
@@ -369,7 +369,7 @@ def cmd_train_ivd(args) -> None:
 
 
 def cmd_train_dynamics(args) -> None:
-    from ucap.dynamics import DynamicsTrainConfig, train_dynamics
+    from ucap.models.dynamics import DynamicsTrainConfig, train_dynamics
 
     path, accuracy = train_dynamics(DynamicsTrainConfig(**explicit(args, DynamicsTrainConfig)),
                                     progress=not args.quiet)
@@ -379,7 +379,7 @@ def cmd_train_dynamics(args) -> None:
 
 
 def cmd_train_il(args) -> None:
-    from ucap.baselines import ILTrainConfig, train_il
+    from ucap.train.il import ILTrainConfig, train_il
 
     print(train_il(ILTrainConfig(**explicit(args, ILTrainConfig)), resume=args.resume, progress=not args.quiet))
 
@@ -387,7 +387,7 @@ def cmd_train_il(args) -> None:
 def _inference(args):
     """The inference config: ``--inference``'s preset (on ``--level``: efficient is the level's measured best),
     then every inference option the user set."""
-    from ucap.methods import InferenceConfig, get_inference
+    from ucap.act.methods import InferenceConfig, get_inference
 
     return get_inference(args.inference, getattr(args, "level", None)).with_overrides(**explicit(args, InferenceConfig))
 
@@ -401,8 +401,8 @@ def _check_out(path: str, force: bool, suffix: str | None = None) -> None:
     of this command, or (with ``suffix``) is not of the format written, before any work."""
     from pathlib import Path
 
-    from ucap.evaluate import is_report
-    from ucap.locks import check_file_output, starts_with
+    from ucap.core.locks import check_file_output, starts_with
+    from ucap.eval.evaluate import is_report
 
     if suffix is not None and Path(path).suffix.lower() != suffix:
         raise UcapError(f"--out {path}: this command writes a {suffix[1:].upper()} image; name the file *{suffix}")
@@ -413,9 +413,9 @@ def _check_out(path: str, force: bool, suffix: str | None = None) -> None:
 
 
 def cmd_sample(args) -> None:
-    from ucap.embodiments import get_embodiment
-    from ucap.methods import load_planner
-    from ucap.render import sample_figure, save_png
+    from ucap.act.methods import load_planner
+    from ucap.core.embodiments import get_embodiment
+    from ucap.eval.render import sample_figure, save_png
 
     _check_out(args.out, args.force, ".png")
     inference = _inference(args)
@@ -428,8 +428,8 @@ def cmd_sample(args) -> None:
 
 
 def _method(args):
-    """The method (:class:`ucap.methods.Method`) of --planner/--ivd/--oracle-planner/--expert/--policy."""
-    from ucap.methods import build_method
+    """The method (:class:`ucap.act.methods.Method`) of --planner/--ivd/--oracle-planner/--expert/--policy."""
+    from ucap.act.methods import build_method
 
     return build_method(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
                         oracle_planner=args.oracle_planner, grounded_path=args.grounded_path,
@@ -437,17 +437,22 @@ def _method(args):
 
 
 def cmd_finetune(args) -> None:
-    from ucap.finetune import finetune
+    from ucap.train.finetune import finetune
+
+    from ucap.experiments.presets import get_preset
 
     replay = None if args.replay == "none" else args.replay
-    print(finetune(args.kind, args.source, args.data, args.agent, args.out, steps=args.steps, preset=args.preset,
+    budget = get_preset(args.preset)  # fixed steps (the paper's), else samples: the same windows for IL and planner
+    steps = args.steps or budget.finetune_steps
+    print(finetune(args.kind, args.source, args.data, args.agent, args.out, steps=steps,
+                   samples=None if steps else budget.finetune_samples,
                    progress=not args.quiet, device=args.device, replay=replay, replay_fraction=args.replay_fraction,
                    lr=args.lr))
 
 
 def cmd_evaluate(args) -> None:
-    from ucap.envs import get_level
-    from ucap.evaluate import evaluate, write_report
+    from ucap.eval.evaluate import evaluate, write_report
+    from ucap.world.envs import get_level
 
     if args.out:
         _check_out(args.out, args.force)
@@ -478,8 +483,8 @@ def cmd_evaluate(args) -> None:
 
 
 def cmd_render(args) -> None:
-    from ucap.embodiments import get_embodiment
-    from ucap.render import render_episode, save_gif
+    from ucap.core.embodiments import get_embodiment
+    from ucap.eval.render import render_episode, save_gif
 
     _check_out(args.out, args.force, ".gif")
     method = _method(args)
@@ -491,13 +496,15 @@ def cmd_render(args) -> None:
 
 
 def _add_inference_options(p, exclude: tuple[str, ...] = ()) -> None:
-    from ucap.methods import EFFICIENT_BY_LEVEL, INFERENCE_PRESETS, InferenceConfig
+    from ucap.act.methods import INFERENCE_PRESETS, InferenceConfig
+    from ucap.world.envs.levels import LEVEL_SETTINGS
 
     p.add_argument("--inference", choices=tuple(INFERENCE_PRESETS), default="efficient",
                    help="inference preset, before the options below: efficient = the measured best, reference = "
                         "the paper's protocol (64 Heun steps, no snapping, the whole plan run) (default: efficient)")
     add_options(p, InferenceConfig, exclude=exclude)
-    per_level = ", ".join(f"{v['nfe']} on {level}" for level, v in EFFICIENT_BY_LEVEL.items() if "nfe" in v)
+    per_level = ", ".join(f"{v['nfe']} on {level}" for level, s in LEVEL_SETTINGS.items()
+                          if "nfe" in (v := s.get("inference", {})))
     nfe = next(a for a in p._actions if a.dest == "nfe")
     nfe.help += f" on the 8x8 levels; --inference efficient plans with {per_level} (the maze), its measured best"
 
@@ -522,9 +529,9 @@ def _add_method_options(p) -> None:
 
 
 def _add_finetune_command(sub) -> None:
-    from ucap.finetune import LR_SCALE, REPLAY_FRACTION, REPLAY_SOURCE
-    from ucap.options import default_of, field_metadata
-    from ucap.training import LoopConfig
+    from ucap.core.options import default_of, field_metadata
+    from ucap.train.finetune import LR_SCALE, REPLAY_FRACTION, REPLAY_SOURCE
+    from ucap.train.loop import LoopConfig
 
     p = sub.add_parser("finetune", help=COMMANDS["finetune"],
                        description=(
@@ -586,7 +593,7 @@ def _add_evaluate_command(sub) -> None:
     _add_episodes(p, 512, "test episodes per agent")
     _add_method_options(p)
     _add_seed(p, "root of the evaluation seed stream")
-    from ucap.evaluate import EVAL_SPLITS
+    from ucap.eval.evaluate import EVAL_SPLITS
     p.add_argument("--split", choices=EVAL_SPLITS, default="test",
                    help="layouts to evaluate on: val for choosing options, budgets and NFE, test for the numbers "
                         "you report (default: test)")
@@ -598,9 +605,9 @@ def _add_evaluate_command(sub) -> None:
 
 
 def _add_train_commands(sub) -> None:
-    from ucap.baselines import ILTrainConfig
-    from ucap.ivd import IVDTrainConfig
-    from ucap.planner.train import TrainConfig
+    from ucap.train.il import ILTrainConfig
+    from ucap.train.ivd import IVDTrainConfig
+    from ucap.train.planner import TrainConfig
 
     train = sub.add_parser("train", help=COMMANDS["train"], description="Train ucap models.")
     tsub = train.add_subparsers(dest="train_command", required=True, parser_class=_Parser)
@@ -623,7 +630,7 @@ def _add_train_commands(sub) -> None:
     _add_run_flags(p)
     p.set_defaults(func=cmd_train_ivd)
 
-    from ucap.dynamics import DynamicsTrainConfig
+    from ucap.models.dynamics import DynamicsTrainConfig
 
     p = tsub.add_parser("dynamics", help="learn a dynamics model (what each primitive does) from transitions",
                         description=(
@@ -731,7 +738,7 @@ def _add_listing_commands(sub) -> None:
 
 
 def cmd_info(args) -> None:
-    from ucap.info import describe, format_info
+    from ucap.eval.info import describe, format_info
 
     info = describe(args.path)
     print(json.dumps(info, indent=2, default=str) if args.json else format_info(info))
@@ -755,8 +762,8 @@ def _add_levels_command(sub) -> None:
 
 
 def _add_expert_command(sub) -> None:
+    from ucap.core.options import default_of
     from ucap.data.generate import GenerationConfig
-    from ucap.options import default_of
 
     p = sub.add_parser("expert", help=COMMANDS["expert"],
                        description=(
@@ -803,7 +810,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         "Universal cross-agent policies on BabyAI GoTo levels: embodiments, levels, "
         "the shortest-path expert, expert datasets, the diffusion planner, IVDs, IL baselines, one evaluation "
         "harness, and `ucap reproduce` for the paper's Table 1 and Figure 1."))
-    from ucap import __version__
+    from ucap.core import __version__
     parser.add_argument("--version", action="version", version=f"ucap {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     for name, help_text in COMMANDS.items():

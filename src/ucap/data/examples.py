@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ucap.data.seeds import candidate_seed, layout_hash, split_of
+from ucap.core.embodiments import PRIMITIVES, get_embodiment, move_offset
+from ucap.core.errors import UcapError
+from ucap.core.locks import output_lock
 from ucap.data.store import DatasetWriter, check_replaceable
-from ucap.embodiments import PRIMITIVES, get_embodiment, move_offset
-from ucap.envs import get_level, make_env
-from ucap.errors import UcapError
-from ucap.locks import output_lock
+from ucap.world.envs import get_level, make_env
+from ucap.world.seeds import candidate_seed, layout_hash, split_of
 
 MAX_CANDIDATES = 100_000
 

@@ -1,7 +1,7 @@
 """Expert dataset generation: parallel, resumable, deterministic, shardable.
 
 A dataset of ``N`` episodes is cut into blocks of ``block_size`` episodes.
-Block ``j`` walks its own candidate seed stream (:mod:`ucap.data.seeds`) and
+Block ``j`` walks its own candidate seed stream (:mod:`ucap.world.seeds`) and
 keeps, in order, every layout that belongs to the split, is new within the
 block, and whose expert plan has at least ``min_length`` actions. A block
 depends only on the config and on ``j``, so::
@@ -24,7 +24,7 @@ from another config or another block is redone, never reused. A request that
 cannot fit is refused before it starts (:func:`check_resources`), and a block
 that keeps finding no acceptable layout gives up (:data:`MAX_REJECTED`)
 instead of searching forever. Every output is written under its lock
-(:mod:`ucap.locks`): a second writer is refused.
+(:mod:`ucap.core.locks`): a second writer is refused.
 """
 
 from __future__ import annotations
@@ -33,10 +33,10 @@ import hashlib
 import json
 import math
 import multiprocessing as mp
-import signal
 import os
 import pickle
 import shutil
+import signal
 from dataclasses import asdict, dataclass, field
 from multiprocessing.connection import wait
 from pathlib import Path
@@ -44,14 +44,14 @@ from typing import Callable
 
 import numpy as np
 
-from ucap.data.seeds import SPLITS, candidate_seed, check_split, layout_hash, split_of
+from ucap.core.embodiments import PRIMITIVES, get_embodiment, register_definitions, user_embodiments
+from ucap.core.errors import UcapError
+from ucap.core.locks import output_lock
+from ucap.core.options import option
 from ucap.data.store import DatasetWriter
-from ucap.embodiments import PRIMITIVES, get_embodiment, register_definitions, user_embodiments
-from ucap.envs import get_level, make_env
-from ucap.errors import UcapError
-from ucap.expert import expert_plan
-from ucap.locks import output_lock
-from ucap.options import option
+from ucap.world.envs import get_level, make_env
+from ucap.world.expert import expert_plan
+from ucap.world.seeds import SPLITS, candidate_seed, check_split, layout_hash, split_of
 
 #: Bump when anything that changes generated episodes changes (env, expert, seeds).
 GENERATOR_VERSION = 1

@@ -15,7 +15,7 @@ The mapping, per episode of ``T`` actions::
     dataset metadata["ucap"]   format version, kind, level, grid, split, missions, the embodiment table,
                                the source's content hash and its attributes (config, command, ...)
 
-The environment spec is recorded: the level's gym id with its ``ucap.envs``
+The environment spec is recorded: the level's gym id with its ``ucap.world.envs``
 entry point (and the agent, when the dataset has one), so loading needs
 nothing but Minari and ``dataset.recover_environment()`` needs ucap installed,
 not imported or online (pass ``agent=`` for a mix of agents).
@@ -43,13 +43,13 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from ucap import __version__
-from ucap.data.seeds import layout_hash
+from ucap.core import __version__
+from ucap.core.embodiments import NUM_PRIMITIVES, embodiment_table, get_embodiment, register_embodiment
+from ucap.core.errors import UcapError
+from ucap.core.locks import check_output, output_lock
 from ucap.data.store import FORMAT, FORMAT_VERSION, Dataset, DatasetWriter, open_dataset
-from ucap.embodiments import NUM_PRIMITIVES, embodiment_table, get_embodiment, register_embodiment
-from ucap.envs import get_level
-from ucap.errors import UcapError
-from ucap.locks import check_output, output_lock
+from ucap.world.envs import get_level
+from ucap.world.seeds import layout_hash
 
 #: The formats ``ucap data export/import --format`` knows.
 FORMATS = ("minari",)

@@ -9,7 +9,7 @@ agent. ``build_preset`` makes, under ``OUT/<level>/``::
     pooled-train.zarr   pooled-val.zarr   mixes of the training agents, 0-5 by default (no frames copied)
     examples.zarr                          example trajectories of every agent
     procedural-train.zarr                  where the preset has ``procedural`` embodiments: a mix of the
-                                           training agents and random embodiments (:mod:`ucap.procedural`,
+                                           training agents and random embodiments (:mod:`ucap.world.procedural`,
                                            never a held-out agent's action set), with as many episodes in
                                            all as pooled-train, each agent's in ``procedural/<agent>.zarr``
 """
@@ -20,13 +20,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from ucap.core.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, PAPER_AGENTS, get_embodiment
+from ucap.core.errors import UcapError
+from ucap.core.locks import check_output
 from ucap.data.examples import generate_examples
 from ucap.data.generate import GenerationConfig, generate
 from ucap.data.store import open_dataset, write_mix
-from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, PAPER_AGENTS, get_embodiment
-from ucap.envs import get_level
-from ucap.errors import UcapError
-from ucap.locks import check_output
+from ucap.world.envs import get_level
 
 
 @dataclass(frozen=True)
@@ -87,7 +87,7 @@ def preset_jobs(preset: str, level: str, agents=PAPER_AGENTS, **settings) -> dic
 def procedural_jobs(preset: str, level: str, train_agents, heldout_agents, **settings) -> dict[str, GenerationConfig]:
     """The datasets of procedural-train by file stem (none where the preset has no procedural agents): the
     training agents' first episodes (a prefix of their ``-train`` sets) and those of random embodiments."""
-    from ucap.procedural import draw_embodiments
+    from ucap.world.procedural import draw_embodiments
 
     level = get_level(level).name
     sizes = preset_sizes(preset, level)

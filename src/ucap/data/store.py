@@ -48,11 +48,11 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from ucap import __version__
-from ucap.embodiments import DIR_VECTORS, embodiment_table, register_definitions
-from ucap.errors import UcapError
-from ucap.grid import AGENT
-from ucap.locks import output_lock
+from ucap.core import __version__
+from ucap.core.embodiments import DIR_VECTORS, embodiment_table, register_definitions
+from ucap.core.errors import UcapError
+from ucap.core.grid import AGENT
+from ucap.core.locks import output_lock
 
 FORMAT = "ucap-episodes"
 FORMAT_VERSION = 1
@@ -433,7 +433,7 @@ class Dataset:
 
     def summary(self, verify: bool = True) -> dict:
         """What ``ucap data info`` reports."""
-        from ucap.embodiments import get_embodiment
+        from ucap.core.embodiments import get_embodiment
 
         counts: dict[str, int] = {}
         for agent_id, n in zip(*np.unique(self.agents, return_counts=True)):

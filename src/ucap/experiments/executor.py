@@ -19,7 +19,7 @@ Finished stages (``stage.json`` present) are skipped: that is the cache.
   take a GPU.
 
 Both send each stage the agents defined in this process
-(:func:`ucap.embodiments.user_embodiments`): their workers start without them.
+(:func:`ucap.core.embodiments.user_embodiments`): their workers start without them.
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Callable
 
-from ucap.embodiments import user_embodiments
-from ucap.errors import UcapError
+from ucap.core.embodiments import user_embodiments
+from ucap.core.errors import UcapError
 from ucap.experiments.stages import Stage, closure, run_stage
 
 

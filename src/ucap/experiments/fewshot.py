@@ -28,9 +28,9 @@ prefix-stable, so they are the first N episodes of the agent's
 comes out of the N episodes, by the library's own rule: the IVD is trained
 without ``val_data``, so every 20th of the N (the 1st, 21st, ...:
 ``ceil(N/20)`` episodes) is held out to pick ``best.pt``
-(:func:`ucap.training.open_run`); finetuning mixes the N episodes with the
+(:func:`ucap.train.loop.open_run`); finetuning mixes the N episodes with the
 replayed pooled data and holds out every 20th episode of the mix, at most
-``ceil(N/20)`` of the agent's (:mod:`ucap.finetune`). The IVD's accuracy is
+``ceil(N/20)`` of the agent's (:mod:`ucap.train.finetune`). The IVD's accuracy is
 then *measured* on the data stage's ``<agent>-val`` (as success is measured
 on test layouts): what the second panel shows, beside its accuracy on its own
 held-out episodes.
@@ -44,7 +44,7 @@ alone:
   fewer, since a loader with no full batch cannot train;
 * finetuning: Table 1's budget (:meth:`ReproducePreset.finetune_steps_for`:
   quick 256,000 windows, 1,000 IL steps or 4,000 planner steps), by
-  :func:`ucap.finetune.finetune` with its defaults: the pooled model's own
+  :func:`ucap.train.finetune.finetune` with its defaults: the pooled model's own
   training data replayed, half of each batch the new agent's. Where the
   training episodes cannot fill half a batch (a planner batch takes one window
   per episode, an IL batch one per transition; below about 34 episodes at
@@ -69,13 +69,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ucap.errors import UcapError
+from ucap.core.errors import UcapError
 from ucap.experiments.figure1 import error_bars
 from ucap.experiments.graph import ID_AGENTS, Builder
 from ucap.experiments.stages import Stage, recipe
 
 METHODS = ("UCAP, new IVD only", "UCAP, planner finetuned + new IVD", "IL-CA-Union Finetuned", "IL-CA-AH Finetuned")
-#: :func:`ucap.training.open_run` holds out every 20th episode when a run has no validation data.
+#: :func:`ucap.train.loop.open_run` holds out every 20th episode when a run has no validation data.
 HELD_OUT_EVERY = 20
 
 
@@ -90,8 +90,8 @@ def training_episodes(n: int) -> int:
 
 def _min_actions() -> int:
     """Actions every generated episode has at least (the generator's ``min_length``)."""
+    from ucap.core.options import default_of
     from ucap.data.generate import GenerationConfig
-    from ucap.options import default_of
 
     return max(1, default_of(GenerationConfig, "min_length"))
 
@@ -112,8 +112,8 @@ def episodes_stage(builder: Builder, agent: str, n: int) -> Stage:
 
 def ivd_stage(builder: Builder, agent: str, n: int, seed: int) -> Stage:
     """The new agent's IVD on its ``n`` episodes: the preset's settings, a batch its transitions fill."""
-    from ucap.ivd import IVDTrainConfig
-    from ucap.options import default_of
+    from ucap.core.options import default_of
+    from ucap.train.ivd import IVDTrainConfig
 
     train = {**builder.preset.ivd, "seed": seed}
     batch = train.get("batch_size", default_of(IVDTrainConfig, "batch_size"))
@@ -126,11 +126,11 @@ def ivd_stage(builder: Builder, agent: str, n: int, seed: int) -> Stage:
 
 def new_agent_share(model: Stage, n: int) -> float:
     """The new agent's share of each finetuning batch of ``model``: the library's default (a planner's
-    quarter, an IL policy's half: :data:`ucap.finetune.REPLAY_FRACTION`), or, where
+    quarter, an IL policy's half: :data:`ucap.train.finetune.REPLAY_FRACTION`), or, where
     the training windows of ``n`` episodes cannot fill it, the share they surely fill (a planner batch
     takes one window per episode, an IL batch one per transition, and an episode has at least
     ``min_length`` actions). The finetuning loader rounds ``batch * share`` to a number of windows."""
-    from ucap.finetune import REPLAY_FRACTION
+    from ucap.train.finetune import REPLAY_FRACTION
 
     batch = recipe(model.kind, model.config, model.inputs)["batch_size"]
     windows = training_episodes(n) * (1 if model.kind == "planner" else _min_actions())

@@ -102,7 +102,8 @@ SAMPLERS = ("heun", "dpmpp_2m", "euler")
 
 def nfe_stages(builder: Builder, seeds: int, agents: list[str]) -> dict:
     """``{sampler: {nfe: [eval stage per seed]}}`` for the pooled action-space planner."""
-    from ucap.planner.edm import nfe as nfe_of, steps_for_nfe
+    from ucap.models.planner.edm import nfe as nfe_of
+    from ucap.models.planner.edm import steps_for_nfe
 
     plan = {}
     for sampler in SAMPLERS:

@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import replace
 from functools import cached_property
 
-from ucap.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, get_embodiment, parse_agents
-from ucap.errors import UcapError
+from ucap.core.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, get_embodiment, parse_agents
+from ucap.core.errors import UcapError
 from ucap.experiments.presets import ReproducePreset
 from ucap.experiments.stages import Stage, recipe
 
@@ -97,7 +97,7 @@ class Builder:
         """The learned dynamics for evaluating ``agents``: the training agents' pooled transitions, plus the
         first :data:`NEW_PRIMITIVE_EPISODES` episodes of each of ``agents`` with a primitive none of the
         training agents has; validated on every agent's ``-val`` set of the data stage."""
-        from ucap.embodiments import get_embodiment
+        from ucap.core.embodiments import get_embodiment
 
         known = {a for t in self.train_agents for a in get_embodiment(t).actions}
         new = sorted(a for a in agents if not set(get_embodiment(a).actions) <= known)

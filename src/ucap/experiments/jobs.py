@@ -7,7 +7,8 @@ directories of its input stages. Datasets live in the ``data`` stage as
 A network stage's config has a ``device`` (where it runs, not part of its
 key). Each job builds its configs with the same function that gives its
 :data:`RECIPES` entry (the fully resolved configs its key hashes), and
-:data:`CODE` lists the source files whose code makes its result; see
+:data:`CODE` lists the source files whose code makes its result (derived from
+the import graph); see
 :mod:`ucap.experiments.stages` for the key rule.
 """
 
@@ -16,7 +17,8 @@ from __future__ import annotations
 from dataclasses import asdict
 from pathlib import Path
 
-from ucap.errors import UcapError
+from ucap.core.errors import UcapError
+from ucap.core.imports import closure
 
 
 def _dataset(inputs: dict[str, Path], level: str, name: str) -> str:
@@ -34,8 +36,8 @@ def _device(config: dict) -> str:
 def _data_recipe(config: dict, inputs: dict, out: Path) -> dict:
     """Every dataset the preset builds, each :class:`GenerationConfig` resolved, the preset's sizes and the
     agents' actions (a redefined agent is another dataset)."""
+    from ucap.core.embodiments import get_embodiment
     from ucap.data.presets import preset_jobs, preset_sizes
-    from ucap.embodiments import get_embodiment
 
     agents = [*config["train_agents"], *config["heldout_agents"]]
     jobs = preset_jobs(config["preset"], config["level"], agents, seed=config["seed"])
@@ -45,7 +47,7 @@ def _data_recipe(config: dict, inputs: dict, out: Path) -> dict:
 
 
 def _ivd_config(config: dict, inputs: dict, out: Path):
-    from ucap.ivd import IVDTrainConfig
+    from ucap.train.ivd import IVDTrainConfig
 
     level, agent = config["level"], config["agent"]
     data, val = config.get("dataset", f"{agent}-train"), config.get("val", f"{agent}-val")  # universal: the pool
@@ -54,7 +56,7 @@ def _ivd_config(config: dict, inputs: dict, out: Path):
 
 
 def _planner_config(config: dict, inputs: dict, out: Path):
-    from ucap.planner.train import TrainConfig, apply_preset
+    from ucap.train.planner import TrainConfig, apply_preset
 
     level, train = config["level"], config["train"]
     extra = {"examples": _dataset(inputs, level, "examples")} if train.get("conditioning") == "example" else {}
@@ -66,7 +68,7 @@ def _planner_config(config: dict, inputs: dict, out: Path):
 
 
 def _il_config(config: dict, inputs: dict, out: Path):
-    from ucap.baselines import ILTrainConfig
+    from ucap.train.il import ILTrainConfig
 
     level = config["level"]
     return ILTrainConfig(data=_dataset(inputs, level, config["dataset"]), val_data=_dataset(inputs, level, config["val"]),
@@ -74,7 +76,7 @@ def _il_config(config: dict, inputs: dict, out: Path):
 
 
 def _inference(config: dict):
-    from ucap.methods import InferenceConfig
+    from ucap.act.methods import InferenceConfig
 
     return InferenceConfig(**config.get("inference", {}), device=_device(config))
 
@@ -82,7 +84,7 @@ def _inference(config: dict):
 def _dynamics_config(config: dict, inputs: dict, out: Path):
     """The learned dynamics of a pipeline: the training agents' pooled data, plus the first episodes of each
     evaluated agent with a primitive no training agent has (inputs ``episodes:<agent>``)."""
-    from ucap.dynamics import DynamicsTrainConfig
+    from ucap.models.dynamics import DynamicsTrainConfig
 
     level = config["level"]
     extra = [_episodes_path(path, {"level": level, "agent": name.split(":", 1)[1], "episodes": n})
@@ -118,15 +120,15 @@ def _episodes(inputs: dict, config: dict) -> str:
 
 def _fewshot_ivd_config(config: dict, inputs: dict, out: Path):
     """A new agent's IVD on its N episodes alone: no ``val_data``, so every 20th of them is held out to
-    pick ``best.pt`` (:func:`ucap.training.open_run`) and no other episode of the agent is used."""
-    from ucap.ivd import IVDTrainConfig
+    pick ``best.pt`` (:func:`ucap.train.loop.open_run`) and no other episode of the agent is used."""
+    from ucap.train.ivd import IVDTrainConfig
 
     return IVDTrainConfig(data=_episodes(inputs, config), val_data=None, out=str(out), agent=config["agent"],
                           **config["train"], device=_device(config))
 
 
 def _fewshot_data_recipe(config: dict, inputs: dict, out: Path) -> dict:
-    from ucap.embodiments import get_embodiment
+    from ucap.core.embodiments import get_embodiment
 
     return {**_episodes_config(config).to_dict(), "embodiment": get_embodiment(config["agent"]).to_dict()}
 
@@ -151,28 +153,22 @@ RECIPES = {
 
 # --- the code each kind runs (files and folders under src/ucap) --------------------------------
 
-_BASE = ("embodiments.py", "grid.py")
-_TRAINING = (*_BASE, "training.py", "data/store.py", "data/windows.py")
-_EVALUATION = (*_BASE, "evaluate.py", "methods.py", "plans.py", "envs/", "expert.py", "data/seeds.py")
-_MODEL = {"ivd": (*_TRAINING, "ivd.py"), "planner": (*_TRAINING, "planner/", "grounding.py", "augment.py", "text.py"),
-          "il": (*_TRAINING, "baselines.py", "grounding.py", "augment.py", "text.py")}
-#: The source files whose code makes each kind of stage's result (a change to one rebuilds those stages).
-CODE = {
-    "data": (*_BASE, "envs/", "expert.py", "data/generate.py", "data/seeds.py", "data/store.py",
-             "data/examples.py", "data/presets.py", "procedural.py"),
-    **_MODEL,
-    "finetune planner": ("finetune.py", *_MODEL["planner"]),
-    "finetune il": ("finetune.py", *_MODEL["il"]),
-    "evaluate ucap": (*_EVALUATION, "dynamics.py", "planner/", "grounding.py", "ivd.py", "text.py", "training.py"),
-    "evaluate grounded-path": (*_EVALUATION, "planner/", "grounding.py", "text.py", "training.py"),
-    "dynamics": (*_BASE, "dynamics.py", "plans.py", "data/store.py"),
-    "evaluate il": (*_EVALUATION, "baselines.py", "grounding.py", "augment.py", "text.py", "training.py"),
-    # The few-shot episodes are generation's alone (not the preset's sizes: data/presets.py only names the file).
-    "fewshot-data": (*_BASE, "envs/", "expert.py", "data/generate.py", "data/seeds.py", "data/store.py"),
-    "fewshot-ivd": _MODEL["ivd"],
-    "fewshot-finetune planner": ("finetune.py", *_MODEL["planner"]),
-    "fewshot-finetune il": ("finetune.py", *_MODEL["il"]),
+#: The modules each kind of stage runs its work through. Its code (:data:`CODE`) is every source file they reach
+#: in the import graph (:func:`ucap.core.imports.closure`), so a change to one of them rebuilds those stages.
+_TRAINERS = {"ivd": "ucap.train.ivd", "planner": "ucap.train.planner", "il": "ucap.train.il"}
+_EVALUATION = ("ucap.eval.evaluate", "ucap.act.methods")
+ENTRIES = {
+    "data": ("ucap.data.presets",),
+    **{kind: (trainer,) for kind, trainer in _TRAINERS.items()},
+    **{f"finetune {kind}": ("ucap.train.finetune", _TRAINERS[kind]) for kind in ("planner", "il")},
+    **{f"evaluate {method}": _EVALUATION for method in ("ucap", "grounded-path", "il")},
+    "dynamics": ("ucap.models.dynamics",),
+    "fewshot-data": ("ucap.data.generate",),
+    "fewshot-ivd": (_TRAINERS["ivd"],),
+    **{f"fewshot-finetune {kind}": ("ucap.train.finetune", _TRAINERS[kind]) for kind in ("planner", "il")},
 }
+#: The source files whose code makes each kind of stage's result.
+CODE = {kind: closure(entries) for kind, entries in ENTRIES.items()}
 
 
 def code_of(kind: str, config: dict) -> tuple[str, ...]:
@@ -196,50 +192,50 @@ def data(config: dict, inputs: dict, out: Path) -> dict:
 
 
 def ivd(config: dict, inputs: dict, out: Path) -> dict:
-    from ucap.ivd import IVD, train_ivd
-
-    from ucap.ivd import CHECKPOINT_FORMAT
-    from ucap.training import run_budget
+    from ucap.core.runtime import run_budget
+    from ucap.models.ivd import CHECKPOINT_FORMAT, IVD
+    from ucap.train.ivd import train_ivd
 
     path = train_ivd(_ivd_config(config, inputs, out), config["agent"], resume=True, progress=False)
     return {"val_accuracy": IVD.load(path).metrics.get("val_accuracy"), **run_budget(path, CHECKPOINT_FORMAT)}
 
 
 def planner(config: dict, inputs: dict, out: Path) -> dict:
-    from ucap.planner.checkpoint import CHECKPOINT_FORMAT
-    from ucap.planner.train import train_planner
-    from ucap.training import run_budget
+    from ucap.core.runtime import run_budget
+    from ucap.models.planner.checkpoint import CHECKPOINT_FORMAT
+    from ucap.train.planner import train_planner
 
     return run_budget(train_planner(_planner_config(config, inputs, out), resume=True, progress=False),
                       CHECKPOINT_FORMAT)
 
 
 def il(config: dict, inputs: dict, out: Path) -> dict:
-    from ucap.baselines import CHECKPOINT_FORMAT, train_il
-    from ucap.training import run_budget
+    from ucap.core.runtime import run_budget
+    from ucap.models.il import CHECKPOINT_FORMAT
+    from ucap.train.il import train_il
 
     return run_budget(train_il(_il_config(config, inputs, out), resume=True, progress=False), CHECKPOINT_FORMAT)
 
 
 def finetune(config: dict, inputs: dict, out: Path) -> dict:
-    from ucap.finetune import finetune as run
-
-    from ucap.training import run_budget
+    from ucap.core.runtime import run_budget
+    from ucap.train.finetune import finetune as run
 
     agent = config["agent"]
     path = run(config["model"], inputs["model"], _dataset(inputs, config["level"], f"{agent}-train"), agent,
                out / "run", steps=config["steps"], progress=False, device=_device(config))
     if config["model"] == "planner":
-        from ucap.planner.checkpoint import CHECKPOINT_FORMAT
+        from ucap.models.planner.checkpoint import CHECKPOINT_FORMAT
     else:
-        from ucap.baselines import CHECKPOINT_FORMAT
+        from ucap.models.il import CHECKPOINT_FORMAT
     return run_budget(path, CHECKPOINT_FORMAT)
 
 
 def evaluate(config: dict, inputs: dict, out: Path) -> dict:
     """Evaluate the ``model`` input (a planner with ``ivd:<agent>`` inputs, or an IL policy)."""
-    from ucap.evaluate import evaluate as run, write_report
-    from ucap.methods import build_method
+    from ucap.act.methods import build_method
+    from ucap.eval.evaluate import evaluate as run
+    from ucap.eval.evaluate import write_report
 
     model = inputs["model"] / "run" if (inputs["model"] / "run").exists() else inputs["model"]
     if config.get("checkpoint"):
@@ -275,9 +271,10 @@ def fewshot_ivd(config: dict, inputs: dict, out: Path) -> dict:
     own held-out episodes, which chose ``best.pt``, give ``heldout_accuracy``."""
     import numpy as np
 
+    from ucap.core.runtime import run_budget
     from ucap.data.store import open_dataset
-    from ucap.ivd import CHECKPOINT_FORMAT, IVD, accuracy, train_ivd
-    from ucap.training import run_budget
+    from ucap.models.ivd import CHECKPOINT_FORMAT, IVD, accuracy
+    from ucap.train.ivd import train_ivd
 
     path = train_ivd(_fewshot_ivd_config(config, inputs, out), config["agent"], resume=True, progress=False)
     model = IVD.load(path)
@@ -288,23 +285,23 @@ def fewshot_ivd(config: dict, inputs: dict, out: Path) -> dict:
 
 
 def fewshot_finetune(config: dict, inputs: dict, out: Path) -> dict:
-    """:func:`ucap.finetune.finetune` on the N episodes (replaying the source's data), into ``out/run``."""
-    from ucap.finetune import finetune as run
-    from ucap.training import run_budget
+    """:func:`ucap.train.finetune.finetune` on the N episodes (replaying the source's data), into ``out/run``."""
+    from ucap.core.runtime import run_budget
+    from ucap.train.finetune import finetune as run
 
     path = run(config["model"], inputs["model"], _episodes(inputs, config), config["agent"], out / "run",
                steps=config["steps"], progress=False, device=_device(config),
                replay_fraction=config["replay_fraction"])
     if config["model"] == "planner":
-        from ucap.planner.checkpoint import CHECKPOINT_FORMAT
+        from ucap.models.planner.checkpoint import CHECKPOINT_FORMAT
     else:
-        from ucap.baselines import CHECKPOINT_FORMAT
+        from ucap.models.il import CHECKPOINT_FORMAT
     return run_budget(path, CHECKPOINT_FORMAT)
 
 
 def dynamics(config: dict, inputs: dict, out: Path) -> dict:
     """Learn the dynamics model into ``out``; its next-pose accuracy per agent on the validation sets."""
-    from ucap.dynamics import train_dynamics
+    from ucap.models.dynamics import train_dynamics
 
     _, accuracy = train_dynamics(_dynamics_config(config, inputs, out), progress=False)
     return {"accuracy": accuracy}

@@ -7,17 +7,17 @@
 * ``paper`` -- the reference's data sizes, training length and 4 seeds
   (the paper and the authors' code), with the reference-faithful planner; for GPUs.
 
-``demo`` and ``quick`` use the efficient planner (field codec, stacked 2D
-U-Net, grounding stage) and its inference (:func:`ucap.methods.get_inference`, the same as every command's); see
-docs/experiments/planner-ablations.md and docs/experiments/snapping.md.
+``demo`` and ``quick`` use the trainers' and inference's own defaults (the
+same as every command's), so a pipeline measures what a user gets.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from ucap.errors import UcapError
-from ucap.methods import INFERENCE_PRESETS, InferenceConfig, get_inference
+from ucap.act.methods import INFERENCE_PRESETS, InferenceConfig, get_inference
+from ucap.core.errors import UcapError
+from ucap.world.envs.levels import LEVEL_SETTINGS
 
 
 @dataclass(frozen=True)
@@ -71,14 +71,10 @@ class ReproducePreset:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-#: The maze in the quick preset (docs/experiments/maze.md): planners start from the 8x8 planners of the same recipe,
-#: learn routes (``--route input``) and plan a 9x9 window around the agent (``--window 9``), 6,000 steps (the
-#: measured run made 6,302 steps in its first 60 minutes on 2 cores, at 0.9 to 1.4 CPU-seconds each).
-#: IL, which has not learned to act in the maze by 2,000 steps, may train 4x longer: a CPU budget close to the
-#: planner's. 102-step test episodes cost several times the 8x8 ones, so there are fewer of them.
-MAZE_QUICK = {"warm_start": "goto-distractor", "episodes": 128, "curve_episodes": 32,
-              "planner": {"route": "input", "window": 9, "steps": 6000, "snapshot_steps": (1000, 2000, 4000, 6000)},
-              "il": {"steps": 8000, "snapshot_steps": (1000, 2000, 4000, 8000)}}
+def scale_settings(scale: str) -> dict:
+    """The per-level changes of run scale ``scale`` (:data:`ucap.world.envs.levels.LEVEL_SETTINGS`)."""
+    return {level: settings[scale] for level, settings in LEVEL_SETTINGS.items() if scale in settings}
+
 
 PRESETS = {
     "demo": ReproducePreset(
@@ -87,13 +83,12 @@ PRESETS = {
         ivd={"steps": 300, "channels": 32, "val_every": 300, "ckpt_every": 300},
         il={"steps": 300, "batch_size": 128, "val_every": 150, "ckpt_every": 150, "snapshot_steps": (150, 300)},
         nfe_grid=(3, 5, 10, 20), curve_episodes=16),
-    # The trainers' own defaults (the measured best at this data size), plus learning-curve snapshots.
-    # Finetuning: 256,000 windows, half the pooled runs' (IL: 1,000 steps of 256; the planner: 4,000 of 64).
+    # The trainers' own defaults, plus learning-curve snapshots; finetuning sees half the pooled runs' windows.
     "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_samples=256_000,
                              planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
                              il={"snapshot_steps": (250, 500, 1000, 2000)},
                              fewshot_grid=(10, 30, 100, 300, 1000),  # 5,000 (all of <agent>-train): Table 1
-                             levels={"goto-distractor-large": MAZE_QUICK}),
+                             levels=scale_settings("quick")),
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000,
         inference=INFERENCE_PRESETS["reference"],

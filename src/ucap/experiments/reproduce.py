@@ -7,27 +7,34 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from ucap.envs import get_level
-from ucap.errors import UcapError
+from ucap.core.errors import UcapError
 from ucap.experiments.executor import make_executor, run_pipeline
-from ucap.experiments.fewshot import (fewshot_stages, fewshot_targets, fewshot_title, summarize as summarize_fewshot,
-                                      write_fewshot)
+from ucap.experiments.fewshot import fewshot_stages, fewshot_targets, fewshot_title, write_fewshot
+from ucap.experiments.fewshot import summarize as summarize_fewshot
 from ucap.experiments.figure1 import figure1_stages, nfe_stages, transfer_stages, write_figure1, write_nfe
 from ucap.experiments.graph import ID_AGENTS, OOD_AGENTS, Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.stages import Stage
-from ucap.experiments.table1 import (all_stages, curve_points, curve_stages, summarize, table1_stages, write_curves,
-                                     write_table)
+from ucap.experiments.table1 import (
+    all_stages,
+    curve_points,
+    curve_stages,
+    summarize,
+    table1_stages,
+    write_curves,
+    write_table,
+)
+from ucap.world.envs import get_level
 
 
 def check_preset(scale) -> None:
     """Build every config a run scale describes, so a wrong field or value fails before any stage runs."""
     from dataclasses import fields
 
-    from ucap.baselines import ILTrainConfig
-    from ucap.ivd import IVDTrainConfig
-    from ucap.options import validate
-    from ucap.planner.train import TrainConfig, apply_preset
+    from ucap.core.options import validate
+    from ucap.train.il import ILTrainConfig
+    from ucap.train.ivd import IVDTrainConfig
+    from ucap.train.planner import TrainConfig, apply_preset
 
     for name, config_class in (("planner", TrainConfig), ("ivd", IVDTrainConfig), ("il", ILTrainConfig)):
         values = getattr(scale, name)
@@ -41,7 +48,7 @@ def check_preset(scale) -> None:
 def check_results_dir(out: Path) -> None:
     """A pipeline writes into a new or empty directory, or into one of its own (``stages/``, the cache that a
     run of the same pipelines resumes from), never among the user's files."""
-    from ucap.locks import check_output
+    from ucap.core.locks import check_output
 
     check_output(out, directory=True)
     if out.is_dir() and any(out.iterdir()) and not (out / "stages").is_dir():
@@ -71,7 +78,7 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
     scale = get_preset(preset).for_level(level).with_overrides(**changes)
     check_preset(scale)
     if not ray:  # local stages run on this machine's devices: a missing GPU fails before any stage
-        from ucap.training import resolve_device
+        from ucap.core.runtime import resolve_device
         resolve_device(device)
     seeds = seeds or scale.seeds
     builder = Builder(level, scale, device=device, train_agents=train_agents or ID_AGENTS,
@@ -126,7 +133,8 @@ def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int
                         f"{builder.preset.curve_episodes} validation episodes per agent and snapshot{split})")
         return [*write_table(rows, out, title), *write_curves(curve_points(curves, out), out, curves_title)]
     if what == "zeroshot":
-        from ucap.experiments.zeroshot import summarize as summarize_zeroshot, write_zeroshot
+        from ucap.experiments.zeroshot import summarize as summarize_zeroshot
+        from ucap.experiments.zeroshot import write_zeroshot
         return list(write_zeroshot(summarize_zeroshot(plan, out), out, f"Zero-shot agents ({level}, preset {preset}, "
                                                                         f"{seeds} seed(s))"))
     if what == "fewshot":

@@ -51,15 +51,15 @@ from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 from pathlib import Path
 
-import ucap
-from ucap.errors import UcapError
+from ucap.core import __version__
+from ucap.core.errors import UcapError
 from ucap.experiments.jobs import RECIPES, code_of
 
 #: Settings that do not change a stage's result: never part of a key.
 RUNTIME = frozenset({"device", "log_every", "workers"})
 #: Recipe fields that hold paths (written with forward slashes, whatever the OS).
 PATHS = frozenset({"data", "val_data", "out", "examples", "warm_start"})
-PACKAGE = Path(ucap.__file__).parent
+PACKAGE = Path(__file__).resolve().parents[1]
 
 
 @lru_cache(maxsize=None)
@@ -84,7 +84,7 @@ def source_files(entries: tuple[str, ...]) -> tuple[str, ...]:
 
 def code_fingerprint(entries: tuple[str, ...]) -> str:
     """The package version and the content of the source files ``entries`` name."""
-    digest = hashlib.sha256(ucap.__version__.encode())
+    digest = hashlib.sha256(__version__.encode())
     for name in source_files(tuple(entries)):
         digest.update(f"{name}:{source_digest(name)}\n".encode())
     return digest.hexdigest()[:16]
@@ -142,12 +142,12 @@ def run_stage(kind: str, config: dict, inputs: dict[str, str], out: str, threads
 
     ``inputs`` maps input names to their stage directories. ``threads`` caps
     torch's intra-op threads so parallel jobs do not oversubscribe the cores.
-    ``embodiments``: the driver's own agents (:func:`ucap.embodiments.user_embodiments`),
+    ``embodiments``: the driver's own agents (:func:`ucap.core.embodiments.user_embodiments`),
     which a spawned or Ray worker does not have.
     """
     import torch
 
-    from ucap.embodiments import register_definitions
+    from ucap.core.embodiments import register_definitions
 
     register_definitions(embodiments)
     if threads:
@@ -156,7 +156,7 @@ def run_stage(kind: str, config: dict, inputs: dict[str, str], out: str, threads
 
     if kind not in JOBS:
         raise UcapError(f"unknown stage kind {kind!r}")
-    from ucap.locks import output_lock
+    from ucap.core.locks import output_lock
 
     out_path = Path(out)
     with output_lock(out_path):  # two pipelines sharing one --out never run the same stage at once

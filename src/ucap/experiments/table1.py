@@ -13,7 +13,7 @@ Rows and how each cell is measured, per seed (the paper):
   in-distribution column the mean over both finetuned models (forgetting).
 
 Every UCAP row above is fully learned: its plans are snapped with the
-learned dynamics model (:mod:`ucap.dynamics`). Rows beyond the paper (marked
+learned dynamics model (:mod:`ucap.models.dynamics`). Rows beyond the paper (marked
 "ours") separate where the gains come from:
 
 * IL-CA-Union without its grounding stage (the paper's network; every IL row
@@ -26,7 +26,7 @@ learned dynamics model (:mod:`ucap.dynamics`). Rows beyond the paper (marked
   chain to where the plan ends (``reach``, the presets' default);
 * UCAP whose planner trained on procedurally generated embodiments
   (``procedural-train``: the training agents and random action spaces, as
-  many episodes in all as the pooled set; :mod:`ucap.procedural`), so agents
+  many episodes in all as the pooled set; :mod:`ucap.world.procedural`), so agents
   6-7 are a new point among many rather than beyond six;
 * the pooled and the procedural planner with the hand-coded primitive table
   (``dynamics="true"``) instead of the learned dynamics;

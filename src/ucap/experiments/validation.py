@@ -4,7 +4,7 @@ Agents 6-7 and every agent of the zero-shot table are test agents: no option,
 design, budget or NFE is chosen by looking at them, on any layouts. Choices
 are made on *validation embodiments* instead, on validation layouts:
 
-* drawn as :mod:`ucap.procedural` draws its training embodiments (a random
+* drawn as :mod:`ucap.world.procedural` draws its training embodiments (a random
   subset of 2 to 8 moves and turns, plus pickup, drop, toggle and done, kept
   when the expert solves 32 training layouts of the level with it), but from a
   seed stream of their own (:data:`SEED`);
@@ -19,7 +19,7 @@ are made on *validation embodiments* instead, on validation layouts:
 
 from __future__ import annotations
 
-from ucap.embodiments import Embodiment, get_embodiment
+from ucap.core.embodiments import Embodiment, get_embodiment
 from ucap.experiments.graph import ID_AGENTS, OOD_AGENTS
 
 #: The seed of the validation draws (the procedural training draws use the data stage's, 0).
@@ -34,7 +34,7 @@ def validation_embodiments(level: str = "goto-distractor", count: int = COUNT, p
 
     from ucap.data.presets import procedural_jobs
     from ucap.experiments.zeroshot import new_agents
-    from ucap.procedural import INTERACTIONS, SIZES, set_id, set_name, solves
+    from ucap.world.procedural import INTERACTIONS, SIZES, set_id, set_name, solves
 
     moves = sorted({a for agent in train_agents for a in get_embodiment(agent).actions} - set(INTERACTIONS))
     taken = {get_embodiment(a).action_set for a in [*train_agents, *heldout_agents, *new_agents()]}
@@ -42,7 +42,7 @@ def validation_embodiments(level: str = "goto-distractor", count: int = COUNT, p
               for stem in procedural_jobs(preset, level, train_agents, heldout_agents)}
     rng = np.random.default_rng([SEED, 0x9C0C])
     drawn: list[Embodiment] = []
-    from ucap.embodiments import register_embodiment
+    from ucap.core.embodiments import register_embodiment
     while len(drawn) < count:
         size = int(rng.choice([s for s in SIZES if s <= len(moves)]))
         actions = (*sorted(int(a) for a in rng.choice(moves, size=size, replace=False)), *INTERACTIONS)

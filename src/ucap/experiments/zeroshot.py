@@ -14,7 +14,7 @@ labels any agent, so a new agent needs nothing but its action list):
   planned frame to its nearest one-action successor), and with the true
   dynamics (the hand-coded primitive table) instead of the learned;
 * UCAP, procedural embodiments: the planner trained on the training agents
-  plus random embodiments (:mod:`ucap.procedural`), the presets' inference,
+  plus random embodiments (:mod:`ucap.world.procedural`), the presets' inference,
   with the true dynamics, and with its plans executed as sampled;
 * the oracle ceiling of Table 1: shortest paths on the true dynamics to the
   cell the pooled planner's grounding picks (no IVD).
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ucap.embodiments import register_embodiment
+from ucap.core.embodiments import register_embodiment
 from ucap.experiments.graph import NEW_PRIMITIVE_EPISODES, Builder
 from ucap.experiments.table1 import KNOWLEDGE_NOTE, ORACLE
 
@@ -65,9 +65,9 @@ def knowledge(row: str) -> str:
 
 def new_agents() -> list[str]:
     """Register :data:`NEW_AGENTS`; their names. Their ids are those of their action sets
-    (:func:`ucap.procedural.set_id`, past the user ids), so no agent a user defines by name can clash."""
-    from ucap.embodiments import primitive
-    from ucap.procedural import set_id
+    (:func:`ucap.world.procedural.set_id`, past the user ids), so no agent a user defines by name can clash."""
+    from ucap.core.embodiments import primitive
+    from ucap.world.procedural import set_id
 
     names = []
     for name, moves in NEW_AGENTS.items():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ucap.errors import UcapError
+from ucap.core.errors import UcapError
 
 
 def main(argv=None) -> int:
@@ -22,11 +22,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "build":
-            from ucap.pretrained.build import build
+            from ucap.experiments.pretrained import build
 
             print(build(args.level, args.out, args.work, preset=args.preset, workers=args.workers))
         else:
-            from ucap.pretrained import PREFIX, available, verify
+            from ucap.core.pretrained import PREFIX, available, verify
 
             for name in [args.name] if args.name else available():
                 verify(name)

@@ -1,0 +1,1 @@
+"""Acting: inference settings (methods), the planner's sampling, snapping plans, ``load_agent``."""

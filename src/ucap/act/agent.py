@@ -1,0 +1,192 @@
+"""One agent for one environment, for a plain Gymnasium loop::
+
+    import gymnasium, ucap
+
+    env = gymnasium.make("ucap/GoToDistractor-v0", agent="wsad")
+    agent = ucap.load_agent("pretrained:goto-distractor", embodiment="wsad")
+    obs, _ = env.reset(seed=3)
+    agent.reset()                     # a new episode (automatic when act is given the env)
+    done = False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(agent.act(obs))
+        done = terminated or truncated
+
+It wraps the controllers of :mod:`ucap.act.methods` (built by
+:func:`ucap.act.methods.build_method`, with :class:`ucap.act.methods.InferenceConfig`'s
+measured-best defaults) around a batch of one env, so it plans and acts
+exactly as ``ucap evaluate`` does. The UCAP agent and IL policies only need
+the agent's embodiment, given once to :func:`load_agent`; the expert and the
+oracle planner read the simulator's state, so they need the env itself:
+``agent.act(obs, env)``. Given the env, ``act`` also starts a new episode by
+itself when the env has just been reset (its ``step_count`` is 0).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+from minigrid.core.constants import COLOR_NAMES, COLOR_TO_IDX, OBJECT_TO_IDX
+
+from ucap.core.embodiments import Embodiment, get_embodiment
+from ucap.core.errors import UcapError
+from ucap.core.grid import AGENT, BALL, BOX, KEY, MAX_COLOR, MAX_OBJECT, MAX_STATE
+
+#: The objects a GoTo layout places (doors are part of the maze).
+OBJECTS = (BALL, BOX, KEY)
+
+
+@dataclass(frozen=True)
+class _Body:
+    """What the UCAP and IL controllers read of an env (``env.unwrapped.embodiment``), when there is no env."""
+
+    embodiment: Embodiment
+
+    @property
+    def unwrapped(self) -> "_Body":
+        return self
+
+
+#: GoTo's instructions: ``go to the|a COLOUR TYPE`` (what :func:`check_observation` accepts).
+MISSION = re.compile(rf"go to (?:the|a) ({'|'.join(COLOR_NAMES)}) (ball|box|key|door)")
+
+
+@lru_cache(maxsize=None)
+def level_shape(level: str) -> tuple[tuple[int, int], int]:
+    """A level's grid (width, height) and how many objects (balls, boxes, keys) its layouts hold."""
+    from ucap.world.envs import make_env
+
+    env = make_env(level)
+    image = env.reset(seed=0)[0]["image"]
+    return (env.unwrapped.width, env.unwrapped.height), int(np.isin(image[..., 0], OBJECTS).sum())
+
+
+def check_observation(obs, level: str | None, env=None) -> None:
+    """A :class:`UcapError` saying what is wrong with ``obs``, unless it is an observation of ``level``
+    (its grid size, and as many objects, or one fewer when the agent carries one) or of ``env``: the keys
+    ``image`` (``(W, H, 3)`` uint8 minigrid codes, one agent cell), ``direction`` (0-3, the agent cell's)
+    and ``mission``, which must be a GoTo instruction (:data:`MISSION`) naming an object of the grid:
+    any other text is refused, since no model was trained on it."""
+    if not isinstance(obs, dict) or not {"image", "direction", "mission"} <= obs.keys():
+        got = sorted(obs) if isinstance(obs, dict) else type(obs).__name__
+        raise UcapError(f"an observation is a dict with image, direction and mission (the env's); got {got}")
+    image, direction, mission = obs["image"], obs["direction"], obs["mission"]
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        what = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
+        raise UcapError(f"obs['image'] must be a (width, height, 3) uint8 array of minigrid codes, not {what}")
+    grid, objects = level_shape(level) if level is not None else (None, None)
+    if env is not None:
+        grid = (env.unwrapped.width, env.unwrapped.height)
+    if grid is not None and image.shape[:2] != grid:
+        raise UcapError(f"obs['image'] is {image.shape[0]}x{image.shape[1]}, but {level or 'the env'} is "
+                        f"{grid[0]}x{grid[1]}")
+    cells = image[image[..., 0] != AGENT]  # the agent's cell holds its direction as its state
+    for channel, (name, top) in enumerate((("object", MAX_OBJECT), ("colour", MAX_COLOR), ("state", MAX_STATE))):
+        if len(cells) and cells[:, channel].max() > top:
+            raise UcapError(f"obs['image'] has {name} code {cells[:, channel].max()}, past minigrid's {top}")
+    agents = np.argwhere(image[..., 0] == AGENT)
+    if len(agents) != 1:
+        raise UcapError(f"obs['image'] must hold one agent cell, not {len(agents)}")
+    if not isinstance(direction, (int, np.integer)) or isinstance(direction, bool) or not 0 <= direction < 4:
+        raise UcapError(f"obs['direction'] must be an int 0-3 (east, south, west, north), not {direction!r}")
+    if image[(*agents[0], 2)] != direction:
+        raise UcapError(f"obs['direction'] {direction} is not the direction in the agent's cell "
+                        f"({image[(*agents[0], 2)]})")
+    count = int(np.isin(image[..., 0], OBJECTS).sum())
+    if objects is not None and env is None and not objects - 1 <= count <= objects:
+        raise UcapError(f"obs['image'] holds {count} objects, a layout of {level} {objects}: it is another level's")
+    words = MISSION.fullmatch(mission) if isinstance(mission, str) else None
+    if words is None:
+        raise UcapError(f"obs['mission'] must be a GoTo instruction, 'go to the|a COLOUR ball|box|key|door', not "
+                        f"{mission!r}")
+    colour, kind = COLOR_TO_IDX[words[1]], OBJECT_TO_IDX[words[2]]
+    if not ((image[..., 0] == kind) & (image[..., 1] == colour)).any():
+        raise UcapError(f"obs['mission'] {mission!r} names no object of the grid")
+
+
+class Agent:
+    """``act(obs[, env]) -> action``: a global primitive id, legal for ``embodiment``; ``obs`` is checked
+    first (:func:`check_observation`) against ``level``, the level its models were trained on."""
+
+    def __init__(self, method, embodiment: Embodiment, needs_env: bool, level: str | None = None):
+        self.method, self.embodiment, self.needs_env, self.level = method, embodiment, needs_env, level
+        self.name = method.name
+        self.controller = method.make()
+        self._started = False
+
+    def reset(self) -> None:
+        """The next ``act`` starts a new episode (plans and queued actions are dropped)."""
+        self._started = False
+
+    def act(self, obs: dict, env=None) -> int:
+        """The action for ``obs`` (the env's observation dict); ``env`` is needed by the expert and oracle."""
+        if env is None and self.needs_env:
+            raise UcapError(f"the {self.name} agent reads the simulator: call agent.act(obs, env)")
+        if env is not None and env.unwrapped.embodiment.id != self.embodiment.id:
+            raise UcapError(f"this agent acts for {self.embodiment.name!r}, the env's agent is "
+                            f"{env.unwrapped.embodiment.name!r}")
+        check_observation(obs, self.level, env)
+        view = [env if env is not None else _Body(self.embodiment)]
+        if not self._started or (env is not None and env.unwrapped.step_count == 0):
+            self.controller.begin(view, [obs])
+            self._started = True
+        return int(self.controller.act(view, [obs], np.ones(1, dtype=bool))[0])
+
+    @property
+    def diagnostics(self):
+        """Plan diagnostics so far (:class:`ucap.act.methods.Diagnostics`; None for methods that do not plan)."""
+        return self.controller.diagnostics
+
+
+def _level_of(model, kind: str) -> str:
+    """The level a planner or policy (``kind``) was trained on (from its manifest or checkpoint), so callers
+    need not say it."""
+    from ucap.core.pretrained import PREFIX, is_pretrained, manifest
+    from ucap.core.runtime import load_checkpoint
+
+    if is_pretrained(model):
+        level = manifest(model[len(PREFIX):]).get("level")
+        if not isinstance(level, str):
+            raise UcapError(f"{model}: its manifest names no level; reinstall ucap")
+        return level
+    from ucap.models.il import CHECKPOINT_FORMAT as POLICY
+    from ucap.models.planner.checkpoint import CHECKPOINT_FORMAT as PLANNER
+
+    path = Path(model)
+    return load_checkpoint(path / "best.pt" if path.is_dir() else path, PLANNER if kind == "planner" else POLICY)["level"]
+
+
+def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool = False,
+               oracle_planner: bool = False, dynamics_model=None, inference=None, seed: int = 0) -> Agent:
+    """An :class:`Agent` for ``embodiment`` (name or id), from exactly one method, as ``ucap evaluate``
+    takes them:
+
+    * ``planner`` (a run directory, a checkpoint or ``pretrained:<name>``) + ``ivd`` (an IVD directory;
+      default: the planner's own set when it is ``pretrained:<name>``): UCAP;
+    * ``policy`` (an IL run directory or ``pretrained:<name>``): the imitation-learning baseline;
+    * ``expert=True``: the shortest-path expert; ``oracle_planner=True`` + ``ivd``: the expert's frames
+      labelled by the IVDs. These two need ``act(obs, env)``.
+
+    ``inference`` (:class:`ucap.act.methods.InferenceConfig`, default: the measured best on the planner's level) says
+    how UCAP plans; ``dynamics_model`` is the learned dynamics it snaps plans with (default: the pretrained
+    set's, or one learned from the planner's training data; :func:`ucap.act.methods.method_dynamics`).
+    """
+    from ucap.act.methods import PlanningController, build_method, get_inference
+    from ucap.core.pretrained import is_pretrained
+
+    emb = get_embodiment(embodiment)
+    if planner is not None and ivd is None and is_pretrained(planner):
+        ivd = planner
+    level = _level_of(planner, "planner") if planner is not None else None
+    inference = inference or get_inference("efficient", level)
+    method = build_method(level, planner=planner, ivd=ivd, policy=policy, expert=expert,
+                          oracle_planner=oracle_planner, dynamics_model=dynamics_model, inference=inference,
+                          seed=seed)
+    checked = level if level is not None else _level_of(policy, "policy") if policy is not None else None
+    agent = Agent(method, emb, needs_env=expert or oracle_planner, level=checked)
+    if isinstance(agent.controller, PlanningController) and emb.id not in agent.controller.ivds:
+        raise UcapError(f"no IVD for agent {emb.name!r} in {ivd}")
+    return agent

@@ -1,0 +1,1 @@
+"""Evaluation: the harness, rendering, inspecting what a run or a dataset holds."""

@@ -1,0 +1,389 @@
+"""What an action does: the one dynamics interface inference uses, learned or hand-coded.
+
+Snapping plans (:mod:`ucap.plans`: ``project``, ``feasible``, ``reach``) and the
+plan diagnostics ask a :class:`Dynamics` three questions:
+
+* ``enterable(frame)``: which cells the agent can stand on;
+* ``pose_steps(frame, embodiment)``: from a pose, which of the agent's actions
+  lead to which other pose, over the frame's layout (the search of ``reach``);
+* ``successor(frame, action)``: the next frame, or None where the model does
+  not know.
+
+Two implementations, named by what they know:
+
+* :class:`LearnedDynamics` (``--dynamics learned``, the default; knowledge
+  ``learned``): a factored forward model learned by counting the training
+  agents' transitions (the data the IVDs train on). For each primitive and
+  heading it learns the pose change it makes, and for each kind of cell
+  whether the agent entered it or was stopped by it. Its prior is locality
+  alone: an action's outcome depends on the agent's heading and on the kind
+  of cell it heads for. A primitive is known by its id, so an agent made of
+  primitives that training agents use needs no data of its own; a new
+  primitive is learned from a few of its agent's episodes
+  (:meth:`LearnedDynamics.fit` on them too). What it never saw (a primitive
+  or heading without data, a cell kind nobody walked into or bumped against)
+  is unknown, and the search never goes there.
+* :class:`TrueDynamics` (``--dynamics true``; knowledge ``learned + true
+  dynamics`` in the tables): the hand-coded primitive table of
+  :mod:`ucap.core.embodiments` on frames (:func:`ucap.world.step_frame`), which a
+  user without a simulator does not have.
+
+The expert, data generation and the environments keep the hand-coded table:
+they are the simulator.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Protocol
+
+import numpy as np
+
+from ucap.core.embodiments import NUM_PRIMITIVES, Embodiment, get_embodiment
+from ucap.core.errors import UcapError
+from ucap.core.grid import AGENT, DOOR, DOOR_OPEN, ENTERABLE
+from ucap.core.options import option, validate
+from ucap.world.frames import pose_of, pose_steps, step_frame, under_agent
+
+Pose = tuple[int, int, int]
+_NEIGHBOURS = [(ox, oy) for ox in (-1, 0, 1) for oy in (-1, 0, 1) if (ox, oy) != (0, 0)]
+PoseSteps = Callable[[Pose], list[tuple[int, Pose]]]
+#: ``--dynamics``: which model answers "what does this action do" at inference.
+DYNAMICS = ("learned", "true")
+#: What a table row that uses each dynamics knows (Table 1's ``knowledge`` column).
+KNOWLEDGE = {"learned": "learned", "true": "learned + true dynamics"}
+FORMAT = "ucap-dynamics"
+FILE = "dynamics.json"
+
+
+class Dynamics(Protocol):
+    name: str
+
+    def enterable(self, frame: np.ndarray) -> np.ndarray: ...
+
+    def pose_steps(self, frame: np.ndarray, embodiment: Embodiment) -> PoseSteps: ...
+
+    def successor(self, frame: np.ndarray, action: int) -> np.ndarray | None: ...
+
+
+def _with_pose(frame: np.ndarray, pose: Pose) -> np.ndarray:
+    """``frame`` with its agent moved to ``pose`` (the cell it leaves shows what frames hide under it)."""
+    x, y, _ = pose_of(frame)
+    out = frame.copy()
+    if (pose[0], pose[1]) != (x, y):
+        out[x, y] = under_agent(frame, x, y)
+    out[pose[0], pose[1]] = (AGENT, 0, pose[2])
+    return out
+
+
+class TrueDynamics:
+    """The hand-coded primitive table (moves check their destination, wsad turns when blocked, toggle opens
+    doors): what ``reach`` and ``feasible`` used before a learned model existed."""
+
+    name = "true"
+
+    def enterable(self, frame: np.ndarray) -> np.ndarray:
+        return np.isin(frame[..., 0], ENTERABLE) | ((frame[..., 0] == DOOR) & (frame[..., 2] == DOOR_OPEN))
+
+    def pose_steps(self, frame: np.ndarray, embodiment: Embodiment) -> PoseSteps:
+        return pose_steps(frame, embodiment)
+
+    def successor(self, frame: np.ndarray, action: int) -> np.ndarray | None:
+        return step_frame(frame, action)
+
+
+TRUE_DYNAMICS = TrueDynamics()
+
+
+def _kind(frame: np.ndarray, x: int, y: int) -> tuple[int, int]:
+    """A cell's kind as the model sees it: object and state codes (colour does not block)."""
+    width, height = frame.shape[:2]
+    if not (0 <= x < width and 0 <= y < height):
+        return (-1, 0)  # beyond the grid: a kind of its own
+    return int(frame[x, y, 0]), int(frame[x, y, 2])
+
+
+def transitions(frames: np.ndarray, actions: np.ndarray):
+    """``(action, heading, (dx, dy, new heading), kind of the cell moved into or None)`` of each step of one
+    episode (frames ``(L+1, X, Y, 3)``, actions ``(L,)``)."""
+    for before, after, action in zip(frames[:-1], frames[1:], actions):
+        x, y, d = pose_of(before)
+        nx, ny, nd = pose_of(after)
+        moved = (nx, ny) != (x, y)
+        yield int(action), d, (nx - x, ny - y, nd), (_kind(before, nx, ny) if moved else None)
+
+
+def episodes(ds, agents=None, block: int = 4096):
+    """``(agent id, frames, actions)`` of each episode of dataset ``ds`` (of ``agents`` only when given),
+    read a block of episodes at a time (reading them one by one costs 20x more)."""
+    keep = None if agents is None else {get_embodiment(a).id for a in agents}
+    for source in ds.sources:
+        t = source.tables
+        starts, lengths, ids = t["episode_frame_start"], t["episode_length"], t["episode_agent"]
+        for first in range(0, len(starts), block):
+            last = min(first + block, len(starts)) - 1
+            f0, f1 = int(starts[first]), int(starts[last] + lengths[last] + 1)
+            frames, actions = source.read("frames", f0, f1), source.read("actions", f0 - first, f1 - last - 1)
+            for j in range(first, last + 1):
+                if keep is None or int(ids[j]) in keep:
+                    s, n = int(starts[j]) - f0, int(lengths[j])
+                    yield int(ids[j]), frames[s:s + n + 1], actions[s - (j - first):s - (j - first) + n]
+
+
+class LearnedDynamics:
+    """The factored forward model of the module docstring, learned by counting.
+
+    ``motion[(a, d)]``: how often primitive ``a`` at heading ``d`` moved the agent by ``(dx, dy)`` to heading
+    ``d'``; ``stay[(a, d)]``: the headings it ended at when the agent stayed in its cell. ``entered``: how often
+    the agent moved into each kind of cell; ``stopped``: how often it stayed where its action's move headed
+    for one (from the cells around each stay).
+    """
+
+    name = "learned"
+
+    def __init__(self, motion=None, stay=None, entered=None, stay_kinds=None, meta: dict | None = None):
+        self.motion = defaultdict(Counter, motion or {})
+        self.stay = defaultdict(Counter, stay or {})
+        self.entered = Counter(entered or {})
+        self.stay_kinds = defaultdict(Counter, stay_kinds or {})  # (a, d) -> (dx, dy, kind there) of stays
+        self.meta = meta or {}
+
+    # --- learning ---------------------------------------------------------------------------------
+
+    def observe(self, frames: np.ndarray, actions: np.ndarray) -> None:
+        """Count one episode's transitions."""
+        for before, (action, d, (dx, dy, nd), kind) in zip(frames[:-1], transitions(frames, actions)):
+            if kind is not None:
+                self.motion[(action, d)][(dx, dy, nd)] += 1
+                self.entered[kind] += 1
+                continue
+            self.stay[(action, d)][nd] += 1
+            x, y, _ = pose_of(before)
+            for ox, oy in _NEIGHBOURS:  # what surrounded the agent when it stayed
+                self.stay_kinds[(action, d)][(ox, oy, _kind(before, x + ox, y + oy))] += 1
+
+    @property
+    def stopped(self) -> Counter:
+        """How often the agent stayed where its action's move headed for each kind of cell: that kind stops it."""
+        out = Counter()
+        for (action, d), kinds in self.stay_kinds.items():
+            move = self._move(action, d)
+            if move is not None:
+                for (ox, oy, kind), n in kinds.items():
+                    if (ox, oy) == move[:2]:
+                        out[kind] += n
+        return out
+
+    def _move(self, action: int, heading: int) -> tuple[int, int, int] | None:
+        """The most frequent move of ``action`` at ``heading`` (None: it was never seen to move)."""
+        seen = self.motion.get((action, heading))
+        return max(seen.items(), key=lambda kv: (kv[1], kv[0]))[0] if seen else None
+
+    @classmethod
+    def fit(cls, datasets, agents=None, progress: bool = False) -> "LearnedDynamics":
+        """Count every transition of ``datasets`` (paths or :class:`ucap.data.store.Dataset`), of ``agents``
+        only when given (names or ids)."""
+        from tqdm import tqdm
+
+        from ucap.data.store import open_dataset
+
+        model, sources, level = cls(), [], None
+        for data in datasets:
+            ds = open_dataset(data) if isinstance(data, (str, Path)) else data
+            if level is not None and ds.level != level:
+                raise UcapError(f"{ds.path} is a {ds.level} dataset; the others are {level}")
+            level = ds.level
+            seen = Counter()
+            for agent, frames, actions in tqdm(episodes(ds, agents), total=ds.num_episodes, disable=not progress,
+                                               desc=f"dynamics {Path(ds.path).name}"):
+                model.observe(frames, actions)
+                seen[agent] += 1
+            sources.append({"path": Path(ds.path).name, "episodes": sum(seen.values()),
+                            "agents": sorted(get_embodiment(a).name for a in seen)})
+        model.meta = {"level": level, "sources": sources}
+        return model
+
+    # --- predicting -------------------------------------------------------------------------------
+
+    def next_pose(self, frame: np.ndarray, pose: Pose, action: int, stopped: Counter | None = None) -> Pose | None:
+        """Where ``action`` takes the agent from ``pose`` over ``frame``'s layout (None: unknown);
+        ``stopped``: :attr:`stopped`, when the caller asks many times."""
+        x, y, d = pose
+        move = self._move(action, d)
+        if move is not None:
+            stopped = self.stopped if stopped is None else stopped
+            kind = _kind(frame, x + move[0], y + move[1])
+            if self.entered[kind] > stopped[kind]:
+                return x + move[0], y + move[1], move[2]
+            if not stopped[kind]:
+                return None  # a kind nobody walked into or bumped against
+        stayed = self.stay.get((action, d))
+        if not stayed:
+            return None
+        return x, y, max(stayed.items(), key=lambda kv: (kv[1], -kv[0]))[0]
+
+    def enterable(self, frame: np.ndarray) -> np.ndarray:
+        width, height = frame.shape[:2]
+        stopped = self.stopped
+        kinds = {k for k in self.entered if self.entered[k] > stopped[k]}
+        return np.array([[_kind(frame, x, y) in kinds for y in range(height)] for x in range(width)])
+
+    def pose_steps(self, frame: np.ndarray, embodiment: Embodiment) -> PoseSteps:
+        x, y, _ = pose_of(frame)
+        layout = frame.copy()
+        layout[x, y] = under_agent(frame, x, y)  # the search moves the agent: its own cell is floor
+        stopped = self.stopped
+
+        def step(pose):
+            out = []
+            for action in embodiment.actions:  # an action unknown at this heading gives None: left out
+                nxt = self.next_pose(layout, pose, action, stopped)
+                if nxt is not None and nxt != pose:
+                    out.append((action, nxt))
+            return out
+
+        return step
+
+    def successor(self, frame: np.ndarray, action: int) -> np.ndarray | None:
+        pose = pose_of(frame)
+        x, y, _ = pose
+        layout = frame.copy()
+        layout[x, y] = under_agent(frame, x, y)
+        nxt = self.next_pose(layout, pose, action)
+        return None if nxt is None else _with_pose(frame, nxt)
+
+    # --- what it knows ----------------------------------------------------------------------------
+
+    def known(self, action: int) -> bool:
+        """Whether ``action`` has data at every heading."""
+        return all((action, d) in self.motion or (action, d) in self.stay for d in range(4))
+
+    def unknown_actions(self, embodiment) -> list[str]:
+        """The agent's primitives this model has no data for at some heading (learn them from a few of its
+        episodes: ``ucap train dynamics --data POOLED --data AGENT_EPISODES``)."""
+        from ucap.core.embodiments import PRIMITIVES
+
+        return [PRIMITIVES[a].name for a in get_embodiment(embodiment).actions if not self.known(a)]
+
+    def accuracy(self, data, agents=None) -> dict[str, float]:
+        """Per agent, the share of ``data``'s transitions whose next pose the model predicts (unknown counts
+        as wrong)."""
+        from ucap.data.store import open_dataset
+
+        ds = open_dataset(data) if isinstance(data, (str, Path)) else data
+        right, total, stopped = Counter(), Counter(), self.stopped
+        for agent, frames, actions in episodes(ds, agents):
+            for before, after, action in zip(frames[:-1], frames[1:], actions):
+                x, y, _ = pose = pose_of(before)
+                layout = before.copy()
+                layout[x, y] = under_agent(before, x, y)
+                total[agent] += 1
+                right[agent] += int(self.next_pose(layout, pose, int(action), stopped) == pose_of(after))
+        return {get_embodiment(a).name: right[a] / total[a] for a in sorted(total)}
+
+    # --- files ------------------------------------------------------------------------------------
+
+    def to_dict(self) -> dict:
+        def pairs(table):
+            return [[list(key), [[list(k) if isinstance(k, tuple) else k, n] for k, n in c.items()]]
+                    for key, c in sorted(table.items()) if c]
+
+        return {"format": FORMAT, "meta": self.meta, "motion": pairs(self.motion), "stay": pairs(self.stay),
+                "entered": [[list(k), n] for k, n in sorted(self.entered.items())],
+                "stay_kinds": pairs(self.stay_kinds)}
+
+    @classmethod
+    def from_dict(cls, d: dict, source="dynamics") -> "LearnedDynamics":
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            raise UcapError(f"{source} is not a ucap dynamics model (expected format {FORMAT!r})")
+        try:
+            motion = {tuple(k): Counter({tuple(o): n for o, n in v}) for k, v in d["motion"]}
+            stay = {tuple(k): Counter({int(o): n for o, n in v}) for k, v in d["stay"]}
+            entered = {tuple(k): n for k, n in d["entered"]}
+            stay_kinds = {tuple(k): Counter({(o[0], o[1], tuple(o[2])): n for o, n in v}) for k, v in d["stay_kinds"]}
+        except (KeyError, TypeError, ValueError) as error:
+            raise UcapError(f"{source}: a damaged dynamics model ({type(error).__name__}: {error})") from None
+        if any(not 0 <= a < NUM_PRIMITIVES for a, _ in [*motion, *stay]):
+            raise UcapError(f"{source}: primitive ids outside 0..{NUM_PRIMITIVES - 1}")
+        return cls(motion, stay, entered, stay_kinds, d.get("meta", {}))
+
+    def save(self, out: str | Path) -> Path:
+        """Into the run directory ``out`` (``dynamics.json``, written atomically)."""
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = out / (FILE + ".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=1))
+        tmp.replace(out / FILE)
+        return out / FILE
+
+    @classmethod
+    def load(cls, path: str | Path) -> "LearnedDynamics":
+        """From a run directory, its ``dynamics.json`` or ``pretrained:<name>``."""
+        from ucap.core.pretrained import resolve
+
+        path = Path(resolve(path, "dynamics"))
+        file = path / FILE if path.is_dir() else path
+        if not file.is_file():
+            raise UcapError(f"no dynamics model at {path} (train one with `ucap train dynamics`)")
+        try:
+            d = json.loads(file.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise UcapError(f"{file}: not readable as a dynamics model ({error})") from None
+        return cls.from_dict(d, str(file))
+
+    @property
+    def level(self) -> str | None:
+        return self.meta.get("level")
+
+
+def get_dynamics(name: str, model=None) -> Dynamics:
+    """``--dynamics`` ``learned`` (the model at ``model``, a path, ``pretrained:<name>`` or a loaded one) or
+    ``true`` (the hand-coded table)."""
+    if name == "true":
+        return TRUE_DYNAMICS
+    if name != "learned":
+        raise UcapError(f"unknown dynamics {name!r}; choose from {', '.join(DYNAMICS)}")
+    if model is None:
+        raise UcapError("the default inference plans with a learned dynamics model: give --dynamics-model DIR "
+                        "(`ucap train dynamics`, or a pretrained set), or --dynamics true for the hand-coded "
+                        "primitive table (true dynamics)")
+    return model if isinstance(model, LearnedDynamics) else LearnedDynamics.load(model)
+
+
+# --- learning a model from datasets ---------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DynamicsTrainConfig:
+    data: str = option(help="datasets whose transitions it learns from, comma-separated: the pooled training "
+                            "data, plus a few episodes of any agent whose primitives no training agent has",
+                       metavar="PATH[,PATH...]")
+    out: str = option(help="run directory (new or empty)", metavar="DIR")
+    val_data: str | None = option(None, "validation datasets, comma-separated: the next-pose accuracy per agent "
+                                         "is measured on them and kept with the model", metavar="PATH[,PATH...]")
+
+    def __post_init__(self):
+        validate(self)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _paths(spec: str | None) -> list[str]:
+    return [p.strip() for p in (spec or "").split(",") if p.strip()]
+
+
+def train_dynamics(config: DynamicsTrainConfig, progress: bool = True) -> tuple[Path, dict]:
+    """Learn a :class:`LearnedDynamics` from ``config.data`` into ``config.out``; its path and its validation
+    accuracy per agent (empty without ``val_data``)."""
+    out = Path(config.out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UcapError(f"{out} exists and is not an empty directory; choose a new --out")
+    model = LearnedDynamics.fit(_paths(config.data), progress=progress)
+    accuracy = {}
+    for val in _paths(config.val_data):
+        accuracy.update(model.accuracy(val))
+    model.meta.update(accuracy=accuracy, train_config=config.to_dict())
+    return model.save(out).parent, accuracy

@@ -1,0 +1,1 @@
+"""Training: the loop every model shares, one trainer per model family, finetuning."""

@@ -1,0 +1,1 @@
+"""The world the agents act in: the minigrid levels, layouts and their splits, the expert, frames and their true dynamics, procedural embodiments."""
