@@ -24,8 +24,10 @@ setup: $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(VENV)/bin/ucap reproduce table1 --level goto-distractor --preset demo --workers 2 --out results/demo
 
+# Tests in parallel (pytest-xdist): the tests that share a module's fixture run on one worker (conftest.py).
+TEST_WORKERS ?= auto
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=15
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/bench_env_expert.py

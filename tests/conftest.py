@@ -58,3 +58,14 @@ def _private_embedding_cache(tmp_path_factory):
         os.environ.pop("UCAP_CACHE_DIR", None)
     else:
         os.environ["UCAP_CACHE_DIR"] = previous
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under ``pytest -n`` (``--dist loadgroup``), the tests that share a module-scoped fixture (a trained model,
+    a pipeline's stage cache) run on one worker, so it is built once; every other test goes where there is room."""
+    for item in items:
+        definitions = getattr(item, "_fixtureinfo", None)
+        if definitions is None:
+            continue
+        if any(defs and defs[-1].scope == "module" for defs in definitions.name2fixturedefs.values()):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))

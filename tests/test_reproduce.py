@@ -35,11 +35,18 @@ def _stage_times(root):
     return {p.parent.name: p.stat().st_mtime_ns for p in (root / "stages").glob("*/stage.json")}
 
 
+CRAB = "crab=left_move_no_turn,right_move_no_turn,forward,backward,done"
+#: Two training agents, one of them new (defined here, then sent to the spawned workers), and one held out: every
+#: row and stage kind of the paper's split at a third of its data and stages.
+SPLIT = {"train_agents": f"standard,{CRAB}", "heldout_agents": "left_right"}
+
+
 @pytest.fixture(scope="module")
 def table1(tmp_path_factory):
     out = tmp_path_factory.mktemp("table1")
     lines = []
-    paths = reproduce("table1", "goto-distractor", "demo", out, workers=2, overrides=TINY, report=lines.append)
+    paths = reproduce("table1", "goto-distractor", "demo", out, workers=2, overrides=TINY, report=lines.append,
+                      **SPLIT)
     return out, paths, lines
 
 
@@ -85,28 +92,23 @@ def test_table1_has_every_row_and_column(table1):
     assert snapped and len({r["config"]["dynamics_model"] for r in snapped}) == 1
     dynamics = next((out / "stages").glob("dynamics-*"))
     assert set(json.loads((dynamics / "stage.json").read_text())["result"]["accuracy"]) == {
-        "standard", "no_left", "no_right", "diagonal", "wsad", "dir8", "left_right", "all_diagonal"}
+        "standard", "crab", "left_right"}
     assert {r["method"] for r in reports if "knowledge" in r["config"]} == {"grounded-path"}  # the oracle row
 
 
-CRAB = "crab=left_move_no_turn,right_move_no_turn,forward,backward,done"
 
-
-def test_table1_with_a_new_agent_and_its_own_split(tmp_path, fresh_registry):
+def test_table1_with_a_new_agent_and_its_own_split(table1, fresh_registry):
     """--train-agents/--heldout-agents: the datasets, pools, models and columns of the agents given, a new one
-    included (defined here, then sent to the spawned workers)."""
-    paths = reproduce("table1", "goto-distractor", "demo", tmp_path, workers=2, overrides=TINY, report=lambda _: None,
-                      train_agents=f"standard,{CRAB}", heldout_agents="left_right")
+    included."""
+    out, paths, _ = table1
     assert "training agents standard, crab, held out left_right" in paths[0].read_text()
-    rows = list(csv.DictReader(open(tmp_path / "table1.csv")))
-    assert [r["method"] for r in rows] == ROWS and all(0.0 <= float(r["ood"]) <= 1.0 for r in rows)
-    data = next((tmp_path / "stages").glob("data-*")) / "goto-distractor"
+    data = next((out / "stages").glob("data-*")) / "goto-distractor"
     assert sorted(p.name for p in data.glob("*.zarr")) == sorted(
         [f"{a}-{d}.zarr" for a in ("standard", "crab", "left_right") for d in ("train", "val", "large")]
         + ["pooled-train.zarr", "pooled-val.zarr", "examples.zarr", "procedural-train.zarr"])
     from ucap.data.store import open_dataset
     assert open_dataset(data / "pooled-train.zarr").summary(verify=False)["agents"] == {"standard": 40, "crab": 40}
-    evaluated = {a for p in (tmp_path / "stages").glob("evaluate-*/report.json")
+    evaluated = {a for p in (out / "stages").glob("evaluate-*/report.json")
                  for a in json.loads(p.read_text())["results"]}
     assert evaluated == {"standard", "crab", "left_right"}
     # The agent's definition is part of every key: redefined, it is another dataset.
@@ -123,16 +125,17 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     out = table1[0]
     before, lines = _stage_times(out), []
     paths = reproduce(["table1", "zeroshot"], "goto-distractor", "demo", out, workers=2, overrides=TINY,
-                      report=lines.append)  # several pipelines, one executor: only zeroshot's own stages run
+                      report=lines.append, **SPLIT)  # several pipelines, one executor: only zeroshot's own stages run
     assert [p.name for p in paths[-2:]] == ["zeroshot.md", "zeroshot.csv"] and paths[0].name == "table1.md"
     after = _stage_times(out)
     assert {k: v for k, v in after.items() if k in before} == before  # Table 1's planners and own-IVD cells reused
     new = sorted(name.rsplit("-", 1)[0] for name in set(after) - set(before))
-    # the universal IVD, evaluations, and the dynamics with reverser's first episodes (its new turn_around)
-    assert new.count("ivd") == 1 and new.count("dynamics") == 1 and new.count("fewshot-data") == 1
+    # the universal IVD, evaluations, and the dynamics with the first episodes of the new agents whose primitives
+    # no training agent has: reverser's turn_around, wsad_diagonal's moves (standard and crab have neither)
+    assert new.count("ivd") == 1 and new.count("dynamics") == 1 and new.count("fewshot-data") == 2
     assert set(new) == {"evaluate", "ivd", "dynamics", "fewshot-data"}
     rows = list(csv.DictReader(open(out / "zeroshot.csv")))
-    heldout = ["left_right", "all_diagonal"]
+    heldout = ["left_right"]
     for method in DESIGNS:
         assert [r["agent"] for r in rows if (r["method"], r["ivd"]) == (method, "own")] == heldout
         assert [r["agent"] for r in rows if (r["method"], r["ivd"]) == (method, "universal")] == [*heldout, *NEW_AGENTS]
@@ -194,12 +197,13 @@ def test_cache_reuses_unchanged_stages_and_rebuilds_changed_ones(table1):
     out, _, first = table1
     before = _stage_times(out)
     lines = []
-    reproduce("table1", "goto-distractor", "demo", out, workers=2, overrides=TINY, report=lines.append)
-    assert "0 to run" in lines[0] and _stage_times(out) == before
+    table = (out / "table1.csv").read_text()
+    reproduce("table1", "goto-distractor", "demo", out, workers=2, overrides=TINY, report=lines.append, **SPLIT)
+    assert "0 to run" in lines[0] and _stage_times(out) == before and (out / "table1.csv").read_text() == table
     # One changed setting (the IL training length): the IL stages and their evaluations are rebuilt, no others.
     changed = {**TINY, "il": {**TINY["il"], "steps": 5}}
     lines = []
-    reproduce("table1", "goto-distractor", "demo", out, workers=2, overrides=changed, report=lines.append)
+    reproduce("table1", "goto-distractor", "demo", out, workers=2, overrides=changed, report=lines.append, **SPLIT)
     after = _stage_times(out)
     assert {k: v for k, v in after.items() if k in before} == before  # nothing reused was touched
     new = set(after) - set(before)
@@ -400,15 +404,20 @@ def test_ready_stages_are_submitted_longest_first(tmp_path):
     assert all(s.done(tmp_path) for s in stages)
 
 
-def test_ray_executor_runs_stages_on_a_local_runtime(tmp_path, fresh_registry):
+def test_ray_executor_runs_stages_on_a_local_runtime(table1, tmp_path, fresh_registry):
+    """Ray's workers learn what crab is, and train the very IVDs the local executor trained for Table 1."""
     pytest.importorskip("ray")
+    import shutil
+
     from ucap.experiments.executor import RayExecutor
-    builder = Builder("goto-distractor", get_preset("demo").with_overrides(**TINY), device="cpu",
-                      train_agents=f"standard,{CRAB}", heldout_agents="wsad")  # Ray's workers learn what crab is
-    stages = [builder.ivd("crab"), builder.ivd("wsad")]
+    out = table1[0]
+    builder = Builder("goto-distractor", get_preset("demo").with_overrides(**TINY), **SPLIT)
+    stages = [builder.ivd("crab"), builder.ivd("left_right")]
+    shutil.copytree(builder.data.path(out), builder.data.path(tmp_path))  # the data, not the IVDs
     results = run_pipeline(stages, tmp_path, RayExecutor("local"), report=lambda _: None)
     assert all(s.done(tmp_path) for s in stages)
-    assert all(0.0 <= results[s.key]["val_accuracy"] <= 1.0 for s in stages)
+    local = {s.key: json.loads((s.path(out) / "stage.json").read_text())["result"] for s in stages}
+    assert {k: results[k]["val_accuracy"] for k in local} == {k: r["val_accuracy"] for k, r in local.items()}
 
 
 def test_local_workers_each_get_their_own_gpu(monkeypatch):
@@ -504,7 +513,8 @@ def test_a_level_of_a_preset_runs_with_its_own_planner_warm_started_from_another
     maze = {"warm_start": "goto-distractor", "episodes": 2, "planner": {"route": "input", "window": 9, "steps": 4}}
     preset = replace(get_preset("demo").with_overrides(**TINY), levels={"goto-distractor-large": maze})
     assert preset.for_level("goto-distractor") == replace(preset, levels={})  # other levels are unchanged
-    builder = Builder("goto-distractor-large", preset.for_level("goto-distractor-large"))
+    builder = Builder("goto-distractor-large", preset.for_level("goto-distractor-large"), train_agents="standard",
+                      heldout_agents="left_right")  # one agent of each: the least data that has every dataset
     assert builder.preset.episodes == 2 and builder.preset.planner["batch_size"] == 8  # merged into the preset's
     planner = builder.planner(0, conditioning="agent-id")
     source = planner.inputs["warm_start"]
