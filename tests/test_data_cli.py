@@ -252,11 +252,12 @@ def test_info_on_a_damaged_dataset_is_one_error_line(how, corruption_results):
     results, paths = corruption_results
     line = assert_one_error_line(results[how], CORRUPTIONS[how])
     assert str(paths[how]) in line
-    try:  # the library agrees
+    try:  # the library agrees: it refuses to open the dataset with the CLI's message, or its check finds it
         problems = open_dataset(paths[how]).verify()
-    except UcapError:
-        problems = ["refused to open"]
-    assert problems
+    except UcapError as error:
+        assert str(error) in line
+    else:
+        assert problems and all(isinstance(p, str) and p for p in problems)
 
 
 def test_info_no_verify_skips_checksums(corruption_results):

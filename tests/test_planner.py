@@ -159,15 +159,40 @@ def _weights(path):
     return load_checkpoint(path)["model"]
 
 
-def test_resume_gives_the_same_weights(datasets, tmp_path):
-    full = train_planner(_config(datasets, tmp_path / "full", steps=8), progress=False)
-    # Interrupted after 3 steps (between checkpoints: the last checkpoint is at step 3, written on exit).
-    train_planner(_config(datasets, tmp_path / "part", steps=8), progress=False, stop_at=3)
-    resumed = train_planner(_config(datasets, tmp_path / "part", steps=8), resume=True, progress=False)
-    a, b = _weights(full / "last.pt"), _weights(resumed / "last.pt")
-    assert a.keys() == b.keys()
-    for key in a:
-        assert torch.equal(a[key], b[key]), key
+def _same(a, b, where=""):
+    """Equal nested checkpoint state: tensors exactly, everything else by value."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for key in a:
+            _same(a[key], b[key], f"{where}.{key}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+def test_resume_gives_the_same_run(datasets, tmp_path):
+    """Interrupted after 3 steps (between checkpoints: the last checkpoint is at step 3, written on exit), then
+    resumed: the final model, EMA, optimizer state and log of each step are those of the run that never stopped
+    (the random draws of a step are a function of the step, :func:`ucap.train.loop.step_seed`: no RNG to save)."""
+    full = train_planner(_config(datasets, tmp_path / "full", steps=8, log_every=1), progress=False)
+    train_planner(_config(datasets, tmp_path / "part", steps=8, log_every=1), progress=False, stop_at=3)
+    resumed = train_planner(_config(datasets, tmp_path / "part", steps=8, log_every=1), resume=True,
+                            progress=False)
+    a, b = load_checkpoint(full / "last.pt"), load_checkpoint(resumed / "last.pt")
+    for key in ("model", "ema", "optimizer", "step"):
+        _same(a[key], b[key], key)
+
+    def steps(run):  # the training record of every step, without wall-clock and CPU times
+        records = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+        return [{k: v for k, v in r.items() if "time" not in k and not k.endswith("_s") and "cpu" not in k
+                 and k not in ("steps_per_s", "minutes")} for r in records]
+
+    assert steps(full) == steps(resumed) and len(steps(full)) >= 8
 
 
 def test_resume_refuses_another_conditioning_and_a_fresh_run_refuses_an_existing_dir(datasets, tmp_path):

@@ -275,7 +275,7 @@ def test_cache_writes_atomically(tmp_path, monkeypatch):
     assert os.listdir(tmp_path) == ["emb.npz"] and path.read_bytes() == before
 
 
-def test_persistent_cache_dir_and_concurrent_writers_merge(tmp_path, monkeypatch):
+def test_persistent_cache_dir_and_interleaved_writers_merge(tmp_path, monkeypatch):
     monkeypatch.setenv("UCAP_CACHE_DIR", str(tmp_path / "cache"))
     one, two = EmbeddingCache.persistent(HashEncoder(16)), EmbeddingCache.persistent(HashEncoder(16))
     assert one.path == cache_file_for("hash-16") and one.path.parent == tmp_path / "cache"
