@@ -185,6 +185,16 @@ def test_finetuning_with_replay_trains_on_the_source_data_and_the_new_agent(trai
     assert not torch.equal(before["heads.0.weight"], after["heads.0.weight"])  # the replayed agents train too
     config = json.loads(load_checkpoint(out / "last.pt", "ucap-il")["train_config"])
     assert (config["focus"], config["replay_fraction"]) == ("left_right", 0.5)
+    # ... and it is what the batches hold: the finetuning run's own config, its own batch stream
+    from dataclasses import fields
+
+    from ucap.train.il import il_run
+    own = {f.name for f in fields(ILTrainConfig)}
+    probe, _ = il_run(ILTrainConfig(**{**{k: v for k, v in config.items() if k in own}, "out": str(tmp_path / "p")}))
+    batches = probe.batches(0)
+    agents = np.concatenate([next(batches)["agent"] for _ in range(3)])
+    replayed = (agents != get_embodiment("left_right").id).mean()
+    assert replayed == 0.5 and len(set(agents.tolist())) > 2  # half from the pooled agents, all of them there
     # replaying the agent's own data keeps nothing more: the run finetunes on that data alone
     again = finetune("il", trained["heads"], lr_data, "left_right", tmp_path / "ft2", steps=2, progress=False,
                      replay=lr_data)
