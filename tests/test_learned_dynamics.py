@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from conftest import run_main
 
+from ucap.act import snap
 from ucap.act.methods import InferenceConfig, PlanningController, build_method, method_dynamics, oracle_frames
 from ucap.core.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, PAPER_AGENTS, get_embodiment
 from ucap.core.errors import UcapError
 from ucap.data import GenerationConfig, generate
 from ucap.eval.evaluate import evaluate
-from ucap.act import snap
 from ucap.models import dynamics
 from ucap.models.dynamics import TRUE_DYNAMICS, LearnedDynamics, _with_pose
 from ucap.world import frames

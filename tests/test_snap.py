@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ucap.act.snap import SNAPS, snap_plans
-from ucap.core.embodiments import PAPER_AGENTS, get_embodiment
+from ucap.core.embodiments import get_embodiment
 from ucap.core.grid import AGENT
 from ucap.models.dynamics import TRUE_DYNAMICS
 from ucap.world.envs import make_env

@@ -437,9 +437,8 @@ def _method(args):
 
 
 def cmd_finetune(args) -> None:
-    from ucap.train.finetune import finetune
-
     from ucap.experiments.presets import get_preset
+    from ucap.train.finetune import finetune
 
     replay = None if args.replay == "none" else args.replay
     budget = get_preset(args.preset)  # fixed steps (the paper's), else samples: the same windows for IL and planner

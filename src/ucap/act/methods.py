@@ -13,7 +13,7 @@ A controller (:class:`Controller`) drives a batch of environments of one agent::
     controller.diagnostics                      # plan counts, None for methods that do not plan
 
 The UCAP agent plans ``horizon`` frames for every env whose queue is empty
-(batched through the planner), optionally snaps them (``snap``, :mod:`ucap.plans`), labels the
+(batched through the planner), optionally snaps them (``snap``, :mod:`ucap.act.snap`), labels the
 transitions ``x0 -> p1 -> p2 -> p3`` with the agent's IVD and queues the
 actions; the first ``execute`` run open loop, then it replans::
 
@@ -22,7 +22,7 @@ actions; the first ``execute`` run open loop, then it replans::
 
 The oracle-planner agent does the same with the expert's true next frames
 instead of a diffusion model, which validates the IVDs and the harness alone.
-Every planned transition is scored by :mod:`ucap.plans`.
+Every planned transition is scored by :mod:`ucap.act.snap`.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from ucap.act.snap import SNAPS, needs_dynamics, snap_help, snap_plans
 from ucap.core.errors import UcapError
 from ucap.core.grid import DONE
 from ucap.core.options import option, validate
-from ucap.core.runtime import PRECISIONS, resolve_device
+from ucap.core.runtime import DEVICE_HELP, PRECISION_HELP, PRECISIONS, resolve_device
 from ucap.models.dynamics import DYNAMICS, Dynamics, get_dynamics
 from ucap.models.planner.edm import SAMPLERS
 from ucap.models.planner.model import HORIZON, get_codec
@@ -79,11 +79,10 @@ class InferenceConfig:
                                  "agree on (the planner's own mode); route = the one whose frames bring the agent "
                                  "nearest the instruction's object by the planner's learned route map (planners "
                                  "trained with --route input)", choices=CHOICES)
-    precision: str = option("auto", "planner network evaluations: auto = bf16 where the hardware is fast",
-                            choices=PRECISIONS)
+    precision: str = option("auto", f"of the planner's network evaluations: {PRECISION_HELP}", choices=PRECISIONS)
     examples: str | None = option(None, "example trajectories for an example-conditioned planner "
                                         "(`ucap data examples`)", metavar="PATH")
-    device: str = option("auto", "where the planner runs: auto (cuda when available), cpu, cuda or cuda:N")
+    device: str = option("auto", f"where the planner runs: {DEVICE_HELP}")
 
     def __post_init__(self):
         validate(self)
@@ -166,7 +165,7 @@ class PolicyController:
 
 @dataclass
 class Diagnostics:
-    """Counts over planned transitions (see :mod:`ucap.plans`)."""
+    """Counts over planned transitions (see :mod:`ucap.act.snap`)."""
 
     planned: int = 0
     valid: int = 0

@@ -1,4 +1,5 @@
-"""The ground every layer stands on: embodiments, grid codes, options, errors, locks, devices, precision and checkpoint files, the pretrained models' resolver."""
+"""The ground every layer stands on: embodiments, grid codes, options, errors, locks, devices, precision and checkpoint
+files, the pretrained models' resolver."""
 
 from importlib.metadata import PackageNotFoundError, version
 

@@ -26,6 +26,11 @@ if TYPE_CHECKING:
     pass
 
 
+#: The help of every ``--device`` and ``--precision`` (training and inference alike).
+DEVICE_HELP = "auto (cuda when available), cpu, cuda or cuda:N"
+PRECISION_HELP = "auto: bf16 autocast where the CPU/GPU runs it fast, else fp32"
+
+
 def resolve_device(name: str) -> torch.device:
     """``auto`` is cuda when a GPU is visible, else cpu; a GPU that is not there is one clear error."""
     if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", name):

@@ -10,7 +10,7 @@ or times out stops stepping (the reference keeps stepping finished ones).
 
 Results per agent: success rate and its standard error, mean reward, mean
 steps to success, and for planning agents the plan diagnostics of
-:mod:`ucap.plans`; plus the mean over agents.
+:mod:`ucap.act.snap`; plus the mean over agents.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """What an action does: the one dynamics interface inference uses, learned or hand-coded.
 
-Snapping plans (:mod:`ucap.plans`: ``project``, ``feasible``, ``reach``) and the
+Snapping plans (:mod:`ucap.act.snap`: ``project``, ``feasible``, ``reach``) and the
 plan diagnostics ask a :class:`Dynamics` three questions:
 
 * ``enterable(frame)``: which cells the agent can stand on;

@@ -27,6 +27,8 @@ from ucap.core.locks import check_output, output_lock, refuse_if_locked
 from ucap.core.options import default_of, flag_name, option, validate
 from ucap.core.runtime import (
     CHECKPOINT_VERSION,
+    DEVICE_HELP,
+    PRECISION_HELP,
     PRECISIONS,
     autocast_dtype,
     load_checkpoint,
@@ -194,13 +196,12 @@ class LoopConfig:
     weight_decay: float = option(0.0, "AdamW weight decay", minimum=0)
     ema: float = option(0.0, "EMA decay of the evaluation weights (0 = no EMA)", minimum=0, below=1)
     grad_clip: float = option(1.0, "gradient norm clip (0 = off)", minimum=0)
-    precision: str = option("auto", "auto: bf16 autocast where the CPU/GPU runs it fast, else fp32",
-                            choices=PRECISIONS)
+    precision: str = option("auto", PRECISION_HELP, choices=PRECISIONS)
     seed: int = option(0, "seed of the initial weights, data order and noise", minimum=0)
     log_every: int = option(25, "steps between log lines", minimum=1)
     val_every: int = option(250, "steps between validations", minimum=1)
     ckpt_every: int = option(250, "steps between checkpoints", minimum=1)
-    device: str = option("auto", "auto (cuda when available), cpu, cuda or cuda:N")
+    device: str = option("auto", DEVICE_HELP)
     check_replicas: bool = option(False, "each process writes a digest of its final weights (checks that DDP "
                                          "replicas agree)")
     max_minutes: float | None = option(None, "stop (with a checkpoint) after this many minutes of training in "
