@@ -140,7 +140,7 @@ def test_a_preset_with_a_wrong_field_fails_before_any_stage():
 def test_finetune_has_a_device_and_a_missing_gpu_is_one_line(monkeypatch, capsys):
     import torch
 
-    assert options_of(subparser(("finetune",)))["--device"].default == "auto"
+    assert options_of(subparser(("finetune",)))["--device"].help.endswith("(default: auto)")  # FinetuneOptions
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     code = main(["finetune", "il", "--from", "nowhere", "--data", "d.zarr", "--agent", "wsad", "--out", "o",
                  "--device", "cuda"])

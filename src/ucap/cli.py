@@ -438,15 +438,16 @@ def _method(args):
 
 def cmd_finetune(args) -> None:
     from ucap.experiments.presets import get_preset
-    from ucap.train.finetune import finetune
+    from ucap.train.finetune import FinetuneOptions, finetune
 
-    replay = None if args.replay == "none" else args.replay
+    given = explicit(args, FinetuneOptions)
+    if given.get("replay") == "none":
+        given["replay"] = None
     budget = get_preset(args.preset)  # fixed steps (the paper's), else samples: the same windows for IL and planner
-    steps = args.steps or budget.finetune_steps
-    print(finetune(args.kind, args.source, args.data, args.agent, args.out, steps=steps,
-                   samples=None if steps else budget.finetune_samples,
-                   progress=not args.quiet, device=args.device, replay=replay, replay_fraction=args.replay_fraction,
-                   lr=args.lr))
+    given.setdefault("steps", budget.finetune_steps)
+    samples = None if given["steps"] else budget.finetune_samples
+    print(finetune(args.kind, args.source, args.data, args.agent, args.out, samples=samples, progress=not args.quiet,
+                   **given))
 
 
 def cmd_evaluate(args) -> None:
@@ -528,9 +529,7 @@ def _add_method_options(p) -> None:
 
 
 def _add_finetune_command(sub) -> None:
-    from ucap.core.options import default_of, field_metadata
-    from ucap.train.finetune import LR_SCALE, REPLAY_FRACTION, REPLAY_SOURCE
-    from ucap.train.loop import LoopConfig
+    from ucap.train.finetune import FinetuneOptions
 
     p = sub.add_parser("finetune", help=COMMANDS["finetune"],
                        description=(
@@ -542,27 +541,10 @@ def _add_finetune_command(sub) -> None:
     p.add_argument("--data", required=True, help="the agent's training dataset")
     _add_agent(p, help="the agent to finetune for", required=True)
     _add_out(p, "run directory")
-    p.add_argument("--steps", type=_positive, help="finetuning steps (default: the preset's finetuning samples in the "
-                                                     "model's batches: demo 19,200 windows = 150 IL steps of 128 or "
-                                                     "300 planner steps of 64; quick 256,000 windows = 1,000 IL steps "
-                                                     "of 256 or 4,000 planner steps of 64)")
+    add_options(p, FinetuneOptions, defaults=FinetuneOptions.DEFAULTS)
     _add_scale(p, "finetuning budget: the run scale's finetuning samples (the same for IL and the planner); demo, "
                   "as in every command, is a smoke test: give --preset quick to finetune a quick-scale model",
                default="demo")
-    p.add_argument("--replay", default=REPLAY_SOURCE, metavar="PATH|source|none",
-                   help="data replayed in every batch so the model keeps what it knew: source = the data the "
-                        "model was trained on (its run's --data), a dataset path, or none (the agent's data "
-                        f"alone, the paper's protocol) (default: {REPLAY_SOURCE})")
-    p.add_argument("--replay-fraction", type=_fraction, default=None,
-                   help=f"share of each batch from the replayed data (default: {REPLAY_FRACTION['planner']} for a "
-                        f"planner, {REPLAY_FRACTION['il']} for IL, each measured best on validation layouts)")
-    p.add_argument("--lr", type=number(float, above=0), default=None,
-                   help=f"peak learning rate (default: the pooled run's x {LR_SCALE['planner']:g} for a planner, "
-                        f"x {LR_SCALE['il']:g} for IL, each measured best on validation layouts; the paper's "
-                        "protocol: the pooled run's own)")
-    device = default_of(LoopConfig, "device")
-    p.add_argument("--device", default=device,
-                   help=f"{field_metadata(LoopConfig, 'device')['help']} (default: {device})")
     _add_quiet(p)
     p.set_defaults(func=cmd_finetune)
 

@@ -18,14 +18,15 @@ protocol is the source's own (``lr``). Both defaults were chosen on validation l
 from __future__ import annotations
 
 import json
-from dataclasses import fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from ucap.core.embodiments import get_embodiment
 from ucap.core.errors import UcapError
 from ucap.core.locks import check_output, refuse_if_locked
 from ucap.core.pretrained import resolve
-from ucap.core.runtime import load_checkpoint, resolve_device
+from ucap.core.options import option
+from ucap.core.runtime import DEVICE_HELP, load_checkpoint, resolve_device
 
 
 def _best(path: str | Path, kind: str) -> Path:
@@ -46,6 +47,29 @@ REPLAY_SOURCE = "source"  # replay the data the source model was trained on (its
 REPLAY_FRACTION = {"planner": 0.75, "il": 0.5}
 #: The finetuning peak learning rate as a share of the source run's, per model kind (chosen there too).
 LR_SCALE = {"planner": 0.05, "il": 1.0}
+
+
+@dataclass(frozen=True)
+class FinetuneOptions:
+    """How a finetuning run trains (``ucap finetune``'s options; the keyword arguments of :func:`finetune`)."""
+
+    steps: int | None = option(None, "finetuning steps", minimum=1)
+    replay: str | None = option(REPLAY_SOURCE, "data replayed in every batch so the model keeps what it knew: "
+                                               "source = the data the model was trained on (its run's --data), a "
+                                               "dataset path, or none (the agent's data alone, the paper's "
+                                               "protocol)", metavar="PATH|source|none")
+    replay_fraction: float | None = option(None, "share of each batch from the replayed data", above=0, below=1)
+    lr: float | None = option(None, "peak learning rate", above=0)
+    device: str = option("auto", DEVICE_HELP)
+
+    #: What each None above stands for, as ``--help`` shows it.
+    DEFAULTS = {"steps": "the run scale's finetuning samples in the model's batches, the same for IL and the "
+                         "planner: demo 19,200 windows = 150 IL steps of 128 or 300 planner steps of 64; quick "
+                         "256,000 windows = 1,000 IL steps of 256 or 4,000 planner steps of 64",
+                "replay_fraction": f"{REPLAY_FRACTION['planner']} for a planner, {REPLAY_FRACTION['il']} for IL, "
+                                   "each measured best on validation layouts",
+                "lr": f"the pooled run's x {LR_SCALE['planner']:g} for a planner, x {LR_SCALE['il']:g} for IL, each "
+                      "measured best on validation layouts; the paper's protocol: the pooled run's own"}
 
 
 def finetune(kind: str, source: str | Path, data: str | Path, agent, out: str | Path, steps: int | None = None,
