@@ -1,11 +1,8 @@
-"""What every ucap training loop shares: devices, precision, DDP, checkpoints, logs, schedules.
+"""Where models run and how their files are read: devices, precision, checkpoint files, a run's record.
 
-The planner, the IVDs and the imitation-learning baselines all train through
-these, so they log, checkpoint, resume and fail in the same way: each opens
-its run with :func:`open_run` (checks, data, held-out episodes, rank shard,
-resume) and trains it with :func:`fit` (under the run directory's lock). A
-resumed run must keep every setting that decides its result
-(:data:`RESUME_MAY_CHANGE` lists the others).
+Training and inference both need these (a checkpoint written by one is loaded by the other), so they sit
+below both: :func:`load_checkpoint` never executes code from a file and checks its tensors' digest,
+:func:`autocast_dtype` picks bf16 only where the hardware runs it fast.
 """
 
 from __future__ import annotations

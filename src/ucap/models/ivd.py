@@ -5,13 +5,9 @@ the two frames stacked on channels, a 3x3 convolution, residual blocks, a
 global pool and a linear layer over the agent's legal actions; unlike the
 reference it also sees the frames' difference and the agent's pose as a
 one-hot direction map, and pools by mean and max (see :class:`IVDNet`). Outputs
-are local action indices, mapped back to the 19 global primitive ids. Trained
-with cross-entropy on *every* transition of the agent's episodes (the
-reference sees one transition per episode per epoch), validated on held-out
-episodes.
-
-``ucap train ivd --agent all`` trains one IVD per agent present in a (pooled)
-dataset, in ``DIR/<agent name>/``; ``load_ivds(DIR)`` finds them again.
+are local action indices, mapped back to the 19 global primitive ids
+(training: :mod:`ucap.train.ivd`). ``load_ivds(DIR)`` finds the IVDs of
+``ucap train ivd --agent all`` (one per agent, in ``DIR/<agent name>/``).
 
 ``--agent universal`` trains **one IVD for every agent** instead: over all 19
 primitives, on every agent's transitions, each sample's logits masked to its

@@ -1,21 +1,6 @@
-"""Imitation-learning baselines: BabyAI-style policies trained on expert transitions.
-
-A convolutional encoder of the grid, FiLM layers conditioned on the
-instruction embedding (the planner's encoder and cache), a global max pool
-and an MLP head. It works on any grid size (the reference hard-codes 8x8).
-Variants (the authors' code):
-
-* ``sa``: one policy per agent, over its own action space;
-* ``union``: one policy over all 19 primitives, with the agent given as input
-  (a one-hot over agent ids joined to the instruction for FiLM);
-* ``heads``: a shared trunk and one head per agent, over that agent's actions.
-
-Rule for ``union`` (decided here; the reference lets an illegal pick fall
-through as a no-op): a union policy acts with its logits *masked to the
-agent's legal actions*, so it always picks the best legal action. A
-``heads`` policy asked to act for an agent it has no head for (an unseen
-agent, before finetuning) borrows the head of the training agent that shares
-most legal actions with it, masked to the shared actions.
+"""Training the imitation-learning baselines (:mod:`ucap.models.il`) on expert transitions: every variant
+(``sa``, ``union``, ``heads``) through the shared loop, with the grounding stage's loss and task-preserving
+relabelling where configured; finetuning continues these runs (:mod:`ucap.train.finetune`).
 """
 
 from __future__ import annotations

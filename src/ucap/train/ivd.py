@@ -1,24 +1,9 @@
-"""Inverse dynamics models: which of *this agent's* actions turns grid ``s`` into grid ``s'``.
+"""Training the IVDs (:mod:`ucap.models.ivd`): cross-entropy on *every* transition of the agent's episodes
+(the reference sees one transition per episode per epoch), validated on held-out episodes.
 
-One small network per agent, as in the reference (the authors' code):
-the two frames stacked on channels, a 3x3 convolution, residual blocks, a
-global pool and a linear layer over the agent's legal actions; unlike the
-reference it also sees the frames' difference and the agent's pose as a
-one-hot direction map, and pools by mean and max (see :class:`IVDNet`). Outputs
-are local action indices, mapped back to the 19 global primitive ids. Trained
-with cross-entropy on *every* transition of the agent's episodes (the
-reference sees one transition per episode per epoch), validated on held-out
-episodes.
-
-``ucap train ivd --agent all`` trains one IVD per agent present in a (pooled)
-dataset, in ``DIR/<agent name>/``; ``load_ivds(DIR)`` finds them again.
-
-``--agent universal`` trains **one IVD for every agent** instead: over all 19
-primitives, on every agent's transitions, each sample's logits masked to its
-agent's legal actions. The primitives mean the same move for every agent, so
-the network learns what each one does to a grid, and it labels an agent it
-never saw (masked to that agent's actions) as long as each of its primitives
-was seen in some training agent: a new agent then needs no data at all.
+``ucap train ivd --agent all`` trains one IVD per agent present in a (pooled) dataset, in
+``DIR/<agent name>/``; ``--agent universal`` trains one IVD for every agent, over all 19 primitives,
+each sample's logits masked to its agent's legal actions.
 """
 
 from __future__ import annotations

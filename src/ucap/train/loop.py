@@ -1,4 +1,4 @@
-"""What every ucap training loop shares: devices, precision, DDP, checkpoints, logs, schedules.
+"""What every ucap training loop shares: DDP, checkpointing, logs, schedules, budgets, resume.
 
 The planner, the IVDs and the imitation-learning baselines all train through
 these, so they log, checkpoint, resume and fail in the same way: each opens
