@@ -44,8 +44,7 @@ class ILTrainConfig(LoopConfig):
                                    "the policy, trained on the cell the expert went to (0: no grounding stage, "
                                    "the paper's network)", minimum=0)
     augment: str = option("colors+types", AUGMENT_HELP, choices=AUGMENTATIONS)
-    # Each run trains to a validation plateau (patience) or the cap: at 2,000 steps IL-SA-Large and -Small
-    # score 0.98 on validation layouts; the pooled policies gain 0.02 in validation loss from 1,000 more.
+    # Each run trains to a validation plateau (patience) or the cap (docs/experiments/il-ablations.md).
     steps: int = 2000
     val_every: int = 250
     ckpt_every: int = 250
