@@ -431,9 +431,9 @@ def _method(args):
     """The method (:class:`ucap.act.methods.Method`) of --planner/--ivd/--oracle-planner/--expert/--policy."""
     from ucap.act.methods import build_method
 
-    return build_method(args.level, planner=args.planner, ivd=args.ivd, policy=args.policy, expert=args.expert,
-                        oracle_planner=args.oracle_planner, grounded_path=args.grounded_path,
-                        dynamics_model=args.dynamics_model, inference=_inference(args), seed=args.seed)
+    from ucap.act.methods import MethodChoice
+
+    return build_method(args.level, **explicit(args, MethodChoice), inference=_inference(args), seed=args.seed)
 
 
 def cmd_finetune(args) -> None:
@@ -510,19 +510,9 @@ def _add_inference_options(p, exclude: tuple[str, ...] = ()) -> None:
 
 
 def _add_method_options(p) -> None:
-    p.add_argument("--planner", help="planner run directory (UCAP), or pretrained:goto-distractor")
-    p.add_argument("--ivd", help="IVD directory (from `ucap train ivd --agent all`), or pretrained:goto-distractor")
-    p.add_argument("--policy", help="imitation-learning policy run directory (from `ucap train il`), or "
-                                    "pretrained:goto-distractor")
-    p.add_argument("--expert", action="store_true", help="the shortest-path expert (an oracle: the true dynamics)")
-    p.add_argument("--oracle-planner", action="store_true",
-                   help="plan with the expert's true next frames (an oracle: validates the IVDs and the harness)")
-    p.add_argument("--grounded-path", action="store_true",
-                   help="an oracle ceiling with --planner: the shortest path on the true dynamics (hand-written "
-                        "knowledge) to face the cell the planner's learned grounding stage picks; no plans")
-    p.add_argument("--dynamics-model", metavar="DIR",
-                   help="the learned dynamics model of --dynamics learned (from `ucap train dynamics`; default: "
-                        "the pretrained set's when --ivd is pretrained:NAME)")
+    from ucap.act.methods import MethodChoice
+
+    add_options(p, MethodChoice, defaults={"dynamics_model": "the pretrained set's when --ivd is pretrained:NAME"})
     _add_inference_options(p)
     p.add_argument("--budget", type=_positive, help="step budget (default: the level's, 18 on 8x8 levels, 102 in "
                                                     "the maze)")

@@ -451,6 +451,26 @@ def method_dynamics(inference: InferenceConfig, model=None, planner=None, ivd=No
     return dynamics
 
 
+@dataclass(frozen=True)
+class MethodChoice:
+    """Which method acts (``ucap evaluate`` / ``render``): the keyword arguments of :func:`build_method`."""
+
+    planner: str | None = option(None, "planner run directory (UCAP), or pretrained:goto-distractor", metavar="DIR")
+    ivd: str | None = option(None, "IVD directory (from `ucap train ivd --agent all`), or pretrained:goto-distractor",
+                             metavar="DIR")
+    policy: str | None = option(None, "imitation-learning policy run directory (from `ucap train il`), or "
+                                      "pretrained:goto-distractor", metavar="DIR")
+    expert: bool = option(False, "the shortest-path expert (an oracle: the true dynamics)")
+    oracle_planner: bool = option(False, "plan with the expert's true next frames (an oracle: validates the IVDs "
+                                         "and the harness)")
+    grounded_path: bool = option(False, "an oracle ceiling with --planner: the shortest path on the true dynamics "
+                                        "(hand-written knowledge) to face the cell the planner's learned grounding "
+                                        "stage picks; no plans")
+    dynamics_model: str | None = option(None, "the learned dynamics model of --dynamics learned (from `ucap train "
+                                              "dynamics`; default: the pretrained set's when --ivd is "
+                                              "pretrained:NAME)", metavar="DIR")
+
+
 def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = False, oracle_planner: bool = False,
                  grounded_path: bool = False, dynamics_model=None, inference: InferenceConfig = InferenceConfig(),
                  seed: int = 0) -> Method:
