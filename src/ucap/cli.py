@@ -639,11 +639,9 @@ def _add_sample_command(sub) -> None:
 
 
 def cmd_reproduce(args) -> None:
-    from ucap.experiments.reproduce import reproduce
+    from ucap.experiments.reproduce import ReproduceOptions, reproduce
 
-    paths = reproduce(args.what, args.level, args.preset, args.out, seeds=args.seeds, workers=args.workers,
-                      ray=args.ray, device=args.device, episodes=args.episodes,
-                      train_agents=args.train_agents, heldout_agents=args.heldout_agents)
+    paths = reproduce(args.what, args.level, args.preset, args.out, **explicit(args, ReproduceOptions))
     for path in paths:
         print(path)
     for path in paths:  # the tables of table1, fewshot and zeroshot
@@ -653,7 +651,7 @@ def cmd_reproduce(args) -> None:
 
 
 def _add_reproduce_command(sub) -> None:
-    from ucap.experiments.reproduce import PIPELINES
+    from ucap.experiments.reproduce import PIPELINES, ReproduceOptions
 
     p = sub.add_parser("reproduce", help=COMMANDS["reproduce"],
                        description=(
@@ -683,21 +681,9 @@ def _add_reproduce_command(sub) -> None:
                    help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
     _add_scale(p, "run scale (demo, as in every command, is a smoke test; quick gives meaningful numbers)",
                default="demo")
-    p.add_argument("--seeds", type=_positive, help="training seeds (default: the preset's)")
     _add_out(p, "results directory (also holds the stage cache): new or empty, or an earlier reproduce --out, "
                "whose finished stages are reused")
-    cores = os.cpu_count() or 1
-    p.add_argument("--workers", type=_workers, default=cores,
-                   help=f"local worker processes for independent stages, each with cores/workers torch threads "
-                        f"(default: all cores, {cores} here)")
-    p.add_argument("--ray", metavar="ADDRESS",
-                   help="run stages on a Ray cluster instead ('auto', 'ray://host:10001', or 'local'); needs "
-                        "pip install 'ucap[ray]' and a file system every node sees")
-    p.add_argument("--device", default="auto", help="auto (cuda when available), cpu or cuda (default: auto)")
-    p.add_argument("--episodes", type=_episodes, help="test episodes per agent (default: the preset's)")
-    p.add_argument("--train-agents", help="the agents of the pooled training data, as --agent names them "
-                                          "(default: the paper's, 0-5)")
-    p.add_argument("--heldout-agents", help="the unseen agents, as --agent names them (default: the paper's, 6-7)")
+    add_options(p, ReproduceOptions, defaults=ReproduceOptions.DEFAULTS)
     p.set_defaults(func=cmd_reproduce)
 
 

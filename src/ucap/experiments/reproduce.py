@@ -4,10 +4,13 @@ missing, write the outputs."""
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+import os
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from ucap.core.errors import UcapError
+from ucap.core.options import option
+from ucap.core.runtime import DEVICE_HELP
 from ucap.experiments.executor import make_executor, run_pipeline
 from ucap.experiments.fewshot import fewshot_stages, fewshot_targets, fewshot_title, write_fewshot
 from ucap.experiments.fewshot import summarize as summarize_fewshot
@@ -59,15 +62,36 @@ def check_results_dir(out: Path) -> None:
 PIPELINES = ("table1", "figure1", "nfe", "fewshot", "zeroshot")
 
 
+@dataclass(frozen=True)
+class ReproduceOptions:
+    """How a reproduction runs (``ucap reproduce``'s options; the keyword arguments of :func:`reproduce`)."""
+
+    seeds: int | None = option(None, "training seeds", minimum=1)
+    workers: int | None = option(None, "local worker processes for independent stages, each with cores/workers "
+                                       "torch threads", minimum=1, maximum=512)
+    ray: str | None = option(None, "run stages on a Ray cluster instead ('auto', 'ray://host:10001', or 'local'); "
+                                   "needs pip install 'ucap[ray]' and a file system every node sees",
+                             metavar="ADDRESS")
+    device: str = option("auto", DEVICE_HELP)
+    episodes: int | None = option(None, "test episodes per agent", minimum=1, maximum=100_000)
+    train_agents: str | None = option(None, "the agents of the pooled training data, as --agent names them")
+    heldout_agents: str | None = option(None, "the unseen agents, as --agent names them")
+
+    #: What each None above stands for, as ``--help`` shows it.
+    DEFAULTS = {"seeds": "the preset's", "workers": f"all cores, {os.cpu_count() or 1} here", "ray": "none",
+                "episodes": "the preset's", "train_agents": "the paper's, 0-5", "heldout_agents": "the paper's, 6-7"}
+
+
 def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None = None,
-              workers: int = 1, ray: str | None = None, device: str = "auto", episodes: int | None = None,
+              workers: int | None = None, ray: str | None = None, device: str = "auto", episodes: int | None = None,
               overrides: dict | None = None, train_agents=None, heldout_agents=None, report=print) -> list[Path]:
     """Run one pipeline, or several (a list: one executor over all their stages, each shared stage once),
     into ``out`` (its stages under ``out/stages``); the files they wrote.
 
     ``overrides`` replaces fields of the preset (e.g. ``{"planner": {...}}``), for
     small test runs and ablations; they change the stage keys they touch.
-    ``train_agents`` and ``heldout_agents`` (see :class:`Builder`) default to the paper's split.
+    ``train_agents`` and ``heldout_agents`` (see :class:`Builder`) default to the paper's split, ``workers``
+    to every core.
     """
     whats = list(dict.fromkeys([what] if isinstance(what, str) else what))
     unknown = [w for w in whats if w not in PIPELINES]
@@ -88,7 +112,7 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
     out = Path(out)
     check_results_dir(out)
     plans = {w: _plan(w, builder, seeds) for w in whats}
-    run_pipeline([s for _, targets in plans.values() for s in targets], out, make_executor(ray, workers), report=report)
+    run_pipeline([s for _, targets in plans.values() for s in targets], out, make_executor(ray, workers or os.cpu_count() or 1), report=report)
     paths = []
     for w, (plan, _) in plans.items():
         (out / f"{w}-config.json").write_text(json.dumps(
