@@ -37,6 +37,7 @@ import os
 import pickle
 import shutil
 import signal
+import time
 from dataclasses import asdict, dataclass, field
 from multiprocessing.connection import wait
 from pathlib import Path
@@ -339,6 +340,10 @@ def _run_in_processes(jobs: list, n: int, progress: Callable[[int], None] | None
                 proc, recv = running.pop(sentinel)
                 proc.join()
                 if not recv.poll():  # it died without a word (killed)
+                    if proc.exitcode in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+                        # The same Ctrl-C or SIGTERM to the group reached this process too; under load its
+                        # handler may run after the worker is gone: give it the moment to report it.
+                        time.sleep(1)
                     raise UcapError(f"a data-generation worker died (exit code {proc.exitcode}); the blocks it "
                                     "finished are kept: the same command goes on from them")
                 error = recv.recv()
