@@ -99,7 +99,7 @@ class LocalExecutor:
         """Idle workers exit on their own; workers still running a stage are stopped now (a failed stage or
         Ctrl-C ends the pipeline without waiting for the others; training stages resume from their checkpoints
         next time). Terminating an idle worker would skip its exit handlers, leaking the semaphores its data
-        generation pool made (Python then warns at exit)."""
+        generation workers shared (Python then warns at exit)."""
         if all(item.future.done() for item in self.pool._pending_work_items.values()):
             self.pool.shutdown(wait=True)
             return
