@@ -288,9 +288,13 @@ def test_a_signal_during_parallel_generation_is_one_line(tmp_path, sig, code, li
 
 
 
-def test_a_killed_generation_worker_is_one_line_and_keeps_the_blocks_written(tmp_path):
+@pytest.mark.parametrize("sig,code,err", [(signal.SIGKILL, 1, "ucap: error: a data-generation worker died (exit "
+                                                               "code -9)"),
+                                           (signal.SIGINT, 130, "ucap: interrupted\n")])
+def test_a_killed_generation_worker_is_one_line_and_keeps_the_blocks_written(tmp_path, sig, code, err):
     """kill -9 of one worker (the OOM killer's way): the parent reports it and stops the others, instead of
-    waiting forever for blocks that will never come; the blocks written survive for the re-run."""
+    waiting forever for blocks that will never come; the blocks written survive for the re-run. A Ctrl-C that
+    reached a worker alone ends the command as a Ctrl-C does."""
     out = tmp_path / "ds.zarr"
     parts = out.with_name(out.name + ".parts")
     args = [sys.executable, "-m", "ucap.cli", "data", "generate", "--level", "goto", "--agent", "standard",
@@ -302,8 +306,8 @@ def test_a_killed_generation_worker_is_one_line_and_keeps_the_blocks_written(tmp
         time.sleep(0.01)
     children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
     assert len(children) == 2, children
-    os.kill(int(children[0]), signal.SIGKILL)
-    _, err = proc.communicate(timeout=120)
-    assert err.count("\n") == 1 and proc.returncode == 1 and err.startswith("ucap: error: a data-generation worker died (exit code -9)"), err[-2000:]
+    os.kill(int(children[0]), sig)
+    _, stderr = proc.communicate(timeout=120)
+    assert stderr.count("\n") == 1 and proc.returncode == code and stderr.startswith(err), stderr[-2000:]
     assert not lock_path(out).exists() and any(parts.glob("block-*.npz"))
     assert subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True).returncode == 1  # none left

@@ -341,9 +341,10 @@ def _run_in_processes(jobs: list, n: int, progress: Callable[[int], None] | None
                 proc.join()
                 if not recv.poll():  # it died without a word (killed)
                     if proc.exitcode in (128 + signal.SIGINT, 128 + signal.SIGTERM):
-                        # The same Ctrl-C or SIGTERM to the group reached this process too; under load its
-                        # handler may run after the worker is gone: give it the moment to report it.
-                        time.sleep(1)
+                        # Stopped by a Ctrl-C or SIGTERM to the group, which this process has not seen (yet,
+                        # or at all: seen under load): end as that signal would, through its own handler.
+                        time.sleep(0.2)
+                        signal.raise_signal(proc.exitcode - 128)
                     raise UcapError(f"a data-generation worker died (exit code {proc.exitcode}); the blocks it "
                                     "finished are kept: the same command goes on from them")
                 error = recv.recv()
