@@ -239,6 +239,13 @@ def test_a_pipeline_stage_is_locked_and_its_trainer_may_lock_the_same_directory(
 
 # --- signals: SIGTERM ends a run as Ctrl-C does; Ctrl-C is one line, workers included -------------------------
 
+#: ``python -m ucap.cli`` with Ctrl-C handled as in a terminal, even where this test process was started with
+#: SIGINT ignored (a background job of a non-interactive shell: Python then installs no KeyboardInterrupt).
+CLI_AS_IN_A_TERMINAL = [sys.executable, "-c", "import runpy, signal, sys; signal.signal(signal.SIGINT, "
+                        "signal.default_int_handler); sys.argv[0] = 'ucap'; runpy.run_module('ucap.cli', "
+                        "run_name='__main__')"]
+
+
 def _signal_when(command: list, ready, sig: int, group: bool = True) -> subprocess.CompletedProcess:
     """Run ``command`` in its own session, send ``sig`` to its process group (or to it alone) once
     ``ready()``, and wait."""
@@ -280,7 +287,7 @@ def test_a_signal_during_parallel_generation_is_one_line(tmp_path, sig, code, li
     a traceback each; they leave it to the parent now."""
     out = tmp_path / "ds.zarr"
     parts = out.with_name(out.name + ".parts")
-    args = [sys.executable, "-m", "ucap.cli", "data", "generate", "--level", "goto", "--agent", "standard",
+    args = [*CLI_AS_IN_A_TERMINAL, "data", "generate", "--level", "goto", "--agent", "standard",
             "--episodes", "20000", "--block-size", "20", "--workers", "2", "--out", out, "--quiet"]
     result = _signal_when(args, lambda: parts.exists() and any(parts.glob("block-*.npz")), sig)
     assert result.returncode == code and result.stderr == line, result.stderr[-2000:]
@@ -297,7 +304,7 @@ def test_a_killed_generation_worker_is_one_line_and_keeps_the_blocks_written(tmp
     reached a worker alone ends the command as a Ctrl-C does."""
     out = tmp_path / "ds.zarr"
     parts = out.with_name(out.name + ".parts")
-    args = [sys.executable, "-m", "ucap.cli", "data", "generate", "--level", "goto", "--agent", "standard",
+    args = [*CLI_AS_IN_A_TERMINAL, "data", "generate", "--level", "goto", "--agent", "standard",
             "--episodes", "20000", "--block-size", "20", "--workers", "2", "--out", str(out), "--quiet"]
     proc = subprocess.Popen(args, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120  # a safety net against a hang, not a timing requirement

@@ -240,8 +240,9 @@ def generate_block(config: GenerationConfig, block: int, count: int | None = Non
 def _worker(jobs: list, next_job, done_counts, slot: int, conn, embodiments: list[dict]) -> None:
     """Generate blocks until none is left. Ctrl-C and SIGTERM are the parent's to report: a worker that gets
     either leaves at once, printing nothing (no ``Process ForkProcess-1:`` traceback)."""
-    signal.signal(signal.SIGINT, _exit_quietly)
-    signal.signal(signal.SIGTERM, _exit_quietly)
+    for stop in _STOP_SIGNALS:  # a signal the parent ignores (a job started in the background) stays ignored
+        if signal.getsignal(stop) is not signal.SIG_IGN:
+            signal.signal(stop, _exit_quietly)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)  # the parent blocked them around the start
 
     def progress(n: int) -> None:
