@@ -342,8 +342,8 @@ def _run_in_processes(jobs: list, n: int, progress: Callable[[int], None] | None
                 proc.join()
                 if not recv.poll():  # it died without a word (killed)
                     if proc.exitcode in (128 + signal.SIGINT, 128 + signal.SIGTERM):
-                        # Stopped by a Ctrl-C or SIGTERM to the group, which this process has not seen (yet,
-                        # or at all: seen under load): end as that signal would, through its own handler.
+                        # Stopped by a Ctrl-C or SIGTERM that this process has not seen (yet, or at all: one
+                        # sent to the workers alone): end as that signal would, through its own handler.
                         time.sleep(0.2)
                         signal.raise_signal(proc.exitcode - 128)
                     raise UcapError(f"a data-generation worker died (exit code {proc.exitcode}); the blocks it "
