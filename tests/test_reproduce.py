@@ -87,9 +87,12 @@ def test_table1_has_every_row_and_column(table1):
     assert planned and {(i["sampler"], i["nfe"], i["snap"], i["execute"], i["dynamics"]) for i in planned} == {
         ("dpmpp_2m", 10, "reach", 1, "learned"), ("dpmpp_2m", 10, "feasible", 1, "learned"),
         ("dpmpp_2m", 10, "none", 3, "learned"), ("dpmpp_2m", 10, "reach", 1, "true")}
-    # Every snapped row learned its dynamics from the training agents' data: one dynamics stage for all.
+    # Every snapped row learned its dynamics from its planner's training data: the pooled agents' for the pooled
+    # planner and its finetuned ones, procedural-train for the procedural planner.
     snapped = [r for r in reports if r["config"].get("dynamics") == "learned"]
-    assert snapped and len({r["config"]["dynamics_model"] for r in snapped}) == 1
+    assert snapped and len({r["config"]["dynamics_model"] for r in snapped}) == 2
+    assert sorted(json.loads((p / "stage.json").read_text())["config"]["dataset"]
+                  for p in (out / "stages").glob("dynamics-*")) == ["pooled-train", "procedural-train"]
     dynamics = next((out / "stages").glob("dynamics-*"))
     assert set(json.loads((dynamics / "stage.json").read_text())["result"]["accuracy"]) == {
         "standard", "crab", "left_right"}
@@ -130,9 +133,10 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     after = _stage_times(out)
     assert {k: v for k, v in after.items() if k in before} == before  # Table 1's planners and own-IVD cells reused
     new = sorted(name.rsplit("-", 1)[0] for name in set(after) - set(before))
-    # the universal IVD, evaluations, and the dynamics with the first episodes of the new agents whose primitives
-    # no training agent has: reverser's turn_around, wsad_diagonal's moves (standard and crab have neither)
-    assert new.count("ivd") == 1 and new.count("dynamics") == 1 and new.count("fewshot-data") == 2
+    # the universal IVD, evaluations, and the dynamics of each planner's training data (pooled, procedural) with
+    # the first episodes of the new agents whose primitives no training agent has: reverser's turn_around,
+    # wsad_diagonal's moves (standard and crab have neither)
+    assert new.count("ivd") == 1 and new.count("dynamics") == 2 and new.count("fewshot-data") == 2
     assert set(new) == {"evaluate", "ivd", "dynamics", "fewshot-data"}
     rows = list(csv.DictReader(open(out / "zeroshot.csv")))
     heldout = ["left_right"]

@@ -676,7 +676,10 @@ def _add_reproduce_command(sub) -> None:
                         "every 20th of the N episodes is held out for validation and no other episode of the "
                         "agent is used; it reuses table1's pooled models in the same --out; zeroshot (beyond "
                         "the paper): planner designs on agents no planner trained on (the held-out ones and three "
-                        "new ones), with their own IVDs and with the universal IVD")
+                        "new ones), with their own IVDs and with the universal IVD; transfer (beyond the paper): "
+                        "does pooling help when each agent has little data? Every method trained on each training "
+                        "agent's first N episodes alone (the preset's grid: quick 30 to 5,000), IL-SA and "
+                        "single-agent planners on their own N, IL-CA and UCAP on the pooled 6N")
     p.add_argument("--level", default="goto-distractor",
                    help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
     _add_scale(p, "run scale (demo, as in every command, is a smoke test; quick gives meaningful numbers)",

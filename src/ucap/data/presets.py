@@ -148,6 +148,28 @@ def build_preset(preset: str, level: str, out: str | Path, workers: int | None =
     return paths
 
 
+def build_subset(root: str | Path, level: str, first: dict[str, str | Path], out: str | Path) -> dict[str, Path]:
+    """The datasets of :func:`build_preset`'s ``root`` as seen by models trained on less data: each agent of
+    ``first`` trains on that dataset alone (its ``<agent>-train``; ``pooled-train`` pools them, in that
+    order), while every validation set and the examples stay ``root``'s. Every dataset is a mix: no frame is
+    copied. The training agents' ``-large``, the held-out agents' ``-train`` and ``procedural-train`` are
+    left out, so a model asking for them fails rather than train on the full data."""
+    level = get_level(level).name
+    source = Path(root) / level
+    views = {f"{agent}-train": [first[agent]] for agent in first}
+    views["pooled-train"] = list(first.values())
+    views |= {p.stem: [p] for p in sorted(source.glob("*-val.zarr"))}
+    views["examples"] = [source / "examples.zarr"]
+    paths = {}
+    for stem, sources in views.items():
+        target = dataset_path(out, level, stem)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if not _mix_is_current(target, [Path(s) for s in sources]):
+            write_mix(sources, target)
+        paths[stem] = target
+    return paths
+
+
 def _mix_is_current(target: Path, sources: list[Path]) -> bool:
     try:
         mix = open_dataset(target)

@@ -7,6 +7,7 @@ datasets, IVDs and planners.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import replace
 from functools import cached_property
 
@@ -39,12 +40,58 @@ class Builder:
         self.data = Stage("data", {"preset": preset.data, "level": level, "seed": 0, "train_agents": self.train_agents,
                                    "heldout_agents": self.heldout_agents}, label=f"data ({preset.data})")
 
+    def scarce(self, n: int) -> "Builder":
+        """This builder with each training agent's data cut to its first ``n`` episodes (``<agent>-train`` and
+        ``pooled-train``; validation sets and examples unchanged): every model it builds trains on ``n``
+        episodes per agent. At the preset's own size that is the data stage itself."""
+        from ucap.data.presets import preset_sizes
+
+        if n > preset_sizes(self.preset.data, self.level).small:
+            raise UcapError(f"{n} episodes per agent is more than the {self.preset.data} data's "
+                            f"{preset_sizes(self.preset.data, self.level).small}")
+        if n == preset_sizes(self.preset.data, self.level).small:
+            return self
+        inputs = {"data": self.data, **{f"episodes:{a}": self.episodes(a, n) for a in self.train_agents}}
+        view = Stage("subset", {"level": self.level, "agents": self.train_agents, "episodes": n,
+                                "seed": self.data.config["seed"]}, inputs,
+                     label=f"data: the first {n} episodes of each training agent")
+        scarce = copy.copy(self)
+        scarce.data, scarce.per_agent = view, n
+        return scarce
+
+    #: Training episodes per agent where :meth:`scarce` cut them (None: the data stage's).
+    per_agent: int | None = None
+
+    def _fitted(self, kind: str, fields: dict, dataset: str) -> dict:
+        """``fields`` with the batch cut to what ``dataset`` surely fills where :meth:`scarce` made it small:
+        a planner batch takes one window per episode, an IL or IVD batch one transition, and an episode has at
+        least ``min_length`` actions. Elsewhere ``fields`` as they are (the stage every pipeline shares)."""
+        if self.per_agent is None:
+            return fields
+        from ucap.core.options import default_of
+        from ucap.data.generate import GenerationConfig
+        from ucap.train.il import ILTrainConfig
+        from ucap.train.ivd import IVDTrainConfig
+        from ucap.train.planner import TrainConfig
+
+        episodes = self.per_agent * (len(self.train_agents) if dataset.startswith("pooled") else 1)
+        capacity = episodes * (1 if kind == "planner" else max(1, default_of(GenerationConfig, "min_length")))
+        config = {"planner": TrainConfig, "il": ILTrainConfig, "ivd": IVDTrainConfig}[kind]
+        batch = fields.get("batch_size", default_of(config, "batch_size"))
+        return {**fields, "batch_size": capacity} if capacity < batch else fields
+
+    def _cut(self) -> str:
+        """What a label says of data :meth:`scarce` cut."""
+        return "" if self.per_agent is None else f" (first {self.per_agent} episodes per agent)"
+
     def _train(self, fields: dict, seed: int) -> dict:
         return {**fields, "seed": seed}
 
-    def ivd(self, agent: str) -> Stage:  # one IVD per agent, shared by every seed
-        return Stage("ivd", {"level": self.level, "agent": agent, "train": self._train(self.preset.ivd, 0),
-                             "device": self.device}, {"data": self.data}, label=f"ivd {agent}")
+    def ivd(self, agent: str, **settings) -> Stage:
+        """One IVD per agent, shared by every seed; ``settings`` are IVDTrainConfig fields over the preset's."""
+        train = self._train(self._fitted("ivd", {**self.preset.ivd, **settings}, f"{agent}-train"), 0)
+        return Stage("ivd", {"level": self.level, "agent": agent, "train": train,
+                             "device": self.device}, {"data": self.data}, label=f"ivd {agent}{self._cut()}")
 
     def universal_ivd(self) -> Stage:
         """One IVD for every agent (masked to each one's actions), trained on the training agents' pooled data:
@@ -54,16 +101,18 @@ class Builder:
                      label="ivd universal")
 
     def planner(self, seed: int, dataset: str = "pooled-train", val: str = "pooled-val",
-                conditioning: str = "action-space") -> Stage:
+                conditioning: str = "action-space", **settings) -> Stage:
         """A planner; where the preset warm-starts this level's planners from another level's, that
-        level's planner of the same dataset, conditioning and seed is one of its inputs."""
-        train = self._train({**self.preset.planner, "conditioning": conditioning}, seed)
+        level's planner of the same dataset, conditioning and seed is one of its inputs. ``settings`` are
+        TrainConfig fields over the preset's (a pipeline's own budget); the warm start has the preset's."""
+        train = self._train(self._fitted("planner", {**self.preset.planner, "conditioning": conditioning, **settings},
+                                         dataset), seed)
         inputs = {"data": self.data}
         if self.preset.warm_start:
             inputs["warm_start"] = self.warm_start_source.planner(seed, dataset, val, conditioning)
         return Stage("planner", {"level": self.level, "dataset": dataset, "val": val, "train": train,
                                  "device": self.device},
-                     inputs, label=f"planner {conditioning} on {dataset} (seed {seed})")
+                     inputs, label=f"planner {conditioning} on {dataset}{self._cut()} (seed {seed})")
 
     @cached_property
     def warm_start_source(self) -> "Builder":
@@ -74,10 +123,11 @@ class Builder:
     def il(self, seed: int, variant: str, dataset: str = "pooled-train", val: str = "pooled-val",
            agent: str | None = None, **settings) -> Stage:
         """An IL policy; ``settings`` are ILTrainConfig fields over the preset's (a row's own design)."""
-        train = self._train({**self.preset.il, "variant": variant, "agent": agent, **settings}, seed)
+        train = self._train(self._fitted("il", {**self.preset.il, "variant": variant, "agent": agent, **settings},
+                                         dataset), seed)
         return Stage("il", {"level": self.level, "dataset": dataset, "val": val, "train": train,
                             "device": self.device},
-                     {"data": self.data}, label=f"il-{variant} on {dataset} (seed {seed})")
+                     {"data": self.data}, label=f"il-{variant} on {dataset}{self._cut()} (seed {seed})")
 
     def finetune_steps(self, model: Stage) -> int:
         """The preset's finetuning budget for the pooled ``model``, in its own batches."""
@@ -93,19 +143,17 @@ class Builder:
         return Stage("fewshot-data", {"level": self.level, "agent": agent, "episodes": n,
                                       "seed": self.data.config["seed"]}, label=f"first {n} episodes of {agent}")
 
-    def dynamics(self, agents: list[str]) -> Stage:
-        """The learned dynamics for evaluating ``agents``: the training agents' pooled transitions, plus the
-        first :data:`NEW_PRIMITIVE_EPISODES` episodes of each of ``agents`` with a primitive none of the
-        training agents has; validated on every agent's ``-val`` set of the data stage."""
-        from ucap.core.embodiments import get_embodiment
-
+    def dynamics(self, agents: list[str], dataset: str = "pooled-train") -> Stage:
+        """The learned dynamics for evaluating ``agents``: the transitions of ``dataset`` (the planner's own
+        training data), plus the first :data:`NEW_PRIMITIVE_EPISODES` episodes of each of ``agents`` with a
+        primitive none of the training agents has; validated on every agent's ``-val`` set of the data stage."""
         known = {a for t in self.train_agents for a in get_embodiment(t).actions}
         new = sorted(a for a in agents if not set(get_embodiment(a).actions) <= known)
         inputs = {"data": self.data, **{f"episodes:{a}": self.episodes(a, NEW_PRIMITIVE_EPISODES) for a in new}}
-        return Stage("dynamics", {"level": self.level, "dataset": "pooled-train",
+        return Stage("dynamics", {"level": self.level, "dataset": dataset,
                                   "val": [f"{a}-val" for a in [*self.train_agents, *self.heldout_agents]],
                                   "new_agent_episodes": NEW_PRIMITIVE_EPISODES},
-                     inputs, label="dynamics" + (f" (+ {', '.join(new)})" if new else ""))
+                     inputs, label=f"dynamics on {dataset}" + (f" (+ {', '.join(new)})" if new else ""))
 
     def evaluate(self, model: Stage, agents: list[str], sampler: str | None = None, nfe: int | None = None,
                  examples: bool = False, checkpoint: str | None = None, split: str = "test",
@@ -128,7 +176,9 @@ class Builder:
                 f"ivd:{a}": self.ivd(a) for a in agents}
             inputs.update(ivds, data=self.data)
             if settings["dynamics"] == "learned" and settings["snap"] != "none":
-                inputs["dynamics"] = self.dynamics(agents)
+                # learned from the planner's own training data (a finetuned planner's: the pool it started from)
+                inputs["dynamics"] = self.dynamics(agents, model.config["dataset"] if model.kind == "planner"
+                                                   else "pooled-train")
         at = f" at {checkpoint}" if checkpoint else ""
         at += " with the universal IVD" if ucap and ivd == "universal" else ""
         at += " with true dynamics" if ucap and config["inference"]["dynamics"] == "true" else ""

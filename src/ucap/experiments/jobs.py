@@ -133,6 +133,12 @@ def _fewshot_data_recipe(config: dict, inputs: dict, out: Path) -> dict:
     return {**_episodes_config(config).to_dict(), "embodiment": get_embodiment(config["agent"]).to_dict()}
 
 
+def _subset_first(config: dict, inputs: dict) -> dict[str, str]:
+    """Each training agent's first N episodes: its ``fewshot-data`` input ``episodes:<agent>``."""
+    return {a: _episodes_path(inputs[f"episodes:{a}"], {"level": config["level"], "agent": a,
+                                                       "episodes": config["episodes"]}) for a in config["agents"]}
+
+
 #: ``kind -> recipe(config, inputs, out)``: what a stage's key hashes besides its code and its inputs' keys.
 #: A finetuning run's training config is its source model's (that stage's key) with the steps and agent here.
 RECIPES = {
@@ -149,6 +155,8 @@ RECIPES = {
     "fewshot-ivd": lambda config, inputs, out: {**_fewshot_ivd_config(config, inputs, out).to_dict(),
                                                 "accuracy_on": f"{config['agent']}-val"},
     "fewshot-finetune": lambda config, inputs, out: dict(config),
+    # Views of the data stage (its inputs' keys say what they view): experiments/transfer.py.
+    "subset": lambda config, inputs, out: dict(config),
 }
 
 # --- the code each kind runs (files and folders under src/ucap) --------------------------------
@@ -164,6 +172,7 @@ ENTRIES = {
     **{f"evaluate {method}": _EVALUATION for method in ("ucap", "grounded-path", "il")},
     "dynamics": ("ucap.models.dynamics",),
     "fewshot-data": ("ucap.data.generate",),
+    "subset": ("ucap.data.presets",),
     "fewshot-ivd": (_TRAINERS["ivd"],),
     **{f"fewshot-finetune {kind}": ("ucap.train.finetune", _TRAINERS[kind]) for kind in ("planner", "il")},
 }
@@ -307,8 +316,19 @@ def dynamics(config: dict, inputs: dict, out: Path) -> dict:
     return {"accuracy": accuracy}
 
 
+def subset(config: dict, inputs: dict, out: Path) -> dict:
+    """The data stage seen with each training agent's first N episodes as its training data
+    (:func:`ucap.data.presets.build_subset`); the episodes per agent of the pooled set."""
+    from ucap.data.presets import build_subset
+    from ucap.data.store import open_dataset
+
+    paths = build_subset(inputs["data"], config["level"], _subset_first(config, inputs), out)
+    return {"datasets": sorted(paths), "agent_counts": open_dataset(paths["pooled-train"]).attrs["agent_counts"]}
+
+
 JOBS = {"data": data, "ivd": ivd, "planner": planner, "il": il, "finetune": finetune, "evaluate": evaluate,
         "dynamics": dynamics,
-        "fewshot-data": fewshot_data, "fewshot-ivd": fewshot_ivd, "fewshot-finetune": fewshot_finetune}
+        "fewshot-data": fewshot_data, "fewshot-ivd": fewshot_ivd, "fewshot-finetune": fewshot_finetune,
+        "subset": subset}
 #: Stages that continue from their own partial output (generation blocks, training checkpoints).
 RESUMABLE = {"data", "ivd", "planner", "il", "fewshot-data", "fewshot-ivd"}

@@ -32,6 +32,8 @@ class ReproducePreset:
     nfe_grid: tuple[int, ...] = (3, 5, 10, 20, 40)
     curve_episodes: int = 64        # validation episodes per agent at each learning-curve snapshot
     fewshot_grid: tuple[int, ...] = (10, 100, 1000)  # the new agent's episodes N of `reproduce fewshot`
+    # Episodes N per training agent of `reproduce transfer`; N = the data preset's small size is Table 1's data.
+    transfer_grid: tuple[int, ...] = (30, 1000)
     # The finetuning budget: fixed steps for every model (the paper's protocol), else the windows every
     # finetuning run sees, IL or planner alike (:meth:`finetune_steps_for`).
     finetune_steps: int | None = None
@@ -88,6 +90,7 @@ PRESETS = {
                              planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
                              il={"snapshot_steps": (250, 500, 1000, 2000)},
                              fewshot_grid=(10, 30, 100, 300, 1000),  # 5,000 (all of <agent>-train): Table 1
+                             transfer_grid=(30, 100, 300, 1000, 5000),
                              levels=scale_settings("quick")),
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000,
@@ -95,7 +98,8 @@ PRESETS = {
         planner={"preset": "reference", "steps": 500_000, "val_every": 10_000, "ckpt_every": 10_000},
         ivd={"steps": 20_000, "channels": 128, "val_every": 2000, "ckpt_every": 2000},
         il={"steps": 100_000, "channels": 128, "val_every": 5000, "ckpt_every": 5000},
-        nfe_grid=(5, 10, 20, 40, 79, 127), fewshot_grid=(10, 100, 1000, 10_000, 90_000)),
+        nfe_grid=(5, 10, 20, 40, 79, 127), fewshot_grid=(10, 100, 1000, 10_000, 90_000),
+        transfer_grid=(100, 1000, 10_000, 90_000)),
 }
 
 

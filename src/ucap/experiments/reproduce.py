@@ -1,4 +1,4 @@
-"""``ucap reproduce table1|figure1|nfe|fewshot|zeroshot`` (one or several): build the stage graph, run what is
+"""``ucap reproduce table1|figure1|nfe|fewshot|zeroshot|transfer`` (one or several): build the stage graph, run what is
 missing, write the outputs."""
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def check_results_dir(out: Path) -> None:
                         "or empty directory")
 
 
-PIPELINES = ("table1", "figure1", "nfe", "fewshot", "zeroshot")
+PIPELINES = ("table1", "figure1", "nfe", "fewshot", "zeroshot", "transfer")
 
 
 @dataclass(frozen=True)
@@ -137,6 +137,11 @@ def _plan(what: str, builder: Builder, seeds: int) -> tuple[object, list[Stage]]
         from ucap.experiments.zeroshot import new_agents, zeroshot_stages
         plan = zeroshot_stages(builder, seeds, [a for a in new_agents() if a not in builder.train_agents])
         return plan, [s for stages in plan.values() for s in stages]
+    if what == "transfer":
+        from ucap.experiments.transfer import transfer_stages as scarce_stages
+        from ucap.experiments.transfer import transfer_targets
+        plan = scarce_stages(builder, seeds)
+        return plan, transfer_targets(plan)
     if what == "nfe":
         plan = nfe_stages(builder, seeds, builder.train_agents)
         return plan, [s for by_nfe in plan.values() for v in by_nfe.values() for s in v]
@@ -164,6 +169,11 @@ def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int
     if what == "fewshot":
         return write_fewshot(*summarize_fewshot(plan, out), out, fewshot_title(builder, preset, seeds))
     scale = f"{scale_text(level, preset, seeds)}, {builder.preset.episodes} test episodes per agent"
+    if what == "transfer":
+        from ucap.experiments.transfer import summarize as summarize_transfer
+        from ucap.experiments.transfer import write_transfer
+        return write_transfer(summarize_transfer(plan, out), out, f"Transfer where data is scarce ({scale}): "
+                                                                  "success against training episodes per agent")
     if what == "figure1":
         return write_figure1(*plan, out, out, f"Figure 1 ({scale}, the standard agent): agent conditioning of the "
                                                 f"planner")

@@ -123,7 +123,7 @@ def write_zeroshot(records: list[dict], out: Path, title: str) -> tuple[Path, Pa
             for c in row) + " |")
     md += ["", "Test success per agent (standard error over seeds; none with one seed). No planner trained on these "
                "agents; 'own' IVDs trained on each agent's data, the universal IVD on the training agents' only. "
-               "The learned dynamics learned from the training agents' data, plus the first "
+               "Each planner's learned dynamics learned from its own training data, plus the first "
                f"{NEW_PRIMITIVE_EPISODES} episodes of an agent with a primitive none of them has (reverser).",
            KNOWLEDGE_NOTE]
     (out / "zeroshot.md").write_text("\n".join(md) + "\n")

@@ -1,0 +1,137 @@
+"""``ucap reproduce transfer``: every model trains on each agent's first N episodes alone, and the full size is
+Table 1's and Figure 1's own stages."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from test_reproduce import SPLIT, TINY
+from ucap.core.errors import UcapError
+from ucap.data.store import open_dataset
+from ucap.experiments.figure1 import transfer_stages as paper_transfer_stages
+from ucap.experiments.graph import Builder
+from ucap.experiments.presets import get_preset
+from ucap.experiments.reproduce import reproduce
+from ucap.experiments.stages import closure
+from ucap.experiments.table1 import table1_stages
+from ucap.experiments.transfer import METHODS, SCARCE_PLANNER, pooling_verdicts, sample_efficiency, transfer_stages
+
+LEVEL = "goto-distractor"
+N = 5  # the smoke data has 40 episodes per agent: N = 5 cuts every batch of TINY but the IL policies'
+SCALE = {**TINY, "transfer_grid": (N,)}
+
+
+def _builder(grid=(N,)):
+    preset = get_preset("demo").for_level(LEVEL).with_overrides(**{**TINY, "transfer_grid": grid})
+    return Builder(LEVEL, preset, train_agents=SPLIT["train_agents"], heldout_agents=SPLIT["heldout_agents"])
+
+
+@pytest.fixture(scope="module")
+def transfer(tmp_path_factory):
+    out = tmp_path_factory.mktemp("transfer")
+    paths = reproduce("transfer", LEVEL, "demo", out, workers=2, overrides=SCALE, report=lambda *_: None, **SPLIT)
+    return out, paths
+
+
+def test_transfer_writes_every_method_at_every_n(transfer):
+    out, paths = transfer
+    assert [p.name for p in paths] == ["transfer.md", "transfer.csv", "transfer.png"]
+    rows = list(csv.DictReader(open(out / "transfer.csv")))
+    assert [(r["method"], r["episodes_per_agent"]) for r in rows] == [(m, str(N)) for m in METHODS]
+    agents = ["standard", "crab"]
+    for r in rows:
+        assert r["knowledge"] == METHODS[r["method"]]
+        assert float(r["success"]) == pytest.approx(np.mean([float(r[a]) for a in agents]))
+        assert float(r["cpu_minutes"]) > 0 and float(r["samples"]) > 0 and float(r["steps"]) > 0
+    md = (out / "transfer.md").read_text()
+    assert all(m in md for m in METHODS) and f"N = {N}: IL:" in md and "N to reach 0.99" in md
+
+
+def test_every_model_trains_on_the_first_n_episodes_of_each_agent(transfer):
+    out, _ = transfer
+    builder = _builder()
+    stages = closure([s for rows in transfer_stages(builder, 1).values() for runs in rows.values() for run in runs
+                      for s in run])
+    data = next(s for s in stages if s.kind == "data").path(out) / LEVEL
+    view = next(s for s in stages if s.kind == "subset").path(out) / LEVEL
+    models = [s for s in stages if s.kind in ("planner", "il", "ivd", "dynamics")]
+    assert {s.kind for s in models} == {"planner", "il", "ivd", "dynamics"}
+    for model in models:  # each reads its training data from the view, never the data stage's full sets
+        assert model.inputs["data"].kind == "subset"
+    for agent in ("standard", "crab"):
+        own, full = open_dataset(view / f"{agent}-train.zarr"), open_dataset(data / f"{agent}-train.zarr")
+        assert own.num_episodes == N and full.num_episodes == 40
+        for i in range(N):  # the first N episodes of the agent's training stream
+            assert np.array_equal(own.episode(i)["frames"], full.episode(i)["frames"])
+        val = open_dataset(view / f"{agent}-val.zarr")  # validation is the data stage's, whatever N
+        assert [s.attrs["content_hash"] for s in val.sources] == [
+            open_dataset(data / f"{agent}-val.zarr").attrs["content_hash"]]
+    pooled = open_dataset(view / "pooled-train.zarr")
+    assert pooled.num_episodes == 2 * N and sorted(pooled.attrs["agent_counts"].values()) == [N, N]
+    assert not (view / "standard-large.zarr").exists()  # nothing bigger than N per agent to train on by mistake
+
+
+def test_scarce_models_cut_their_batch_and_stop_at_a_plateau(transfer):
+    out, _ = transfer
+    stages = closure([s for rows in transfer_stages(_builder(), 1).values() for runs in rows.values()
+                      for run in runs for s in run])
+    trained = {(s.kind, s.config.get("dataset"), s.config.get("agent")): json.loads(
+        (s.path(out) / "stage.json").read_text())["config"]["train"] for s in stages if s.kind in ("planner", "il", "ivd")}
+    single, pooled = trained[("planner", "standard-train", None)], trained[("planner", "pooled-train", None)]
+    assert single["batch_size"] == N and pooled["batch_size"] == TINY["planner"]["batch_size"]  # 2N >= 8
+    assert all(single[k] == v and pooled[k] == v for k, v in SCARCE_PLANNER.items())
+    assert trained[("ivd", None, "standard")]["batch_size"] == 4 * N  # an episode has at least 4 actions
+    assert all(t["batch_size"] == TINY["il"]["batch_size"] for (kind, *_), t in trained.items() if kind == "il")
+
+
+def test_a_rerun_reads_every_stage_from_the_cache(transfer):
+    out, _ = transfer
+    before = (out / "transfer.csv").read_text()
+    lines = []
+    reproduce("transfer", LEVEL, "demo", out, workers=1, overrides=SCALE, report=lines.append, **SPLIT)
+    assert (out / "transfer.csv").read_text() == before
+    assert not [line for line in lines if line.lstrip().startswith("done")]
+
+
+def test_the_full_size_is_table1s_and_figure1s_stages():
+    builder = _builder(grid=(40,))  # the smoke data's 40 episodes per agent: no view, the data stage itself
+    rows = transfer_stages(builder, 1)[40]
+    table = table1_stages(builder, 1)
+    model_keys = lambda runs: {s.inputs["model"].key for run in runs for s in run}  # noqa: E731
+    assert model_keys(rows["IL-SA (own data)"]) == model_keys([table["IL-SA-Small"][0]["id"]])
+    assert model_keys(rows["UCAP (action-space, pooled)"]) == model_keys([table["UCAP (action-space)"][0]["id"]])
+    assert model_keys(rows["IL-CA-AH (pooled)"]) == model_keys([table["IL-CA-AH"][0]["id"]])
+    paper = paper_transfer_stages(builder, 1)["single-agent small planners (agents 0-5)"]
+    assert model_keys(rows["Single-agent planners (own data)"]) == model_keys(paper)
+    assert all(s.kind != "subset" for s in closure([s for runs in rows.values() for run in runs for s in run]))
+
+
+def test_scarce_refuses_more_episodes_than_the_data_has():
+    with pytest.raises(UcapError, match="41 episodes per agent is more than the smoke data's 40"):
+        _builder().scarce(41)
+
+
+def _rows(curves: dict) -> list[dict]:
+    return [{"method": m, "episodes_per_agent": n, "success": s} for m, points in curves.items()
+            for n, s in points.items()]
+
+
+def test_sample_efficiency_is_the_smallest_n_that_solves_the_level():
+    rows = _rows({"a": {30: 0.5, 100: 0.995, 300: 1.0}, "b": {30: 0.991, 100: 0.9}, "c": {30: 0.2, 100: 0.98}})
+    assert sample_efficiency(rows, "a") == "30 < N <= 100"
+    assert sample_efficiency(rows, "b") == "30"
+    assert sample_efficiency(rows, "c") == "> 100"
+
+
+def test_pooling_verdicts_compare_the_best_pooled_row_with_own_data():
+    rows = _rows({"IL-SA (own data)": {30: 0.5, 100: 0.9}, "IL-CA-Union (pooled)": {30: 0.7, 100: 0.8},
+                  "IL-CA-AH (pooled)": {30: 0.6, 100: 0.85}, "Single-agent planners (own data)": {30: 0.4, 100: 0.9},
+                  "UCAP (action-space, pooled)": {30: 0.4, 100: 0.95}})
+    lines = pooling_verdicts(rows)
+    assert lines[0].startswith("- N = 30: IL: pooling helps (IL-CA-Union (pooled) 0.700 against IL-SA (own data) "
+                               "0.500, +0.200); planner: a tie")
+    assert "N = 100: IL: pooling does not help (IL-CA-AH (pooled) 0.850" in lines[1]
+    assert "planner: pooling helps (UCAP (action-space, pooled) 0.950 against Single-agent planners (own data) " \
+           "0.900, +0.050)" in lines[1]
