@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from test_reproduce import TINY, _stage_times
+from test_reproduce import SPLIT, TINY, _stage_times
 
 from ucap.core.embodiments import get_embodiment
 from ucap.core.errors import UcapError
@@ -34,15 +34,21 @@ GRID = (2, 12)
 FEWSHOT = {**TINY, "fewshot_grid": GRID}
 
 
+#: Held out in :data:`SPLIT` (the paper's split has two: every claim here holds per agent).
+HELDOUT = ["left_right"]
+
+
 def _builder():
-    return Builder("goto-distractor", get_preset("demo").with_overrides(**FEWSHOT))
+    return Builder("goto-distractor", get_preset("demo").with_overrides(**FEWSHOT),
+                   train_agents=SPLIT["train_agents"], heldout_agents=SPLIT["heldout_agents"])
 
 
 @pytest.fixture(scope="module")
 def fewshot(tmp_path_factory):
     out = tmp_path_factory.mktemp("fewshot")
     lines = []
-    paths = reproduce("fewshot", "goto-distractor", "demo", out, workers=2, overrides=FEWSHOT, report=lines.append)
+    paths = reproduce("fewshot", "goto-distractor", "demo", out, workers=2, overrides=FEWSHOT, report=lines.append,
+                      **SPLIT)
     return out, paths, lines
 
 
@@ -54,7 +60,7 @@ def test_fewshot_writes_every_method_at_every_n(fewshot):
     assert [(r["method"], int(r["episodes"])) for r in rows] == [(m, n) for m in METHODS for n in GRID]
     for r in rows:
         assert r["seeds"] == "1" and r["success_se"] == ""  # one seed: no standard error
-        values = [float(r[k]) for k in ("success", *(f"success_{a}" for a in OOD_AGENTS))]
+        values = [float(r[k]) for k in ("success", *(f"success_{a}" for a in HELDOUT))]
         assert all(0.0 <= v <= 1.0 for v in values)
         assert float(r["success"]) == pytest.approx(np.mean(values[1:]))  # the mean over the held-out agents
         if r["method"] == METHODS[0]:  # nothing finetuned: the pooled planner and a new IVD
@@ -67,7 +73,7 @@ def test_fewshot_writes_every_method_at_every_n(fewshot):
     assert [int(r["episodes"]) for r in ivd] == list(GRID) and [r["heldout_episodes"] for r in ivd] == ["1", "1"]
     for r in ivd:
         assert all(0.0 <= float(r[k]) <= 1.0 for k in ("val_accuracy", "heldout_accuracy",
-                                                       *(f"val_accuracy_{a}" for a in OOD_AGENTS)))
+                                                       *(f"val_accuracy_{a}" for a in HELDOUT)))
         assert int(r["steps"]) == TINY["ivd"]["steps"]
     # the batch is the preset's unless the training episodes (N - 1 here, each >= 4 actions) hold fewer transitions
     assert [int(r["batch_size"]) for r in ivd] == [4, TINY["ivd"]["batch_size"]]
@@ -129,7 +135,7 @@ def test_fewshot_reuses_table1s_pooled_stages(fewshot):
         ivds = {name: s for name, s in evaluation.inputs.items() if name.startswith("ivd:")}
         assert sorted(ivds) == [f"ivd:{a}" for a in sorted(builder.heldout_agents)]
         assert {s.kind for s in ivds.values()} == {"fewshot-ivd"} and {s.config["episodes"] for s in ivds.values()} == {n}
-        assert json.loads((evaluation.path(out) / "stage.json").read_text())["result"].keys() == set(OOD_AGENTS)
+        assert json.loads((evaluation.path(out) / "stage.json").read_text())["result"].keys() == set(HELDOUT)
         sources = {m: {e.inputs["model"].inputs["model"].key for e in plan["success"][m][n][0]} for m in METHODS[1:]}
         assert sources == {METHODS[1]: {builder.planner(0).key}, METHODS[2]: {builder.il(0, "union").key},
                            METHODS[3]: {builder.il(0, "heads").key}}
@@ -141,7 +147,7 @@ def test_a_second_fewshot_run_is_all_cached(fewshot):
     out, _, _ = fewshot
     before = _stage_times(out)
     lines = []
-    reproduce("fewshot", "goto-distractor", "demo", out, workers=2, overrides=FEWSHOT, report=lines.append)
+    reproduce("fewshot", "goto-distractor", "demo", out, workers=2, overrides=FEWSHOT, report=lines.append, **SPLIT)
     assert "0 to run" in lines[0] and _stage_times(out) == before
 
 

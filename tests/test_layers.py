@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 
 from ucap.core.imports import LAYERS, PACKAGE, closure, graph, layer_of, module_files, upward_imports
-from ucap.experiments.jobs import CODE
+from ucap.experiments.jobs import code
 
 
 def test_no_import_runs_back_up_the_layers():
@@ -40,12 +40,12 @@ def test_acting_and_training_stand_side_by_side(tmp_path):
 
 
 def test_a_stage_kind_is_keyed_on_the_files_its_entry_modules_reach():
-    """``jobs.CODE`` is the import closure: evaluation runs the snapping code and the learned dynamics but no
+    """``jobs.code()`` is the import closure: evaluation runs the snapping code and the learned dynamics but no
     trainer; an IVD stage runs its trainer and loop but nothing of acting or evaluation."""
-    evaluate, ivd = set(CODE["evaluate ucap"]), set(CODE["ivd"])
+    evaluate, ivd = set(code()["evaluate ucap"]), set(code()["ivd"])
     assert {"act/snap.py", "act/methods.py", "models/dynamics.py", "eval/evaluate.py"} <= evaluate
     assert not any(f.startswith("train/") for f in evaluate)
     assert {"train/ivd.py", "train/loop.py", "models/ivd.py", "data/windows.py"} <= ivd
     assert not any(f.startswith(("act/", "eval/", "experiments/")) for f in ivd)
-    assert all((PACKAGE / f).is_file() for files in CODE.values() for f in files)
+    assert all((PACKAGE / f).is_file() for files in code().values() for f in files)
     assert closure(("ucap.core.errors",)) == ("core/errors.py",)

@@ -28,6 +28,8 @@ TINY = {
     "il": {"steps": 4, "channels": 8, "batch_size": 16, "encoder": "hash", "val_every": 4, "ckpt_every": 4,
            "warmup": 0, "val_batches": 1, "snapshot_steps": (2, 4)},
     "nfe_grid": (3,),
+    # The presets' inference at the fewest network evaluations (sampling is most of a tiny evaluation's time).
+    "inference": InferenceConfig(nfe=3),
 }
 
 
@@ -81,12 +83,12 @@ def test_table1_has_every_row_and_column(table1):
     tests = [r for r in reports if r["config"]["split"] == "test"]
     assert len({tuple(r["config"]["first_seeds"]) for r in tests}) == 1
     assert {r["config"]["split"] for r in reports} == {"test", "val"}  # learning curves on validation layouts
-    # UCAP plans as the demo preset says: few-step plans replaced by the agent's chain to where they end, replanned
+    # UCAP plans as TINY says (the efficient protocol at 3 NFE): few-step plans replaced by the agent's chain to where they end, replanned
     # every action; the one-step snapping row; its learned parts alone as the paper does (no snapping, 3 actions).
     planned = [r["config"]["inference"] for r in reports if "inference" in r["config"]]
     assert planned and {(i["sampler"], i["nfe"], i["snap"], i["execute"], i["dynamics"]) for i in planned} == {
-        ("dpmpp_2m", 10, "reach", 1, "learned"), ("dpmpp_2m", 10, "feasible", 1, "learned"),
-        ("dpmpp_2m", 10, "none", 3, "learned"), ("dpmpp_2m", 10, "reach", 1, "true")}
+        ("dpmpp_2m", 3, "reach", 1, "learned"), ("dpmpp_2m", 3, "feasible", 1, "learned"),
+        ("dpmpp_2m", 3, "none", 3, "learned"), ("dpmpp_2m", 3, "reach", 1, "true")}
     # Every snapped row learned its dynamics from its planner's training data: the pooled agents' for the pooled
     # planner and its finetuned ones, procedural-train for the procedural planner.
     snapped = [r for r in reports if r["config"].get("dynamics") == "learned"]

@@ -88,9 +88,13 @@ def _add_quiet(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _add_scale(p, help: str, default: str | None = None) -> None:
-    """``--preset``: a run scale (demo, quick, paper; ucap.experiments.presets)."""
-    from ucap.experiments.presets import PRESETS
+def _add_scale(p, help: str, default: str | None = None, data: bool = False) -> None:
+    """``--preset``: a run scale (demo, quick, paper; ucap.experiments.presets), or with ``data`` a dataset
+    preset (ucap.data.presets: the same names and smoke, without importing torch)."""
+    if data:
+        from ucap.data.presets import PRESETS
+    else:
+        from ucap.experiments.presets import PRESETS
 
     shown = f" (default: {default})" if default else ""
     p.add_argument("--preset", choices=tuple(PRESETS), default=default, help=help + shown)
@@ -283,7 +287,7 @@ def _add_data_commands(sub) -> None:
     _add_out(p, "dataset path (NAME.zarr), or a directory with --preset")
     p.add_argument("--workers", type=_workers, default=None, help="processes (default: all cores, at most 512)")
     p.add_argument("--shard", help="i/n: make only shard i of n (join them with `ucap data merge`)")
-    _add_scale(p, "build every agent's train/val/large datasets, the pooled mixes and examples")
+    _add_scale(p, "build every agent's train/val/large datasets, the pooled mixes and examples", data=True)
     _add_quiet(p)
     p.set_defaults(func=cmd_data_generate)
 

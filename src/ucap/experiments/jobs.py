@@ -7,7 +7,7 @@ directories of its input stages. Datasets live in the ``data`` stage as
 A network stage's config has a ``device`` (where it runs, not part of its
 key). Each job builds its configs with the same function that gives its
 :data:`RECIPES` entry (the fully resolved configs its key hashes), and
-:data:`CODE` lists the source files whose code makes its result (derived from
+:func:`code` lists the source files whose code makes its result (derived from
 the import graph); see
 :mod:`ucap.experiments.stages` for the key rule.
 """
@@ -15,6 +15,7 @@ the import graph); see
 from __future__ import annotations
 
 from dataclasses import asdict
+from functools import lru_cache
 from pathlib import Path
 
 from ucap.core.errors import UcapError
@@ -161,7 +162,7 @@ RECIPES = {
 
 # --- the code each kind runs (files and folders under src/ucap) --------------------------------
 
-#: The modules each kind of stage runs its work through. Its code (:data:`CODE`) is every source file they reach
+#: The modules each kind of stage runs its work through. Its code (:func:`code`) is every source file they reach
 #: in the import graph (:func:`ucap.core.imports.closure`), so a change to one of them rebuilds those stages.
 _TRAINERS = {"ivd": "ucap.train.ivd", "planner": "ucap.train.planner", "il": "ucap.train.il"}
 _EVALUATION = ("ucap.eval.evaluate", "ucap.act.methods")
@@ -176,18 +177,21 @@ ENTRIES = {
     "fewshot-ivd": (_TRAINERS["ivd"],),
     **{f"fewshot-finetune {kind}": ("ucap.train.finetune", _TRAINERS[kind]) for kind in ("planner", "il")},
 }
-#: The source files whose code makes each kind of stage's result.
-CODE = {kind: closure(entries) for kind, entries in ENTRIES.items()}
+@lru_cache(maxsize=1)
+def code() -> dict[str, tuple[str, ...]]:
+    """The source files whose code makes each kind of stage's result (read from the source once, when a key is
+    first asked for, not at import: a command that computes no key does not pay for it)."""
+    return {kind: closure(entries) for kind, entries in ENTRIES.items()}
 
 
 def code_of(kind: str, config: dict) -> tuple[str, ...]:
-    """:data:`CODE` of a stage: finetuning and evaluation run the code of the model kind they read."""
+    """:func:`code` of a stage: finetuning and evaluation run the code of the model kind they read."""
     variant = {"finetune": config.get("model"), "fewshot-finetune": config.get("model"),
                "evaluate": config.get("method")}.get(kind)
     name = f"{kind} {variant}" if variant else kind
-    if name not in CODE:
-        raise UcapError(f"no code is known for a {name} stage (ucap.experiments.jobs.CODE)")
-    return CODE[name]
+    if name not in code():
+        raise UcapError(f"no code is known for a {name} stage (ucap.experiments.jobs.ENTRIES)")
+    return code()[name]
 
 
 # --- the jobs ------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ lives in ``ROOT/stages/<kind>-<key>/`` and is done when that directory holds
   a default rebuilds the stages it reaches; paths are placeholders
   (``<data>/goto/pooled-train.zarr``, ``<out>``);
 * a **code fingerprint**: the package version and a hash of the source files
-  the kind runs (:data:`ucap.experiments.jobs.CODE`), so editing the trainer
+  the kind runs (:func:`ucap.experiments.jobs.code`), so editing the trainer
   rebuilds the trained models and not the datasets;
 * the keys of its inputs.
 
