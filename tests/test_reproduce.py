@@ -445,12 +445,12 @@ def test_local_workers_each_get_their_own_gpu(monkeypatch):
     assert executor.visible_gpus() == ["4", "6"]
     counter, seen = multiprocessing.Value("i", 0), []
     for _ in range(3):
-        executor._start_worker(counter, ["4", "6"])
+        executor._take_gpu(counter, ["4", "6"])
         seen.append(os.environ["CUDA_VISIBLE_DEVICES"])
     assert seen == ["4", "6", "4"]
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,6")
     assert executor.LocalExecutor(1).gpus == []  # a single worker keeps every GPU (cuda:N still works)
-    pool = executor.LocalExecutor(2)  # real spawned workers, given the (fake) GPUs by the parent
+    pool = executor.LocalExecutor(2)  # real workers, given the (fake) GPUs by the parent
     try:
         assert pool.gpus == ["4", "6"]
         got = {pool.pool.submit(os.getenv, "CUDA_VISIBLE_DEVICES").result() for _ in range(4)}

@@ -4,8 +4,9 @@
 is submitted at once, and the next ones as soon as their inputs finish.
 Finished stages (``stage.json`` present) are skipped: that is the cache.
 
-* :class:`LocalExecutor` -- a pool of ``workers`` fresh processes (spawned, so
-  each has its own torch), each capped at ``cores // workers`` threads. On a
+* :class:`LocalExecutor` -- a pool of ``workers`` fresh processes (each with its
+  own torch: forked from a fork server that only imported it, or spawned off
+  Linux: :func:`worker_context`), each capped at ``cores // workers`` threads. On a
   machine with several GPUs, worker ``k`` sees only GPU ``k mod count``
   (``CUDA_VISIBLE_DEVICES``, set before its torch touches CUDA), so parallel
   stages spread over the GPUs instead of all landing on the first.
@@ -26,8 +27,10 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import select
 import signal
 import sys
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -52,19 +55,37 @@ def gpu_of_worker(worker: int, gpus: list[str]) -> str | None:
     return gpus[worker % len(gpus)] if len(gpus) > 1 else None
 
 
-def _die_with_parent() -> None:
-    """On Linux, have the kernel send this worker SIGTERM when the pipeline's process dies, even by SIGKILL: an
-    orphaned worker would go on training a stage nobody waits for, holding its lock and the cores."""
-    if sys.platform.startswith("linux"):
+def _die_with(pipeline: int) -> None:
+    """On Linux, end this worker (SIGTERM) when the pipeline's process dies, even by SIGKILL: an orphaned worker
+    would go on training a stage nobody waits for, holding its lock and the cores. A forked worker's parent is
+    the fork server, which lives as long as its workers do, so a thread waits on the pipeline's own process
+    (a pidfd); where there is none (an old kernel), the kernel's parent-death signal of a spawned worker."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        handle = os.pidfd_open(pipeline)
+    except (AttributeError, OSError):
         import ctypes
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG: the parent's death
+        return
+
+    def wait_for_the_pipeline() -> None:
+        select.select([handle], [], [])
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=wait_for_the_pipeline, name="ucap-die-with-pipeline", daemon=True).start()
 
 
-def _start_worker(counter, gpus: list[str]) -> None:
+def _start_worker(counter, gpus: list[str], pipeline: int) -> None:
     """First thing in each worker process, before any stage imports torch: die with the pipeline, and take
     the next worker number's GPU."""
-    _die_with_parent()
+    _die_with(pipeline)
+    _take_gpu(counter, gpus)
+
+
+def _take_gpu(counter, gpus: list[str]) -> None:
+    """Make the next worker number's GPU this process's only one (``CUDA_VISIBLE_DEVICES``)."""
     with counter.get_lock():
         worker = counter.value
         counter.value += 1
@@ -73,14 +94,30 @@ def _start_worker(counter, gpus: list[str]) -> None:
         os.environ["CUDA_VISIBLE_DEVICES"] = gpu
 
 
+#: What a Linux stage worker starts with: imported once in the fork server, not in every worker.
+PRELOAD = ["torch", "numpy", "ucap.experiments.stages", "ucap.train.loop", "ucap.eval.evaluate"]
+
+
+def worker_context():
+    """How stage workers start. On Linux, forked from a fork server that imported torch and the stage code once
+    (:data:`PRELOAD`: a worker is ready in a fraction of a second, not the seconds an import of torch takes) and
+    has done nothing else, so no thread or CUDA state is copied into a worker; elsewhere, spawned. A fork
+    server keeps the environment it started with: a worker gets what differs (its GPU, the agents) explicitly."""
+    if not sys.platform.startswith("linux"):
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(PRELOAD)
+    return context
+
+
 class LocalExecutor:
     def __init__(self, workers: int = 1, threads: int | None = None):
         self.workers = max(1, workers)
         self.threads = threads or max(1, (os.cpu_count() or 1) // self.workers)
         self.gpus = visible_gpus() if self.workers > 1 else []  # one worker keeps every GPU (cuda:N works)
-        context = multiprocessing.get_context("spawn")
+        context = worker_context()
         self.pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker,
-                                        initargs=(context.Value("i", 0), self.gpus))
+                                        initargs=(context.Value("i", 0), self.gpus, os.getpid()))
 
     def submit(self, stage: Stage, root: Path):
         return self.pool.submit(run_stage, stage.kind, stage.config,
