@@ -2,11 +2,12 @@
 GIF frames carry the instruction, the step and the outcome."""
 
 import matplotlib.axes
+import matplotlib.figure
 import numpy as np
 import pytest
 
 from ucap.experiments.fewshot import fewshot_title, write_fewshot
-from ucap.experiments.figure1 import PAPER_TRANSFER, error_bars, write_figure1
+from ucap.experiments.figure1 import error_bars, write_figure1
 from ucap.experiments.graph import Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import scale_text
@@ -45,14 +46,27 @@ def test_error_bars_need_a_standard_error_for_every_point():
 
 
 @pytest.mark.parametrize("seeds", [1, 2])
-def test_figure1_has_error_bars_only_with_two_seeds(tmp_path, drawn, seeds):
-    plan = {"action space": [_Done(0.9 - 0.1 * s) for s in range(seeds)], "agent id": [_Done(0.8)] * seeds}
-    transfer = {name: [[_Done(0.7)]] * seeds for name in PAPER_TRANSFER}
+def test_figure1_has_error_bars_only_with_two_seeds_and_labels_its_bars(tmp_path, drawn, seeds, monkeypatch):
+    labels = []
+    original = matplotlib.axes.Axes.bar_label
+    monkeypatch.setattr(matplotlib.axes.Axes, "bar_label",
+                        lambda self, bars, labels_=None, **k: labels.append(k.get("labels")) or original(self, bars, **k))
+    suptitles = []
+    original_suptitle = matplotlib.figure.Figure.suptitle
+    monkeypatch.setattr(matplotlib.figure.Figure, "suptitle",
+                        lambda self, text, **k: suptitles.append(text) or original_suptitle(self, text, **k))
+    se = None if seeds == 1 else 0.02
+    rows = [{"episodes_per_agent": n, "planner": bar, "standard_success": 0.9, "standard_stderr": se,
+             "mean_success": 0.8, "mean_stderr": se, "seeds": seeds, "agents": 6}
+            for n in (300, 5000) for bar in ("single-agent small", "pooled, action space")]
     title = f"Figure 1 ({scale_text('goto-distractor', 'demo', seeds)}, 64 test episodes per agent)"
-    write_figure1(plan, transfer, tmp_path, tmp_path, title)
-    assert (drawn["yerr"][0] is None) == (seeds == 1)
-    assert "preset demo" in drawn["titles"][0] and f"{seeds} seed" in drawn["titles"][0]
-    assert "64 test episodes" in drawn["titles"][0]
+    write_figure1(rows, tmp_path, title)
+    assert len(drawn["yerr"]) >= 4 and all((y is None) == (seeds == 1) for y in drawn["yerr"])  # 2 N x 2 views
+    assert labels == [["0.900", "0.900"], ["0.800", "0.800"]] * 2
+    assert "preset demo" in suptitles[0] and f"{seeds} seed" in suptitles[0] and "64 test episodes" in suptitles[0]
+    assert [t for t in drawn["titles"] if "N = " in t] == [
+        "N = 300 episodes per agent: the standard agent", "N = 300 episodes per agent: mean over 6 training agents",
+        "N = 5,000 episodes per agent: the standard agent", "N = 5,000 episodes per agent: mean over 6 training agents"]
 
 
 def test_the_fewshot_plot_names_seeds_and_episodes_and_draws_no_bars_with_one_seed(tmp_path, drawn):

@@ -7,46 +7,60 @@ import json
 import numpy as np
 import pytest
 
-from test_reproduce import SPLIT, TINY
+from test_reproduce import TINY
 from ucap.core.errors import UcapError
 from ucap.data.store import open_dataset
-from ucap.experiments.figure1 import transfer_stages as paper_transfer_stages
+from ucap.experiments.figure1 import BARS, figure1_stages
 from ucap.experiments.graph import Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import reproduce
 from ucap.experiments.stages import closure
 from ucap.experiments.table1 import table1_stages
-from ucap.experiments.transfer import METHODS, SCARCE_PLANNER, pooling_verdicts, sample_efficiency, transfer_stages
+from ucap.experiments.transfer import (
+    METHODS,
+    SCARCE_PLANNER,
+    VALIDATED,
+    pooling_verdicts,
+    sample_efficiency,
+    shortfall,
+    transfer_stages,
+)
 
 LEVEL = "goto-distractor"
+#: Two training agents and one held out; built-in ones, since Figure 1 conditions a planner on agent ids.
+SPLIT = {"train_agents": "standard,wsad", "heldout_agents": "left_right"}
 N = 5  # the smoke data has 40 episodes per agent: N = 5 cuts every batch of TINY but the IL policies'
-SCALE = {**TINY, "transfer_grid": (N,)}
+SCALE = {**TINY, "transfer_grid": (N,), "figure1_grid": (N,)}
 
 
 def _builder(grid=(N,)):
-    preset = get_preset("demo").for_level(LEVEL).with_overrides(**{**TINY, "transfer_grid": grid})
+    preset = get_preset("demo").for_level(LEVEL).with_overrides(**{**TINY, "transfer_grid": grid, "figure1_grid": grid})
     return Builder(LEVEL, preset, train_agents=SPLIT["train_agents"], heldout_agents=SPLIT["heldout_agents"])
 
 
 @pytest.fixture(scope="module")
 def transfer(tmp_path_factory):
     out = tmp_path_factory.mktemp("transfer")
-    paths = reproduce("transfer", LEVEL, "demo", out, workers=2, overrides=SCALE, report=lambda *_: None, **SPLIT)
+    paths = reproduce(["transfer", "figure1"], LEVEL, "demo", out, workers=2, overrides=SCALE, report=lambda *_: None,
+                      **SPLIT)
     return out, paths
 
 
 def test_transfer_writes_every_method_at_every_n(transfer):
     out, paths = transfer
-    assert [p.name for p in paths] == ["transfer.md", "transfer.csv", "transfer.png"]
+    assert [p.name for p in paths] == ["transfer.md", "transfer.csv", "transfer.png", "figure1.png", "figure1.csv"]
     rows = list(csv.DictReader(open(out / "transfer.csv")))
-    assert [(r["method"], r["episodes_per_agent"]) for r in rows] == [(m, str(N)) for m in METHODS]
-    agents = ["standard", "crab"]
+    assert [(r["method"], r["episodes_per_agent"]) for r in rows] == [(m, str(N)) for m in [*METHODS, *VALIDATED]]
+    agents = ["standard", "wsad"]
     for r in rows:
-        assert r["knowledge"] == METHODS[r["method"]]
+        assert r["knowledge"] == METHODS[VALIDATED.get(r["method"], r["method"])]
         assert float(r["success"]) == pytest.approx(np.mean([float(r[a]) for a in agents]))
         assert float(r["cpu_minutes"]) > 0 and float(r["samples"]) > 0 and float(r["steps"]) > 0
     md = (out / "transfer.md").read_text()
     assert all(m in md for m in METHODS) and f"N = {N}: IL:" in md and "N to reach 0.99" in md
+    assert f"furthest below the pooled planner on validation layouts at N = {N}." in md
+    reports = [json.loads((p / "report.json").read_text()) for p in (out / "stages").glob("evaluate-*")]
+    assert {r["config"]["split"] for r in reports} == {"test", "val"}  # the validated rows, on validation layouts
 
 
 def test_every_model_trains_on_the_first_n_episodes_of_each_agent(transfer):
@@ -60,7 +74,7 @@ def test_every_model_trains_on_the_first_n_episodes_of_each_agent(transfer):
     assert {s.kind for s in models} == {"planner", "il", "ivd", "dynamics"}
     for model in models:  # each reads its training data from the view, never the data stage's full sets
         assert model.inputs["data"].kind == "subset"
-    for agent in ("standard", "crab"):
+    for agent in ("standard", "wsad"):
         own, full = open_dataset(view / f"{agent}-train.zarr"), open_dataset(data / f"{agent}-train.zarr")
         assert own.num_episodes == N and full.num_episodes == 40
         for i in range(N):  # the first N episodes of the agent's training stream
@@ -103,9 +117,32 @@ def test_the_full_size_is_table1s_and_figure1s_stages():
     assert model_keys(rows["IL-SA (own data)"]) == model_keys([table["IL-SA-Small"][0]["id"]])
     assert model_keys(rows["UCAP (action-space, pooled)"]) == model_keys([table["UCAP (action-space)"][0]["id"]])
     assert model_keys(rows["IL-CA-AH (pooled)"]) == model_keys([table["IL-CA-AH"][0]["id"]])
-    paper = paper_transfer_stages(builder, 1)["single-agent small planners (agents 0-5)"]
-    assert model_keys(rows["Single-agent planners (own data)"]) == model_keys(paper)
+    figure1 = figure1_stages(builder, 1)[40]
+    assert model_keys(rows["Single-agent planners (own data)"]) == model_keys(
+        [list(run.values()) for run in figure1["single-agent small"]])
     assert all(s.kind != "subset" for s in closure([s for runs in rows.values() for run in runs for s in run]))
+
+
+def test_figure1_shares_the_transfer_studys_planners_and_its_large_set_is_the_pool_size(transfer):
+    out, _ = transfer
+    figure1 = figure1_stages(_builder(), 1)[N]
+    rows = transfer_stages(_builder(), 1)[N]
+    small = {s.inputs["model"].key for s in figure1["single-agent small"][0].values()}
+    assert small == {s.inputs["model"].key for s in rows["Single-agent planners (own data)"][0]}
+    (pooled,) = {s.key for s in figure1["pooled, action space"][0].values()}
+    assert pooled == rows["UCAP (action-space, pooled)"][0][0].key
+    large = figure1["single-agent large"][0]["standard"].inputs["model"]  # 2 agents x N: the standard agent's 2N
+    view = large.inputs["data"]
+    assert view.kind == "subset" and view.config["episodes"] == 2 * N and large.config["dataset"] == "standard-train"
+    assert figure1_stages(_builder(grid=(40,)), 1)[40]["single-agent large"][0]["standard"].inputs["model"].config[
+        "dataset"] == "standard-large"  # at the full size, the data stage's large set
+    rows = list(csv.DictReader(open(out / "figure1.csv")))
+    assert [r["planner"] for r in rows] == BARS and {r["episodes_per_agent"] for r in rows} == {str(N)}
+    for r in rows:  # the standard agent's success, and the mean over both training agents
+        evaluations = figure1[r["planner"]][0]
+        assert float(r["standard_success"]) == pytest.approx(evaluations["standard"].result(out)["standard"], abs=1e-4)
+        assert float(r["mean_success"]) == pytest.approx(
+            np.mean([evaluations[a].result(out)[a] for a in ("standard", "wsad")]), abs=1e-4)
 
 
 def test_scarce_refuses_more_episodes_than_the_data_has():
@@ -135,3 +172,11 @@ def test_pooling_verdicts_compare_the_best_pooled_row_with_own_data():
     assert "N = 100: IL: pooling does not help (IL-CA-AH (pooled) 0.850" in lines[1]
     assert "planner: pooling helps (UCAP (action-space, pooled) 0.950 against Single-agent planners (own data) " \
            "0.900, +0.050)" in lines[1]
+
+
+def test_figure1s_n_is_where_single_agent_planners_fall_furthest_short_on_validation():
+    pooled, single = VALIDATED
+    rows = _rows({pooled: {30: 0.6, 100: 0.9, 300: 0.97}, single: {30: 0.5, 100: 0.6, 300: 0.9}})
+    assert shortfall(rows) == 100
+    tie = _rows({pooled: {30: 0.6, 100: 0.9}, single: {30: 0.5, 100: 0.8}})
+    assert shortfall(tie) == 30  # the smaller N on a tie

@@ -1,10 +1,15 @@
-"""Figure 1 (agent conditioning), the positive-transfer result, and success against NFE.
+"""Figure 1 (agent conditioning) and success against NFE.
 
-Figure 1: the standard agent's success with a single-agent planner trained on
-its small and on its large dataset, and with pooled planners (agents 0-5)
-conditioned on nothing, the agent id, the action space, or example
-trajectories. Positive transfer: single-agent planners on each agent's small
-data, averaged over agents 0-5, against the pooled action-space planner.
+Figure 1: success with a single-agent planner trained on an agent's small
+dataset (N episodes) and on its large one (6N, the pooled size, as in the
+paper), and with pooled planners (the training agents' N each) conditioned on
+nothing, the agent id, the action space, or example trajectories. Each bar is
+shown for the standard agent (the paper's panel) and as the mean over the
+training agents (a single-agent planner for each of them). It runs at every N
+of the run scale's ``figure1_grid`` (none: the data's own size); below the
+full size the data is each agent's first N episodes (:meth:`Builder.scarce`)
+and the planners stop at a validation plateau (:data:`ucap.experiments.transfer.SCARCE_PLANNER`),
+as in the transfer study, whose stages they share.
 """
 
 from __future__ import annotations
@@ -20,33 +25,57 @@ from ucap.experiments.graph import Builder
 
 BARS = ["single-agent small", "single-agent large", "pooled, no conditioning", "pooled, agent id",
         "pooled, action space", "pooled, example trajectory"]
-#: The paper's positive-transfer numbers (the paper): small single-agent planners vs UCAP.
-PAPER_TRANSFER = {"single-agent small planners (agents 0-5)": 0.672, "pooled action-space planner (UCAP)": 0.892}
+#: The pooled bars and the conditioning each one's planner has.
+POOLED = {"pooled, no conditioning": "none", "pooled, agent id": "agent-id", "pooled, action space": "action-space",
+          "pooled, example trajectory": "example"}
+
+
+def figure1_grid(builder: Builder) -> list[int]:
+    """The N of Figure 1: the run scale's ``figure1_grid``, or the data's own size."""
+    from ucap.data.presets import preset_sizes
+
+    return sorted(builder.preset.figure1_grid or (preset_sizes(builder.preset.data, builder.level).small,))
+
+
+def _single_agent(builder: Builder, seed: int, agent: str, n: int, large: bool):
+    """The agent's planner on its first ``n`` episodes, or (``large``) on as many as the pool has (6N: at the
+    full size the data stage's ``<agent>-large``)."""
+    from ucap.data.presets import preset_sizes
+    from ucap.experiments.transfer import SCARCE_PLANNER
+
+    full = preset_sizes(builder.preset.data, builder.level).small
+    size = n * len(builder.train_agents) if large else n
+    if size > full:  # only the full size's large set is bigger than <agent>-train
+        return builder.planner(seed, f"{agent}-large", f"{agent}-val", "none")
+    scarce = builder.scarce(size)
+    return scarce.planner(seed, f"{agent}-train", f"{agent}-val", "none", **({} if scarce is builder else
+                                                                             SCARCE_PLANNER))
 
 
 def figure1_stages(builder: Builder, seeds: int) -> dict:
-    plan = {bar: [] for bar in BARS}
-    for seed in range(seeds):
-        models = {
-            "single-agent small": builder.planner(seed, "standard-train", "standard-val", "none"),
-            "single-agent large": builder.planner(seed, "standard-large", "standard-val", "none"),
-            "pooled, no conditioning": builder.planner(seed, conditioning="none"),
-            "pooled, agent id": builder.planner(seed, conditioning="agent-id"),
-            "pooled, action space": builder.planner(seed),
-            "pooled, example trajectory": builder.planner(seed, conditioning="example"),
-        }
-        for bar, model in models.items():
-            plan[bar].append(builder.evaluate(model, ["standard"], examples=bar.endswith("trajectory")))
+    """``{n: {bar: [per seed: {agent: evaluation stage}]}}``, every training agent (the standard one among
+    them); a pooled planner's evaluation on all of them is one stage."""
+    from ucap.experiments.transfer import SCARCE_PLANNER
+
+    agents, plan = builder.train_agents, {}
+    for n in figure1_grid(builder):
+        scarce = builder.scarce(n)
+        budget = {} if scarce is builder else SCARCE_PLANNER
+        bars = {bar: [] for bar in BARS}
+        for seed in range(seeds):
+            for bar, large in (("single-agent small", False), ("single-agent large", True)):
+                bars[bar].append({a: builder.evaluate(_single_agent(builder, seed, a, n, large), [a]) for a in agents})
+            for bar, conditioning in POOLED.items():
+                model = scarce.planner(seed, conditioning=conditioning, **budget)
+                evaluation = scarce.evaluate(model, agents, examples=conditioning == "example")
+                bars[bar].append(dict.fromkeys(agents, evaluation))
+        plan[n] = bars
     return plan
 
 
-def transfer_stages(builder: Builder, seeds: int) -> dict:
-    agents = builder.train_agents
-    single = [[builder.evaluate(builder.planner(seed, f"{a}-train", f"{a}-val", "none"), [a]) for a in agents]
-              for seed in range(seeds)]
-    pooled = [[builder.evaluate(builder.planner(seed), agents)] for seed in range(seeds)]
-    names = list(PAPER_TRANSFER)
-    return {names[0]: single, names[1]: pooled}
+def figure1_targets(plan: dict) -> list:
+    return list({s.key: s for bars in plan.values() for runs in bars.values() for run in runs
+                 for s in run.values()}.values())
 
 
 def _mean_se(values: list[float]) -> tuple[float, float | None]:
@@ -60,39 +89,56 @@ def error_bars(errors: list[float | None]) -> list[float] | None:
     return None if any(e is None for e in errors) else errors
 
 
-def write_figure1(plan: dict, transfer: dict, root: Path, out: Path, title: str) -> list[Path]:
+def summarize_figure1(plan: dict, root: Path) -> list[dict]:
+    """One row per N and bar: the standard agent's success and the mean over the training agents, each the
+    mean (and standard error) over seeds."""
+    rows = []
+    for n, bars in plan.items():
+        for bar, runs in bars.items():
+            per_seed = [{a: s.result(root)[a] for a, s in run.items()} for run in runs]
+            standard = _mean_se([r["standard"] for r in per_seed])
+            mean = _mean_se([float(np.mean(list(r.values()))) for r in per_seed])
+            rows.append({"episodes_per_agent": n, "planner": bar, "standard_success": standard[0],
+                         "standard_stderr": standard[1], "mean_success": mean[0], "mean_stderr": mean[1],
+                         "seeds": len(runs), "agents": len(per_seed[0])})
+    return rows
+
+
+def write_figure1(rows: list[dict], out: Path, title: str) -> list[Path]:
+    """``figure1.csv`` and ``figure1.png``: one panel per N and view (the standard agent, the mean over the
+    training agents), value labels on the bars, error bars only with 2 or more seeds."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
-    bars = {bar: _mean_se([s.result(root)["standard"] for s in stages]) for bar, stages in plan.items()}
+    fields = ["episodes_per_agent", "planner", "standard_success", "standard_stderr", "mean_success", "mean_stderr",
+              "seeds", "agents"]
     with open(out / "figure1.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["planner", "standard_success", "stderr", "seeds"])
-        for bar, (mean, se) in bars.items():
-            writer.writerow([bar, f"{mean:.4f}", "" if se is None else f"{se:.4f}", len(plan[bar])])
-    fig, ax = plt.subplots(figsize=(8, 4))
-    means = [m for m, _ in bars.values()]
-    ax.bar(range(len(bars)), means, yerr=error_bars([se for _, se in bars.values()]), capsize=4,
-           color=["#999999", "#666666", "#9ecae1", "#6baed6", "#2171b5", "#08519c"])
-    ax.set_xticks(range(len(bars)), [b.replace(", ", ",\n") for b in bars], fontsize=8)
-    ax.set_ylim(0, 1)
-    ax.set_ylabel("success rate, standard agent")
-    ax.set_title(textwrap.fill(title, 90), fontsize=9)
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows({k: (f"{v:.4f}" if isinstance(v, float) else "" if v is None else v) for k, v in r.items()}
+                         for r in rows)
+    grid = sorted({r["episodes_per_agent"] for r in rows})
+    fig, axes = plt.subplots(len(grid), 2, figsize=(11, 3.6 * len(grid)), squeeze=False)
+    colours = ["#999999", "#666666", "#9ecae1", "#6baed6", "#2171b5", "#08519c"]
+    for axes_row, n in zip(axes, grid):
+        points = [r for r in rows if r["episodes_per_agent"] == n]
+        for ax, view, label in ((axes_row[0], "standard", "the standard agent"),
+                                (axes_row[1], "mean", f"mean over {points[0]['agents']} training agents")):
+            means = [p[f"{view}_success"] for p in points]
+            bars = ax.bar(range(len(points)), means, yerr=error_bars([p[f"{view}_stderr"] for p in points]),
+                          capsize=4, color=colours[:len(points)])
+            ax.bar_label(bars, labels=[f"{m:.3f}" for m in means], fontsize=7)
+            ax.set_xticks(range(len(points)), [p["planner"].replace(", ", ",\n") for p in points], fontsize=7)
+            ax.set_ylim(0, 1.08)
+            ax.set_ylabel("test success")
+            ax.set_title(f"N = {n:,} episodes per agent: {label}", fontsize=9)
+    fig.suptitle(textwrap.fill(title, 110), fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "figure1.png", dpi=120)
     plt.close(fig)
-    rows = []
-    for name, runs in transfer.items():
-        values = [float(np.mean([np.mean(list(s.result(root).values())) for s in run])) for run in runs]
-        mean, se = _mean_se(values)
-        rows.append([name, f"{mean:.4f}", "" if se is None else f"{se:.4f}", PAPER_TRANSFER[name]])
-    with open(out / "transfer.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["planners", "mean_success_agents_0_5", "stderr", "paper"])
-        writer.writerows(rows)
-    return [out / "figure1.png", out / "figure1.csv", out / "transfer.csv"]
+    return [out / "figure1.png", out / "figure1.csv"]
 
 
 # --- success against network evaluations --------------------------------------------------------

@@ -34,6 +34,8 @@ class ReproducePreset:
     fewshot_grid: tuple[int, ...] = (10, 100, 1000)  # the new agent's episodes N of `reproduce fewshot`
     # Episodes N per training agent of `reproduce transfer`; N = the data preset's small size is Table 1's data.
     transfer_grid: tuple[int, ...] = (30, 1000)
+    # Episodes N per training agent of Figure 1 (none: the data preset's small size); each N is a panel.
+    figure1_grid: tuple[int, ...] = ()
     # The finetuning budget: fixed steps for every model (the paper's protocol), else the windows every
     # finetuning run sees, IL or planner alike (:meth:`finetune_steps_for`).
     finetune_steps: int | None = None

@@ -14,7 +14,7 @@ from ucap.core.runtime import DEVICE_HELP
 from ucap.experiments.executor import make_executor, run_pipeline
 from ucap.experiments.fewshot import fewshot_stages, fewshot_targets, fewshot_title, write_fewshot
 from ucap.experiments.fewshot import summarize as summarize_fewshot
-from ucap.experiments.figure1 import figure1_stages, nfe_stages, transfer_stages, write_figure1, write_nfe
+from ucap.experiments.figure1 import figure1_stages, figure1_targets, nfe_stages, summarize_figure1, write_figure1, write_nfe
 from ucap.experiments.graph import ID_AGENTS, OOD_AGENTS, Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.stages import Stage
@@ -130,9 +130,8 @@ def _plan(what: str, builder: Builder, seeds: int) -> tuple[object, list[Stage]]
         return (plan, curves), all_stages(plan) + [s for runs in curves.values() for run in runs for v in run.values()
                                                    for s in v]
     if what == "figure1":
-        plan, transfer = figure1_stages(builder, seeds), transfer_stages(builder, seeds)
-        return (plan, transfer), [s for v in plan.values() for s in v] + [s for v in transfer.values() for r in v
-                                                                          for s in r]
+        plan = figure1_stages(builder, seeds)
+        return plan, figure1_targets(plan)
     if what == "zeroshot":
         from ucap.experiments.zeroshot import new_agents, zeroshot_stages
         plan = zeroshot_stages(builder, seeds, [a for a in new_agents() if a not in builder.train_agents])
@@ -175,8 +174,8 @@ def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int
         return write_transfer(summarize_transfer(plan, out), out, f"Transfer where data is scarce ({scale}): "
                                                                   "success against training episodes per agent")
     if what == "figure1":
-        return write_figure1(*plan, out, out, f"Figure 1 ({scale}, the standard agent): agent conditioning of the "
-                                                f"planner")
+        return write_figure1(summarize_figure1(plan, out), out, f"Figure 1 ({scale}): agent conditioning of the planner, "
+                                                                 "single-agent against pooled planners")
     return write_nfe(plan, out, out, f"UCAP success against NFE ({scale}, agents "
                                      f"{', '.join(builder.train_agents)})")
 

@@ -33,6 +33,11 @@ for every N and every model; nothing is tuned on test layouts. The CSV
 carries each row's budget per model: CPU-minutes, steps, samples seen and
 the step the validation kept.
 
+The two planner rows are also evaluated on validation layouts: where
+single-agent planners fall furthest below the pooled one there
+(:func:`shortfall`) is the N at which Figure 1 is worth drawing, chosen
+without looking at a test layout.
+
 Outputs: ``transfer.csv`` (method x N: mean success over the training agents,
 standard error over seeds, each agent's success and the budget),
 ``transfer.md`` (the table, each method's sample efficiency as in BabyAI:
@@ -66,6 +71,9 @@ METHODS = {
 #: The families whose pooled and own-data rows answer "does pooling help?".
 FAMILIES = {"IL": ("IL-SA (own data)", ("IL-CA-Union (pooled)", "IL-CA-AH (pooled)")),
             "planner": ("Single-agent planners (own data)", ("UCAP (action-space, pooled)",))}
+#: Rows also evaluated on validation layouts (the run scale's ``curve_episodes`` per agent), so the N where
+#: single-agent planners fall short is chosen without test layouts (:func:`shortfall`: Figure 1's N).
+VALIDATED = {f"{m}, validation layouts": m for m in ("UCAP (action-space, pooled)", "Single-agent planners (own data)")}
 #: Success that counts as solving the level (BabyAI's sample-efficiency threshold).
 SOLVED = 0.99
 #: A planner's early stop below the full data: validations every this many steps, and the patience.
@@ -88,8 +96,13 @@ def transfer_stages(builder: Builder, seeds: int) -> dict:
             rows["UCAP (action-space, pooled)"].append([scarce.evaluate(pooled, agents)])
             rows["UCAP (action-space, pooled), true dynamics"].append([scarce.evaluate(pooled, agents,
                                                                                        dynamics="true")])
-            rows["Single-agent planners (own data)"].append([scarce.evaluate(
-                scarce.planner(seed, f"{a}-train", f"{a}-val", "none", **budget), [a]) for a in agents])
+            single = {a: scarce.planner(seed, f"{a}-train", f"{a}-val", "none", **budget) for a in agents}
+            rows["Single-agent planners (own data)"].append([scarce.evaluate(single[a], [a]) for a in agents])
+            on_val = {"split": "val", "episodes": builder.preset.curve_episodes}
+            validated = {"UCAP (action-space, pooled)": [scarce.evaluate(pooled, agents, **on_val)],
+                         "Single-agent planners (own data)": [scarce.evaluate(single[a], [a], **on_val) for a in agents]}
+            for name, method in VALIDATED.items():
+                rows.setdefault(name, []).append(validated[method])
         plan[n] = rows
     return plan
 
@@ -109,7 +122,8 @@ def summarize(plan: dict, root: Path) -> list[dict]:
             se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else None
             agents = {a: float(np.mean([r[a] for r in per_seed])) for a in per_seed[0]}
             budget = _budget([{"all": run} for run in runs], root)
-            out.append({"method": method, "knowledge": METHODS[method], "episodes_per_agent": n,
+            knowledge = METHODS[VALIDATED.get(method, method)]
+            out.append({"method": method, "knowledge": knowledge, "episodes_per_agent": n,
                         "seeds": len(runs), "success": float(np.mean(values)), "stderr": se, **agents, **budget})
     return out
 
@@ -122,6 +136,15 @@ def sample_efficiency(rows: list[dict], method: str) -> str:
         if success >= SOLVED:
             return f"{n:,}" if i == 0 else f"{points[i - 1][0]:,} < N <= {n:,}"
     return f"> {points[-1][0]:,}"
+
+
+def shortfall(rows: list[dict]) -> int:
+    """The N where single-agent planners fall furthest below the pooled planner on validation layouts (the
+    smallest such N on a tie): where Figure 1 asks its question."""
+    by = {(r["method"], r["episodes_per_agent"]): r["success"] for r in rows}
+    pooled, single = VALIDATED
+    grid = sorted({n for m, n in by if m == pooled})
+    return max(grid, key=lambda n: (by[(pooled, n)] - by[(single, n)], -n))
 
 
 def pooling_verdicts(rows: list[dict]) -> list[str]:
@@ -168,6 +191,11 @@ def write_transfer(rows: list[dict], out: Path, title: str) -> list[Path]:
            "N: training episodes per agent; a pooled model trains on all agents' N. The sample efficiency is the "
            f"smallest N of the grid at which the row reaches {SOLVED} (BabyAI's measure), or where it crosses.",
            "", "Does pooling beat each agent's own data?", "", *pooling_verdicts(rows), "",
+           "On validation layouts (what chooses Figure 1's N, never the test layouts):", "",
+           "| planners | " + " | ".join(f"N = {n:,}" for n in grid) + " |", "|---|" + "---|" * len(grid),
+           *(f"| {VALIDATED[m]} | " + " | ".join(f"{by[(m, n)]['success']:.3f}" for n in grid) + " |" for m in VALIDATED),
+           "", f"Single-agent planners fall furthest below the pooled planner on validation layouts at N = "
+               f"{shortfall(rows):,}.", "",
            "Budget per model (mean over the row's models): CPU-minutes, steps, samples seen, step kept by validation.",
            "", "| method | " + " | ".join(f"N = {n:,}" for n in grid) + " |", "|---|" + "---|" * len(grid)]
     for method in METHODS:
