@@ -410,6 +410,33 @@ def test_ready_stages_are_submitted_longest_first(tmp_path):
     assert all(s.done(tmp_path) for s in stages)
 
 
+class _OneAtATime(_Recording):
+    """A recording executor with one worker: it is handed one stage at a time, and holds it until asked."""
+
+    capacity = 1
+
+    def submit(self, stage, root):
+        assert not getattr(self, "running", None), "a second stage was handed out while one was running"
+        self.running = super().submit(stage, root)
+        return self.running
+
+    def wait_any(self, futures):
+        self.running = None
+        return futures[:1]
+
+
+def test_a_limited_executor_gets_the_most_urgent_ready_stage_each_time_one_ends(tmp_path):
+    """With as many stages handed out as it has workers, the next one is chosen when one ends: a view of the data
+    that became ready later still goes before the IL run that was ready long before (its models wait for it)."""
+    builder = Builder("goto-distractor", get_preset("demo"))
+    scarce = builder.scarce(10)
+    stages = [builder.il(0, "union"), builder.planner(0), scarce.il(0, "union"), builder.evaluate(builder.il(0, "union"),
+                                                                                                ["wsad"])]
+    executor = _OneAtATime(tmp_path)
+    run_pipeline(stages, tmp_path, executor, report=lambda _: None)
+    assert executor.submitted == ["data", "planner", *["fewshot-data"] * 6, "subset", "il", "il", "evaluate"]
+
+
 def test_ray_executor_runs_stages_on_a_local_runtime(table1, tmp_path, fresh_registry):
     """Ray's workers learn what crab is, and train the very IVDs the local executor trained for Table 1."""
     pytest.importorskip("ray")

@@ -112,7 +112,7 @@ def worker_context():
 
 class LocalExecutor:
     def __init__(self, workers: int = 1, threads: int | None = None):
-        self.workers = max(1, workers)
+        self.workers = self.capacity = max(1, workers)  # stages handed out at once: the next is chosen when one ends
         self.threads = threads or max(1, (os.cpu_count() or 1) // self.workers)
         self.gpus = visible_gpus() if self.workers > 1 else []  # one worker keeps every GPU (cuda:N works)
         context = worker_context()
@@ -150,6 +150,8 @@ class LocalExecutor:
 
 
 class RayExecutor:
+    capacity = None  # every ready stage at once: the cluster's scheduler places them
+
     def __init__(self, address: str, threads: int = 1):
         try:
             import ray
@@ -241,7 +243,9 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
     try:
         while todo or running:
             ready = [s for s in todo if all(d.key in finished for d in s.inputs.values())]
-            for stage in sorted(ready, key=lambda s: -STAGE_COST.get(s.kind, 0)):
+            capacity = getattr(executor, "capacity", None)  # None: every ready stage at once
+            free = len(ready) if capacity is None else capacity - len(running)
+            for stage in sorted(ready, key=lambda s: -STAGE_COST.get(s.kind, 0))[:max(0, free)]:
                 todo.remove(stage)
                 running[executor.submit(stage, root)] = stage
                 report(f"  queued {stage.label or stage.kind} [{stage.kind}-{stage.key}]")
