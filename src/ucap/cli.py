@@ -672,7 +672,8 @@ def _add_reproduce_command(sub) -> None:
     p.add_argument("what", nargs="+", choices=PIPELINES, metavar="PIPELINE",
                    help="one or several (one executor runs all their stages, each shared stage once) of "
                         f"{', '.join(PIPELINES)}. table1: every method on the training agents (0-5) and the held-out ones (6-7); figure1: "
-                        "agent conditioning for the standard agent, plus positive transfer; nfe: success against "
+                        "agent conditioning, single-agent against pooled planners, for the standard agent and the mean over "
+                        "the training agents; nfe: success against "
                         "network evaluations; fewshot (beyond the paper): the held-out agents' test success "
                         "against N, the new agent's episodes (the preset's grid: demo 10, 100, 1000; quick 10 to "
                         "1000), for UCAP with only a new IVD trained on them, UCAP with the planner finetuned on "
@@ -759,7 +760,7 @@ COMMANDS = {
     "evaluate": "evaluate a method on the shared test layouts",
     "render": "draw one episode and its plans as a GIF",
     "finetune": "continue training a pooled model on one agent's data",
-    "reproduce": "reproduce the paper: Table 1, Figure 1, success against NFE; and the few-shot curve",
+    "reproduce": "reproduce the paper: Table 1, Figure 1, success against NFE; the few-shot curve and the transfer study",
 }
 _BUILDERS = {"agents": _add_listing_commands, "levels": _add_levels_command, "info": _add_info_command, "expert": _add_expert_command,
              "data": _add_data_commands, "train": _add_train_commands, "sample": _add_sample_command,
