@@ -11,14 +11,13 @@ from test_reproduce import TINY
 from ucap.core.errors import UcapError
 from ucap.data.store import open_dataset
 from ucap.experiments.figure1 import BARS, figure1_stages
-from ucap.experiments.graph import Builder
+from ucap.experiments.graph import SCARCE_PLANNER, Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import reproduce
 from ucap.experiments.stages import closure
 from ucap.experiments.table1 import table1_stages
 from ucap.experiments.transfer import (
     METHODS,
-    SCARCE_PLANNER,
     VALIDATED,
     pooling_verdicts,
     sample_efficiency,

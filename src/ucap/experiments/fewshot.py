@@ -71,7 +71,7 @@ import numpy as np
 
 from ucap.core.errors import UcapError
 from ucap.experiments.figure1 import error_bars
-from ucap.experiments.graph import ID_AGENTS, Builder
+from ucap.experiments.graph import ID_AGENTS, Builder, min_actions
 from ucap.experiments.stages import Stage, recipe
 
 METHODS = ("UCAP, new IVD only", "UCAP, planner finetuned + new IVD", "IL-CA-Union Finetuned", "IL-CA-AH Finetuned")
@@ -86,14 +86,6 @@ def held_out(n: int) -> int:
 
 def training_episodes(n: int) -> int:
     return n - held_out(n)
-
-
-def _min_actions() -> int:
-    """Actions every generated episode has at least (the generator's ``min_length``)."""
-    from ucap.core.options import default_of
-    from ucap.data.generate import GenerationConfig
-
-    return max(1, default_of(GenerationConfig, "min_length"))
 
 
 def check_grid(grid) -> tuple[int, ...]:
@@ -117,7 +109,7 @@ def ivd_stage(builder: Builder, agent: str, n: int, seed: int) -> Stage:
 
     train = {**builder.preset.ivd, "seed": seed}
     batch = train.get("batch_size", default_of(IVDTrainConfig, "batch_size"))
-    train["batch_size"] = min(batch, _min_actions() * training_episodes(n))
+    train["batch_size"] = min(batch, min_actions() * training_episodes(n))
     return Stage("fewshot-ivd", {"level": builder.level, "agent": agent, "episodes": n, "train": train,
                                  "device": builder.device},
                  {"episodes": episodes_stage(builder, agent, n), "data": builder.data},
@@ -133,7 +125,7 @@ def new_agent_share(model: Stage, n: int) -> float:
     from ucap.train.finetune import REPLAY_FRACTION
 
     batch = recipe(model.kind, model.config, model.inputs)["batch_size"]
-    windows = training_episodes(n) * (1 if model.kind == "planner" else _min_actions())
+    windows = training_episodes(n) * (1 if model.kind == "planner" else min_actions())
     return min(1 - REPLAY_FRACTION["planner" if model.kind == "planner" else "il"], windows / batch)
 
 

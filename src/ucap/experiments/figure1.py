@@ -8,7 +8,7 @@ shown for the standard agent (the paper's panel) and as the mean over the
 training agents (a single-agent planner for each of them). It runs at every N
 of the run scale's ``figure1_grid`` (none: the data's own size); below the
 full size the data is each agent's first N episodes (:meth:`Builder.scarce`)
-and the planners stop at a validation plateau (:data:`ucap.experiments.transfer.SCARCE_PLANNER`),
+and the planners stop at a validation plateau (:data:`ucap.experiments.graph.SCARCE_PLANNER`),
 as in the transfer study, whose stages they share.
 """
 
@@ -41,32 +41,25 @@ def _single_agent(builder: Builder, seed: int, agent: str, n: int, large: bool):
     """The agent's planner on its first ``n`` episodes, or (``large``) on as many as the pool has (6N: at the
     full size the data stage's ``<agent>-large``)."""
     from ucap.data.presets import preset_sizes
-    from ucap.experiments.transfer import SCARCE_PLANNER
 
-    full = preset_sizes(builder.preset.data, builder.level).small
     size = n * len(builder.train_agents) if large else n
-    if size > full:  # only the full size's large set is bigger than <agent>-train
+    if size > preset_sizes(builder.preset.data, builder.level).small:  # only the full size's large set is bigger
         return builder.planner(seed, f"{agent}-large", f"{agent}-val", "none")
-    scarce = builder.scarce(size)
-    return scarce.planner(seed, f"{agent}-train", f"{agent}-val", "none", **({} if scarce is builder else
-                                                                             SCARCE_PLANNER))
+    return builder.scarce(size).planner(seed, f"{agent}-train", f"{agent}-val", "none")
 
 
 def figure1_stages(builder: Builder, seeds: int) -> dict:
     """``{n: {bar: [per seed: {agent: evaluation stage}]}}``, every training agent (the standard one among
     them); a pooled planner's evaluation on all of them is one stage."""
-    from ucap.experiments.transfer import SCARCE_PLANNER
-
     agents, plan = builder.train_agents, {}
     for n in figure1_grid(builder):
         scarce = builder.scarce(n)
-        budget = {} if scarce is builder else SCARCE_PLANNER
         bars = {bar: [] for bar in BARS}
         for seed in range(seeds):
             for bar, large in (("single-agent small", False), ("single-agent large", True)):
                 bars[bar].append({a: builder.evaluate(_single_agent(builder, seed, a, n, large), [a]) for a in agents})
             for bar, conditioning in POOLED.items():
-                model = scarce.planner(seed, conditioning=conditioning, **budget)
+                model = scarce.planner(seed, conditioning=conditioning)
                 evaluation = scarce.evaluate(model, agents, examples=conditioning == "example")
                 bars[bar].append(dict.fromkeys(agents, evaluation))
         plan[n] = bars

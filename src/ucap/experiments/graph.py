@@ -21,6 +21,18 @@ from ucap.experiments.stages import Stage, recipe
 NEW_PRIMITIVE_EPISODES = 10
 ID_AGENTS = [get_embodiment(a).name for a in IN_DISTRIBUTION]
 OOD_AGENTS = [get_embodiment(a).name for a in OUT_OF_DISTRIBUTION]
+#: A planner's early stop on data :meth:`Builder.scarce` cut: validations every this many steps, and the
+#: patience (small data does not pay for the cap's steps it cannot use).
+SCARCE_PLANNER = {"val_every": 500, "ckpt_every": 500, "patience": 3}
+
+
+def min_actions() -> int:
+    """Actions every generated episode has at least (the generator's ``min_length``): what a batch of
+    transitions from N episodes can surely hold is N times this."""
+    from ucap.core.options import default_of
+    from ucap.data.generate import GenerationConfig
+
+    return max(1, default_of(GenerationConfig, "min_length"))
 
 
 class Builder:
@@ -63,22 +75,23 @@ class Builder:
     per_agent: int | None = None
 
     def _fitted(self, kind: str, fields: dict, dataset: str) -> dict:
-        """``fields`` with the batch cut to what ``dataset`` surely fills where :meth:`scarce` made it small:
-        a planner batch takes one window per episode, an IL or IVD batch one transition, and an episode has at
-        least ``min_length`` actions. Elsewhere ``fields`` as they are (the stage every pipeline shares)."""
+        """``fields`` as a model on data :meth:`scarce` made small trains: the batch cut to what ``dataset``
+        surely fills (a planner batch takes one window per episode, an IL or IVD batch one transition), and a
+        planner stopping at a plateau (:data:`SCARCE_PLANNER`, over the preset's). Elsewhere ``fields`` as they
+        are (the stage every pipeline shares)."""
         if self.per_agent is None:
             return fields
         from ucap.core.options import default_of
-        from ucap.data.generate import GenerationConfig
         from ucap.train.il import ILTrainConfig
         from ucap.train.ivd import IVDTrainConfig
         from ucap.train.planner import TrainConfig
 
         episodes = self.per_agent * (len(self.train_agents) if dataset.startswith("pooled") else 1)
-        capacity = episodes * (1 if kind == "planner" else max(1, default_of(GenerationConfig, "min_length")))
+        capacity = episodes * (1 if kind == "planner" else min_actions())
         config = {"planner": TrainConfig, "il": ILTrainConfig, "ivd": IVDTrainConfig}[kind]
         batch = fields.get("batch_size", default_of(config, "batch_size"))
-        return {**fields, "batch_size": capacity} if capacity < batch else fields
+        fitted = {**fields, **(SCARCE_PLANNER if kind == "planner" else {})}
+        return {**fitted, "batch_size": capacity} if capacity < batch else fitted
 
     def _cut(self) -> str:
         """What a label says of data :meth:`scarce` cut."""

@@ -76,19 +76,16 @@ FAMILIES = {"IL": ("IL-SA (own data)", ("IL-CA-Union (pooled)", "IL-CA-AH (poole
 VALIDATED = {f"{m}, validation layouts": m for m in ("UCAP (action-space, pooled)", "Single-agent planners (own data)")}
 #: Success that counts as solving the level (BabyAI's sample-efficiency threshold).
 SOLVED = 0.99
-#: A planner's early stop below the full data: validations every this many steps, and the patience.
-SCARCE_PLANNER = {"val_every": 500, "ckpt_every": 500, "patience": 3}
 
 
 def transfer_stages(builder: Builder, seeds: int) -> dict:
     """``{n: {method: [per seed: [evaluation stages]]}}``; each stage's result is ``{agent: success}``."""
     agents, plan = builder.train_agents, {}
     for n in sorted(builder.preset.transfer_grid):
-        scarce = builder.scarce(n)
-        budget = {} if scarce is builder else SCARCE_PLANNER  # the full size: Table 1's planners
+        scarce = builder.scarce(n)  # at the full size, the builder itself: Table 1's models
         rows = {method: [] for method in METHODS}
         for seed in range(seeds):
-            pooled = scarce.planner(seed, **budget)
+            pooled = scarce.planner(seed)
             rows["IL-SA (own data)"].append([scarce.evaluate(scarce.il(seed, "sa", f"{a}-train", f"{a}-val", agent=a),
                                                              [a]) for a in agents])
             rows["IL-CA-Union (pooled)"].append([scarce.evaluate(scarce.il(seed, "union"), agents)])
@@ -96,7 +93,7 @@ def transfer_stages(builder: Builder, seeds: int) -> dict:
             rows["UCAP (action-space, pooled)"].append([scarce.evaluate(pooled, agents)])
             rows["UCAP (action-space, pooled), true dynamics"].append([scarce.evaluate(pooled, agents,
                                                                                        dynamics="true")])
-            single = {a: scarce.planner(seed, f"{a}-train", f"{a}-val", "none", **budget) for a in agents}
+            single = {a: scarce.planner(seed, f"{a}-train", f"{a}-val", "none") for a in agents}
             rows["Single-agent planners (own data)"].append([scarce.evaluate(single[a], [a]) for a in agents])
             on_val = {"split": "val", "episodes": builder.preset.curve_episodes}
             validated = {"UCAP (action-space, pooled)": [scarce.evaluate(pooled, agents, **on_val)],
