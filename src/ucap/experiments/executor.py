@@ -240,10 +240,10 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
     running: dict = {}
     finished = {s.key for s in stages if s.done(root)}
     started, total, ran = time.perf_counter(), len(todo), 0
+    capacity = getattr(executor, "capacity", None)  # stages it takes at once; None: every ready one
     try:
         while todo or running:
             ready = [s for s in todo if all(d.key in finished for d in s.inputs.values())]
-            capacity = getattr(executor, "capacity", None)  # None: every ready stage at once
             free = len(ready) if capacity is None else capacity - len(running)
             for stage in sorted(ready, key=lambda s: -STAGE_COST.get(s.kind, 0))[:max(0, free)]:
                 todo.remove(stage)
