@@ -264,7 +264,7 @@ def ivd_data(tmp_path_factory):
     paths = [generate(GenerationConfig("goto-distractor", get_embodiment(a).name, 160, block_size=80),
                       root / f"{a}.zarr", workers=1) for a in PAPER_AGENTS]
     pooled = write_mix(paths, root / "pooled.zarr")
-    config = IVDTrainConfig(data=str(pooled), out=str(root / "ivds"), steps=250, batch_size=128, channels=32,
+    config = IVDTrainConfig(data=str(pooled), out=str(root / "ivds"), steps=250, batch_size=64, channels=32,
                             lr=3e-3, val_every=250, ckpt_every=250, log_every=50, precision="fp32")
     runs = train_ivds(config, progress=False)
     return {"root": root, "pooled": pooled, "runs": runs, "ivds": root / "ivds"}
@@ -302,7 +302,7 @@ def test_a_universal_ivd_labels_agents_it_never_saw(ivd_data, tmp_path):
 
     seen = write_mix([ivd_data["root"] / f"{a}.zarr" for a in IN_DISTRIBUTION], tmp_path / "seen.zarr")
     config = IVDTrainConfig(data=str(seen), out=str(tmp_path / "universal"), agent="universal", steps=800,
-                            batch_size=128, channels=32, lr=3e-3, val_every=800, ckpt_every=800, precision="fp32")
+                            batch_size=64, channels=32, lr=3e-3, val_every=800, ckpt_every=800, precision="fp32")
     runs = train_ivds(config, progress=False)
     ivds = load_ivds(runs["universal"])
     assert isinstance(ivds, AnyAgentIVDs)

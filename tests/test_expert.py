@@ -27,9 +27,10 @@ def _snapshot(env):
 
 def _restore(env, snap, doors):
     env.agent_pos, env.agent_dir = snap[0], snap[1]
-    for door, is_open in zip(doors, snap[2]):
-        door.is_open = is_open
-    env._grid_code = None
+    if tuple(d.is_open for d in doors) != snap[2]:  # the env's cached grid code holds only while doors stay
+        for door, is_open in zip(doors, snap[2]):
+            door.is_open = is_open
+        env._grid_code = None
     env.step_count = 0
 
 
