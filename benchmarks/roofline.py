@@ -14,8 +14,9 @@ same builders ``ucap train`` uses (``planner_run``, ``ivd_run``, ``il_run``), an
 * a profile breakdown: convolutions, matmuls, normalisation, autocast casts, the optimizer, other
   element-wise operations, and what the profiler does not see (Python, the data loader);
 * side by side in the same process, before and after each change that issue 34 made: the per-tensor AdamW,
-  clipping and EMA against the fused/foreach step; sampling with the conditioning recomputed at every network
-  evaluation against prepared once per plan; the maze's route targets searched at every step against cached.
+  clipping and EMA against the fused/foreach step; the fused (flash) attention kernel in bf16 training against
+  the plain one; sampling with the conditioning recomputed at every network evaluation against prepared once
+  per plan; the maze's route targets searched at every step against cached.
 
 ``plan``: one replanning of the evaluation (a batch of 16 agents: the planner's 10-NFE DPM-Solver++ plan of
 the efficient planner, 20 in the maze, then the IVD labelling it), untrained weights (the cost does not
@@ -26,8 +27,10 @@ between runs in the same process, never across invocations.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
+import statistics
 import tempfile
 import time
 from dataclasses import replace
@@ -184,6 +187,37 @@ def step_function(config, run, legacy: bool = False):
     return step, amp
 
 
+def time_interleaved(first, second_fn, repeats: int, inner: int, second=contextlib.nullcontext) -> tuple[float, float]:
+    """Median seconds per call of ``first`` and of ``second_fn`` (run inside ``second()``), timed in
+    alternation so that a change in the machine's load falls on both."""
+    times = ([], [])
+    for fn, ctx in ((first, contextlib.nullcontext), (second_fn, second)):
+        with ctx():
+            fn()  # warm-up
+    for _ in range(repeats):
+        for k, (fn, ctx) in enumerate(((first, contextlib.nullcontext), (second_fn, second))):
+            with ctx():
+                start = time.perf_counter()
+                for _ in range(inner):
+                    fn()
+                times[k].append((time.perf_counter() - start) / inner)
+    return statistics.median(times[0]), statistics.median(times[1])
+
+
+@contextlib.contextmanager
+def fused_attention_everywhere():
+    """The planner's attention as before issue 34's kernel choice: PyTorch's fused (flash) kernel in training
+    too."""
+    from ucap.models.planner import unet
+
+    chosen = unet.attention
+    unet.attention = torch.nn.functional.scaled_dot_product_attention
+    try:
+        yield
+    finally:
+        unet.attention = chosen
+
+
 def model_copy(model: torch.nn.Module) -> torch.nn.Module:
     """A copy of ``model`` to train beside it, without the maps of its last forward (graph tensors)."""
     for module in model.modules():
@@ -211,6 +245,7 @@ def bench_training(name: str, config, run, repeats: int, steps: int) -> dict:
     seconds = time_it(step, repeats, inner=steps)
     legacy, _ = step_function(config, replace(run, model=model_copy(run.model)), legacy=True)
     legacy_seconds = time_it(legacy, repeats, inner=steps)
+    math_seconds, flash_seconds = time_interleaved(step, step, repeats, steps, second=fused_attention_everywhere)
     channels, grid = widest_conv(run.model), grid_of(config)
     peaks = {"matmul": matmul_peak(amp, repeats), "conv3x3": conv_peak(channels, grid, config.batch_size, amp,
                                                                        repeats)}
@@ -220,6 +255,7 @@ def bench_training(name: str, config, run, repeats: int, steps: int) -> dict:
             "samples_per_s": config.batch_size / seconds, "gflop_per_s": achieved,
             "peak_gflop_per_s": peaks, "fraction_of_conv_peak": achieved / peaks["conv3x3"],
             "legacy_optimizer_seconds_per_step": legacy_seconds, "fused_speedup": legacy_seconds / seconds,
+            "flash_attention_seconds_per_step": flash_seconds, "math_attention_speedup": flash_seconds / math_seconds,
             "breakdown": breakdown(step, steps)}
 
 
@@ -247,7 +283,12 @@ def bench_plan(level: str, data: str, repeats: int) -> dict:
     from ucap.data.store import open_dataset
     from ucap.models.planner.conditioning import Conditioner
     from ucap.models.planner.edm import sample
-    from ucap.models.planner.model import PLANNER_PRESETS, PlannerConfig, build_denoiser, get_codec
+    from ucap.models.planner.model import (
+        PLANNER_PRESETS,
+        PlannerConfig,
+        build_denoiser,
+        get_codec,
+    )
     from ucap.models.text import MissionTable
     from ucap.train.planner import TrainConfig
 
@@ -305,7 +346,8 @@ def main() -> None:
                   f"{row['seconds_per_step'] * 1e3:8.1f} ms/step {row['samples_per_s']:8.0f} samples/s "
                   f"{row['gflop_per_s']:6.1f} GFLOP/s = {row['fraction_of_conv_peak']:.0%} of the conv peak "
                   f"({row['peak_gflop_per_s']['conv3x3']:.0f}; matmul {row['peak_gflop_per_s']['matmul']:.0f}); "
-                  f"fused step {row['fused_speedup']:.2f}x the per-tensor one", flush=True)
+                  f"fused step {row['fused_speedup']:.2f}x the per-tensor one; "
+                  f"math attention {row['math_attention_speedup']:.2f}x the flash kernel", flush=True)
             print("    " + ", ".join(f"{k} {v:.0%}" for k, v in row["breakdown"].items()), flush=True)
         if "maze" in parts:
             report["route_targets"] = route = bench_route_targets(data["maze"], args.repeats)

@@ -69,6 +69,14 @@ def test_figure1_has_error_bars_only_with_two_seeds_and_labels_its_bars(tmp_path
         "N = 5,000 episodes per agent: the standard agent", "N = 5,000 episodes per agent: mean over 6 training agents"]
 
 
+def test_figure1_of_one_agent_has_one_panel_per_n(tmp_path, drawn):
+    rows = [{"episodes_per_agent": 1000, "planner": bar, "standard_success": 0.5, "standard_stderr": None,
+             "mean_success": 0.5, "mean_stderr": None, "seeds": 1, "agents": 1}
+            for bar in ("single-agent small", "pooled, action space")]
+    write_figure1(rows, tmp_path, "Figure 1 (goto-distractor-large, preset quick, 1 seed)")
+    assert [t for t in drawn["titles"] if "N = " in t] == ["N = 1,000 episodes per agent: the standard agent"]
+
+
 def test_the_fewshot_plot_names_seeds_and_episodes_and_draws_no_bars_with_one_seed(tmp_path, drawn):
     title = fewshot_title(Builder("goto-distractor", get_preset("demo")), "demo", 1)
     assert "preset demo, 1 seed(s), 64 test episodes per agent" in title

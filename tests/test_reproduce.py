@@ -156,6 +156,28 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     assert crab.id not in {get_embodiment(a).id for a in NEW_AGENTS}
 
 
+def test_agents_reads_table1s_ucap_evaluations_one_column_per_agent(table1):
+    """UCAP on every agent is Table 1's pooled planner and its two UCAP rows' evaluations: nothing new runs, and
+    each agent's column is its evaluation's success."""
+    out = table1[0]
+    before = _stage_times(out)
+    paths = reproduce("agents", "goto-distractor", "demo", out, workers=1, overrides=TINY, report=lambda *_: None,
+                      **SPLIT)
+    assert [p.name for p in paths] == ["agents.md", "agents.csv"] and _stage_times(out) == before
+    rows = {r["method"]: r for r in csv.DictReader(open(out / "agents.csv"))}
+    table = {r["method"]: r for r in csv.DictReader(open(out / "table1.csv"))}
+    for method, same in (("UCAP (action-space)", "UCAP (action-space)"),
+                         ("UCAP (action-space), true dynamics", "UCAP (action-space), true dynamics (ours)")):
+        r = rows[method]
+        assert r["knowledge"] == table[same]["knowledge"]
+        assert float(r["id"]) == pytest.approx(float(table[same]["id"]), abs=1e-4)
+        assert float(r["ood"]) == pytest.approx(float(table[same]["ood"]), abs=1e-4)
+        assert float(r["left_right"]) == pytest.approx(float(r["ood"]), abs=1e-4)  # the one held-out agent
+        assert float(r["id"]) == pytest.approx((float(r["standard"]) + float(r["crab"])) / 2, abs=1e-4)
+    md = (out / "agents.md").read_text()
+    assert "| standard | crab | left_right | training agents (2) | held out (1) |" in md
+
+
 def test_each_level_plans_with_its_measured_best_inference():
     quick, paper = get_preset("quick"), get_preset("paper")
     assert quick.for_level("goto-distractor").inference == InferenceConfig()

@@ -141,3 +141,22 @@ def test_the_route_stage_starts_as_the_source_planner(datasets, tmp_path):  # no
     sigma = torch.full((2,), 1.0)
     assert torch.allclose(plain(x, sigma, **kwargs), routed(x, sigma, **kwargs), atol=1e-5)
     assert routed.net.route_pred.abs().sum() > 0
+
+
+def test_the_route_stage_is_plain_convolutions_and_older_planners_keep_their_attention():
+    """Today's route stage has no attention (benchmarks/route_stage.py); a planner saved before that, whose config
+    has no ``route_attention``, is rebuilt with its attention blocks so that its weights load."""
+    from ucap.models.planner.unet import AttentionBlock
+
+    config = PlannerConfig(grid=(19, 19), unet=PLANNER_PRESETS["tiny"].unet, text_dim=16, codec="field",
+                           layout="stacked", goal_head=True, route="input")
+    attends = lambda net: any(isinstance(m, AttentionBlock) for m in net.route.modules())  # noqa: E731
+    assert not config.route_attention and not attends(build_denoiser(config).net)
+    saved = config.to_dict()
+    del saved["route_attention"]
+    old = PlannerConfig.from_dict(saved)
+    assert old.route_attention and attends(build_denoiser(old).net)
+    weights = build_denoiser(old).state_dict()
+    build_denoiser(PlannerConfig.from_dict(saved)).load_state_dict(weights)  # strict: every key fits
+    with pytest.raises(RuntimeError, match="Unexpected key"):
+        build_denoiser(config).load_state_dict(weights)

@@ -144,6 +144,25 @@ def test_figure1_shares_the_transfer_studys_planners_and_its_large_set_is_the_po
             np.mean([evaluations[a].result(out)[a] for a in ("standard", "wsad")]), abs=1e-4)
 
 
+def test_figure1_of_the_standard_agent_alone_trains_its_planners_only_and_evaluates_it_only():
+    """The quick maze's figure (the paper's): single-agent planners for the standard agent, every pooled planner
+    evaluated on it alone."""
+    preset = get_preset("demo").for_level(LEVEL).with_overrides(**TINY, figure1_grid=(N,), figure1_agents=("standard",))
+    bars = figure1_stages(Builder(LEVEL, preset, **SPLIT), 1)[N]
+    everyone = figure1_stages(_builder(), 1)[N]
+    for bar in BARS:
+        (run,) = bars[bar]
+        assert list(run) == ["standard"] and run["standard"].config["agents"] == ["standard"]
+        assert run["standard"].inputs["model"].key == everyone[bar][0]["standard"].inputs["model"].key  # same model
+    with pytest.raises(UcapError, match="figure1_agents left_right are not training agents"):
+        figure1_stages(Builder(LEVEL, preset.with_overrides(figure1_agents=("left_right",)), **SPLIT), 1)
+
+
+def test_the_quick_maze_figure_is_the_standard_agents():
+    assert get_preset("quick").for_level("goto-distractor-large").figure1_agents == ("standard",)
+    assert get_preset("quick").for_level(LEVEL).figure1_agents == ()
+
+
 def test_scarce_refuses_more_episodes_than_the_data_has():
     with pytest.raises(UcapError, match="41 episodes per agent is more than the smoke data's 40"):
         _builder().scarce(41)

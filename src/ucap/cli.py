@@ -673,7 +673,7 @@ def _add_reproduce_command(sub) -> None:
                    help="one or several (one executor runs all their stages, each shared stage once) of "
                         f"{', '.join(PIPELINES)}. table1: every method on the training agents (0-5) and the held-out ones (6-7); figure1: "
                         "agent conditioning, single-agent against pooled planners, for the standard agent and the mean over "
-                        "the training agents; nfe: success against "
+                        "the training agents (the quick maze: the standard agent alone, as the paper); nfe: success against "
                         "network evaluations; fewshot (beyond the paper): the held-out agents' test success "
                         "against N, the new agent's episodes (the preset's grid: demo 10, 100, 1000; quick 10 to "
                         "1000), for UCAP with only a new IVD trained on them, UCAP with the planner finetuned on "
@@ -684,7 +684,9 @@ def _add_reproduce_command(sub) -> None:
                         "new ones), with their own IVDs and with the universal IVD; transfer (beyond the paper): "
                         "does pooling help when each agent has little data? Every method trained on each training "
                         "agent's first N episodes alone (the preset's grid: quick 30 to 5,000), IL-SA and "
-                        "single-agent planners on their own N, IL-CA and UCAP on the pooled 6N")
+                        "single-agent planners on their own N, IL-CA and UCAP on the pooled 6N; agents: UCAP on every agent, "
+                        "one column each, fully learned and with the true dynamics (Table 1's pooled planner, where "
+                        "Table 1 is more than a scale affords: the maze)")
     p.add_argument("--level", default="goto-distractor",
                    help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
     _add_scale(p, "run scale (demo, as in every command, is a smoke test; quick gives meaningful numbers)",

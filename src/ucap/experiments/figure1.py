@@ -5,7 +5,9 @@ dataset (N episodes) and on its large one (6N, the pooled size, as in the
 paper), and with pooled planners (the training agents' N each) conditioned on
 nothing, the agent id, the action space, or example trajectories. Each bar is
 shown for the standard agent (the paper's panel) and as the mean over the
-training agents (a single-agent planner for each of them). It runs at every N
+training agents (a single-agent planner for each of them), or over the run
+scale's ``figure1_agents`` (the quick maze: the standard agent alone, as the
+paper's figure). It runs at every N
 of the run scale's ``figure1_grid`` (none: the data's own size); below the
 full size the data is each agent's first N episodes (:meth:`Builder.scarce`)
 and the planners stop at a validation plateau (:data:`ucap.experiments.graph.SCARCE_PLANNER`),
@@ -21,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ucap.core.errors import UcapError
 from ucap.experiments.graph import Builder
 
 BARS = ["single-agent small", "single-agent large", "pooled, no conditioning", "pooled, agent id",
@@ -48,10 +51,20 @@ def _single_agent(builder: Builder, seed: int, agent: str, n: int, large: bool):
     return builder.scarce(size).planner(seed, f"{agent}-train", f"{agent}-val", "none")
 
 
+def figure1_agents(builder: Builder) -> list[str]:
+    """The agents of Figure 1: the run scale's ``figure1_agents``, or every training agent."""
+    agents = list(builder.preset.figure1_agents) or builder.train_agents
+    unknown = [a for a in agents if a not in builder.train_agents]
+    if unknown:
+        raise UcapError(f"figure1_agents {', '.join(unknown)} are not training agents "
+                        f"({', '.join(builder.train_agents)})")
+    return agents
+
+
 def figure1_stages(builder: Builder, seeds: int) -> dict:
-    """``{n: {bar: [per seed: {agent: evaluation stage}]}}``, every training agent (the standard one among
+    """``{n: {bar: [per seed: {agent: evaluation stage}]}}`` over :func:`figure1_agents` (the standard one among
     them); a pooled planner's evaluation on all of them is one stage."""
-    agents, plan = builder.train_agents, {}
+    agents, plan = figure1_agents(builder), {}
     for n in figure1_grid(builder):
         scarce = builder.scarce(n)
         bars = {bar: [] for bar in BARS}
@@ -83,7 +96,7 @@ def error_bars(errors: list[float | None]) -> list[float] | None:
 
 
 def summarize_figure1(plan: dict, root: Path) -> list[dict]:
-    """One row per N and bar: the standard agent's success and the mean over the training agents, each the
+    """One row per N and bar: the standard agent's success and the mean over the figure's agents, each the
     mean (and standard error) over seeds."""
     rows = []
     for n, bars in plan.items():
@@ -98,8 +111,8 @@ def summarize_figure1(plan: dict, root: Path) -> list[dict]:
 
 
 def write_figure1(rows: list[dict], out: Path, title: str) -> list[Path]:
-    """``figure1.csv`` and ``figure1.png``: one panel per N and view (the standard agent, the mean over the
-    training agents), value labels on the bars, error bars only with 2 or more seeds."""
+    """``figure1.csv`` and ``figure1.png``: one panel per N and view (the standard agent, and the mean over the
+    figure's agents when there are several), value labels on the bars, error bars only with 2 or more seeds."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -113,12 +126,14 @@ def write_figure1(rows: list[dict], out: Path, title: str) -> list[Path]:
         writer.writerows({k: (f"{v:.4f}" if isinstance(v, float) else "" if v is None else v) for k, v in r.items()}
                          for r in rows)
     grid = sorted({r["episodes_per_agent"] for r in rows})
-    fig, axes = plt.subplots(len(grid), 2, figsize=(11, 3.6 * len(grid)), squeeze=False)
+    views = [("standard", "the standard agent")]
+    if rows[0]["agents"] > 1:
+        views.append(("mean", f"mean over {rows[0]['agents']} training agents"))
+    fig, axes = plt.subplots(len(grid), len(views), figsize=(5.5 * len(views), 3.6 * len(grid)), squeeze=False)
     colours = ["#999999", "#666666", "#9ecae1", "#6baed6", "#2171b5", "#08519c"]
     for axes_row, n in zip(axes, grid):
         points = [r for r in rows if r["episodes_per_agent"] == n]
-        for ax, view, label in ((axes_row[0], "standard", "the standard agent"),
-                                (axes_row[1], "mean", f"mean over {points[0]['agents']} training agents")):
+        for ax, (view, label) in zip(axes_row, views):
             means = [p[f"{view}_success"] for p in points]
             bars = ax.bar(range(len(points)), means, yerr=error_bars([p[f"{view}_stderr"] for p in points]),
                           capsize=4, color=colours[:len(points)])

@@ -36,6 +36,9 @@ class ReproducePreset:
     transfer_grid: tuple[int, ...] = (30, 1000)
     # Episodes N per training agent of Figure 1 (none: the data preset's small size); each N is a panel.
     figure1_grid: tuple[int, ...] = ()
+    # The agents Figure 1 trains single-agent planners for and shows (none: every training agent); the paper's
+    # figure is the standard agent's alone.
+    figure1_agents: tuple[str, ...] = ()
     # The finetuning budget: fixed steps for every model (the paper's protocol), else the windows every
     # finetuning run sees, IL or planner alike (:meth:`finetune_steps_for`).
     finetune_steps: int | None = None

@@ -59,7 +59,7 @@ def check_results_dir(out: Path) -> None:
                         "or empty directory")
 
 
-PIPELINES = ("table1", "figure1", "nfe", "fewshot", "zeroshot", "transfer")
+PIPELINES = ("table1", "figure1", "nfe", "fewshot", "zeroshot", "transfer", "agents")
 
 
 @dataclass(frozen=True)
@@ -141,6 +141,10 @@ def _plan(what: str, builder: Builder, seeds: int) -> tuple[object, list[Stage]]
         from ucap.experiments.transfer import transfer_targets
         plan = scarce_stages(builder, seeds)
         return plan, transfer_targets(plan)
+    if what == "agents":
+        from ucap.experiments.agents import agents_stages, agents_targets
+        plan = agents_stages(builder, seeds)
+        return plan, agents_targets(plan)
     if what == "nfe":
         plan = nfe_stages(builder, seeds, builder.train_agents)
         return plan, [s for by_nfe in plan.values() for v in by_nfe.values() for s in v]
@@ -173,6 +177,10 @@ def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int
         from ucap.experiments.transfer import write_transfer
         return write_transfer(summarize_transfer(plan, out), out, f"Transfer where data is scarce ({scale}): "
                                                                   "success against training episodes per agent")
+    if what == "agents":
+        from ucap.experiments.agents import summarize as summarize_agents
+        from ucap.experiments.agents import write_agents
+        return write_agents(summarize_agents(plan, out), out, f"UCAP on every agent ({scale})", builder.train_agents)
     if what == "figure1":
         return write_figure1(summarize_figure1(plan, out), out, f"Figure 1 ({scale}): agent conditioning of the planner, "
                                                                  "single-agent against pooled planners")

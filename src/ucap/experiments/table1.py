@@ -209,7 +209,7 @@ def _model_budget(evaluation: Stage, root: Path) -> dict:
     return total
 
 
-def _budget(runs: list[dict], root: Path) -> dict:
+def row_budget(runs: list[dict], root: Path) -> dict:
     """A row's mean budget per model, over every model it evaluates (each once) and every seed."""
     evaluations = {s.inputs["model"].key: s for run in runs for part in run.values() for s in part}
     budgets = [_model_budget(s, root) for s in evaluations.values()]
@@ -223,7 +223,7 @@ def _budget(runs: list[dict], root: Path) -> dict:
 def summarize(plan: dict, root: Path) -> list[dict]:
     rows = []
     for row, runs in plan.items():
-        out = {"method": row, "knowledge": KNOWLEDGE[row], "seeds": len(runs), **_budget(runs, root)}
+        out = {"method": row, "knowledge": KNOWLEDGE[row], "seeds": len(runs), **row_budget(runs, root)}
         for column in ("id", "ood"):
             values = [_cell(run[column], root) for run in runs]
             out[column] = float(np.mean(values))

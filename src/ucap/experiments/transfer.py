@@ -57,7 +57,7 @@ import numpy as np
 from ucap.experiments.figure1 import error_bars
 from ucap.experiments.graph import Builder
 from ucap.experiments.stages import Stage
-from ucap.experiments.table1 import BUDGET, _budget
+from ucap.experiments.table1 import BUDGET, row_budget
 
 #: What each row knows (:data:`ucap.experiments.table1.KNOWLEDGE`'s words).
 METHODS = {
@@ -118,7 +118,7 @@ def summarize(plan: dict, root: Path) -> list[dict]:
             values = [float(np.mean(list(r.values()))) for r in per_seed]
             se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else None
             agents = {a: float(np.mean([r[a] for r in per_seed])) for a in per_seed[0]}
-            budget = _budget([{"all": run} for run in runs], root)
+            budget = row_budget([{"all": run} for run in runs], root)
             knowledge = METHODS[VALIDATED.get(method, method)]
             out.append({"method": method, "knowledge": knowledge, "episodes_per_agent": n,
                         "seeds": len(runs), "success": float(np.mean(values)), "stderr": se, **agents, **budget})

@@ -98,6 +98,7 @@ class PlannerConfig:
     # softmax enters the U-Net as an input plane (trained by TrainConfig.goal_loss)
     action_encoding: str = "mask"  # how action-space conditioning reads the legal set: see ACTION_ENCODINGS
     route: str = "none"  # how the planner learns each cell's distance to the goal: see ROUTES (ucap.models.planner.route)
+    route_attention: bool = False  # the route stage's U-Net attends (runs saved before it was plain convolutions)
     # Cells per unit of the field codec. Runs from before it existed had the grid's size here, and a goal map
     # scaled by the grid (ucap.models.grounding.PLANNER_HEAT_PEAK): on 8x8 both are the same, elsewhere they refuse.
     field_scale: float = FIELD_SCALE
@@ -136,6 +137,7 @@ class PlannerConfig:
         unet = dict(d.pop("unet"))
         unet["channel_mult"] = tuple(unet["channel_mult"])
         d.setdefault("field_scale", float(d["grid"][0]))  # saved before the fixed scale: it was the grid's size
+        d.setdefault("route_attention", True)  # saved before the route stage dropped its attention
         return cls(grid=tuple(d.pop("grid")), unet=UNetConfig(**unet), edm=EDMConfig(**d.pop("edm")), **d)
 
 
@@ -161,7 +163,7 @@ class PlannerNet(nn.Module):
             self._register_load_state_dict_pre_hook(_legacy_grounding_keys)
         cc += planes + int(config.goal_head)
         if config.route == "input":  # distances from the grid and the goal map, one more input plane
-            self.route = RouteStage(cc)
+            self.route = RouteStage(cc, attention=config.route_attention)
             cc += 1
         if config.layout == "time":
             cin, cout = c + cc + int(example), c

@@ -15,6 +15,7 @@ denoising loss gives one agent cell per frame.
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
@@ -80,6 +81,13 @@ def route_loss(pred: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
 def descent_accuracy(pred: torch.Tensor, dist: torch.Tensor) -> float:
     """How often the neighbour a predicted map ``(B, X, Y)`` rates closest is one move nearer the goal by
     the true distances, over the reachable cells other than the goal: does the map point the right way."""
+    cells = dist > 0
+    return float(descends(pred, dist)[cells].float().mean()) if cells.any() else float("nan")
+
+
+def descends(pred: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
+    """``(B, X, Y)`` bool: at each cell, the neighbour the predicted map rates closest is one move nearer the
+    goal by the true distances ``dist`` (-1 where blocked)."""
     pred, dist = pred.float().cpu(), dist.float()
     far = torch.finfo(pred.dtype).max
     padded_pred, padded_dist = F.pad(pred, (1, 1, 1, 1), value=far), F.pad(dist, (1, 1, 1, 1), value=-1)
@@ -89,22 +97,26 @@ def descent_accuracy(pred: torch.Tensor, dist: torch.Tensor) -> float:
 
     near, true = neighbours(padded_pred), neighbours(padded_dist)
     near = torch.where(true < 0, torch.full_like(near, far), near)
-    chosen = true.gather(-1, near.argmin(-1, keepdim=True))[..., 0]
-    cells = dist > 0
-    return float((chosen[cells] == dist[cells] - 1).float().mean()) if cells.any() else float("nan")
+    return true.gather(-1, near.argmin(-1, keepdim=True))[..., 0] == dist - 1
 
 
-#: The route stage's network: a U-Net a quarter of the planner's width (about 0.1M parameters).
+#: The route stage's network: a U-Net a quarter of the planner's width (about 0.2M parameters), plain
+#: convolutions. Without attention it learns routes better on validation layouts and trains 1.35x faster
+#: (benchmarks/route_stage.py; docs/experiments/maze.md).
 ROUTE_UNET = UNetConfig(channels=16, channel_mult=(2, 2), num_res_blocks=1, heads=2, emb_dim=32, groups=4,
-                        attention_from_level=1)
+                        attention=False)
 
 
 class RouteStage(nn.Module):
     """``(encoded current grid with the goal map (B, C, X, Y))`` -> distances ``(B, X, Y)`` in
-    ``ROUTE_SCALE`` units: a small unconditioned U-Net, whose map enters the planner's U-Net as an input plane."""
+    ``ROUTE_SCALE`` units: a small unconditioned U-Net, whose map enters the planner's U-Net as an input plane.
+    ``attention``: the stage of runs saved before :data:`ROUTE_UNET` dropped it (attention at its coarse
+    level)."""
 
-    def __init__(self, cell_channels: int, config: UNetConfig = ROUTE_UNET):
+    def __init__(self, cell_channels: int, config: UNetConfig = ROUTE_UNET, attention: bool = False):
         super().__init__()
+        if attention:
+            config = replace(config, attention=True, attention_from_level=1)
         self.unet = UNet3D(cell_channels, 1, config, temporal=False)
         self.emb = nn.Parameter(torch.zeros(1, config.emb_dim))
 

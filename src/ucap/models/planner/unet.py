@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.attention import SDPBackend, sdpa_kernel
 
 
 @dataclass(frozen=True)
@@ -82,6 +83,16 @@ def _rotary(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([rotated, x[..., 2 * half:]], dim=-1) if d % 2 else rotated
 
 
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Scaled dot-product attention. Training in bf16 on a CPU takes PyTorch's plain (math) kernel: the fused
+    flash kernel's backward is 2.6-5.8x slower there at these few tokens (benchmarks/roofline.py); inference
+    and fp32 keep the fused kernel, faster without a backward."""
+    if q.device.type == "cpu" and q.dtype == torch.bfloat16 and torch.is_grad_enabled():
+        with sdpa_kernel(SDPBackend.MATH):
+            return F.scaled_dot_product_attention(q, k, v)
+    return F.scaled_dot_product_attention(q, k, v)
+
+
 class Attention(nn.Module):
     """Multi-head self-attention over either the grid cells of each frame or the frames of each cell."""
 
@@ -104,7 +115,7 @@ class Attention(nn.Module):
             .permute(2, 0, 3, 1, 4)
         if self.axis == "time":
             q, k = _rotary(q), _rotary(k)
-        out = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(tokens.shape)
+        out = attention(q, k, v).transpose(1, 2).reshape(tokens.shape)
         out = self.out(out)
         if self.axis == "space":
             out = out.reshape(b, t, h, w, c).permute(0, 4, 1, 2, 3)

@@ -163,6 +163,7 @@ LEVEL_SETTINGS: dict[str, dict[str, dict]] = {
     "goto-distractor-large": {
         "inference": {"nfe": 20},
         "quick": {"warm_start": "goto-distractor", "episodes": 128, "curve_episodes": 32,
+                  "figure1_agents": ("standard",),
                   "planner": {"route": "input", "window": 9, "steps": 6000,
                               "snapshot_steps": (1000, 2000, 4000, 6000)},
                   "il": {"steps": 8000, "snapshot_steps": (1000, 2000, 4000, 8000)}},
