@@ -131,7 +131,7 @@ def runs(data: dict[str, str], root: Path, parts: set[str]):
     """``name -> (config, Run)`` for each trained model asked for."""
     from ucap.train.il import ILTrainConfig, il_run
     from ucap.train.ivd import IVDTrainConfig, ivd_run
-    from ucap.world.envs.levels import level_settings
+    from ucap.core.level_settings import level_settings
 
     maze = {k: v for k, v in level_settings("goto-distractor-large", "quick")["planner"].items() if k in ("route", "window")}
     made = {}

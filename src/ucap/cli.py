@@ -501,7 +501,7 @@ def cmd_render(args) -> None:
 
 def _add_inference_options(p, exclude: tuple[str, ...] = ()) -> None:
     from ucap.act.methods import INFERENCE_PRESETS, InferenceConfig
-    from ucap.world.envs.levels import LEVEL_SETTINGS
+    from ucap.core.level_settings import LEVEL_SETTINGS
 
     p.add_argument("--inference", choices=tuple(INFERENCE_PRESETS), default="efficient",
                    help="inference preset, before the options below: efficient = the measured best, reference = "

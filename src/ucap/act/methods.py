@@ -105,13 +105,14 @@ INFERENCE_PRESETS = {
 
 def get_inference(name: str, level: str | None = None) -> InferenceConfig:
     """The inference preset ``name``; ``efficient`` on ``level`` is that level's measured best
-    (:data:`ucap.world.envs.levels.LEVEL_SETTINGS`)."""
+    (:data:`ucap.core.level_settings.LEVEL_SETTINGS`)."""
     if name not in INFERENCE_PRESETS:
         raise UcapError(f"unknown inference preset {name!r}; known: {', '.join(INFERENCE_PRESETS)}")
     if name == "efficient" and level is not None:
-        from ucap.world.envs.levels import level_settings
+        from ucap.core.level_settings import level_settings
+        from ucap.world.envs.levels import get_level
 
-        return INFERENCE_PRESETS[name].with_overrides(**level_settings(level, "inference"))
+        return INFERENCE_PRESETS[name].with_overrides(**level_settings(get_level(level).name, "inference"))
     return INFERENCE_PRESETS[name]
 
 

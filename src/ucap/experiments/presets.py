@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 
 from ucap.act.methods import INFERENCE_PRESETS, InferenceConfig, get_inference
 from ucap.core.errors import UcapError
-from ucap.world.envs.levels import LEVEL_SETTINGS
+from ucap.core.level_settings import LEVEL_SETTINGS
 
 
 @dataclass(frozen=True)
@@ -79,7 +79,7 @@ class ReproducePreset:
 
 
 def scale_settings(scale: str) -> dict:
-    """The per-level changes of run scale ``scale`` (:data:`ucap.world.envs.levels.LEVEL_SETTINGS`)."""
+    """The per-level changes of run scale ``scale`` (:data:`ucap.core.level_settings.LEVEL_SETTINGS`)."""
     return {level: settings[scale] for level, settings in LEVEL_SETTINGS.items() if scale in settings}
 
 

@@ -155,27 +155,6 @@ LEVELS: dict[str, LevelSpec] = {
 }
 
 
-#: Every setting measured best on one level where it differs from the 8x8 levels' (each chosen on that level's
-#: validation layouts; the measurements: docs/experiments/maze.md), in one table: ``inference`` changes what the
-#: ``efficient`` inference preset does there (every command), a run scale's name (``quick``) what that scale's
-#: pipeline does there (:attr:`ucap.experiments.presets.ReproducePreset.levels`).
-LEVEL_SETTINGS: dict[str, dict[str, dict]] = {
-    "goto-distractor-large": {
-        "inference": {"nfe": 20},
-        "quick": {"warm_start": "goto-distractor", "episodes": 128, "curve_episodes": 32,
-                  "figure1_agents": ("standard",),
-                  "planner": {"route": "input", "window": 9, "steps": 6000,
-                              "snapshot_steps": (1000, 2000, 4000, 6000)},
-                  "il": {"steps": 8000, "snapshot_steps": (1000, 2000, 4000, 8000)}},
-    },
-}
-
-
-def level_settings(level: str, scope: str) -> dict:
-    """What :data:`LEVEL_SETTINGS` changes on ``level`` for ``scope`` (``inference`` or a run scale)."""
-    return LEVEL_SETTINGS.get(get_level(level).name, {}).get(scope, {})
-
-
 def get_level(level: str | LevelSpec) -> LevelSpec:
     """A level by name (``goto``, ``goto-distractor``, ``goto-distractor-large``) or gym id."""
     if isinstance(level, LevelSpec):
