@@ -15,6 +15,7 @@ from torch import nn
 from ucap.core.errors import UcapError
 from ucap.models.planner.edm import (
     SAMPLERS,
+    DistillationLoss,
     EDMConfig,
     EDMLoss,
     EDMPrecond,
@@ -377,3 +378,34 @@ def test_brief_training_recovers_four_modes():
         assert near.float().mean() > min_near, sampler
         counts = torch.bincount(mode[near], minlength=4)
         assert (counts > 100).all(), (sampler, counts)  # all four modes, none starved
+
+
+class _Constant(nn.Module):
+    """A denoiser whose data prediction is ``value`` whatever its input: every sampler's sample is ``value``."""
+
+    def __init__(self, value: float):
+        super().__init__()
+        self.value = nn.Parameter(torch.tensor(value))
+        object.__setattr__(self, "net", self)  # (not a submodule of itself)
+        self.calls = 0
+
+    def prepare(self, **cond):
+        return cond
+
+    def forward(self, x, sigma, **cond):
+        self.calls += 1
+        return torch.zeros_like(x) + self.value
+
+
+def test_distillation_regresses_the_students_one_step_output_onto_the_teachers_sample():
+    config = EDMConfig()
+    teacher = _Constant(0.3)
+    loss = DistillationLoss(teacher, nfe=5, config=config)
+    x = torch.zeros(4, 2, 3)
+    assert float(loss(_Constant(0.3), x).detach().max()) == pytest.approx(0.0, abs=1e-10)  # the same end point
+    weight = (config.sigma_max**2 + config.sigma_data**2) / (config.sigma_max * config.sigma_data) ** 2
+    student = _Constant(0.5)
+    assert torch.allclose(loss(student, x), torch.full_like(x, weight * 0.2**2))
+    assert teacher.calls == 10 and student.calls == 1  # nfe evaluations of the teacher, one of the student
+    loss(student, x).mean().backward()
+    assert student.value.grad is not None and teacher.value.grad is None  # the teacher is frozen

@@ -16,6 +16,7 @@ from ucap.core.errors import UcapError
 from ucap.core.grid import denormalize, normalize
 from ucap.data import GenerationConfig, generate, write_mix
 from ucap.data.examples import generate_examples
+from ucap.data.store import open_dataset
 from ucap.models.planner.checkpoint import load_checkpoint, saved_planner_config
 from ucap.models.planner.model import PLANNER_PRESETS, PlannerConfig, agent_condition, build_denoiser
 from ucap.train.planner import TrainConfig, apply_preset, train_planner
@@ -173,6 +174,27 @@ def _same(a, b, where=""):
             _same(x, y, f"{where}[{i}]")
     else:
         assert a == b, where
+
+
+def test_distilling_a_planner_into_one_evaluation_lowers_its_distillation_loss(datasets, tmp_path):
+    """``--distill``: the run starts from the planner's network and weights, validates on its own objective (the
+    one-step output against the planner's sample), which falls, and plans with ``--nfe 1``."""
+    teacher = train_planner(_config(datasets, tmp_path / "teacher", steps=40, val_every=40, ckpt_every=40),
+                            progress=False)
+    out = train_planner(_config(datasets, tmp_path / "student", distill=str(teacher), distill_nfe=4, steps=40,
+                                val_every=10, ckpt_every=40), progress=False)
+    ckpt, source = load_checkpoint(out / "last.pt"), load_checkpoint(teacher / "best.pt")
+    assert saved_planner_config(ckpt) == saved_planner_config(source)
+    assert json.loads(ckpt["train_config"])["distill"] == str(teacher)
+    val = [json.loads(line)["val_loss"] for line in open(out / "log.jsonl") if "val_loss" in line]
+    assert len(val) == 4 and val[-1] < val[0]
+    planner = Planner.load(out)
+    env_frames = np.stack([open_dataset(datasets["val"]).episode(i)["frames"][0] for i in range(3)])
+    plans = planner.plan(env_frames, ["go to the red ball"] * 3, ["standard"] * 3, sampler="dpmpp_2m", nfe=1)
+    assert plans.shape == (3, planner.config.horizon, 8, 8, 3)
+    with pytest.raises(UcapError, match="leave out --warm-start"):
+        train_planner(_config(datasets, tmp_path / "both", distill=str(teacher), warm_start=str(teacher)),
+                      progress=False)
 
 
 def test_resume_gives_the_same_run(datasets, tmp_path):

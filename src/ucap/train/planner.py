@@ -40,7 +40,7 @@ from ucap.models.grounding import grounding_loss
 from ucap.models.planner.checkpoint import CHECKPOINT_FORMAT, OLD_RUN_DEFAULTS, saved_planner_config
 from ucap.models.planner.codec import CODECS
 from ucap.models.planner.conditioning import Conditioner, load_examples
-from ucap.models.planner.edm import EDMConfig
+from ucap.models.planner.edm import DistillationLoss, EDMConfig
 from ucap.models.planner.model import (
     ACTION_ENCODINGS,
     CONDITIONINGS,
@@ -103,6 +103,14 @@ class TrainConfig(LoopConfig):
                                           "level: the U-Net is convolutional, so 8x8 weights fit the 19x19 maze",
                                     metavar="PATH")
     examples: str | None = option(None, "example trajectories (needed by --conditioning example)", metavar="PATH")
+    distill: str | None = option(None, "distil this planner (a run, checkpoint or pretrained:NAME) into one network "
+                                       "evaluation: the run starts from its weights and network (they replace the "
+                                       "network options above) and learns, from each batch's conditioning and "
+                                       "noise, where its --distill-nfe sample ends; plan with --nfe 1 (experimental: "
+                                       "no measurement yet says it plans as well as its source)",
+                                 metavar="PATH")
+    distill_nfe: int = option(10, "network evaluations of the planner being distilled (DPM-Solver++(2M); the "
+                                  "efficient inference: 10 on 8x8, 20 in the maze)", minimum=2)
     preset: str = option("default", "network size and the hyper-parameters that go with it: reference = the "
                                     "paper's (~6M parameters, fills every option you do not set)",
                          choices=PLANNER_PRESETS)
@@ -127,10 +135,11 @@ def apply_preset(config: TrainConfig, explicit: set[str]) -> TrainConfig:
 
 def validation_loss(denoiser, ds: Dataset, conditioner: Conditioner, config: TrainConfig,
                     device: torch.device, amp: torch.dtype | None, episodes: np.ndarray | None = None,
-                    goals: torch.Tensor | None = None) -> dict:
-    """Mean EDM loss of the EMA weights on fixed windows with fixed noise (comparable across steps); with
-    ``goals`` (a planner with a route stage) also how often its route map points the right way."""
-    loss_fn = build_loss(conditioner.config)
+                    goals: torch.Tensor | None = None, loss_fn=None) -> dict:
+    """Mean loss (EDM's, or the run's ``loss_fn``: a distillation's) of the EMA weights on fixed windows with
+    fixed noise (comparable across steps); with ``goals`` (a planner with a route stage) also how often its
+    route map points the right way."""
+    loss_fn = loss_fn or build_loss(conditioner.config)
     loader = WindowLoader(ds, batch_size=min(config.batch_size, len(episodes) if episodes is not None else
                                              ds.num_episodes), window=4, seed=12345, episodes=episodes)
     losses, accuracies = [], []
@@ -171,8 +180,11 @@ def planner_run(config: TrainConfig, resume: bool = False, init: dict | None = N
     state it resumes from (``benchmarks/roofline.py`` times its steps)."""
     training = open_run(config, CHECKPOINT_FORMAT, resume=resume, defaults=OLD_RUN_DEFAULTS)
     data, episodes, val, val_episodes = training.data, training.episodes, training.val, training.val_episodes
-    if init is None and config.warm_start and training.state is None:  # resuming: the run's own weights
-        init = warm_start(config.warm_start, tuple(data.grid))
+    if config.distill and config.warm_start:
+        raise UcapError("--distill starts from the planner it distils: leave out --warm-start")
+    teacher = warm_start(config.distill, tuple(data.grid)) if config.distill else None
+    if init is None and training.state is None and (config.warm_start or teacher):  # resuming: the run's own weights
+        init = teacher or warm_start(config.warm_start, tuple(data.grid))
     rank, state = training.rank, training.state
     net_config = replace(PLANNER_PRESETS[config.preset].unet, scale_shift=config.film)
     relabel = TaskPermutation(config.augment, list(data.missions))
@@ -209,6 +221,10 @@ def planner_run(config: TrainConfig, resume: bool = False, init: dict | None = N
     if len(episodes) < config.batch_size:
         raise UcapError(f"the dataset has fewer episodes ({len(episodes)}) than one batch ({config.batch_size})")
     loss_fn = build_loss(planner_config)
+    if teacher is not None:
+        teacher_net = load_weights(build_denoiser(saved_planner_config(teacher)), teacher["ema"], "--distill",
+                                   "planner config")
+        loss_fn = DistillationLoss(teacher_net, config.distill_nfe, planner_config.edm)
     routed = planner_config.route != "none"
     goals = torch.from_numpy(data.final_front_cells()) if config.goal_loss > 0 or routed else None
     if config.goal_loss > 0 and not planner_config.goal_head:
@@ -241,7 +257,7 @@ def planner_run(config: TrainConfig, resume: bool = False, init: dict | None = N
 
     def validate(ema, amp):
         return validation_loss(ema, val, conditioner, config, ema_device(ema), amp, val_episodes,
-                               val_goals() if routed else None)
+                               val_goals() if routed else None, loss_fn=loss_fn)
 
     torch.manual_seed(config.seed)
     model = build_denoiser(planner_config)

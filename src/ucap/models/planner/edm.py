@@ -117,6 +117,34 @@ class EDMLoss:
         return loss if mask is None else loss * mask
 
 
+class DistillationLoss:
+    """A sampler distilled into one network evaluation (knowledge distillation, Luhman & Luhman 2021).
+
+    From noise ``z``, the teacher's deterministic ``nfe``-evaluation sample is where the probability-flow ODE
+    ends; the student's denoised output at ``sigma_max`` from the same ``z`` regresses onto it. A one-step
+    sampler from ``sigma_max`` (``--nfe 1``: Euler and DPM-Solver++ alike return that denoised output) then
+    draws the plan in one evaluation. Weighted like :class:`EDMLoss` at ``sigma_max`` (unit variance on the
+    raw net's output); the clean plan ``x`` gives only the shape: the student learns the teacher, not the data.
+    """
+
+    def __init__(self, teacher: Denoiser, nfe: int, config: EDMConfig, sampler: str = "dpmpp_2m"):
+        self.teacher = teacher.eval().requires_grad_(False)
+        self.nfe, self.config, self.sampler = nfe, config, sampler
+
+    def __call__(self, student: Denoiser, x: torch.Tensor, mask=None, generator=None, **cond) -> torch.Tensor:
+        if next(self.teacher.parameters()).device != x.device:
+            self.teacher.to(x.device)
+        z = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        with torch.no_grad():
+            prepared = self.teacher.net.prepare(**cond)  # once for all its evaluations
+            target = sample(self.teacher, z, self.sampler, nfe=self.nfe, config=self.config, **prepared).float()
+        sigma, sd = self.config.sigma_max, self.config.sigma_data
+        weight = (sigma**2 + sd**2) / (sigma * sd) ** 2
+        loss = weight * (student(z * sigma, torch.full((len(x),), sigma, device=x.device), **cond).float()
+                         - target) ** 2
+        return loss if mask is None else loss * mask
+
+
 def karras_sigmas(
     num_steps: int,
     sigma_min: float = EDMConfig.sigma_min,
