@@ -106,8 +106,8 @@ class TrainConfig(LoopConfig):
     distill: str | None = option(None, "distil this planner (a run, checkpoint or pretrained:NAME) into one network "
                                        "evaluation: the run starts from its weights and network (they replace the "
                                        "network options above) and learns, from each batch's conditioning and "
-                                       "noise, where its --distill-nfe sample ends; plan with --nfe 1 (experimental: "
-                                       "no measurement yet says it plans as well as its source)",
+                                       "noise, where its --distill-nfe sample ends; plan with --nfe 1 (on 8x8 it plans as "
+                                       "well as its 10-NFE source, 2.3x faster: docs/experiments/distillation.md)",
                                  metavar="PATH")
     distill_nfe: int = option(10, "network evaluations of the planner being distilled (DPM-Solver++(2M); the "
                                   "efficient inference: 10 on 8x8, 20 in the maze)", minimum=2)
