@@ -176,9 +176,9 @@ def _same(a, b, where=""):
         assert a == b, where
 
 
-def test_distilling_a_planner_into_one_evaluation_lowers_its_distillation_loss(datasets, tmp_path):
+def test_distilling_a_planner_into_one_evaluation_lowers_its_distillation_loss(datasets, tmp_path, capsys):
     """``--distill``: the run starts from the planner's network and weights, validates on its own objective (the
-    one-step output against the planner's sample), which falls, and plans with ``--nfe 1``."""
+    one-step output against the planner's sample), which falls, and plans in one evaluation."""
     teacher = train_planner(_config(datasets, tmp_path / "teacher", steps=40, val_every=40, ckpt_every=40),
                             progress=False)
     out = train_planner(_config(datasets, tmp_path / "student", distill=str(teacher), distill_nfe=4, steps=40,
@@ -192,6 +192,11 @@ def test_distilling_a_planner_into_one_evaluation_lowers_its_distillation_loss(d
     env_frames = np.stack([open_dataset(datasets["val"]).episode(i)["frames"][0] for i in range(3)])
     plans = planner.plan(env_frames, ["go to the red ball"] * 3, ["standard"] * 3, sampler="dpmpp_2m", nfe=1)
     assert plans.shape == (3, planner.config.horizon, 8, 8, 3)
+    # it plans in one evaluation whatever it is asked, and says so once
+    assert planner.one_step and not Planner.load(teacher).one_step
+    asked = planner.plan(env_frames, ["go to the red ball"] * 3, ["standard"] * 3, sampler="dpmpp_2m", nfe=10)
+    assert np.array_equal(asked, plans)
+    assert capsys.readouterr().err.count("distilled into one network evaluation; it plans with 1, not 10") == 1
     with pytest.raises(UcapError, match="leave out --warm-start"):
         train_planner(_config(datasets, tmp_path / "both", distill=str(teacher), warm_start=str(teacher)),
                       progress=False)

@@ -8,6 +8,7 @@ agent's job) or valid grids with the current layout (``agent``).
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,8 @@ class Planner:
         self.level, self.device = level, device
         self.precision = precision
         self.amp = autocast_dtype(precision, device)  # bf16 network evaluations where the hardware is fast
+        self.one_step = False  # distilled into one network evaluation (``ucap train planner --distill``)
+        self._told = False
 
     @classmethod
     def load(cls, path: str | Path, examples: str | None = None, device: str = "cpu",
@@ -49,13 +52,23 @@ class Planner:
         conditioner = Conditioner(config, MissionTable(ckpt["encoder"], list(ckpt["missions"]), ckpt["text"].numpy()),
                                   bank)
         device = torch.device(device)
-        return cls(denoiser.to(device), config, conditioner, ckpt["level"], device, precision)
+        planner = cls(denoiser.to(device), config, conditioner, ckpt["level"], device, precision)
+        planner.one_step = bool(saved_train_config(ckpt).get("distill"))
+        return planner
 
     @torch.no_grad()
     def plan(self, frames: np.ndarray, missions: list[str], agents, *, sampler: str, nfe: int | None = None,
              num_steps: int | None = None, seed: int = 0) -> np.ndarray:
         """``frames (B, X, Y, 3)`` uint8 -> planned ``(B, horizon, X, Y, 3)`` uint8. The sampler has no
-        default here: inference settings come from :class:`ucap.act.methods.InferenceConfig`."""
+        default here: inference settings come from :class:`ucap.act.methods.InferenceConfig`. A distilled
+        planner plans in one evaluation whatever ``nfe`` says: it learned the end of its source's sampler from
+        the highest noise level, not the denoiser at every level."""
+        if self.one_step and (nfe, num_steps) != (1, None):
+            if not self._told:
+                print(f"ucap: note: this planner was distilled into one network evaluation; it plans with 1, "
+                      f"not {nfe or num_steps}", file=sys.stderr)
+                self._told = True
+            nfe, num_steps = 1, None
         frames = np.asarray(frames)
         if tuple(frames.shape[1:3]) != tuple(self.config.grid):
             raise UcapError(f"this planner is for {self.config.grid} grids, got {frames.shape[1:3]}")

@@ -106,7 +106,7 @@ class TrainConfig(LoopConfig):
     distill: str | None = option(None, "distil this planner (a run, checkpoint or pretrained:NAME) into one network "
                                        "evaluation: the run starts from its weights and network (they replace the "
                                        "network options above) and learns, from each batch's conditioning and "
-                                       "noise, where its --distill-nfe sample ends; plan with --nfe 1 (on 8x8 it plans as "
+                                       "noise, where its --distill-nfe sample ends; it then plans in one evaluation (on 8x8 as "
                                        "well as its 10-NFE source, 2.3x faster: docs/experiments/distillation.md)",
                                  metavar="PATH")
     distill_nfe: int = option(10, "network evaluations of the planner being distilled (DPM-Solver++(2M); the "
