@@ -10,11 +10,11 @@ affords (the 19x19 maze), this is the paper's claim that one planner serves ever
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
 
 import numpy as np
 
+from ucap.experiments.figure1 import mean_se
 from ucap.experiments.graph import Builder
 from ucap.experiments.table1 import BUDGET, KNOWLEDGE_NOTE, row_budget
 
@@ -38,11 +38,6 @@ def agents_targets(plan: dict) -> list:
     return [s for runs in plan.values() for run in runs for stages in run.values() for s in stages]
 
 
-def _mean_se(values: list[float]) -> tuple[float, float | None]:
-    se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else None
-    return float(np.mean(values)), se
-
-
 def summarize(plan: dict, root: Path) -> list[dict]:
     """One row per method: each agent's success, the training and held-out means, and the budget per model."""
     rows = []
@@ -51,10 +46,10 @@ def summarize(plan: dict, root: Path) -> list[dict]:
         per_seed = [{a: v for stages in run.values() for s in stages for a, v in s.result(root).items()}
                     for run in runs]
         for agent in per_seed[0]:
-            out[agent], out[f"{agent}_se"] = _mean_se([r[agent] for r in per_seed])
+            out[agent], out[f"{agent}_se"] = mean_se([r[agent] for r in per_seed])
         for column in ("id", "ood"):
             agents = list(runs[0][column][0].result(root))
-            out[column], out[f"{column}_se"] = _mean_se([float(np.mean([r[a] for a in agents])) for r in per_seed])
+            out[column], out[f"{column}_se"] = mean_se([float(np.mean([r[a] for a in agents])) for r in per_seed])
         out["agents"] = list(per_seed[0])
         rows.append(out)
     return rows

@@ -63,14 +63,13 @@ panel).
 from __future__ import annotations
 
 import csv
-import math
 import textwrap
 from pathlib import Path
 
 import numpy as np
 
 from ucap.core.errors import UcapError
-from ucap.experiments.figure1 import error_bars
+from ucap.experiments.figure1 import error_bars, mean_se
 from ucap.experiments.graph import ID_AGENTS, Builder, min_actions
 from ucap.experiments.stages import Stage, recipe
 
@@ -178,11 +177,6 @@ def fewshot_targets(plan: dict) -> list[Stage]:
 
 # --- the outputs ---------------------------------------------------------------------------------
 
-def _mean_se(values: list[float]) -> tuple[float, float | None]:
-    se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else None
-    return float(np.mean(values)), se
-
-
 def _by_agent(run: list[Stage], root: Path, key: str | None = None) -> dict[str, float]:
     """One seed's values by agent: success from evaluations (``key`` None), or ``key`` of IVD results."""
     if key is None:
@@ -201,7 +195,7 @@ def summarize(plan: dict, root: Path) -> tuple[list[dict], list[dict]]:
     for method, by_n in plan["success"].items():
         for n, runs in by_n.items():
             per_seed = [_by_agent(run, root) for run in runs]
-            mean, se = _mean_se([float(np.mean(list(v.values()))) for v in per_seed])
+            mean, se = mean_se([float(np.mean(list(v.values()))) for v in per_seed])
             tuned = [s for run in runs for s in _finetuning(run)]
             row = {"method": method, "episodes": n, "seeds": len(runs), "success": mean, "success_se": se,
                    **{f"success_{a}": float(np.mean([v[a] for v in per_seed])) for a in per_seed[0]}}
@@ -216,7 +210,7 @@ def summarize(plan: dict, root: Path) -> tuple[list[dict], list[dict]]:
         heldout = [_by_agent(run, root, "heldout_accuracy") for run in runs]
         row = {"episodes": n, "heldout_episodes": held_out(n), "seeds": len(runs)}
         for name, values in (("val_accuracy", accuracy), ("heldout_accuracy", heldout)):
-            row[name], row[f"{name}_se"] = _mean_se([float(np.mean(list(v.values()))) for v in values])
+            row[name], row[f"{name}_se"] = mean_se([float(np.mean(list(v.values()))) for v in values])
         row.update({f"val_accuracy_{a}": float(np.mean([v[a] for v in accuracy])) for a in accuracy[0]},
                    steps=runs[0][0].result(root)["steps"], batch_size=runs[0][0].config["train"]["batch_size"],
                    cpu_minutes=float(np.mean([s.result(root)["cpu_minutes"] for run in runs for s in run])))

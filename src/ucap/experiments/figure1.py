@@ -84,7 +84,8 @@ def figure1_targets(plan: dict) -> list:
                  for s in run.values()}.values())
 
 
-def _mean_se(values: list[float]) -> tuple[float, float | None]:
+def mean_se(values: list[float]) -> tuple[float, float | None]:
+    """Mean and standard error over seeds (none with one seed)."""
     se = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else None
     return float(np.mean(values)), se
 
@@ -102,8 +103,8 @@ def summarize_figure1(plan: dict, root: Path) -> list[dict]:
     for n, bars in plan.items():
         for bar, runs in bars.items():
             per_seed = [{a: s.result(root)[a] for a, s in run.items()} for run in runs]
-            standard = _mean_se([r["standard"] for r in per_seed])
-            mean = _mean_se([float(np.mean(list(r.values()))) for r in per_seed])
+            standard = mean_se([r["standard"] for r in per_seed])
+            mean = mean_se([float(np.mean(list(r.values()))) for r in per_seed])
             rows.append({"episodes_per_agent": n, "planner": bar, "standard_success": standard[0],
                          "standard_stderr": standard[1], "mean_success": mean[0], "mean_stderr": mean[1],
                          "seeds": len(runs), "agents": len(per_seed[0])})
@@ -180,7 +181,7 @@ def write_nfe(plan: dict, root: Path, out: Path, title: str) -> list[Path]:
         for sampler, by_nfe in plan.items():
             points = []
             for n, stages in sorted(by_nfe.items()):
-                mean, se = _mean_se([float(np.mean(list(s.result(root).values()))) for s in stages])
+                mean, se = mean_se([float(np.mean(list(s.result(root).values()))) for s in stages])
                 writer.writerow([sampler, n, f"{mean:.4f}", "" if se is None else f"{se:.4f}", len(stages)])
                 points.append((n, mean, se))
             xs, ys, es = zip(*points)
