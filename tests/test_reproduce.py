@@ -459,6 +459,66 @@ def test_a_limited_executor_gets_the_most_urgent_ready_stage_each_time_one_ends(
     assert executor.submitted == ["data", "planner", *["fewshot-data"] * 6, "subset", "il", "il", "evaluate"]
 
 
+def test_earlier_phases_finish_before_later_ones_start(tmp_path):
+    """With phases, the IL row (phase 0) is trained and evaluated before the planner (phase 1) starts, though the
+    planner is the longer stage; without them, longest first."""
+    builder = Builder("goto-distractor", get_preset("demo"))
+    il = builder.il(0, "union")
+    first, second = [builder.evaluate(il, ["wsad"])], [builder.planner(0)]
+    executor = _OneAtATime(tmp_path / "phased")
+    run_pipeline(first + second, tmp_path / "phased", executor, report=lambda _: None, phases=[first, second])
+    assert executor.submitted == ["data", "il", "evaluate", "planner"]
+    executor = _OneAtATime(tmp_path / "flat")
+    run_pipeline(first + second, tmp_path / "flat", executor, report=lambda _: None)
+    assert executor.submitted == ["data", "planner", "il", "evaluate"]
+
+
+def test_records_carry_a_run_and_are_rebuilt_only_where_a_stage_that_runs_reads_them(tmp_path):
+    """A run exported as records and imported elsewhere is done (nothing runs, its results read back); a new
+    evaluation of its IL model rebuilds the data and the model it reads, and leaves the old evaluation a record."""
+    from ucap.experiments.stages import export_records, import_records
+
+    builder = Builder("goto-distractor", get_preset("demo"))
+    il = builder.il(0, "union")
+    old, new = builder.evaluate(il, ["wsad"]), builder.evaluate(il, ["dir8"])
+    first = tmp_path / "first"
+    run_pipeline([old], first, _Recording(first), report=lambda _: None)
+    (il.path(first) / "model.pt").write_bytes(b"weights")
+    assert export_records(first, tmp_path / "records") == 3
+    assert not (il.path(tmp_path / "records") / "model.pt").exists()  # the record alone, not the model
+    second = tmp_path / "second"
+    assert import_records(tmp_path / "records", second) == 3
+    executor = _Recording(second)
+    results = run_pipeline([old], second, executor, report=lambda _: None)
+    assert executor.submitted == [] and results[old.key] == {}
+    assert old.record_only(second) and il.record_only(second)
+    executor = _Recording(second)
+    run_pipeline([old, new], second, executor, report=lambda _: None)
+    assert executor.submitted == ["data", "il", "evaluate"]
+    assert not il.record_only(second) and old.record_only(second) and new.done(second)
+    assert import_records(tmp_path / "records", second) == 0  # finished stages are never replaced
+
+
+def test_an_imported_record_replaces_a_half_done_stage(tmp_path):
+    from ucap.experiments.stages import RECORD_ONLY, import_records
+
+    builder = Builder("goto-distractor", get_preset("demo"))
+    records, run = tmp_path / "records", tmp_path / "run"
+    (builder.data.path(records)).mkdir(parents=True)
+    (builder.data.path(records) / "stage.json").write_text(json.dumps({"result": {"episodes": 1}}))
+    builder.data.path(run).mkdir(parents=True)
+    (builder.data.path(run) / "partial.zarr").write_text("half")
+    assert import_records(records, run) == 1
+    assert builder.data.result(run) == {"episodes": 1} and (builder.data.path(run) / RECORD_ONLY).exists()
+    assert not (builder.data.path(run) / "partial.zarr").exists()
+
+
+def test_cache_commands_say_what_is_wrong_in_one_line(tmp_path):
+    for args in (["export", str(tmp_path), str(tmp_path / "dest")], ["import", str(tmp_path), str(tmp_path / "run")]):
+        done = subprocess.run([sys.executable, "-m", "ucap.cli", "cache", *args], capture_output=True, text=True)
+        assert done.returncode == 1 and done.stderr.count("\n") == 1 and "stage" in done.stderr, done.stderr
+
+
 def test_ray_executor_runs_stages_on_a_local_runtime(table1, tmp_path, fresh_registry):
     """Ray's workers learn what crab is, and train the very IVDs the local executor trained for Table 1."""
     pytest.importorskip("ray")

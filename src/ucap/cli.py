@@ -697,6 +697,41 @@ def _add_reproduce_command(sub) -> None:
     p.set_defaults(func=cmd_reproduce)
 
 
+def cmd_cache_export(args) -> None:
+    from ucap.experiments.stages import export_records
+
+    print(f"{export_records(args.run, args.dest)} stage records written to {args.dest}")
+
+
+def cmd_cache_import(args) -> None:
+    from ucap.experiments.stages import import_records
+
+    print(f"{import_records(args.source, args.run)} stage records added to {args.run}")
+
+
+def _add_cache_commands(sub) -> None:
+    cache = sub.add_parser("cache", help=COMMANDS["cache"], description=(
+        "Carry a `ucap reproduce` run to another machine without its models and datasets. A record is a finished "
+        "stage's stage.json (its result and budget: kilobytes), marked record-only. A run that holds records "
+        "writes every table and plot that reads their results, and rebuilds a record only when a stage that still "
+        "has to run reads its files (a model that a missing evaluation needs, say). A long run can go on where "
+        "it stopped: export it, carry the records, import them into the new machine's --out, and reproduce "
+        "again."))
+    csub = cache.add_subparsers(dest="cache_command", required=True, parser_class=_Parser)
+    p = csub.add_parser("export", help="write the records of a run's finished stages into DEST",
+                        description="Copy the stage.json of every finished stage of RUN (a reproduce --out) into "
+                                    "DEST/stages/, each marked record-only.")
+    p.add_argument("run", metavar="RUN", help="a `ucap reproduce --out` directory")
+    p.add_argument("dest", metavar="DEST", help="where the records go (created; records already there are replaced)")
+    p.set_defaults(func=cmd_cache_export)
+    p = csub.add_parser("import", help="add the records of SOURCE to a run",
+                        description="Copy every record of SOURCE (a `ucap cache export` DEST) whose stage RUN has "
+                                    "not finished into RUN/stages/; a half-done stage there gives way to the record.")
+    p.add_argument("source", metavar="SOURCE", help="records written by `ucap cache export`")
+    p.add_argument("run", metavar="RUN", help="a `ucap reproduce --out` directory (created if missing)")
+    p.set_defaults(func=cmd_cache_import)
+
+
 def _add_listing_commands(sub) -> None:
     p = sub.add_parser("agents", help=COMMANDS["agents"],
                        description="The embodiment registry: id, name and legal primitive actions.")
@@ -763,11 +798,12 @@ COMMANDS = {
     "render": "draw one episode and its plans as a GIF",
     "finetune": "continue training a pooled model on one agent's data",
     "reproduce": "reproduce the paper: Table 1, Figure 1, success against NFE; the few-shot curve and the transfer study",
+    "cache": "carry a reproduce run to another machine as records of its finished stages: export, import",
 }
 _BUILDERS = {"agents": _add_listing_commands, "levels": _add_levels_command, "info": _add_info_command, "expert": _add_expert_command,
              "data": _add_data_commands, "train": _add_train_commands, "sample": _add_sample_command,
              "evaluate": _add_evaluate_command, "render": _add_render_command, "finetune": _add_finetune_command,
-             "reproduce": _add_reproduce_command}
+             "reproduce": _add_reproduce_command, "cache": _add_cache_commands}
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:

@@ -2,7 +2,9 @@
 
 :func:`run_pipeline` walks the stage graph: every stage whose inputs are done
 is submitted at once, and the next ones as soon as their inputs finish.
-Finished stages (``stage.json`` present) are skipped: that is the cache.
+Finished stages (``stage.json`` present) are skipped: that is the cache. A
+finished stage kept as a record alone (``ucap cache export``) is rebuilt
+only when a stage that runs reads it (:func:`stages_to_run`).
 
 * :class:`LocalExecutor` -- a pool of ``workers`` fresh processes (each with its
   own torch: forked from a fork server that only imported it, or spawned off
@@ -28,6 +30,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import select
+import shutil
 import signal
 import sys
 import threading
@@ -228,15 +231,47 @@ def _minutes(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 60 else f"{seconds / 60:.0f} min"
 
 
+def stages_to_run(stages: list[Stage], root: Path) -> list[Stage]:
+    """The stages of ``stages`` (a :func:`closure`) that are not done, and the records among the inputs of those
+    (:data:`ucap.experiments.stages.RECORD_ONLY`: a stage that runs reads its inputs' files, which a record
+    lacks), in the order of ``stages``."""
+    run = {s.key for s in stages if not s.done(root)}
+    for stage in reversed(stages):  # a stage's consumers come after it in a closure
+        if stage.key in run:
+            run.update(d.key for d in stage.inputs.values() if d.record_only(root))
+    return [s for s in stages if s.key in run]
+
+
+def phase_ranks(phases: list[list[Stage]]) -> dict[str, int]:
+    """Each stage's first phase (the index of the first target list that needs it)."""
+    ranks: dict[str, int] = {}
+    for rank, phase in enumerate(phases):
+        for stage in closure(phase):
+            ranks.setdefault(stage.key, rank)
+    return ranks
+
+
 def run_pipeline(targets: list[Stage], root: str | Path, executor,
-                 report: Callable[[str], None] = print) -> dict[str, dict]:
+                 report: Callable[[str], None] = print, phases: list[list[Stage]] | None = None) -> dict[str, dict]:
     """Run every stage ``targets`` need that is not done yet; results by stage key. ``report`` gets a line per
-    stage queued and per stage done, the latter with the progress over the stages to run (:func:`progress_line`)."""
+    stage queued and per stage done, the latter with the progress over the stages to run (:func:`progress_line`).
+
+    Ready stages go longest first (:data:`STAGE_COST`). ``phases`` (lists of targets) put the stages of an earlier
+    phase before those of a later one, so an interrupted run leaves whole results behind (every model of the
+    first phases and their evaluations) rather than many half-trained models; targets in no phase go last."""
     root = Path(root)
     stages = closure(targets)
-    todo = [s for s in stages if not s.done(root)]
+    todo = stages_to_run(stages, root)
+    for stage in todo:
+        if stage.record_only(root):  # rebuilt: a stage that runs reads its files
+            shutil.rmtree(stage.path(root))
     report(f"{len(stages)} stages, {len(stages) - len(todo)} cached, {len(todo)} to run "
            f"({type(executor).__name__})")
+    ranks, last = phase_ranks(phases or []), len(phases or [])
+
+    def urgency(stage: Stage) -> tuple[int, int]:
+        return ranks.get(stage.key, last), -STAGE_COST.get(stage.kind, 0)
+
     running: dict = {}
     finished = {s.key for s in stages if s.done(root)}
     started, total, ran = time.perf_counter(), len(todo), 0
@@ -245,7 +280,7 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
         while todo or running:
             ready = [s for s in todo if all(d.key in finished for d in s.inputs.values())]
             free = len(ready) if capacity is None else capacity - len(running)
-            for stage in sorted(ready, key=lambda s: -STAGE_COST.get(s.kind, 0))[:max(0, free)]:
+            for stage in sorted(ready, key=urgency)[:max(0, free)]:
                 todo.remove(stage)
                 running[executor.submit(stage, root)] = stage
                 report(f"  queued {stage.label or stage.kind} [{stage.kind}-{stage.key}]")

@@ -112,7 +112,9 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
     out = Path(out)
     check_results_dir(out)
     plans = {w: _plan(w, builder, seeds) for w in whats}
-    run_pipeline([s for _, targets in plans.values() for s in targets], out, make_executor(ray, workers or os.cpu_count() or 1), report=report)
+    phases = [phase for w in whats for phase in _phases(w, plans[w])]
+    run_pipeline([s for _, targets in plans.values() for s in targets], out,
+                 make_executor(ray, workers or os.cpu_count() or 1), report=report, phases=phases)
     paths = []
     for w, (plan, _) in plans.items():
         (out / f"{w}-config.json").write_text(json.dumps(
@@ -150,6 +152,16 @@ def _plan(what: str, builder: Builder, seeds: int) -> tuple[object, list[Stage]]
         return plan, [s for by_nfe in plan.values() for v in by_nfe.values() for s in v]
     plan = fewshot_stages(builder, seeds)
     return plan, fewshot_targets(plan)
+
+
+def _phases(what: str, planned: tuple[object, list[Stage]]) -> list[list[Stage]]:
+    """The order in which a pipeline's results finish (:func:`run_pipeline`'s ``phases``): the transfer study's
+    N from the smallest up, each N whole before the next; every other pipeline as one phase."""
+    plan, targets = planned
+    if what == "transfer":
+        from ucap.experiments.transfer import transfer_targets
+        return [transfer_targets({n: rows}) for n, rows in plan.items()]
+    return [targets]
 
 
 def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int) -> list[Path]:

@@ -38,6 +38,13 @@ same in every process and on every machine. Hence:
 
 An interrupted stage has no ``stage.json``: training stages resume from their
 last checkpoint, the others start again.
+
+**Records** (:func:`export_records`, ``ucap cache export``): a stage's
+``stage.json`` alone, without its files, marked :data:`RECORD_ONLY`. A record
+is done for every result a pipeline writes (an evaluation's success, a
+model's budget), so a run carried to another machine as records goes on
+where it stopped; a record is rebuilt only when a stage that has to run reads
+its files (:func:`ucap.experiments.executor.stages_to_run`).
 """
 
 from __future__ import annotations
@@ -55,6 +62,8 @@ from ucap.core import __version__
 from ucap.core.errors import UcapError
 from ucap.experiments.jobs import RECIPES, code_of
 
+#: The file that marks a stage directory holding only its record (``stage.json``), its other files left behind.
+RECORD_ONLY = "record-only"
 #: Settings that do not change a stage's result: never part of a key.
 RUNTIME = frozenset({"device", "log_every", "workers"})
 #: Recipe fields that hold paths (written with forward slashes, whatever the OS).
@@ -134,6 +143,44 @@ class Stage:
 
     def result(self, root: str | Path) -> dict:
         return json.loads((self.path(root) / "stage.json").read_text())["result"]
+
+    def record_only(self, root: str | Path) -> bool:
+        """Done, but its files are not here (a record: :func:`export_records`)."""
+        return (self.path(root) / RECORD_ONLY).exists()
+
+
+def export_records(root: str | Path, dest: str | Path) -> int:
+    """Copy the record (``stage.json``) of every finished stage under ``root`` into ``dest`` (a results
+    directory of records alone: kilobytes, where the stages' models and datasets are megabytes); how many."""
+    count = 0
+    for record in sorted(Path(root).glob("stages/*/stage.json")):
+        target = Path(dest) / "stages" / record.parent.name
+        target.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(record, target / "stage.json")
+        (target / RECORD_ONLY).touch()
+        count += 1
+    if not count:
+        raise UcapError(f"{root} holds no finished stage (no stages/*/stage.json)")
+    return count
+
+
+def import_records(source: str | Path, root: str | Path) -> int:
+    """Copy into the results directory ``root`` every record of ``source`` (:func:`export_records`) whose stage
+    ``root`` has not finished (a half-done stage there gives way to the finished record); how many."""
+    records = sorted(Path(source).glob("stages/*/stage.json"))
+    if not records:
+        raise UcapError(f"{source} holds no stage record (no stages/*/stage.json)")
+    count = 0
+    for record in records:
+        target = Path(root) / "stages" / record.parent.name
+        if (target / "stage.json").exists():
+            continue
+        shutil.rmtree(target, ignore_errors=True)
+        target.mkdir(parents=True)
+        shutil.copyfile(record, target / "stage.json")
+        (target / RECORD_ONLY).touch()
+        count += 1
+    return count
 
 
 def run_stage(kind: str, config: dict, inputs: dict[str, str], out: str, threads: int = 0,
