@@ -90,6 +90,23 @@ def test_a_new_primitive_is_unknown_until_a_few_episodes_of_its_agent(model, dat
         frames.pose_of(frame)))
 
 
+def test_what_it_learns_after_it_was_asked_changes_its_answers(data):
+    """Its predictions are memoised for speed; counting more transitions clears them."""
+    from ucap.data.store import open_dataset
+
+    learning = LearnedDynamics.fit([data[f"{get_embodiment(a).name}-train"] for a in IN_DISTRIBUTION])
+    frame = make_env(LEVEL, REVERSER[0]).reset(seed=0)[0]["image"]
+    pose = frames.pose_of(frame)
+    assert learning.next_pose(frame, pose, 13) is None and learning.successor(frame, 13) is None  # asked: unknown
+    for _, episode_frames, actions in dynamics.episodes(open_dataset(data["reverser-train"])):
+        learning.observe(episode_frames, actions)
+    taught = LearnedDynamics.fit([*(data[f"{get_embodiment(a).name}-train"] for a in IN_DISTRIBUTION),
+                                  data["reverser-train"]])
+    assert learning.next_pose(frame, pose, 13) == taught.next_pose(frame, pose, 13) is not None
+    assert np.array_equal(learning.successor(frame, 13), taught.successor(frame, 13))
+    assert dict(learning.stopped) == dict(taught.stopped)
+
+
 def test_reach_with_the_learned_dynamics_takes_only_legal_steps_on_random_and_teleporting_plans(model):
     rng = np.random.default_rng(0)
     for agent in PAPER_AGENTS:

@@ -150,11 +150,13 @@ class LearnedDynamics:
         self.entered = Counter(entered or {})
         self.stay_kinds = defaultdict(Counter, stay_kinds or {})  # (a, d) -> (dx, dy, kind there) of stays
         self.meta = meta or {}
+        self._memo: dict = {}  # what the counts predict, asked thousands of times per episode; observe() clears it
 
     # --- learning ---------------------------------------------------------------------------------
 
     def observe(self, frames: np.ndarray, actions: np.ndarray) -> None:
         """Count one episode's transitions."""
+        self._memo.clear()
         for before, (action, d, (dx, dy, nd), kind) in zip(frames[:-1], transitions(frames, actions)):
             if kind is not None:
                 self.motion[(action, d)][(dx, dy, nd)] += 1
@@ -168,6 +170,11 @@ class LearnedDynamics:
     @property
     def stopped(self) -> Counter:
         """How often the agent stayed where its action's move headed for each kind of cell: that kind stops it."""
+        if "stopped" not in self._memo:
+            self._memo["stopped"] = self._count_stops()
+        return self._memo["stopped"]
+
+    def _count_stops(self) -> Counter:
         out = Counter()
         for (action, d), kinds in self.stay_kinds.items():
             move = self._move(action, d)
@@ -179,8 +186,19 @@ class LearnedDynamics:
 
     def _move(self, action: int, heading: int) -> tuple[int, int, int] | None:
         """The most frequent move of ``action`` at ``heading`` (None: it was never seen to move)."""
-        seen = self.motion.get((action, heading))
-        return max(seen.items(), key=lambda kv: (kv[1], kv[0]))[0] if seen else None
+        key = ("move", action, heading)
+        if key not in self._memo:
+            seen = self.motion.get((action, heading))
+            self._memo[key] = max(seen.items(), key=lambda kv: (kv[1], kv[0]))[0] if seen else None
+        return self._memo[key]
+
+    def _stay_heading(self, action: int, heading: int) -> int | None:
+        """The most frequent heading ``action`` at ``heading`` ended at when the agent stayed (None: never seen)."""
+        key = ("stay", action, heading)
+        if key not in self._memo:
+            stayed = self.stay.get((action, heading))
+            self._memo[key] = max(stayed.items(), key=lambda kv: (kv[1], -kv[0]))[0] if stayed else None
+        return self._memo[key]
 
     @classmethod
     def fit(cls, datasets, agents=None, progress: bool = False) -> "LearnedDynamics":
@@ -220,10 +238,8 @@ class LearnedDynamics:
                 return x + move[0], y + move[1], move[2]
             if not stopped[kind]:
                 return None  # a kind nobody walked into or bumped against
-        stayed = self.stay.get((action, d))
-        if not stayed:
-            return None
-        return x, y, max(stayed.items(), key=lambda kv: (kv[1], -kv[0]))[0]
+        heading = self._stay_heading(action, d)
+        return None if heading is None else (x, y, heading)
 
     def enterable(self, frame: np.ndarray) -> np.ndarray:
         width, height = frame.shape[:2]
@@ -248,11 +264,8 @@ class LearnedDynamics:
         return step
 
     def successor(self, frame: np.ndarray, action: int) -> np.ndarray | None:
-        pose = pose_of(frame)
-        x, y, _ = pose
-        layout = frame.copy()
-        layout[x, y] = under_agent(frame, x, y)
-        nxt = self.next_pose(layout, pose, action)
+        pose = pose_of(frame)  # one step never reads the agent's own cell (a move leaves it): no layout copy
+        nxt = self.next_pose(frame, pose, action)
         return None if nxt is None else _with_pose(frame, nxt)
 
     # --- what it knows ----------------------------------------------------------------------------
