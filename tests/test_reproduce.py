@@ -178,6 +178,33 @@ def test_agents_reads_table1s_ucap_evaluations_one_column_per_agent(table1):
     assert "| standard | crab | left_right | training agents (2) | held out (1) |" in md
 
 
+def test_a_distilling_preset_evaluates_its_planners_distilled_in_one_network_evaluation(table1, tmp_path):
+    """With ``distill``, UCAP's evaluations read the pooled planner (table1's, not trained again) distilled on its
+    own data, plan with one NFE, and count both runs in their budget; the NFE study and snapshots do not distil."""
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(table1[0], out)
+    distill = {"steps": 4, "batch_size": 8, "val_every": 4, "ckpt_every": 4, "warmup": 0, "val_batches": 1}
+    before = _stage_times(out)
+    reproduce("agents", "goto-distractor", "demo", out, workers=2, overrides={**TINY, "distill": distill},
+              report=lambda *_: None, **SPLIT)
+    builder = Builder("goto-distractor", get_preset("demo").with_overrides(**TINY, distill=distill), **SPLIT)
+    pooled = builder.planner(0)
+    evaluation = builder.evaluate(pooled, builder.train_agents)
+    distilled = evaluation.inputs["model"]
+    assert distilled.kind == "distill" and distilled.inputs["model"].key == pooled.key
+    assert before[pooled.path(out).name] == _stage_times(out)[pooled.path(out).name]  # the teacher is reused
+    assert distilled.done(out) and evaluation.done(out) and evaluation.config["inference"]["nfe"] == 1
+    report = json.loads((evaluation.path(out) / "report.json").read_text())
+    assert report["config"]["inference"]["nfe"] == 1 and report["config"]["planner"] == str(distilled.path(out))
+    rows = {r["method"]: r for r in csv.DictReader(open(out / "agents.csv"))}
+    assert float(rows["UCAP (action-space)"]["steps"]) == TINY["planner"]["steps"] + distill["steps"]
+    assert builder.evaluate(pooled, ["standard"], dynamics="true").inputs["model"].kind == "distill"
+    assert builder.evaluate(pooled, ["standard"], sampler="dpmpp_2m", nfe=3).inputs["model"].key == pooled.key
+    assert builder.evaluate(pooled, ["standard"], checkpoint="step2.pt").inputs["model"].key == pooled.key
+
+
 def test_each_level_plans_with_its_measured_best_inference():
     quick, paper = get_preset("quick"), get_preset("paper")
     assert quick.for_level("goto-distractor").inference == InferenceConfig()

@@ -214,7 +214,7 @@ def make_executor(ray: str | None = None, workers: int = 1):
 #: training run does not wait behind a queue of short evaluations (executors start work in
 #: submission order). A view of the data (``subset``) takes seconds but is what every model of a
 #: smaller data size waits for, so it goes first.
-STAGE_COST = {"subset": 6, "data": 5, "planner": 4, "finetune": 3, "il": 2, "ivd": 2, "dynamics": 2, "evaluate": 1,
+STAGE_COST = {"subset": 6, "data": 5, "planner": 4, "finetune": 3, "distill": 3, "il": 2, "ivd": 2, "dynamics": 2, "evaluate": 1,
               "fewshot-data": 3, "fewshot-finetune": 3, "fewshot-ivd": 2}
 
 

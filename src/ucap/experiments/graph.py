@@ -127,6 +127,16 @@ class Builder:
                                  "device": self.device},
                      inputs, label=f"planner {conditioning} on {dataset}{self._cut()} (seed {seed})")
 
+    def distilled(self, planner: Stage) -> Stage:
+        """``planner`` distilled into one network evaluation on its own data, with the preset's ``distill``
+        budget (:func:`ucap.train.planner.train_planner`'s ``distill``)."""
+        dataset, val = planner.config["dataset"], planner.config["val"]
+        words = {k: v for k, v in planner.config["train"].items() if k == "encoder"}  # the teacher's instructions
+        train = self._train(self._fitted("planner", {**words, **self.preset.distill}, dataset), 0)
+        return Stage("distill", {"level": self.level, "dataset": dataset, "val": val, "train": train,
+                                 "device": self.device}, {"model": planner, "data": self.data},
+                     label=f"distil {planner.label}")
+
     @cached_property
     def warm_start_source(self) -> "Builder":
         """The builder of the level this level's planners warm-start from (the same agents and device)."""
@@ -174,8 +184,12 @@ class Builder:
         """Evaluate ``model`` (its ``best.pt``, or the run's file ``checkpoint``: a snapshot) on ``agents``
         on ``split`` layouts; a planner plans with the preset's inference, ``sampler`` and ``nfe`` or
         other InferenceConfig fields (``inference``) replaced, and labels with each agent's ``own`` IVD or
-        the ``universal`` one."""
-        ucap = model.kind == "planner" or model.config.get("model") == "planner"
+        the ``universal`` one. Where the preset distils (``distill``), a trained planner evaluated with the
+        preset's inference is its :meth:`distilled` one, planning in one network evaluation."""
+        asked_nfe = sampler or nfe is not None or {"sampler", "nfe"} & set(inference)  # the NFE study
+        if model.kind == "planner" and self.preset.distill and checkpoint is None and not asked_nfe:
+            model, nfe, sampler = self.distilled(model), 1, self.preset.inference.sampler
+        ucap = model.kind in ("planner", "distill") or model.config.get("model") == "planner"
         config = {"level": self.level, "agents": agents, "episodes": episodes or self.preset.episodes,
                   "method": "ucap" if ucap else "il", "device": self.device, "split": split,
                   "checkpoint": checkpoint}
@@ -190,7 +204,7 @@ class Builder:
             inputs.update(ivds, data=self.data)
             if settings["dynamics"] == "learned" and settings["snap"] != "none":
                 # learned from the planner's own training data (a finetuned planner's: the pool it started from)
-                inputs["dynamics"] = self.dynamics(agents, model.config["dataset"] if model.kind == "planner"
+                inputs["dynamics"] = self.dynamics(agents, model.config["dataset"] if model.kind in ("planner", "distill")
                                                    else "pooled-train")
         at = f" at {checkpoint}" if checkpoint else ""
         at += " with the universal IVD" if ucap and ivd == "universal" else ""

@@ -68,6 +68,17 @@ def _planner_config(config: dict, inputs: dict, out: Path):
     return apply_preset(cfg, set(train) | {"device"})
 
 
+def _distill_config(config: dict, inputs: dict, out: Path):
+    """The distillation of the ``model`` input (a planner stage) on its own data: it starts from that planner's
+    weights and network (:func:`ucap.train.planner.train_planner` with ``distill``)."""
+    from ucap.train.planner import TrainConfig, apply_preset
+
+    level, train = config["level"], config["train"]
+    cfg = TrainConfig(data=_dataset(inputs, level, config["dataset"]), val_data=_dataset(inputs, level, config["val"]),
+                      out=str(out), distill=str(inputs["model"]), **train, device=_device(config))
+    return apply_preset(cfg, set(train) | {"device"})
+
+
 def _il_config(config: dict, inputs: dict, out: Path):
     from ucap.train.il import ILTrainConfig
 
@@ -146,6 +157,7 @@ RECIPES = {
     "data": _data_recipe,
     "ivd": lambda config, inputs, out: _ivd_config(config, inputs, out).to_dict(),
     "planner": lambda config, inputs, out: _planner_config(config, inputs, out).to_dict(),
+    "distill": lambda config, inputs, out: _distill_config(config, inputs, out).to_dict(),
     "il": lambda config, inputs, out: _il_config(config, inputs, out).to_dict(),
     "finetune": lambda config, inputs, out: dict(config),
     "evaluate": _evaluate_recipe,
@@ -169,6 +181,7 @@ _EVALUATION = ("ucap.eval.evaluate", "ucap.act.methods")
 ENTRIES = {
     "data": ("ucap.data.presets",),
     **{kind: (trainer,) for kind, trainer in _TRAINERS.items()},
+    "distill": (_TRAINERS["planner"],),
     **{f"finetune {kind}": ("ucap.train.finetune", _TRAINERS[kind]) for kind in ("planner", "il")},
     **{f"evaluate {method}": _EVALUATION for method in ("ucap", "grounded-path", "il")},
     "dynamics": ("ucap.models.dynamics",),
@@ -219,6 +232,15 @@ def planner(config: dict, inputs: dict, out: Path) -> dict:
     from ucap.train.planner import train_planner
 
     return run_budget(train_planner(_planner_config(config, inputs, out), resume=True, progress=False),
+                      CHECKPOINT_FORMAT)
+
+
+def distill(config: dict, inputs: dict, out: Path) -> dict:
+    from ucap.core.runtime import run_budget
+    from ucap.models.planner.checkpoint import CHECKPOINT_FORMAT
+    from ucap.train.planner import train_planner
+
+    return run_budget(train_planner(_distill_config(config, inputs, out), resume=True, progress=False),
                       CHECKPOINT_FORMAT)
 
 
@@ -330,9 +352,9 @@ def subset(config: dict, inputs: dict, out: Path) -> dict:
     return {"datasets": sorted(paths), "agent_counts": open_dataset(paths["pooled-train"]).attrs["agent_counts"]}
 
 
-JOBS = {"data": data, "ivd": ivd, "planner": planner, "il": il, "finetune": finetune, "evaluate": evaluate,
+JOBS = {"data": data, "ivd": ivd, "planner": planner, "distill": distill, "il": il, "finetune": finetune, "evaluate": evaluate,
         "dynamics": dynamics,
         "fewshot-data": fewshot_data, "fewshot-ivd": fewshot_ivd, "fewshot-finetune": fewshot_finetune,
         "subset": subset}
 #: Stages that continue from their own partial output (generation blocks, training checkpoints).
-RESUMABLE = {"data", "ivd", "planner", "il", "fewshot-data", "fewshot-ivd"}
+RESUMABLE = {"data", "ivd", "planner", "distill", "il", "fewshot-data", "fewshot-ivd"}

@@ -43,6 +43,10 @@ class ReproducePreset:
     # finetuning run sees, IL or planner alike (:meth:`finetune_steps_for`).
     finetune_steps: int | None = None
     finetune_samples: int | None = None
+    # Every pooled and single-agent planner is distilled into one network evaluation before it is evaluated
+    # (these TrainConfig fields: the distillation's budget; None or {}: evaluated as trained, at the inference's NFE).
+    # Learning-curve snapshots, the NFE study and finetuned planners are evaluated as trained.
+    distill: dict | None = None
     extra: dict = field(default_factory=dict)
     # Per-level changes (``level -> {field: value}``, dict fields merged): what was measured best on that
     # level's validation layouts. ``warm_start`` names a level whose planner of the same recipe each of this
@@ -54,8 +58,8 @@ class ReproducePreset:
     def for_level(self, level: str) -> "ReproducePreset":
         """This preset as it runs on ``level``: the level's changes merged in."""
         changes = self.levels.get(level, {})
-        merged = {name: {**getattr(self, name), **value} if isinstance(getattr(self, name), dict) else value
-                  for name, value in changes.items()}
+        merged = {name: {**getattr(self, name), **value} if isinstance(getattr(self, name), dict)
+                  and isinstance(value, dict) else value for name, value in changes.items()}
         source = merged.get("warm_start")
         if source == level:
             raise UcapError(f"the {level} preset warm-starts its planners from its own level")
@@ -91,8 +95,11 @@ PRESETS = {
         il={"steps": 300, "batch_size": 128, "val_every": 150, "ckpt_every": 150, "snapshot_steps": (150, 300)},
         nfe_grid=(3, 5, 10, 20), curve_episodes=16),
     # The trainers' own defaults, plus learning-curve snapshots; finetuning sees half the pooled runs' windows.
+    # Distillation: 500 steps held on goto-distractor's validation layouts and embodiments (+0.043, +0.002 against
+    # the 10-NFE planner: docs/experiments/distillation.md); the maze is not measured (level_settings: none).
     "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_samples=256_000,
                              planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
+                             distill={"steps": 500, "val_every": 250, "ckpt_every": 250},
                              il={"snapshot_steps": (250, 500, 1000, 2000)},
                              fewshot_grid=(10, 30, 100, 300, 1000),  # 5,000 (all of <agent>-train): Table 1
                              transfer_grid=(30, 100, 300, 1000, 5000),

@@ -199,9 +199,9 @@ BUDGET = ("cpu_minutes", "steps", "samples", "best_step")
 
 
 def _model_budget(evaluation: Stage, root: Path) -> dict:
-    """Training cost of the model an evaluation reads: its run, plus the run it was finetuned from."""
+    """Training cost of the model an evaluation reads: its run, plus the run it was finetuned or distilled from."""
     total, model = dict.fromkeys(BUDGET, 0.0), evaluation.inputs["model"]
-    while model is not None and model.kind in ("il", "planner", "finetune"):
+    while model is not None and model.kind in ("il", "planner", "finetune", "distill"):
         result = model.result(root)
         for key in BUDGET:
             total[key] += float(result.get(key, math.nan))
