@@ -55,6 +55,19 @@ def test_a_stage(written, tmp_path):
     assert got["stage"]["config"] == {"agent": "standard"} and got["stage"]["seconds"] == 3
 
 
+def test_a_stage_record(tmp_path):
+    from ucap.experiments.stages import RECORD_ONLY
+
+    stage = tmp_path / "stages" / "ivd-abc"
+    stage.mkdir(parents=True)
+    (stage / "stage.json").write_text(json.dumps({"kind": "ivd", "config": {"agent": "standard"}, "inputs": {},
+                                                  "result": {"val_accuracy": 1.0}, "seconds": 3.2}))
+    (stage / RECORD_ONLY).touch()
+    got = info(stage)
+    assert got["kind"] == "stage ivd (a record: its files are elsewhere, `ucap cache`)"
+    assert got["stage"]["result"] == {"val_accuracy": 1.0}
+
+
 def test_the_pretrained_bundle():
     got = info("pretrained:goto-distractor")
     assert got["kind"] == "pretrained bundle" and got["level"] == "goto-distractor"

@@ -108,7 +108,10 @@ def _stage(path: Path) -> dict:
     record = json.loads((path / "stage.json").read_text())
     inner = next((p for p in (path / "run", path) if (p / "best.pt").exists()), None)
     info = _run(inner) if inner else {}
-    return {**info, "path": str(path), "kind": f"stage {record['kind']}" + (f" ({info['kind']})" if info else ""),
+    # ucap.experiments.stages.RECORD_ONLY (a layer above this one): a stage kept as its record alone
+    record_only = " (a record: its files are elsewhere, `ucap cache`)" if (path / "record-only").exists() else ""
+    return {**info, "path": str(path),
+            "kind": f"stage {record['kind']}" + (f" ({info['kind']})" if info else "") + record_only,
             "stage": {"config": record["config"], "seconds": round(record["seconds"]),
                       "finished": record.get("finished"), "result": record.get("result")}}
 
