@@ -201,6 +201,15 @@ def test_a_distilling_preset_evaluates_its_planners_distilled_in_one_network_eva
     rows = {r["method"]: r for r in csv.DictReader(open(out / "agents.csv"))}
     assert float(rows["UCAP (action-space)"]["steps"]) == TINY["planner"]["steps"] + distill["steps"]
     assert builder.evaluate(pooled, ["standard"], dynamics="true").inputs["model"].kind == "distill"
+    # A finetuned planner is distilled on its own finetuning mix (the agent's episodes and the replayed pool).
+    tuned = builder.finetune(pooled, "planner", "left_right")
+    on_heldout = builder.evaluate(tuned, ["left_right"])
+    assert on_heldout.inputs["model"].kind == "distill" and on_heldout.inputs["model"].inputs["model"].key == tuned.key
+    run_pipeline([on_heldout], out, LocalExecutor(2), report=lambda _: None)
+    assert on_heldout.done(out) and tuned.path(out).name in before  # table1's finetuning, reused
+    saved = json.loads((on_heldout.inputs["model"].path(out) / "config.json").read_text())["train_config"]
+    saved = json.loads(saved) if isinstance(saved, str) else saved
+    assert saved["focus"] == "left_right" and saved["data"] == str(tuned.path(out) / "run-replay.zarr")
     assert builder.evaluate(pooled, ["standard"], sampler="dpmpp_2m", nfe=3).inputs["model"].key == pooled.key
     assert builder.evaluate(pooled, ["standard"], checkpoint="step2.pt").inputs["model"].key == pooled.key
 

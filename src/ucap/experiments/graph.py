@@ -128,14 +128,20 @@ class Builder:
                      inputs, label=f"planner {conditioning} on {dataset}{self._cut()} (seed {seed})")
 
     def distilled(self, planner: Stage) -> Stage:
-        """``planner`` distilled into one network evaluation on its own data, with the preset's ``distill``
-        budget (:func:`ucap.train.planner.train_planner`'s ``distill``)."""
-        dataset, val = planner.config["dataset"], planner.config["val"]
-        words = {k: v for k, v in planner.config["train"].items() if k == "encoder"}  # the teacher's instructions
-        train = self._train(self._fitted("planner", {**words, **self.preset.distill}, dataset), 0)
-        return Stage("distill", {"level": self.level, "dataset": dataset, "val": val, "train": train,
-                                 "device": self.device}, {"model": planner, "data": self.data},
-                     label=f"distil {planner.label}")
+        """``planner`` (trained, or finetuned on one agent) distilled into one network evaluation on the data it
+        was trained on, with the preset's ``distill`` budget (:func:`ucap.train.planner.train_planner`'s
+        ``distill``): a finetuned planner on its mix of the agent's episodes and the replayed pool."""
+        source = planner
+        while source.kind != "planner":  # a finetuned planner: the pooled planner it started from
+            source = source.inputs["model"]
+        words = {k: v for k, v in source.config["train"].items() if k == "encoder"}  # the teacher's instructions
+        if planner is source:
+            dataset = {"dataset": planner.config["dataset"], "val": planner.config["val"]}
+            train = self._fitted("planner", {**words, **self.preset.distill}, dataset["dataset"])
+        else:
+            dataset, train = {"agent": planner.config["agent"]}, {**words, **self.preset.distill}
+        return Stage("distill", {"level": self.level, **dataset, "train": self._train(train, 0), "device": self.device},
+                     {"model": planner, "data": self.data}, label=f"distil {planner.label}")
 
     @cached_property
     def warm_start_source(self) -> "Builder":
@@ -187,7 +193,8 @@ class Builder:
         the ``universal`` one. Where the preset distils (``distill``), a trained planner evaluated with the
         preset's inference is its :meth:`distilled` one, planning in one network evaluation."""
         asked_nfe = sampler or nfe is not None or {"sampler", "nfe"} & set(inference)  # the NFE study
-        if model.kind == "planner" and self.preset.distill and checkpoint is None and not asked_nfe:
+        trained = model.kind == "planner" or model.config.get("model") == "planner"  # or finetuned
+        if trained and self.preset.distill and checkpoint is None and not asked_nfe:
             model, nfe, sampler = self.distilled(model), 1, self.preset.inference.sampler
         ucap = model.kind in ("planner", "distill") or model.config.get("model") == "planner"
         config = {"level": self.level, "agents": agents, "episodes": episodes or self.preset.episodes,
@@ -204,8 +211,7 @@ class Builder:
             inputs.update(ivds, data=self.data)
             if settings["dynamics"] == "learned" and settings["snap"] != "none":
                 # learned from the planner's own training data (a finetuned planner's: the pool it started from)
-                inputs["dynamics"] = self.dynamics(agents, model.config["dataset"] if model.kind in ("planner", "distill")
-                                                   else "pooled-train")
+                inputs["dynamics"] = self.dynamics(agents, model.config.get("dataset", "pooled-train"))
         at = f" at {checkpoint}" if checkpoint else ""
         at += " with the universal IVD" if ucap and ivd == "universal" else ""
         at += " with true dynamics" if ucap and config["inference"]["dynamics"] == "true" else ""

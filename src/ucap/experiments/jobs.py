@@ -69,13 +69,28 @@ def _planner_config(config: dict, inputs: dict, out: Path):
 
 
 def _distill_config(config: dict, inputs: dict, out: Path):
-    """The distillation of the ``model`` input (a planner stage) on its own data: it starts from that planner's
-    weights and network (:func:`ucap.train.planner.train_planner` with ``distill``)."""
+    """The distillation of the ``model`` input on the data it was trained on: a planner stage's dataset, or a
+    finetuned planner's mix of its agent's episodes and the replayed pool (with its focus and replayed share,
+    as its run recorded them). It starts from that planner's weights and network
+    (:func:`ucap.train.planner.train_planner` with ``distill``)."""
     from ucap.train.planner import TrainConfig, apply_preset
 
-    level, train = config["level"], config["train"]
-    cfg = TrainConfig(data=_dataset(inputs, level, config["dataset"]), val_data=_dataset(inputs, level, config["val"]),
-                      out=str(out), distill=str(inputs["model"]), **train, device=_device(config))
+    level, train, teacher = config["level"], config["train"], inputs["model"]
+    if "dataset" in config:
+        data = {"data": _dataset(inputs, level, config["dataset"]), "val_data": _dataset(inputs, level, config["val"])}
+    else:
+        teacher = teacher / "run"
+        data = {"data": "<the finetuning mix>", "val_data": None}
+        if teacher.is_dir():  # the job (a recipe's paths are placeholders)
+            from ucap.core.runtime import load_checkpoint
+            from ucap.models.planner.checkpoint import CHECKPOINT_FORMAT, saved_train_config
+
+            saved = saved_train_config(load_checkpoint(teacher / "best.pt", CHECKPOINT_FORMAT))
+            data = {k: saved[k] for k in ("data", "val_data", "focus", "replay_fraction")}
+            name = Path(saved["data"]).name  # found where this run keeps its stages, if they were moved
+            here = [inputs["model"] / name, Path(_dataset(inputs, level, Path(name).stem))]
+            data["data"] = str(next((p for p in here if p.exists()), saved["data"]))
+    cfg = TrainConfig(**data, out=str(out), distill=str(teacher), **train, device=_device(config))
     return apply_preset(cfg, set(train) | {"device"})
 
 

@@ -43,9 +43,9 @@ class ReproducePreset:
     # finetuning run sees, IL or planner alike (:meth:`finetune_steps_for`).
     finetune_steps: int | None = None
     finetune_samples: int | None = None
-    # Every pooled and single-agent planner is distilled into one network evaluation before it is evaluated
-    # (these TrainConfig fields: the distillation's budget; None or {}: evaluated as trained, at the inference's NFE).
-    # Learning-curve snapshots, the NFE study and finetuned planners are evaluated as trained.
+    # Every planner (finetuned ones too) is distilled into one network evaluation before it is evaluated (these
+    # TrainConfig fields: the distillation's budget; None or {}: evaluated as trained, at the inference's NFE).
+    # Learning-curve snapshots and the NFE study are evaluated as trained.
     distill: dict | None = None
     extra: dict = field(default_factory=dict)
     # Per-level changes (``level -> {field: value}``, dict fields merged): what was measured best on that
