@@ -207,6 +207,9 @@ def test_a_distilling_preset_evaluates_its_planners_distilled_in_one_network_eva
     assert on_heldout.inputs["model"].kind == "distill" and on_heldout.inputs["model"].inputs["model"].key == tuned.key
     run_pipeline([on_heldout], out, LocalExecutor(2), report=lambda _: None)
     assert on_heldout.done(out) and tuned.path(out).name in before  # table1's finetuning, reused
+    examples = builder.evaluate(builder.planner(0, conditioning="example"), ["standard"], examples=True)
+    run_pipeline([examples], out, LocalExecutor(2), report=lambda _: None)  # distilled with its example trajectories
+    assert examples.done(out) and examples.inputs["model"].kind == "distill"
     saved = json.loads((on_heldout.inputs["model"].path(out) / "config.json").read_text())["train_config"]
     saved = json.loads(saved) if isinstance(saved, str) else saved
     assert saved["focus"] == "left_right" and saved["data"] == str(tuned.path(out) / "run-replay.zarr")

@@ -140,7 +140,9 @@ class Builder:
             train = self._fitted("planner", {**words, **self.preset.distill}, dataset["dataset"])
         else:
             dataset, train = {"agent": planner.config["agent"]}, {**words, **self.preset.distill}
-        return Stage("distill", {"level": self.level, **dataset, "train": self._train(train, 0), "device": self.device},
+        examples = {"examples": True} if source.config["train"].get("conditioning") == "example" else {}
+        return Stage("distill", {"level": self.level, **dataset, **examples, "train": self._train(train, 0),
+                                 "device": self.device},
                      {"model": planner, "data": self.data}, label=f"distil {planner.label}")
 
     @cached_property

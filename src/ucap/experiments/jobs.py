@@ -90,6 +90,8 @@ def _distill_config(config: dict, inputs: dict, out: Path):
             name = Path(saved["data"]).name  # found where this run keeps its stages, if they were moved
             here = [inputs["model"] / name, Path(_dataset(inputs, level, Path(name).stem))]
             data["data"] = str(next((p for p in here if p.exists()), saved["data"]))
+    if config.get("examples"):  # an example-conditioned planner reads its example trajectories
+        data["examples"] = _dataset(inputs, level, "examples")
     cfg = TrainConfig(**data, out=str(out), distill=str(teacher), **train, device=_device(config))
     return apply_preset(cfg, set(train) | {"device"})
 
