@@ -243,22 +243,21 @@ def ivd(config: dict, inputs: dict, out: Path) -> dict:
     return {"val_accuracy": IVD.load(path).metrics.get("val_accuracy"), **run_budget(path, CHECKPOINT_FORMAT)}
 
 
-def planner(config: dict, inputs: dict, out: Path) -> dict:
+def _train_planner(train_config) -> dict:
+    """Train (or resume) one planner run; its budget."""
     from ucap.core.runtime import run_budget
     from ucap.models.planner.checkpoint import CHECKPOINT_FORMAT
     from ucap.train.planner import train_planner
 
-    return run_budget(train_planner(_planner_config(config, inputs, out), resume=True, progress=False),
-                      CHECKPOINT_FORMAT)
+    return run_budget(train_planner(train_config, resume=True, progress=False), CHECKPOINT_FORMAT)
+
+
+def planner(config: dict, inputs: dict, out: Path) -> dict:
+    return _train_planner(_planner_config(config, inputs, out))
 
 
 def distill(config: dict, inputs: dict, out: Path) -> dict:
-    from ucap.core.runtime import run_budget
-    from ucap.models.planner.checkpoint import CHECKPOINT_FORMAT
-    from ucap.train.planner import train_planner
-
-    return run_budget(train_planner(_distill_config(config, inputs, out), resume=True, progress=False),
-                      CHECKPOINT_FORMAT)
+    return _train_planner(_distill_config(config, inputs, out))
 
 
 def il(config: dict, inputs: dict, out: Path) -> dict:
