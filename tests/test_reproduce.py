@@ -505,8 +505,15 @@ def test_earlier_phases_finish_before_later_ones_start(tmp_path):
     il = builder.il(0, "union")
     first, second = [builder.evaluate(il, ["wsad"])], [builder.planner(0)]
     executor = _OneAtATime(tmp_path / "phased")
-    run_pipeline(first + second, tmp_path / "phased", executor, report=lambda _: None, phases=[first, second])
+    seen = []  # what had been handed out when each phase was said to be done
+    run_pipeline(first + second, tmp_path / "phased", executor, report=lambda _: None, phases=[first, second],
+                 on_phase=lambda i: seen.append((i, list(executor.submitted))))
     assert executor.submitted == ["data", "il", "evaluate", "planner"]
+    assert seen == [(0, ["data", "il", "evaluate"]), (1, ["data", "il", "evaluate", "planner"])]
+    seen.clear()
+    run_pipeline(first + second, tmp_path / "phased", _OneAtATime(tmp_path / "phased"), report=lambda _: None,
+                 phases=[first, second], on_phase=lambda i: seen.append((i, [])))
+    assert seen == [(0, []), (1, [])]  # done before anything ran: said at the start
     executor = _OneAtATime(tmp_path / "flat")
     run_pipeline(first + second, tmp_path / "flat", executor, report=lambda _: None)
     assert executor.submitted == ["data", "planner", "il", "evaluate"]

@@ -108,6 +108,26 @@ def test_a_rerun_reads_every_stage_from_the_cache(transfer):
     assert not [line for line in lines if line.lstrip().startswith("done")]
 
 
+def test_write_only_writes_the_finished_n_of_a_study_still_running_and_runs_nothing(transfer, tmp_path):
+    """A study whose larger N are still to run: ``write_only`` writes the finished N's table, says which N are
+    missing, and starts no stage; a pipeline with nothing finished writes nothing and says so."""
+    out, _ = transfer
+    stages = sorted(p.name for p in (out / "stages").iterdir())
+    lines = []
+    paths = reproduce(["transfer", "table1"], LEVEL, "demo", out, overrides={**SCALE, "transfer_grid": (N, 2 * N)},
+                      write_only=True, report=lines.append, **SPLIT)
+    assert [p.name for p in paths] == ["transfer.md", "transfer.csv", "transfer.png"]
+    assert sorted(p.name for p in (out / "stages").iterdir()) == stages
+    md = (out / "transfer.md").read_text()
+    assert f"**Partial results.** The run has not finished N = {2 * N}" in md and f"| N = {N} |" in md
+    assert f"N = {2 * N} |" not in md
+    rows = list(csv.DictReader(open(out / "transfer.csv")))
+    assert {r["episodes_per_agent"] for r in rows} == {str(N)}
+    assert any(line.startswith("table1: ") and "nothing written" in line for line in lines)
+    reproduce("transfer", LEVEL, "demo", out, overrides=SCALE, write_only=True, report=lines.append, **SPLIT)
+    assert "Partial" not in (out / "transfer.md").read_text()  # the whole grid done again
+
+
 def test_the_full_size_is_table1s_and_figure1s_stages():
     builder = _builder(grid=(40,))  # the smoke data's 40 episodes per agent: no view, the data stage itself
     rows = transfer_stages(builder, 1)[40]

@@ -252,13 +252,16 @@ def phase_ranks(phases: list[list[Stage]]) -> dict[str, int]:
 
 
 def run_pipeline(targets: list[Stage], root: str | Path, executor,
-                 report: Callable[[str], None] = print, phases: list[list[Stage]] | None = None) -> dict[str, dict]:
+                 report: Callable[[str], None] = print, phases: list[list[Stage]] | None = None,
+                 on_phase: Callable[[int], None] | None = None) -> dict[str, dict]:
     """Run every stage ``targets`` need that is not done yet; results by stage key. ``report`` gets a line per
     stage queued and per stage done, the latter with the progress over the stages to run (:func:`progress_line`).
 
     Ready stages go longest first (:data:`STAGE_COST`). ``phases`` (lists of targets) put the stages of an earlier
     phase before those of a later one, so an interrupted run leaves whole results behind (every model of the
-    first phases and their evaluations) rather than many half-trained models; targets in no phase go last."""
+    first phases and their evaluations) rather than many half-trained models; targets in no phase go last.
+    ``on_phase(i)`` is called once phase ``i``'s targets are all done (at the start for those already done), so a
+    pipeline can write the results it has while later phases still run."""
     root = Path(root)
     stages = closure(targets)
     todo = stages_to_run(stages, root)
@@ -274,6 +277,15 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
 
     running: dict = {}
     finished = {s.key for s in stages if s.done(root)}
+    waiting = list(range(len(phases or [])))
+
+    def phases_done() -> None:
+        for i in [i for i in waiting if all(s.key in finished for s in phases[i])]:
+            waiting.remove(i)
+            if on_phase:
+                on_phase(i)
+
+    phases_done()
     started, total, ran = time.perf_counter(), len(todo), 0
     capacity = getattr(executor, "capacity", None)  # stages it takes at once; None: every ready one
     try:
@@ -297,6 +309,7 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
                 ran += 1
                 report(f"  done   {stage.label or stage.kind}  "
                        f"{progress_line(ran, total, time.perf_counter() - started)}")
+                phases_done()
     finally:
         executor.close()
     return {s.key: s.result(root) for s in stages}

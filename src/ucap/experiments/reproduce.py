@@ -76,6 +76,10 @@ class ReproduceOptions:
     episodes: int | None = option(None, "test episodes per agent", minimum=1, maximum=100_000)
     train_agents: str | None = option(None, "the agents of the pooled training data, as --agent names them")
     heldout_agents: str | None = option(None, "the unseen agents, as --agent names them")
+    write_only: bool = option(False, "run nothing: write the results of the stages already done in --out (while "
+                                     "another process runs the pipeline, or from imported records); a pipeline "
+                                     "with results still to run is skipped, except transfer, which writes its "
+                                     "finished N")
 
     #: What each None above stands for, as ``--help`` shows it.
     DEFAULTS = {"seeds": "the preset's", "workers": f"all cores, {os.cpu_count() or 1} here", "ray": "none",
@@ -84,14 +88,15 @@ class ReproduceOptions:
 
 def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None = None,
               workers: int | None = None, ray: str | None = None, device: str = "auto", episodes: int | None = None,
-              overrides: dict | None = None, train_agents=None, heldout_agents=None, report=print) -> list[Path]:
+              overrides: dict | None = None, train_agents=None, heldout_agents=None, write_only: bool = False,
+              report=print) -> list[Path]:
     """Run one pipeline, or several (a list: one executor over all their stages, each shared stage once),
     into ``out`` (its stages under ``out/stages``); the files they wrote.
 
     ``overrides`` replaces fields of the preset (e.g. ``{"planner": {...}}``), for
     small test runs and ablations; they change the stage keys they touch.
     ``train_agents`` and ``heldout_agents`` (see :class:`Builder`) default to the paper's split, ``workers``
-    to every core.
+    to every core. ``write_only``: see :class:`ReproduceOptions`.
     """
     whats = list(dict.fromkeys([what] if isinstance(what, str) else what))
     unknown = [w for w in whats if w not in PIPELINES]
@@ -112,16 +117,36 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
     out = Path(out)
     check_results_dir(out)
     plans = {w: _plan(w, builder, seeds) for w in whats}
-    phases = [phase for w in whats for phase in _phases(w, plans[w])]
-    run_pipeline([s for _, targets in plans.values() for s in targets], out,
-                 make_executor(ray, workers or os.cpu_count() or 1), report=report, phases=phases)
-    paths = []
-    for w, (plan, _) in plans.items():
+    owned = [(w, phase) for w in whats for phase in _phases(w, plans[w])]
+
+    def write(w: str) -> list[Path]:
         (out / f"{w}-config.json").write_text(json.dumps(
             {"level": level, "preset": preset, "seeds": seeds, "scale": asdict(scale),
              "train_agents": builder.train_agents, "heldout_agents": builder.heldout_agents}, indent=2, default=str))
-        paths += _write(w, plan, builder, out, preset, seeds)
-    return paths
+        return _write(w, plans[w][0], builder, out, preset, seeds)
+
+    def written_so_far(i: int) -> None:  # a pipeline of several phases writes what it has after each of them
+        w = owned[i][0]
+        if sum(owner == w for owner, _ in owned) > 1:
+            paths = write(w)
+            report(f"  wrote {', '.join(p.name for p in paths)} (the finished phases of {w})")
+
+    if write_only:
+        return [path for w in whats for path in _written_if_done(w, plans[w][1], out, write, report)]
+    run_pipeline([s for _, targets in plans.values() for s in targets], out,
+                 make_executor(ray, workers or os.cpu_count() or 1), report=report,
+                 phases=[phase for _, phase in owned], on_phase=written_so_far)
+    return [path for w in whats for path in write(w)]
+
+
+def _written_if_done(what: str, targets: list[Stage], out: Path, write, report) -> list[Path]:
+    """``write(what)`` where its results are done (the transfer study: those of its finished N); else a line that
+    says how many are not."""
+    missing = sum(not s.done(out) for s in targets)
+    if missing and what != "transfer":
+        report(f"{what}: {missing} of its {len(targets)} results are not done yet; nothing written")
+        return []
+    return write(what)
 
 
 def _plan(what: str, builder: Builder, seeds: int) -> tuple[object, list[Stage]]:
@@ -186,9 +211,13 @@ def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int
     scale = f"{scale_text(level, preset, seeds)}, {builder.preset.episodes} test episodes per agent"
     if what == "transfer":
         from ucap.experiments.transfer import summarize as summarize_transfer
-        from ucap.experiments.transfer import write_transfer
-        return write_transfer(summarize_transfer(plan, out), out, f"Transfer where data is scarce ({scale}): "
-                                                                  "success against training episodes per agent")
+        from ucap.experiments.transfer import transfer_targets, write_transfer
+        finished = {n: rows for n, rows in plan.items() if all(s.done(out) for s in transfer_targets({n: rows}))}
+        if not finished:
+            return []
+        return write_transfer(summarize_transfer(finished, out), out, f"Transfer where data is scarce ({scale}): "
+                                                                      "success against training episodes per agent",
+                              to_run=[n for n in plan if n not in finished])
     if what == "agents":
         from ucap.experiments.agents import summarize as summarize_agents
         from ucap.experiments.agents import write_agents

@@ -160,13 +160,17 @@ def pooling_verdicts(rows: list[dict]) -> list[str]:
     return lines
 
 
-def write_transfer(rows: list[dict], out: Path, title: str) -> list[Path]:
+def write_transfer(rows: list[dict], out: Path, title: str, to_run: list[int] = ()) -> list[Path]:
+    """The CSV, table and plot of ``rows``; ``to_run``: the N of the grid not finished yet (a run still going,
+    or interrupted), said in the title and under it."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
     grid = sorted({r["episodes_per_agent"] for r in rows})
+    if to_run:
+        title += f" (so far: N = {', '.join(f'{n:,}' for n in sorted(to_run))} still to run)"
     agents = [k for k in rows[0] if k not in {"method", "knowledge", "episodes_per_agent", "seeds", "success",
                                                "stderr", *BUDGET, "ivd_cpu_minutes"}]
     with open(out / "transfer.csv", "w", newline="") as f:
@@ -176,7 +180,10 @@ def write_transfer(rows: list[dict], out: Path, title: str) -> list[Path]:
         writer.writeheader()
         writer.writerows(rows)
     by = {(r["method"], r["episodes_per_agent"]): r for r in rows}
-    md = [f"# {title}", "", "| method | knowledge | " + " | ".join(f"N = {n:,}" for n in grid)
+    partial = ([f"**Partial results.** The run has not finished N = {', '.join(f'{n:,}' for n in sorted(to_run))}: "
+                "the sample efficiency, the verdicts and Figure 1's N below are over the finished N alone.", ""]
+               if to_run else [])
+    md = [f"# {title}", "", *partial, "| method | knowledge | " + " | ".join(f"N = {n:,}" for n in grid)
           + f" | N to reach {SOLVED} |", "|---|---|" + "---|" * (len(grid) + 1)]
     for method, knowledge in METHODS.items():
         cells = []
