@@ -58,6 +58,8 @@ def test_transfer_writes_every_method_at_every_n(transfer):
     md = (out / "transfer.md").read_text()
     assert all(m in md for m in METHODS) and f"N = {N}: IL:" in md and "N to reach 0.99" in md
     assert f"furthest below the pooled planner on validation layouts at N = {N}." in md
+    by_agent = md.split("Per agent")[1]
+    assert f"| N = {N} | standard | wsad | mean |" in by_agent and all(f"| {m} | " in by_agent for m in METHODS)
     reports = [json.loads((p / "report.json").read_text()) for p in (out / "stages").glob("evaluate-*")]
     assert {r["config"]["split"] for r in reports} == {"test", "val"}  # the validated rows, on validation layouts
 

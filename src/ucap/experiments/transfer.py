@@ -41,8 +41,8 @@ without looking at a test layout.
 Outputs: ``transfer.csv`` (method x N: mean success over the training agents,
 standard error over seeds, each agent's success and the budget),
 ``transfer.md`` (the table, each method's sample efficiency as in BabyAI:
-the smallest N that reaches 0.99, and whether pooling beats each agent's own
-data at each N) and ``transfer.png`` (success against N, log axis).
+the smallest N that reaches 0.99, whether pooling beats each agent's own
+data at each N, and each agent's success) and ``transfer.png`` (success against N, log axis).
 """
 
 from __future__ import annotations
@@ -206,7 +206,13 @@ def write_transfer(rows: list[dict], out: Path, title: str, to_run: list[int] = 
         md.append(f"| {method} | " + " | ".join(
             f"{by[(method, n)]['cpu_minutes']:.1f} min, {by[(method, n)]['steps']:,.0f} steps, "
             f"{by[(method, n)]['samples'] / 1e6:.2f}M, best {by[(method, n)]['best_step']:,.0f}" for n in grid) + " |")
-    (out / "transfer.md").write_text("\n".join(md) + "\n")
+    md += ["", "Per agent (test success; the mean is the table's above):", ""]
+    for n in grid:
+        md += [f"| N = {n:,} | " + " | ".join(agents) + " | mean |", "|---|" + "---|" * (len(agents) + 1)]
+        md += [f"| {method} | " + " | ".join(f"{by[(method, n)][a]:.3f}" for a in agents)
+               + f" | {by[(method, n)]['success']:.3f} |" for method in METHODS]
+        md.append("")
+    (out / "transfer.md").write_text("\n".join(md).rstrip("\n") + "\n")
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for method in METHODS:
