@@ -10,9 +10,9 @@ import pytest
 from test_reproduce import TINY
 from ucap.core.errors import UcapError
 from ucap.data.store import open_dataset
-from ucap.experiments.figure1 import BARS, figure1_stages
+from ucap.experiments.figure1 import BARS, figure1_grid, figure1_stages
 from ucap.experiments.graph import SCARCE_PLANNER, Builder
-from ucap.experiments.presets import get_preset
+from ucap.experiments.presets import SHORTFALL, get_preset
 from ucap.experiments.reproduce import reproduce
 from ucap.experiments.stages import closure
 from ucap.experiments.table1 import table1_stages
@@ -128,6 +128,31 @@ def test_write_only_writes_the_finished_n_of_a_study_still_running_and_runs_noth
     assert any(line.startswith("table1: ") and "nothing written" in line for line in lines)
     reproduce("transfer", LEVEL, "demo", out, overrides=SCALE, write_only=True, report=lines.append, **SPLIT)
     assert "Partial" not in (out / "transfer.md").read_text()  # the whole grid done again
+
+
+def test_figure1_is_drawn_where_the_transfer_study_finds_single_agent_planners_fall_short(transfer, tmp_path):
+    """A ``shortfall`` entry of figure1_grid is the N the transfer study in --out picks on validation layouts;
+    while those results are not done, Figure 1 is drawn without it and a line says why."""
+    out, _ = transfer
+    chosen = {**SCALE, "figure1_grid": (SHORTFALL,)}
+    lines = []
+    reproduce("figure1", LEVEL, "demo", out, overrides=chosen, report=lines.append, **SPLIT)
+    assert any(f"on validation layouts at N = {N}: Figure 1 is drawn there too" in line for line in lines)
+    assert not [line for line in lines if line.lstrip().startswith("done")]  # the transfer study's stages
+    rows = list(csv.DictReader(open(out / "figure1.csv")))
+    assert [r["planner"] for r in rows] == BARS and {r["episodes_per_agent"] for r in rows} == {str(N)}
+    lines.clear()
+    paths = reproduce("figure1", LEVEL, "demo", tmp_path / "new", overrides=chosen, write_only=True,
+                      report=lines.append, **SPLIT)
+    assert paths == [] and any("not all done in --out: drawn without it" in line for line in lines)
+
+
+def test_quick_figure1_on_8x8_is_drawn_at_the_transfer_studys_n_and_the_full_size():
+    quick = get_preset("quick")
+    assert quick.for_level(LEVEL).figure1_grid == (SHORTFALL, 5000)
+    assert quick.for_level("goto-distractor-large").figure1_grid == quick.for_level("goto").figure1_grid == ()
+    builder = Builder(LEVEL, quick.for_level(LEVEL))
+    assert figure1_grid(builder) == [5000] and figure1_grid(builder, shortfall=100) == [100, 5000]
 
 
 def test_the_full_size_is_table1s_and_figure1s_stages():

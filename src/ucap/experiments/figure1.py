@@ -8,7 +8,8 @@ shown for the standard agent (the paper's panel) and as the mean over the
 training agents (a single-agent planner for each of them), or over the run
 scale's ``figure1_agents`` (the quick maze: the standard agent alone, as the
 paper's figure). It runs at every N
-of the run scale's ``figure1_grid`` (none: the data's own size); below the
+of the run scale's ``figure1_grid`` (none: the data's own size; quick 8x8: the
+N the transfer study chooses on validation layouts, and 5,000); below the
 full size the data is each agent's first N episodes (:meth:`Builder.scarce`)
 and the planners stop at a validation plateau (:data:`ucap.experiments.graph.SCARCE_PLANNER`),
 as in the transfer study, whose stages they share.
@@ -25,6 +26,7 @@ import numpy as np
 
 from ucap.core.errors import UcapError
 from ucap.experiments.graph import Builder
+from ucap.experiments.presets import SHORTFALL
 
 BARS = ["single-agent small", "single-agent large", "pooled, no conditioning", "pooled, agent id",
         "pooled, action space", "pooled, example trajectory"]
@@ -33,11 +35,13 @@ POOLED = {"pooled, no conditioning": "none", "pooled, agent id": "agent-id", "po
           "pooled, example trajectory": "example"}
 
 
-def figure1_grid(builder: Builder) -> list[int]:
-    """The N of Figure 1: the run scale's ``figure1_grid``, or the data's own size."""
+def figure1_grid(builder: Builder, shortfall: int | None = None) -> list[int]:
+    """The N of Figure 1: the run scale's ``figure1_grid``, or the data's own size. Its :data:`SHORTFALL` entry
+    is ``shortfall`` (the transfer study's choice), left out while that is None."""
     from ucap.data.presets import preset_sizes
 
-    return sorted(builder.preset.figure1_grid or (preset_sizes(builder.preset.data, builder.level).small,))
+    grid = builder.preset.figure1_grid or (preset_sizes(builder.preset.data, builder.level).small,)
+    return sorted({shortfall if n == SHORTFALL else n for n in grid if n != SHORTFALL or shortfall is not None})
 
 
 def _single_agent(builder: Builder, seed: int, agent: str, n: int, large: bool):
@@ -61,11 +65,11 @@ def figure1_agents(builder: Builder) -> list[str]:
     return agents
 
 
-def figure1_stages(builder: Builder, seeds: int) -> dict:
+def figure1_stages(builder: Builder, seeds: int, shortfall: int | None = None) -> dict:
     """``{n: {bar: [per seed: {agent: evaluation stage}]}}`` over :func:`figure1_agents` (the standard one among
-    them); a pooled planner's evaluation on all of them is one stage."""
+    them) and :func:`figure1_grid`; a pooled planner's evaluation on all of them is one stage."""
     agents, plan = figure1_agents(builder), {}
-    for n in figure1_grid(builder):
+    for n in figure1_grid(builder, shortfall):
         scarce = builder.scarce(n)
         bars = {bar: [] for bar in BARS}
         for seed in range(seeds):

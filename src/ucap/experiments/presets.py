@@ -20,6 +20,11 @@ from ucap.core.errors import UcapError
 from ucap.core.level_settings import LEVEL_SETTINGS
 
 
+#: A ``figure1_grid`` entry that the transfer study chooses: the N where single-agent planners fall furthest below
+#: the pooled planner on validation layouts (:func:`ucap.experiments.transfer.shortfall`).
+SHORTFALL = "shortfall"
+
+
 @dataclass(frozen=True)
 class ReproducePreset:
     data: str                       # dataset preset (ucap.data.presets)
@@ -34,8 +39,9 @@ class ReproducePreset:
     fewshot_grid: tuple[int, ...] = (10, 100, 1000)  # the new agent's episodes N of `reproduce fewshot`
     # Episodes N per training agent of `reproduce transfer`; N = the data preset's small size is Table 1's data.
     transfer_grid: tuple[int, ...] = (30, 1000)
-    # Episodes N per training agent of Figure 1 (none: the data preset's small size); each N is a panel.
-    figure1_grid: tuple[int, ...] = ()
+    # Episodes N per training agent of Figure 1 (none: the data preset's small size); each N is a panel. SHORTFALL:
+    # the N the transfer study finds on validation layouts (drawn once its validation results are done in --out).
+    figure1_grid: tuple[int | str, ...] = ()
     # The agents Figure 1 trains single-agent planners for and shows (none: every training agent); the paper's
     # figure is the standard agent's alone.
     figure1_agents: tuple[str, ...] = ()
@@ -82,9 +88,13 @@ class ReproducePreset:
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-def scale_settings(scale: str) -> dict:
-    """The per-level changes of run scale ``scale`` (:data:`ucap.core.level_settings.LEVEL_SETTINGS`)."""
-    return {level: settings[scale] for level, settings in LEVEL_SETTINGS.items() if scale in settings}
+def scale_settings(scale: str, **more: dict) -> dict:
+    """The per-level changes of run scale ``scale`` (:data:`ucap.core.level_settings.LEVEL_SETTINGS`), with
+    ``more`` (``level=changes``; ``goto_distractor`` for ``goto-distractor``): what only the pipelines change."""
+    levels = {level: dict(settings[scale]) for level, settings in LEVEL_SETTINGS.items() if scale in settings}
+    for name, changes in more.items():
+        levels.setdefault(name.replace("_", "-"), {}).update(changes)
+    return levels
 
 
 PRESETS = {
@@ -103,7 +113,8 @@ PRESETS = {
                              il={"snapshot_steps": (250, 500, 1000, 2000)},
                              fewshot_grid=(10, 30, 100, 300, 1000),  # 5,000 (all of <agent>-train): Table 1
                              transfer_grid=(30, 100, 300, 1000, 5000),
-                             levels=scale_settings("quick")),
+                             # Figure 1 on 8x8 where single-agent planners fall short, and at the full size
+                             levels=scale_settings("quick", goto_distractor={"figure1_grid": (SHORTFALL, 5000)})),
     "paper": ReproducePreset(
         data="paper", seeds=4, episodes=512, finetune_steps=20000,
         inference=INFERENCE_PRESETS["reference"],

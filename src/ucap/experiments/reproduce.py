@@ -16,7 +16,7 @@ from ucap.experiments.fewshot import fewshot_stages, fewshot_targets, fewshot_ti
 from ucap.experiments.fewshot import summarize as summarize_fewshot
 from ucap.experiments.figure1 import figure1_stages, figure1_targets, nfe_stages, summarize_figure1, write_figure1, write_nfe
 from ucap.experiments.graph import ID_AGENTS, OOD_AGENTS, Builder
-from ucap.experiments.presets import get_preset
+from ucap.experiments.presets import SHORTFALL, get_preset
 from ucap.experiments.stages import Stage
 from ucap.experiments.table1 import (
     all_stages,
@@ -120,10 +120,13 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
     owned = [(w, phase) for w in whats for phase in _phases(w, plans[w])]
 
     def write(w: str) -> list[Path]:
-        (out / f"{w}-config.json").write_text(json.dumps(
-            {"level": level, "preset": preset, "seeds": seeds, "scale": asdict(scale),
-             "train_agents": builder.train_agents, "heldout_agents": builder.heldout_agents}, indent=2, default=str))
-        return _write(w, plans[w][0], builder, out, preset, seeds)
+        paths = _write(w, plans[w][0], builder, out, preset, seeds)
+        if paths:
+            (out / f"{w}-config.json").write_text(json.dumps(
+                {"level": level, "preset": preset, "seeds": seeds, "scale": asdict(scale),
+                 "train_agents": builder.train_agents, "heldout_agents": builder.heldout_agents}, indent=2,
+                default=str))
+        return paths
 
     def written_so_far(i: int) -> None:  # a pipeline of several phases writes what it has after each of them
         w = owned[i][0]
@@ -131,12 +134,36 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
             paths = write(w)
             report(f"  wrote {', '.join(p.name for p in paths)} (the finished phases of {w})")
 
+    chosen_later = "figure1" in whats and SHORTFALL in builder.preset.figure1_grid  # an N the transfer study picks
+    if not write_only:
+        run_pipeline([s for _, targets in plans.values() for s in targets], out,
+                     make_executor(ray, workers or os.cpu_count() or 1), report=report,
+                     phases=[phase for _, phase in owned], on_phase=written_so_far)
+    if chosen_later and (n := _shortfall(builder, seeds, out, report)) is not None:
+        plans["figure1"] = _plan("figure1", builder, seeds, shortfall=n)
+        if not write_only:
+            run_pipeline(plans["figure1"][1], out, make_executor(ray, workers or os.cpu_count() or 1), report=report)
     if write_only:
         return [path for w in whats for path in _written_if_done(w, plans[w][1], out, write, report)]
-    run_pipeline([s for _, targets in plans.values() for s in targets], out,
-                 make_executor(ray, workers or os.cpu_count() or 1), report=report,
-                 phases=[phase for _, phase in owned], on_phase=written_so_far)
     return [path for w in whats for path in write(w)]
+
+
+def _shortfall(builder: Builder, seeds: int, out: Path, report) -> int | None:
+    """The N at which the transfer study in ``out`` finds single-agent planners furthest below the pooled one on
+    validation layouts (Figure 1's :data:`SHORTFALL` panel), or None, with a line, while those results are not
+    all done."""
+    from ucap.experiments.transfer import VALIDATED, shortfall, summarize, transfer_stages, transfer_targets
+
+    validated = {n: {m: rows[m] for m in VALIDATED} for n, rows in transfer_stages(builder, seeds).items()}
+    if not all(s.done(out) for s in transfer_targets(validated)):
+        report("figure1: its N where single-agent planners fall short is chosen by the transfer study's validation "
+               "results, which are not all done in --out: drawn without it (run `ucap reproduce transfer` with the "
+               "same settings and --out, or both together, to add it)")
+        return None
+    n = shortfall(summarize(validated, out))
+    report(f"figure1: the transfer study finds single-agent planners furthest below the pooled planner on "
+           f"validation layouts at N = {n:,}: Figure 1 is drawn there too")
+    return n
 
 
 def _written_if_done(what: str, targets: list[Stage], out: Path, write, report) -> list[Path]:
@@ -149,15 +176,16 @@ def _written_if_done(what: str, targets: list[Stage], out: Path, write, report) 
     return write(what)
 
 
-def _plan(what: str, builder: Builder, seeds: int) -> tuple[object, list[Stage]]:
-    """One pipeline's stages as its writer reads them, and the stages to run."""
+def _plan(what: str, builder: Builder, seeds: int, shortfall: int | None = None) -> tuple[object, list[Stage]]:
+    """One pipeline's stages as its writer reads them, and the stages to run (``shortfall``: Figure 1's
+    :data:`SHORTFALL` N, none while it is not known)."""
     if what == "table1":
         plan = table1_stages(builder, seeds)
         curves = curve_stages(builder, plan)
         return (plan, curves), all_stages(plan) + [s for runs in curves.values() for run in runs for v in run.values()
                                                    for s in v]
     if what == "figure1":
-        plan = figure1_stages(builder, seeds)
+        plan = figure1_stages(builder, seeds, shortfall)
         return plan, figure1_targets(plan)
     if what == "zeroshot":
         from ucap.experiments.zeroshot import new_agents, zeroshot_stages
@@ -223,6 +251,8 @@ def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int
         from ucap.experiments.agents import write_agents
         return write_agents(summarize_agents(plan, out), out, f"UCAP on every agent ({scale})", builder.train_agents)
     if what == "figure1":
+        if not plan:  # its only N is the one the transfer study has not chosen yet
+            return []
         return write_figure1(summarize_figure1(plan, out), out, f"Figure 1 ({scale}): agent conditioning of the planner, "
                                                                  "single-agent against pooled planners")
     return write_nfe(plan, out, out, f"UCAP success against NFE ({scale}, agents "
