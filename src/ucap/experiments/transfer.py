@@ -220,6 +220,8 @@ def write_transfer(rows: list[dict], out: Path, title: str, to_run: list[int] = 
         ax.errorbar(grid, [p["success"] for p in points], yerr=error_bars([p["stderr"] for p in points]),
                     marker="o", capsize=3, label=method, linestyle="--" if METHODS[method] != "learned" else "-")
     ax.set_xscale("log")
+    ax.set_xticks(grid, [f"{n:,}" for n in grid])
+    ax.minorticks_off()
     ax.set_ylim(0, 1.02)
     ax.set_xlabel("training episodes per agent (N)")
     ax.set_ylabel(f"test success, mean over agents {agents[0]}-{agents[-1]}" if len(agents) > 2
