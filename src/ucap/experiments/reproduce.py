@@ -134,15 +134,17 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
             paths = write(w)
             report(f"  wrote {', '.join(p.name for p in paths)} (the finished phases of {w})")
 
+    def executor():  # one per run_pipeline, which closes it
+        return make_executor(ray, workers or os.cpu_count() or 1)
+
     chosen_later = "figure1" in whats and SHORTFALL in builder.preset.figure1_grid  # an N the transfer study picks
     if not write_only:
-        run_pipeline([s for _, targets in plans.values() for s in targets], out,
-                     make_executor(ray, workers or os.cpu_count() or 1), report=report,
+        run_pipeline([s for _, targets in plans.values() for s in targets], out, executor(), report=report,
                      phases=[phase for _, phase in owned], on_phase=written_so_far)
     if chosen_later and (n := _shortfall(builder, seeds, out, report)) is not None:
         plans["figure1"] = _plan("figure1", builder, seeds, shortfall=n)
         if not write_only:
-            run_pipeline(plans["figure1"][1], out, make_executor(ray, workers or os.cpu_count() or 1), report=report)
+            run_pipeline(plans["figure1"][1], out, executor(), report=report)
     if write_only:
         return [path for w in whats for path in _written_if_done(w, plans[w][1], out, write, report)]
     return [path for w in whats for path in write(w)]
