@@ -110,7 +110,7 @@ PRESETS = {
     "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_samples=256_000,
                              planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
                              distill={"steps": 500, "val_every": 250, "ckpt_every": 250},
-                             il={"snapshot_steps": (250, 500, 1000, 2000)},
+                             il={"snapshot_steps": (250, 1000, 2500, 5000, 10_000)},
                              fewshot_grid=(10, 30, 100, 300, 1000),  # 5,000 (all of <agent>-train): Table 1
                              transfer_grid=(30, 100, 300, 1000, 5000),
                              # Figure 1 on 8x8 where single-agent planners fall short, and at the full size

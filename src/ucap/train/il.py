@@ -44,8 +44,9 @@ class ILTrainConfig(LoopConfig):
                                    "the policy, trained on the cell the expert went to (0: no grounding stage, "
                                    "the paper's network)", minimum=0)
     augment: str = option("colors+types", AUGMENT_HELP, choices=AUGMENTATIONS)
-    # Each run trains to a validation plateau (patience) or the cap (docs/experiments/il-ablations.md).
-    steps: int = 2000
+    # Each run trains to a validation plateau (patience) or the cap: the pooled quick set's union policy reaches
+    # its plateau at 7,000 steps (docs/experiments/il-ablations.md#the-step-cap).
+    steps: int = 10_000
     val_every: int = 250
     ckpt_every: int = 250
     patience: int | None = 4
