@@ -130,6 +130,29 @@ def test_write_only_writes_the_finished_n_of_a_study_still_running_and_runs_noth
     assert "Partial" not in (out / "transfer.md").read_text()  # the whole grid done again
 
 
+def test_transfer_n_replaces_the_grid_and_reuses_the_n_already_done(transfer):
+    """``--transfer-n`` (an N added where a curve crosses 0.99, say) is the study's grid: the N already done keep
+    their stages, the new one is what is left to run."""
+    out, _ = transfer
+    stages = sorted(p.name for p in (out / "stages").iterdir())
+    reproduce("transfer", LEVEL, "demo", out, overrides=SCALE, transfer_n=f"{2 * N},{N}", write_only=True,
+              report=lambda *_: None, **SPLIT)
+    assert sorted(p.name for p in (out / "stages").iterdir()) == stages
+    md = (out / "transfer.md").read_text()
+    assert f"The run has not finished N = {2 * N}" in md and f"| N = {N} |" in md
+    config = json.loads((out / "transfer-config.json").read_text())
+    assert config["scale"]["transfer_grid"] == [N, 2 * N]
+    reproduce("transfer", LEVEL, "demo", out, overrides=SCALE, write_only=True, report=lambda *_: None, **SPLIT)
+    assert "Partial" not in (out / "transfer.md").read_text()
+
+
+@pytest.mark.parametrize("grid", ["ten", "0,30", "30,,100"])
+def test_transfer_n_refuses_what_is_not_a_grid_of_episodes(grid, tmp_path):
+    with pytest.raises(UcapError, match="--transfer-n"):
+        reproduce("transfer", LEVEL, "demo", tmp_path / "out", transfer_n=grid, write_only=True, **SPLIT)
+    assert not (tmp_path / "out").exists()
+
+
 def test_figure1_is_drawn_where_the_transfer_study_finds_single_agent_planners_fall_short(transfer, tmp_path):
     """A ``shortfall`` entry of figure1_grid is the N the transfer study in --out picks on validation layouts;
     while those results are not done, Figure 1 is drawn without it and a line says why."""

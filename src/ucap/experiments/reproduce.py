@@ -76,6 +76,10 @@ class ReproduceOptions:
     episodes: int | None = option(None, "test episodes per agent", minimum=1, maximum=100_000)
     train_agents: str | None = option(None, "the agents of the pooled training data, as --agent names them")
     heldout_agents: str | None = option(None, "the unseen agents, as --agent names them")
+    transfer_n: str | None = option(None, "the transfer study's N (episodes per training agent), a comma list that "
+                                          "replaces the preset's grid, e.g. with an N added where a curve crosses "
+                                          "0.99 (BabyAI's sample efficiency); the N already done are reused",
+                                    metavar="N,N,...")
     write_only: bool = option(False, "run nothing: write the results of the stages already done in --out (while "
                                      "another process runs the pipeline, or from imported records); a pipeline "
                                      "with results still to run is skipped, except transfer, which writes its "
@@ -83,27 +87,39 @@ class ReproduceOptions:
 
     #: What each None above stands for, as ``--help`` shows it.
     DEFAULTS = {"seeds": "the preset's", "workers": f"all cores, {os.cpu_count() or 1} here", "ray": "none",
-                "episodes": "the preset's", "train_agents": "the paper's, 0-5", "heldout_agents": "the paper's, 6-7"}
+                "episodes": "the preset's", "transfer_n": "the preset's: quick 30,100,300,1000,5000", "train_agents": "the paper's, 0-5", "heldout_agents": "the paper's, 6-7"}
+
+
+def parse_grid(text: str) -> tuple[int, ...]:
+    """``"300,30,1000"`` -> ``(30, 300, 1000)``: a grid of episode counts, each a positive whole number."""
+    try:
+        grid = {int(n) for n in text.split(",")}
+    except ValueError:
+        raise UcapError(f"--transfer-n takes a comma list of whole numbers of episodes, not {text!r}") from None
+    if min(grid) < 1:
+        raise UcapError(f"--transfer-n: every N is at least 1 episode per agent, not {min(grid)}")
+    return tuple(sorted(grid))
 
 
 def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None = None,
               workers: int | None = None, ray: str | None = None, device: str = "auto", episodes: int | None = None,
-              overrides: dict | None = None, train_agents=None, heldout_agents=None, write_only: bool = False,
-              report=print) -> list[Path]:
+              overrides: dict | None = None, train_agents=None, heldout_agents=None, transfer_n: str | None = None,
+              write_only: bool = False, report=print) -> list[Path]:
     """Run one pipeline, or several (a list: one executor over all their stages, each shared stage once),
     into ``out`` (its stages under ``out/stages``); the files they wrote.
 
     ``overrides`` replaces fields of the preset (e.g. ``{"planner": {...}}``), for
     small test runs and ablations; they change the stage keys they touch.
     ``train_agents`` and ``heldout_agents`` (see :class:`Builder`) default to the paper's split, ``workers``
-    to every core. ``write_only``: see :class:`ReproduceOptions`.
+    to every core. ``transfer_n`` and ``write_only``: see :class:`ReproduceOptions`.
     """
     whats = list(dict.fromkeys([what] if isinstance(what, str) else what))
     unknown = [w for w in whats if w not in PIPELINES]
     if unknown or not whats:
         raise UcapError(f"unknown pipeline {', '.join(unknown) or '(none)'}; choose from {', '.join(PIPELINES)}")
     level = get_level(level).name
-    changes = {**(overrides or {}), **({"episodes": episodes} if episodes else {})}
+    changes = {**(overrides or {}), **({"episodes": episodes} if episodes else {}),
+               **({"transfer_grid": parse_grid(transfer_n)} if transfer_n else {})}
     scale = get_preset(preset).for_level(level).with_overrides(**changes)
     check_preset(scale)
     if not ray:  # local stages run on this machine's devices: a missing GPU fails before any stage
