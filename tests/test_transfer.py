@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from conftest import run_main
 from test_reproduce import TINY
 from ucap.core.errors import UcapError
 from ucap.data.store import open_dataset
@@ -135,7 +136,7 @@ def test_transfer_n_replaces_the_grid_and_reuses_the_n_already_done(transfer):
     their stages, the new one is what is left to run."""
     out, _ = transfer
     stages = sorted(p.name for p in (out / "stages").iterdir())
-    reproduce("transfer", LEVEL, "demo", out, overrides=SCALE, transfer_n=f"{2 * N},{N}", write_only=True,
+    reproduce("transfer", LEVEL, "demo", out, overrides=SCALE, transfer_n=(2 * N, N), write_only=True,
               report=lambda *_: None, **SPLIT)
     assert sorted(p.name for p in (out / "stages").iterdir()) == stages
     md = (out / "transfer.md").read_text()
@@ -148,8 +149,8 @@ def test_transfer_n_replaces_the_grid_and_reuses_the_n_already_done(transfer):
 
 @pytest.mark.parametrize("grid", ["ten", "0,30", "30,,100"])
 def test_transfer_n_refuses_what_is_not_a_grid_of_episodes(grid, tmp_path):
-    with pytest.raises(UcapError, match="--transfer-n"):
-        reproduce("transfer", LEVEL, "demo", tmp_path / "out", transfer_n=grid, write_only=True, **SPLIT)
+    result = run_main(["reproduce", "transfer", "--preset", "demo", "--out", tmp_path / "out", "--transfer-n", grid])
+    assert result.returncode == 2 and "--transfer-n" in result.stderr
     assert not (tmp_path / "out").exists()
 
 

@@ -76,10 +76,10 @@ class ReproduceOptions:
     episodes: int | None = option(None, "test episodes per agent", minimum=1, maximum=100_000)
     train_agents: str | None = option(None, "the agents of the pooled training data, as --agent names them")
     heldout_agents: str | None = option(None, "the unseen agents, as --agent names them")
-    transfer_n: str | None = option(None, "the transfer study's N (episodes per training agent), a comma list that "
-                                          "replaces the preset's grid, e.g. with an N added where a curve crosses "
-                                          "0.99 (BabyAI's sample efficiency); the N already done are reused",
-                                    metavar="N,N,...")
+    transfer_n: tuple[int, ...] | None = option(None, "the transfer study's N (episodes per training agent), a comma "
+                                                      "list that replaces the preset's grid, e.g. with an N added "
+                                                      "where a curve crosses 0.99 (BabyAI's sample efficiency); the "
+                                                      "N already done are reused", minimum=1, metavar="N,N,...")
     write_only: bool = option(False, "run nothing: write the results of the stages already done in --out (while "
                                      "another process runs the pipeline, or from imported records); a pipeline "
                                      "with results still to run is skipped, except transfer, which writes its "
@@ -87,23 +87,13 @@ class ReproduceOptions:
 
     #: What each None above stands for, as ``--help`` shows it.
     DEFAULTS = {"seeds": "the preset's", "workers": f"all cores, {os.cpu_count() or 1} here", "ray": "none",
-                "episodes": "the preset's", "transfer_n": "the preset's: quick 30,100,300,1000,5000", "train_agents": "the paper's, 0-5", "heldout_agents": "the paper's, 6-7"}
-
-
-def parse_grid(text: str) -> tuple[int, ...]:
-    """``"300,30,1000"`` -> ``(30, 300, 1000)``: a grid of episode counts, each a positive whole number."""
-    try:
-        grid = {int(n) for n in text.split(",")}
-    except ValueError:
-        raise UcapError(f"--transfer-n takes a comma list of whole numbers of episodes, not {text!r}") from None
-    if min(grid) < 1:
-        raise UcapError(f"--transfer-n: every N is at least 1 episode per agent, not {min(grid)}")
-    return tuple(sorted(grid))
+                "episodes": "the preset's", "train_agents": "the paper's, 0-5", "heldout_agents": "the paper's, 6-7",
+                "transfer_n": f"the preset's, quick {','.join(map(str, get_preset('quick').transfer_grid))}"}
 
 
 def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None = None,
               workers: int | None = None, ray: str | None = None, device: str = "auto", episodes: int | None = None,
-              overrides: dict | None = None, train_agents=None, heldout_agents=None, transfer_n: str | None = None,
+              overrides: dict | None = None, train_agents=None, heldout_agents=None, transfer_n=None,
               write_only: bool = False, report=print) -> list[Path]:
     """Run one pipeline, or several (a list: one executor over all their stages, each shared stage once),
     into ``out`` (its stages under ``out/stages``); the files they wrote.
@@ -119,7 +109,7 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
         raise UcapError(f"unknown pipeline {', '.join(unknown) or '(none)'}; choose from {', '.join(PIPELINES)}")
     level = get_level(level).name
     changes = {**(overrides or {}), **({"episodes": episodes} if episodes else {}),
-               **({"transfer_grid": parse_grid(transfer_n)} if transfer_n else {})}
+               **({"transfer_grid": tuple(sorted(set(transfer_n)))} if transfer_n else {})}
     scale = get_preset(preset).for_level(level).with_overrides(**changes)
     check_preset(scale)
     if not ray:  # local stages run on this machine's devices: a missing GPU fails before any stage
