@@ -1,6 +1,7 @@
 """Imitation-learning baselines: every variant learns, routes agents to their own actions, evaluates."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -112,6 +113,49 @@ def test_il_resume_and_errors(data, tmp_path):
         train_il(cfg, progress=False)
     with pytest.raises(UcapError, match="--agent"):
         train_il(_config(data, tmp_path / "sa", variant="sa"), progress=False)
+
+
+def _plateau(validations, metric):
+    """Where a run with patience 1 stops, and the step it keeps: the first validation that does not improve."""
+    best = validations[0]
+    for r in validations[1:]:
+        if r[metric] > best[metric]:
+            return r["step"], best["step"]
+        best = r
+    return validations[-1]["step"], best["step"]
+
+
+def test_the_validation_error_counts_wrong_actions_and_decides_the_plateau_and_kept_weights(data, tmp_path):
+    kept = {}
+    for select, metric in (("error", "val_error"), ("loss", "val_loss")):
+        out = train_il(_config(data, tmp_path / select, variant="sa", data=str(data["paths"]["wsad"]), steps=200,
+                               val_every=20, ckpt_every=20, val_batches=100, patience=1, select=select),
+                       progress=False)
+        validations = [r for r in map(json.loads, (out / "log.jsonl").read_text().splitlines()) if "val_error" in r]
+        last, best = (load_checkpoint(out / f"{name}.pt", "ucap-il") for name in ("last", "best"))
+        assert (last["step"], best["step"]) == _plateau(validations, metric)
+        kept[select] = best["step"]
+        # the error: the share of the held-out episodes' actions (every 20th episode) the kept policy gets wrong
+        policy, ds = Policy.load(out), open_dataset(data["paths"]["wsad"])
+        wrong = seen = 0
+        for i in range(0, ds.num_episodes, 20):
+            episode = ds.episode(i)
+            acted = policy.act(episode["frames"][:-1], [episode["mission"]] * len(episode["actions"]), "wsad")
+            wrong, seen = wrong + int((acted != episode["actions"]).sum()), seen + len(acted)
+        assert best["metrics"]["val_error"] == pytest.approx(wrong / seen)
+    assert kept["error"] != kept["loss"]  # on this data the loss plateaus first: the option decides
+
+
+def test_resuming_an_il_run_from_before_the_selection_option_keeps_the_loss(data, tmp_path):
+    cfg = _config(data, tmp_path / "old", variant="heads", steps=6, ckpt_every=3, val_every=3, select="loss")
+    train_il(cfg, progress=False, stop_at=3)
+    last = load_checkpoint(cfg.out + "/last.pt", "ucap-il")
+    saved = json.loads(last["train_config"])
+    del saved["select"]  # a run saved before the option existed
+    torch.save({**last, "train_config": json.dumps(saved)}, cfg.out + "/last.pt")
+    with pytest.raises(UcapError, match="--select loss"):
+        train_il(replace(cfg, select="error"), resume=True, progress=False)
+    train_il(cfg, resume=True, progress=False)
 
 
 def test_the_grounding_stage_finds_the_instructions_object(trained, data):

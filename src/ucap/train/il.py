@@ -24,6 +24,11 @@ from ucap.models.il import CHECKPOINT_FORMAT, OLD_RUN_DEFAULTS, VARIANTS, Policy
 from ucap.models.text import ENCODER_HELP, MissionTable
 from ucap.train.loop import RUN_DIR_HELP, LoopConfig, Run, fit, open_run, resumable_batches
 
+#: What picks ``best.pt`` (and the plateau) among the validations: the metric :func:`il_run`'s ``validate`` returns.
+SELECTIONS = {"error": "val_error", "loss": "val_loss"}
+#: Runs that predate ``select`` picked their weights by the loss: resuming them keeps that.
+_RESUME_DEFAULTS = {**OLD_RUN_DEFAULTS, "select": "loss"}
+
 # --- training ---------------------------------------------------------------------------------
 
 @dataclass(kw_only=True)
@@ -49,12 +54,20 @@ class ILTrainConfig(LoopConfig):
     steps: int = 10_000
     val_every: int = 250
     ckpt_every: int = 250
-    patience: int | None = 4
+    patience: int | None = option(4, "stop once the validation score that --select names has not improved for "
+                                     "this many validations in a row (a plateau: the run is finished; none: every "
+                                     "step)", minimum=1)
     batch_size: int = 256
     lr: float = 1e-3
     warmup: int = 50
     log_every: int = 50
     val_batches: int = option(8, "batches of the validation loss", minimum=1)
+    # The validation cross-entropy rises with overconfidence while the actions still improve: on small data it
+    # stopped runs long before their best success (docs/experiments/il-ablations.md#what-picks-the-weights).
+    select: str = option("error", "what picks best.pt and the plateau: error = the share of validation actions "
+                                  "the policy gets wrong (its argmax), loss = their cross-entropy (what every run saved "
+                                  "before this option used)",
+                         choices=SELECTIONS)
 
 
 def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True, stop_at: int | None = None,
@@ -67,7 +80,7 @@ def train_il(config: ILTrainConfig, resume: bool = False, progress: bool = True,
 def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None) -> tuple[Run, dict | None]:
     """What :func:`train_il` hands :func:`ucap.train.loop.fit`: the run and the state it resumes from."""
     agents = None if config.agent is None else [config.agent]  # train on that agent's episodes only
-    training = open_run(config, CHECKPOINT_FORMAT, agents=agents, resume=resume, defaults=OLD_RUN_DEFAULTS)
+    training = open_run(config, CHECKPOINT_FORMAT, agents=agents, resume=resume, defaults=_RESUME_DEFAULTS)
     data, val, present = training.data, training.val, training.agents
     if config.variant == "sa" and len(present) > 1:
         raise UcapError("an sa policy is for one agent: pass --agent (the data has several)")
@@ -90,7 +103,7 @@ def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None
     if init is not None and training.state is None:  # a new head (finetuning) starts untrained
         load_weights(net, init["ema"], "--from", "policy", strict=False)
 
-    def step_loss(model, batch, ds, rng=None):
+    def step_loss(model, batch, ds, rng=None, wrong=None):
         device = next(model.parameters()).device  # the batch comes as numpy: onto the model's device
         frames, words = batch["frames"][:, 0], [ds.missions[m] for m in batch["mission"].tolist()]
         if rng is not None and config.augment != "none":
@@ -106,6 +119,8 @@ def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None
             local = {g: i for i, g in enumerate(actions)}
             labels = torch.tensor([local[int(g)] for g in batch["actions"][pick, 0]], device=device)
             total = total + F.cross_entropy(logits.float(), labels, reduction="sum")
+            if wrong is not None:  # validation counts the actions the policy would get wrong
+                wrong.append(int((logits.argmax(dim=1) != labels).sum()))
         goal_loss = torch.zeros(())
         if goals:  # the goal map of the same forward pass
             goal = goals[id(ds)][torch.as_tensor(batch["episode"], dtype=torch.long)]
@@ -123,19 +138,22 @@ def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None
     @torch.no_grad()
     def validate(model, amp):
         model.eval()
-        losses, goal_losses = [], []
+        losses, goal_losses, wrong, seen = [], [], [], 0
         for k, batch in enumerate(WindowLoader(val, batch_size=config.batch_size, window=2,
                                                episodes=training.val_episodes,
                                                every_start=True, seed=0, drop_last=False)):
             if k >= config.val_batches:
                 break
-            action_loss, goal_loss = step_loss(model, batch, val)
+            action_loss, goal_loss = step_loss(model, batch, val, wrong=wrong)
+            seen += len(batch["agent"])
             losses.append(float(action_loss))
             goal_losses.append(float(goal_loss))
         model.train()
-        return {"val_loss": float(np.mean(losses)), "val_goal_loss": float(np.mean(goal_losses))}
+        return {"val_loss": float(np.mean(losses)), "val_error": sum(wrong) / seen,
+                "val_goal_loss": float(np.mean(goal_losses))}
 
     run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=net, loss=loss, batches=batches, validate=validate,
+              best=SELECTIONS[config.select],
               desc=f"train il {config.variant}", meta={
                   **training.meta, "policy_config": json.dumps(asdict(policy_config)),
                   "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(text.vectors),
