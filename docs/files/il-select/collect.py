@@ -1,7 +1,10 @@
-"""il-select.csv: IL weights picked by validation loss (the study's runs) against validation error, validation layouts."""
+"""il-select.csv: IL weights picked by validation loss (the study's runs) against validation error, validation layouts.
+
+    python collect.py RESULTS RUNS > il-select.csv
+"""
 import csv, json, sys
 from pathlib import Path
-E = Path("/work/exp-ilval"); ST = Path("/work/results/quick2/stages")
+E = Path(sys.argv[2]); ST = Path(sys.argv[1]) / "stages"  # the study's --out, and where the runs of il-ablations.md went
 def budget(run):
     from ucap.core.runtime import run_budget
     b = run_budget(run, "ucap-il")

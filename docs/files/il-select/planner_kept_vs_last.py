@@ -1,9 +1,15 @@
 """Planners of the transfer study at N = 30 and 100: the kept weights (lowest validation loss) against the last
-(where the plateau stopped), undistilled at the default 10 NFE, validation layouts, 128 episodes per agent."""
+(where the plateau stopped), undistilled at the default 10 NFE, validation layouts, 128 episodes per agent.
+
+    python planner_kept_vs_last.py RESULTS WORK > planner-kept-vs-last.csv
+
+RESULTS: the transfer study's --out (its stages are read, never written); WORK: a new folder for the runs'
+links and reports. The two subsets are the study's N = 30 and 100 (their stage keys at study-keys-3)."""
 import json, os, subprocess, sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-ST = Path("/work/results/quick2/stages"); E = Path("/work/exp-plsel"); U = "/work/main/.venv/bin/ucap"
+ST = Path(sys.argv[1]) / "stages"; E = Path(sys.argv[2]); U = "ucap"
+(E / "v2").mkdir(parents=True, exist_ok=True)
 SUBSETS = {"subset-92e2bb7df47870b9": 30, "subset-74f19dbe03b3c32b": 100}
 AGENTS = ["standard", "no_left", "no_right", "diagonal", "wsad", "dir8"]
 ivds = {}
