@@ -129,6 +129,11 @@ def test_write_only_writes_the_finished_n_of_a_study_still_running_and_runs_noth
     assert any(line.startswith("table1: ") and "nothing written" in line for line in lines)
     reproduce("transfer", LEVEL, "demo", out, overrides=SCALE, write_only=True, report=lines.append, **SPLIT)
     assert "Partial" not in (out / "transfer.md").read_text()  # the whole grid done again
+    lines = []
+    assert reproduce("transfer", LEVEL, "demo", out, overrides={**SCALE, "transfer_grid": (2 * N,)}, write_only=True,
+                     report=lines.append, **SPLIT) == []  # no N finished: nothing to write, and a line says so
+    assert any(line.startswith("transfer: none of its N is finished yet") for line in lines)
+    assert sorted(p.name for p in (out / "stages").iterdir()) == stages
 
 
 def test_transfer_n_replaces_the_grid_and_reuses_the_n_already_done(transfer):

@@ -181,7 +181,11 @@ def _written_if_done(what: str, targets: list[Stage], out: Path, write, report) 
     if missing and what != "transfer":
         report(f"{what}: {missing} of its {len(targets)} results are not done yet; nothing written")
         return []
-    return write(what)
+    paths = write(what)
+    if not paths:  # the transfer study with none of its N finished
+        report(f"{what}: none of its N is finished yet ({missing} of its {len(targets)} results are not done); "
+               "nothing written")
+    return paths
 
 
 def _plan(what: str, builder: Builder, seeds: int, shortfall: int | None = None) -> tuple[object, list[Stage]]:

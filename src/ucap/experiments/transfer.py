@@ -214,7 +214,7 @@ def write_transfer(rows: list[dict], out: Path, title: str, to_run: list[int] = 
         md.append("")
     (out / "transfer.md").write_text("\n".join(md).rstrip("\n") + "\n")
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(7, 5.2))
     for method in METHODS:
         points = [by[(method, n)] for n in grid]
         ax.errorbar(grid, [p["success"] for p in points], yerr=error_bars([p["stderr"] for p in points]),
@@ -227,7 +227,7 @@ def write_transfer(rows: list[dict], out: Path, title: str, to_run: list[int] = 
     ax.set_ylabel(f"test success, mean over agents {agents[0]}-{agents[-1]}" if len(agents) > 2
                   else "test success")
     ax.set_title(textwrap.fill(title, 80), fontsize=9)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3)  # below: no point hidden
     fig.tight_layout()
     fig.savefig(out / "transfer.png", dpi=120)
     plt.close(fig)
