@@ -21,6 +21,7 @@ from ucap.experiments.transfer import (
     METHODS,
     VALIDATED,
     pooling_verdicts,
+    sampling_se,
     sample_efficiency,
     shortfall,
     transfer_stages,
@@ -256,16 +257,32 @@ def test_sample_efficiency_is_the_smallest_n_that_solves_the_level():
     assert sample_efficiency(rows, "c") == "> 100"
 
 
-def test_pooling_verdicts_compare_the_best_pooled_row_with_own_data():
+def test_pooling_verdicts_compare_the_best_pooled_row_with_own_data_beyond_the_episodes_noise():
     rows = _rows({"IL-SA (own data)": {30: 0.5, 100: 0.9}, "IL-CA-Union (pooled)": {30: 0.7, 100: 0.8},
                   "IL-CA-AH (pooled)": {30: 0.6, 100: 0.85}, "Single-agent planners (own data)": {30: 0.4, 100: 0.9},
                   "UCAP (action-space, pooled)": {30: 0.4, 100: 0.95}})
+    lines = pooling_verdicts(rows)  # no sampling error given: every gap counts
+    assert lines[0].startswith("- N = 30: IL: pooling helps (IL-CA-Union (pooled) 0.700 against IL-SA (own data) "
+                               "0.500, +0.200, 2 s.e. 0.000); planner: no clear difference")
+    assert "N = 100: IL: pooling hurts (IL-CA-AH (pooled) 0.850" in lines[1]
+    assert "planner: pooling helps (UCAP (action-space, pooled) 0.950 against Single-agent planners (own data) " \
+           "0.900, +0.050, 2 s.e. 0.000)" in lines[1]
+    # 6 agents x 16 test episodes: only the +0.200 is beyond twice the episodes' standard error
+    for r in rows:
+        r["sampling_se"] = sampling_se([r["success"]] * 6, 16)
     lines = pooling_verdicts(rows)
     assert lines[0].startswith("- N = 30: IL: pooling helps (IL-CA-Union (pooled) 0.700 against IL-SA (own data) "
-                               "0.500, +0.200); planner: a tie")
-    assert "N = 100: IL: pooling does not help (IL-CA-AH (pooled) 0.850" in lines[1]
-    assert "planner: pooling helps (UCAP (action-space, pooled) 0.950 against Single-agent planners (own data) " \
-           "0.900, +0.050)" in lines[1]
+                               "0.500, +0.200, 2 s.e. 0.138)")
+    assert "IL: no clear difference (IL-CA-AH (pooled) 0.850 against IL-SA (own data) 0.900, -0.050, 2 s.e. 0.095)" \
+        in lines[1]
+    assert "planner: no clear difference (UCAP (action-space, pooled) 0.950 against Single-agent planners (own data) " \
+           "0.900, +0.050, 2 s.e. 0.076)" in lines[1]
+
+
+def test_the_sampling_error_of_a_mean_over_agents_is_the_binomial_one():
+    assert sampling_se([0.5], 100) == pytest.approx(0.05)
+    assert sampling_se([0.5, 0.5, 0.5, 0.5], 100) == pytest.approx(0.025)  # 4 agents: 4x the episodes
+    assert sampling_se([1.0, 0.0], 50) == 0.0
 
 
 def test_figure1s_n_is_where_single_agent_planners_fall_furthest_short_on_validation():

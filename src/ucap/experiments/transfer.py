@@ -120,8 +120,10 @@ def summarize(plan: dict, root: Path) -> list[dict]:
             agents = {a: float(np.mean([r[a] for r in per_seed])) for a in per_seed[0]}
             budget = row_budget([{"all": run} for run in runs], root)
             knowledge = METHODS[VALIDATED.get(method, method)]
+            episodes = len(runs) * runs[0][0].config["episodes"]  # test episodes per agent, over the seeds
             out.append({"method": method, "knowledge": knowledge, "episodes_per_agent": n,
-                        "seeds": len(runs), "success": float(np.mean(values)), "stderr": se, **agents, **budget})
+                        "seeds": len(runs), "success": float(np.mean(values)), "stderr": se,
+                        "sampling_se": sampling_se(list(agents.values()), episodes), **agents, **budget})
     return out
 
 
@@ -144,18 +146,27 @@ def shortfall(rows: list[dict]) -> int:
     return max(grid, key=lambda n: (by[(pooled, n)] - by[(single, n)], -n))
 
 
+def sampling_se(successes: list[float], episodes: int) -> float:
+    """The standard error that the test episodes alone give a mean over agents (each agent's success a binomial
+    share of ``episodes``): with one seed, the only noise a row can state."""
+    return math.sqrt(sum(p * (1 - p) for p in successes) / episodes) / len(successes)
+
+
 def pooling_verdicts(rows: list[dict]) -> list[str]:
-    """For each N and family, whether the best pooled row beats the agents' own data, and by how much."""
-    by = {(r["method"], r["episodes_per_agent"]): r["success"] for r in rows}
+    """For each N and family, whether the best pooled row beats the agents' own data, and by how much: a gap
+    counts only beyond twice its standard error over the test episodes (the seeds' spread comes on top)."""
+    by = {(r["method"], r["episodes_per_agent"]): r for r in rows}
     lines = []
     for n in sorted({r["episodes_per_agent"] for r in rows}):
         parts = []
         for family, (own, pooled) in FAMILIES.items():
-            best = max(pooled, key=lambda m: by[(m, n)])
-            gap = by[(best, n)] - by[(own, n)]
-            verdict = "pooling helps" if gap > 0 else "pooling does not help" if gap < 0 else "a tie"
-            parts.append(f"{family}: {verdict} ({best} {by[(best, n)]:.3f} against {own} {by[(own, n)]:.3f}, "
-                         f"{gap:+.3f})")
+            best = max(pooled, key=lambda m: by[(m, n)]["success"])
+            mine, theirs = by[(own, n)], by[(best, n)]
+            gap = theirs["success"] - mine["success"]
+            noise = 2 * math.hypot(mine.get("sampling_se", 0.0), theirs.get("sampling_se", 0.0))
+            verdict = "pooling helps" if gap > noise else "pooling hurts" if gap < -noise else "no clear difference"
+            parts.append(f"{family}: {verdict} ({best} {theirs['success']:.3f} against {own} {mine['success']:.3f}, "
+                         f"{gap:+.3f}, 2 s.e. {noise:.3f})")
         lines.append(f"- N = {n:,}: " + "; ".join(parts))
     return lines
 
@@ -172,9 +183,10 @@ def write_transfer(rows: list[dict], out: Path, title: str, to_run: list[int] = 
     if to_run:
         title += f" (so far: N = {', '.join(f'{n:,}' for n in sorted(to_run))} still to run)"
     agents = [k for k in rows[0] if k not in {"method", "knowledge", "episodes_per_agent", "seeds", "success",
-                                               "stderr", *BUDGET, "ivd_cpu_minutes"}]
+                                               "stderr", "sampling_se", *BUDGET, "ivd_cpu_minutes"}]
     with open(out / "transfer.csv", "w", newline="") as f:
-        fields = ["method", "knowledge", "episodes_per_agent", "seeds", "success", "stderr", *agents, *BUDGET,
+        fields = ["method", "knowledge", "episodes_per_agent", "seeds", "success", "stderr", "sampling_se", *agents,
+                  *BUDGET,
                   "ivd_cpu_minutes"]
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
@@ -194,7 +206,8 @@ def write_transfer(rows: list[dict], out: Path, title: str, to_run: list[int] = 
     md += ["", f"Mean test success over agents {', '.join(agents)} (standard error over seeds; none with one seed). "
            "N: training episodes per agent; a pooled model trains on all agents' N. The sample efficiency is the "
            f"smallest N of the grid at which the row reaches {SOLVED} (BabyAI's measure), or where it crosses.",
-           "", "Does pooling beat each agent's own data?", "", *pooling_verdicts(rows), "",
+           "", "Does pooling beat each agent's own data? (A gap counts beyond twice its standard error over the test "
+           "episodes, 2 s.e.; the spread over training seeds comes on top of it.)", "", *pooling_verdicts(rows), "",
            "On validation layouts (what chooses Figure 1's N, never the test layouts):", "",
            "| planners | " + " | ".join(f"N = {n:,}" for n in grid) + " |", "|---|" + "---|" * len(grid),
            *(f"| {VALIDATED[m]} | " + " | ".join(f"{by[(m, n)]['success']:.3f}" for n in grid) + " |" for m in VALIDATED),
