@@ -76,6 +76,9 @@ FAMILIES = {"IL": ("IL-SA (own data)", ("IL-CA-Union (pooled)", "IL-CA-AH (poole
 VALIDATED = {f"{m}, validation layouts": m for m in ("UCAP (action-space, pooled)", "Single-agent planners (own data)")}
 #: Success that counts as solving the level (BabyAI's sample-efficiency threshold).
 SOLVED = 0.99
+#: A row's columns around its per-agent ones (:func:`summarize`), in the CSV's order.
+LEADING = ("method", "knowledge", "episodes_per_agent", "seeds", "success", "stderr", "sampling_se")
+TRAILING = (*BUDGET, "ivd_cpu_minutes")
 
 
 def transfer_stages(builder: Builder, seeds: int) -> dict:
@@ -182,13 +185,9 @@ def write_transfer(rows: list[dict], out: Path, title: str, to_run: list[int] = 
     grid = sorted({r["episodes_per_agent"] for r in rows})
     if to_run:
         title += f" (so far: N = {', '.join(f'{n:,}' for n in sorted(to_run))} still to run)"
-    agents = [k for k in rows[0] if k not in {"method", "knowledge", "episodes_per_agent", "seeds", "success",
-                                               "stderr", "sampling_se", *BUDGET, "ivd_cpu_minutes"}]
+    agents = [k for k in rows[0] if k not in {*LEADING, *TRAILING}]
     with open(out / "transfer.csv", "w", newline="") as f:
-        fields = ["method", "knowledge", "episodes_per_agent", "seeds", "success", "stderr", "sampling_se", *agents,
-                  *BUDGET,
-                  "ivd_cpu_minutes"]
-        writer = csv.DictWriter(f, fieldnames=fields)
+        writer = csv.DictWriter(f, fieldnames=[*LEADING, *agents, *TRAILING])
         writer.writeheader()
         writer.writerows(rows)
     by = {(r["method"], r["episodes_per_agent"]): r for r in rows}
