@@ -447,7 +447,7 @@ class _Recording:
 
     def submit(self, stage, root):
         self.submitted.append(stage.kind)
-        stage.path(root).mkdir(parents=True)
+        stage.path(root).mkdir(parents=True, exist_ok=True)  # a half-done stage's folder may be there
         (stage.path(root) / "stage.json").write_text(json.dumps({"result": {}}))
         return stage
 
@@ -703,3 +703,42 @@ def test_the_quick_maze_warm_starts_from_the_8x8_table1_planners():
     assert maze.planner(0).config["train"]["route"] == "input" and "warm_start" not in eight.planner(0).inputs
     assert (maze.planner(0).config["train"]["window"], eight.planner(0).config["train"].get("window", 0)) == (9, 0)
     assert (maze.il(0, "union").config["train"]["steps"], maze.preset.episodes) == (8000, 128)
+
+
+class _FailsOn(_Recording):
+    """A recording executor whose stage of one kind fails (an interrupted run)."""
+
+    def __init__(self, root, kind):
+        super().__init__(root)
+        self.kind = kind
+
+    def submit(self, stage, root):
+        if stage.kind != self.kind:
+            return super().submit(stage, root)
+        self.submitted.append(stage.kind)
+        stage.path(root).mkdir(parents=True)  # started, never finished
+        return stage
+
+    def outcome(self, future):
+        if future.kind == self.kind:
+            raise RuntimeError("interrupted")
+
+
+def test_an_interrupted_rebuild_leaves_the_records_of_stages_not_yet_handed_out(tmp_path):
+    """Records are dropped only when their stage is handed out: a run that stops while rebuilding the data keeps
+    the IL model's record (which a pipeline's writer may still read), and the next run rebuilds both."""
+    from ucap.experiments.stages import export_records, import_records
+
+    builder = Builder("goto-distractor", get_preset("demo"))
+    il = builder.il(0, "union")
+    old, new = builder.evaluate(il, ["wsad"]), builder.evaluate(il, ["dir8"])
+    first, second = tmp_path / "first", tmp_path / "second"
+    run_pipeline([old], first, _Recording(first), report=lambda _: None)
+    export_records(first, tmp_path / "records")
+    import_records(tmp_path / "records", second)
+    with pytest.raises(UcapError, match="interrupted"):
+        run_pipeline([new], second, _FailsOn(second, "data"), report=lambda _: None)
+    assert il.record_only(second) and il.result(second) == {}  # not handed out: its record stays
+    executor = _Recording(second)
+    run_pipeline([new], second, executor, report=lambda _: None)
+    assert executor.submitted == ["data", "il", "evaluate"] and il.done(second) and not il.record_only(second)

@@ -265,9 +265,6 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
     root = Path(root)
     stages = closure(targets)
     todo = stages_to_run(stages, root)
-    for stage in todo:
-        if stage.record_only(root):  # rebuilt: a stage that runs reads its files
-            shutil.rmtree(stage.path(root))
     report(f"{len(stages)} stages, {len(stages) - len(todo)} cached, {len(todo)} to run "
            f"({type(executor).__name__})")
     ranks, last = phase_ranks(phases or []), len(phases or [])
@@ -276,7 +273,8 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
         return ranks.get(stage.key, last), -STAGE_COST.get(stage.kind, 0)
 
     running: dict = {}
-    finished = {s.key for s in stages if s.done(root)}
+    rebuilt = {s.key for s in todo}  # records among them stay done on disk until their stage is handed out
+    finished = {s.key for s in stages if s.done(root) and s.key not in rebuilt}
     waiting = list(range(len(phases or [])))
 
     def phases_done() -> None:
@@ -294,6 +292,8 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
             free = len(ready) if capacity is None else capacity - len(running)
             for stage in sorted(ready, key=urgency)[:max(0, free)]:
                 todo.remove(stage)
+                if stage.record_only(root):  # rebuilt (a stage that runs reads its files); its record kept till now,
+                    shutil.rmtree(stage.path(root))  # so an interrupted run leaves every unstarted record behind
                 running[executor.submit(stage, root)] = stage
                 report(f"  queued {stage.label or stage.kind} [{stage.kind}-{stage.key}]")
             if not running:
