@@ -11,7 +11,7 @@ from conftest import run_main
 from test_reproduce import TINY
 from ucap.core.errors import UcapError
 from ucap.data.store import open_dataset
-from ucap.experiments.figure1 import BARS, figure1_grid, figure1_stages
+from ucap.experiments.figure1 import BARS, figure1_grid, figure1_stages, figure1_targets
 from ucap.experiments.graph import SCARCE_PLANNER, Builder
 from ucap.experiments.presets import SHORTFALL, get_preset
 from ucap.experiments.reproduce import reproduce
@@ -175,6 +175,24 @@ def test_figure1_is_drawn_where_the_transfer_study_finds_single_agent_planners_f
     paths = reproduce("figure1", LEVEL, "demo", tmp_path / "new", overrides=chosen, write_only=True,
                       report=lines.append, **SPLIT)
     assert paths == [] and any("not all done in --out: drawn without it" in line for line in lines)
+
+
+def test_figure1_write_only_draws_its_finished_panels_and_runs_nothing(transfer):
+    """Figure 1 with a panel still to run (a larger N): ``write_only`` writes the finished panel alone and starts
+    no stage; its panels are phases, the smaller N first."""
+    from ucap.experiments.reproduce import _phases, _plan
+
+    out, _ = transfer
+    stages = sorted(p.name for p in (out / "stages").iterdir())
+    paths = reproduce("figure1", LEVEL, "demo", out, overrides={**SCALE, "figure1_grid": (2 * N, N)}, write_only=True,
+                      report=lambda *_: None, **SPLIT)
+    assert [p.name for p in paths] == ["figure1.png", "figure1.csv"]
+    assert sorted(p.name for p in (out / "stages").iterdir()) == stages
+    rows = list(csv.DictReader(open(out / "figure1.csv")))
+    assert [r["planner"] for r in rows] == BARS and {r["episodes_per_agent"] for r in rows} == {str(N)}
+    phases = _phases("figure1", _plan("figure1", _builder(grid=(2 * N, N)), 1))
+    assert [{s.key for s in phase} for phase in phases] == [
+        {s.key for s in figure1_targets(figure1_stages(_builder(grid=(n,)), 1))} for n in (N, 2 * N)]
 
 
 def test_quick_figure1_on_8x8_is_drawn_at_the_transfer_studys_n_and_the_full_size():

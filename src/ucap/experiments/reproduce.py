@@ -122,7 +122,10 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
         raise UcapError("figure1 is about the standard agent: keep it in --train-agents")
     out = Path(out)
     check_results_dir(out)
-    plans = {w: _plan(w, builder, seeds) for w in whats}
+    chosen_later = "figure1" in whats and SHORTFALL in builder.preset.figure1_grid  # an N the transfer study picks
+    # known at the start where the transfer study in --out is done: Figure 1's panels then run smallest N first
+    known = _shortfall(builder, seeds, out, report, quiet=True) if chosen_later else None
+    plans = {w: _plan(w, builder, seeds, shortfall=known) for w in whats}
     owned = [(w, phase) for w in whats for phase in _phases(w, plans[w])]
 
     def write(w: str) -> list[Path]:
@@ -143,11 +146,10 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
     def executor():  # one per run_pipeline, which closes it
         return make_executor(ray, workers or os.cpu_count() or 1)
 
-    chosen_later = "figure1" in whats and SHORTFALL in builder.preset.figure1_grid  # an N the transfer study picks
     if not write_only:
         run_pipeline([s for _, targets in plans.values() for s in targets], out, executor(), report=report,
                      phases=[phase for _, phase in owned], on_phase=written_so_far)
-    if chosen_later and (n := _shortfall(builder, seeds, out, report)) is not None:
+    if chosen_later and known is None and (n := _shortfall(builder, seeds, out, report)) is not None:
         plans["figure1"] = _plan("figure1", builder, seeds, shortfall=n)
         if not write_only:
             run_pipeline(plans["figure1"][1], out, executor(), report=report)
@@ -156,17 +158,18 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
     return [path for w in whats for path in write(w)]
 
 
-def _shortfall(builder: Builder, seeds: int, out: Path, report) -> int | None:
+def _shortfall(builder: Builder, seeds: int, out: Path, report, quiet: bool = False) -> int | None:
     """The N at which the transfer study in ``out`` finds single-agent planners furthest below the pooled one on
-    validation layouts (Figure 1's :data:`SHORTFALL` panel), or None, with a line, while those results are not
-    all done."""
+    validation layouts (Figure 1's :data:`SHORTFALL` panel), or None, with a line (none where ``quiet``), while
+    those results are not all done."""
     from ucap.experiments.transfer import VALIDATED, shortfall, summarize, transfer_stages, transfer_targets
 
     validated = {n: {m: rows[m] for m in VALIDATED} for n, rows in transfer_stages(builder, seeds).items()}
     if not all(s.done(out) for s in transfer_targets(validated)):
-        report("figure1: its N where single-agent planners fall short is chosen by the transfer study's validation "
-               "results, which are not all done in --out: drawn without it (run `ucap reproduce transfer` with the "
-               "same settings and --out, or both together, to add it)")
+        if not quiet:
+                report("figure1: its N where single-agent planners fall short is chosen by the transfer study's "
+                   "validation results, which are not all done in --out: drawn without it (run `ucap reproduce "
+                   "transfer` with the same settings and --out, or both together, to add it)")
         return None
     n = shortfall(summarize(validated, out))
     report(f"figure1: the transfer study finds single-agent planners furthest below the pooled planner on "
@@ -175,14 +178,14 @@ def _shortfall(builder: Builder, seeds: int, out: Path, report) -> int | None:
 
 
 def _written_if_done(what: str, targets: list[Stage], out: Path, write, report) -> list[Path]:
-    """``write(what)`` where its results are done (the transfer study: those of its finished N); else a line that
-    says how many are not."""
+    """``write(what)`` where its results are done (the transfer study and Figure 1: those of their finished N);
+    else a line that says how many are not."""
     missing = sum(not s.done(out) for s in targets)
-    if missing and what != "transfer":
+    if missing and what not in ("transfer", "figure1"):
         report(f"{what}: {missing} of its {len(targets)} results are not done yet; nothing written")
         return []
     paths = write(what)
-    if not paths:  # the transfer study with none of its N finished
+    if not paths:  # the transfer study or Figure 1 with none of its N finished
         report(f"{what}: none of its N is finished yet ({missing} of its {len(targets)} results are not done); "
                "nothing written")
     return paths
@@ -221,11 +224,14 @@ def _plan(what: str, builder: Builder, seeds: int, shortfall: int | None = None)
 
 def _phases(what: str, planned: tuple[object, list[Stage]]) -> list[list[Stage]]:
     """The order in which a pipeline's results finish (:func:`run_pipeline`'s ``phases``): the transfer study's
-    N from the smallest up, each N whole before the next; every other pipeline as one phase."""
+    N and Figure 1's panels from the smallest N up, each N whole before the next; every other pipeline as one
+    phase."""
     plan, targets = planned
     if what == "transfer":
         from ucap.experiments.transfer import transfer_targets
         return [transfer_targets({n: rows}) for n, rows in plan.items()]
+    if what == "figure1":
+        return [figure1_targets({n: bars}) for n, bars in sorted(plan.items())]
     return [targets]
 
 
@@ -263,10 +269,14 @@ def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int
         from ucap.experiments.agents import write_agents
         return write_agents(summarize_agents(plan, out), out, f"UCAP on every agent ({scale})", builder.train_agents)
     if what == "figure1":
-        if not plan:  # its only N is the one the transfer study has not chosen yet
+        finished = {n: bars for n, bars in plan.items() if all(s.done(out) for s in figure1_targets({n: bars}))}
+        if not finished:  # none of its panels done (or its only N is the one the transfer study has not chosen yet)
             return []
-        return write_figure1(summarize_figure1(plan, out), out, f"Figure 1 ({scale}): agent conditioning of the planner, "
-                                                                 "single-agent against pooled planners")
+        to_run = sorted(n for n in plan if n not in finished)
+        title = f"Figure 1 ({scale}): agent conditioning of the planner, single-agent against pooled planners"
+        if to_run:
+            title += f" (so far: N = {', '.join(f'{n:,}' for n in to_run)} still to run)"
+        return write_figure1(summarize_figure1(finished, out), out, title)
     return write_nfe(plan, out, out, f"UCAP success against NFE ({scale}, agents "
                                      f"{', '.join(builder.train_agents)})")
 
