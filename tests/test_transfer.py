@@ -217,6 +217,26 @@ def test_the_full_size_is_table1s_and_figure1s_stages():
     assert all(s.kind != "subset" for s in closure([s for runs in rows.values() for run in runs for s in run]))
 
 
+def test_a_figure1_panels_bars_label_with_the_same_ivds_and_distil_on_their_planners_own_data():
+    """Below the full size, every bar of a panel labels with the agents' IVDs on their first N episodes (the
+    single-agent small bar is the transfer study's stage itself), and a planner is distilled, and its dynamics
+    learned, on the data it trained on (the large single-agent planner's 2N here, not the full data)."""
+    preset = get_preset("demo").for_level(LEVEL).with_overrides(**{**SCALE, "distill": {"steps": 2}})
+    builder = Builder(LEVEL, preset, train_agents=SPLIT["train_agents"], heldout_agents=SPLIT["heldout_agents"])
+    figure1 = figure1_stages(builder, 1)[N]
+    rows = transfer_stages(builder, 1)[N]
+    assert [s.key for s in figure1["single-agent small"][0].values()] == [
+        s.key for s in rows["Single-agent planners (own data)"][0]]
+    for agent in ("standard", "wsad"):
+        (ivd,) = {figure1[bar][0][agent].inputs[f"ivd:{agent}"].key for bar in BARS}
+        assert ivd == builder.scarce(N).ivd(agent).key
+    evaluation = figure1["single-agent large"][0]["standard"]
+    distilled = evaluation.inputs["model"]
+    planner = distilled.inputs["model"]
+    assert distilled.kind == "distill" and planner.inputs["data"].config["episodes"] == 2 * N
+    assert distilled.inputs["data"].key == evaluation.inputs["dynamics"].inputs["data"].key == planner.inputs["data"].key
+
+
 def test_figure1_shares_the_transfer_studys_planners_and_its_large_set_is_the_pool_size(transfer):
     out, _ = transfer
     figure1 = figure1_stages(_builder(), 1)[N]

@@ -12,7 +12,10 @@ of the run scale's ``figure1_grid`` (none: the data's own size; quick 8x8: the
 N the transfer study chooses on validation layouts, and 5,000); below the
 full size the data is each agent's first N episodes (:meth:`Builder.scarce`)
 and the planners stop at a validation plateau (:data:`ucap.experiments.graph.SCARCE_PLANNER`),
-as in the transfer study, whose stages they share.
+as in the transfer study, whose stages they share. Every bar of a panel labels
+with the same IVDs, each agent's on its first N episodes (what the agent has),
+so the bars differ by their planner alone; a planner is distilled, and its
+dynamics learned, on its own training data (6N for the large single-agent one).
 """
 
 from __future__ import annotations
@@ -73,8 +76,8 @@ def figure1_stages(builder: Builder, seeds: int, shortfall: int | None = None) -
         scarce = builder.scarce(n)
         bars = {bar: [] for bar in BARS}
         for seed in range(seeds):
-            for bar, large in (("single-agent small", False), ("single-agent large", True)):
-                bars[bar].append({a: builder.evaluate(_single_agent(builder, seed, a, n, large), [a]) for a in agents})
+            for bar, large in (("single-agent small", False), ("single-agent large", True)):  # the panel's IVDs
+                bars[bar].append({a: scarce.evaluate(_single_agent(builder, seed, a, n, large), [a]) for a in agents})
             for bar, conditioning in POOLED.items():
                 model = scarce.planner(seed, conditioning=conditioning)
                 evaluation = scarce.evaluate(model, agents, examples=conditioning == "example")

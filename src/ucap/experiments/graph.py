@@ -141,9 +141,10 @@ class Builder:
         else:
             dataset, train = {"agent": planner.config["agent"]}, {**words, **self.preset.distill}
         examples = {"examples": True} if source.config["train"].get("conditioning") == "example" else {}
+        data = source.inputs["data"] if planner is source else self.data  # a planner's own data, at its own size
         return Stage("distill", {"level": self.level, **dataset, **examples, "train": self._train(train, 0),
                                  "device": self.device},
-                     {"model": planner, "data": self.data}, label=f"distil {planner.label}")
+                     {"model": planner, "data": data}, label=f"distil {planner.label}")
 
     @cached_property
     def warm_start_source(self) -> "Builder":
@@ -174,13 +175,14 @@ class Builder:
         return Stage("fewshot-data", {"level": self.level, "agent": agent, "episodes": n,
                                       "seed": self.data.config["seed"]}, label=f"first {n} episodes of {agent}")
 
-    def dynamics(self, agents: list[str], dataset: str = "pooled-train") -> Stage:
-        """The learned dynamics for evaluating ``agents``: the transitions of ``dataset`` (the planner's own
-        training data), plus the first :data:`NEW_PRIMITIVE_EPISODES` episodes of each of ``agents`` with a
-        primitive none of the training agents has; validated on every agent's ``-val`` set of the data stage."""
+    def dynamics(self, agents: list[str], dataset: str = "pooled-train", data: Stage | None = None) -> Stage:
+        """The learned dynamics for evaluating ``agents``: the transitions of ``dataset`` of ``data`` (the
+        planner's own training data; the builder's data stage by default), plus the first
+        :data:`NEW_PRIMITIVE_EPISODES` episodes of each of ``agents`` with a primitive none of the training
+        agents has; validated on every agent's ``-val`` set."""
         known = {a for t in self.train_agents for a in get_embodiment(t).actions}
         new = sorted(a for a in agents if not set(get_embodiment(a).actions) <= known)
-        inputs = {"data": self.data, **{f"episodes:{a}": self.episodes(a, NEW_PRIMITIVE_EPISODES) for a in new}}
+        inputs = {"data": data or self.data, **{f"episodes:{a}": self.episodes(a, NEW_PRIMITIVE_EPISODES) for a in new}}
         return Stage("dynamics", {"level": self.level, "dataset": dataset,
                                   "val": [f"{a}-val" for a in [*self.train_agents, *self.heldout_agents]],
                                   "new_agent_episodes": NEW_PRIMITIVE_EPISODES},
@@ -213,7 +215,9 @@ class Builder:
             inputs.update(ivds, data=self.data)
             if settings["dynamics"] == "learned" and settings["snap"] != "none":
                 # learned from the planner's own training data (a finetuned planner's: the pool it started from)
-                inputs["dynamics"] = self.dynamics(agents, model.config.get("dataset", "pooled-train"))
+                trained_on = model.inputs["model"] if model.kind == "distill" else model
+                data = trained_on.inputs["data"] if trained_on.kind == "planner" else None
+                inputs["dynamics"] = self.dynamics(agents, model.config.get("dataset", "pooled-train"), data)
         at = f" at {checkpoint}" if checkpoint else ""
         at += " with the universal IVD" if ucap and ivd == "universal" else ""
         at += " with true dynamics" if ucap and config["inference"]["dynamics"] == "true" else ""
