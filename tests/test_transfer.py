@@ -257,6 +257,11 @@ def test_figure1_shares_the_transfer_studys_planners_and_its_large_set_is_the_po
         assert float(r["standard_success"]) == pytest.approx(evaluations["standard"].result(out)["standard"], abs=1e-4)
         assert float(r["mean_success"]) == pytest.approx(
             np.mean([evaluations[a].result(out)[a] for a in ("standard", "wsad")]), abs=1e-4)
+        episodes = evaluations["standard"].config["episodes"]  # one seed: the test episodes' binomial error alone
+        assert float(r["mean_sampling_se"]) == pytest.approx(
+            sampling_se([evaluations[a].result(out)[a] for a in ("standard", "wsad")], episodes), abs=1e-4)
+        assert float(r["standard_sampling_se"]) == pytest.approx(
+            sampling_se([float(r["standard_success"])], episodes), abs=1e-4)
 
 
 def test_figure1_of_the_standard_agent_alone_trains_its_planners_only_and_evaluates_it_only():

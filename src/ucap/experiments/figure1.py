@@ -97,6 +97,12 @@ def mean_se(values: list[float]) -> tuple[float, float | None]:
     return float(np.mean(values)), se
 
 
+def sampling_se(successes: list[float], episodes: int) -> float:
+    """The standard error that the test episodes alone give a mean over agents (each agent's success a binomial
+    share of ``episodes``): with one seed, the only noise a row can state."""
+    return math.sqrt(sum(p * (1 - p) for p in successes) / episodes) / len(successes)
+
+
 def error_bars(errors: list[float | None]) -> list[float] | None:
     """Standard errors to draw, or None (no bars) where they are missing: with one seed there are none, and a
     zero-width bar would claim a certainty nobody measured."""
@@ -105,15 +111,20 @@ def error_bars(errors: list[float | None]) -> list[float] | None:
 
 def summarize_figure1(plan: dict, root: Path) -> list[dict]:
     """One row per N and bar: the standard agent's success and the mean over the figure's agents, each the
-    mean (and standard error) over seeds."""
+    mean (and standard error) over seeds, and the standard error the test episodes alone give it
+    (:func:`sampling_se`: with one seed, the only noise a bar can state)."""
     rows = []
     for n, bars in plan.items():
         for bar, runs in bars.items():
             per_seed = [{a: s.result(root)[a] for a, s in run.items()} for run in runs]
             standard = mean_se([r["standard"] for r in per_seed])
             mean = mean_se([float(np.mean(list(r.values()))) for r in per_seed])
+            episodes = len(runs) * runs[0]["standard"].config["episodes"]  # test episodes per agent, over the seeds
+            agents = {a: float(np.mean([r[a] for r in per_seed])) for a in per_seed[0]}
             rows.append({"episodes_per_agent": n, "planner": bar, "standard_success": standard[0],
-                         "standard_stderr": standard[1], "mean_success": mean[0], "mean_stderr": mean[1],
+                         "standard_stderr": standard[1], "standard_sampling_se": sampling_se([standard[0]], episodes),
+                         "mean_success": mean[0], "mean_stderr": mean[1],
+                         "mean_sampling_se": sampling_se(list(agents.values()), episodes),
                          "seeds": len(runs), "agents": len(per_seed[0])})
     return rows
 
@@ -126,8 +137,8 @@ def write_figure1(rows: list[dict], out: Path, title: str) -> list[Path]:
     import matplotlib.pyplot as plt
 
     out.mkdir(parents=True, exist_ok=True)
-    fields = ["episodes_per_agent", "planner", "standard_success", "standard_stderr", "mean_success", "mean_stderr",
-              "seeds", "agents"]
+    fields = ["episodes_per_agent", "planner", "standard_success", "standard_stderr", "standard_sampling_se",
+              "mean_success", "mean_stderr", "mean_sampling_se", "seeds", "agents"]
     with open(out / "figure1.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
@@ -146,7 +157,7 @@ def write_figure1(rows: list[dict], out: Path, title: str) -> list[Path]:
             bars = ax.bar(range(len(points)), means, yerr=error_bars([p[f"{view}_stderr"] for p in points]),
                           capsize=4, color=colours[:len(points)])
             ax.bar_label(bars, labels=[f"{m:.3f}" for m in means], fontsize=7)
-            ax.set_xticks(range(len(points)), [p["planner"].replace(", ", ",\n") for p in points], fontsize=7)
+            ax.set_xticks(range(len(points)), ["\n".join(textwrap.wrap(p["planner"], 13)) for p in points], fontsize=7)
             ax.set_ylim(0, 1.08)
             ax.set_ylabel("test success")
             ax.set_title(f"N = {n:,} episodes per agent: {label}", fontsize=9)

@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ucap.experiments.figure1 import error_bars
+from ucap.experiments.figure1 import error_bars, sampling_se
 from ucap.experiments.graph import Builder
 from ucap.experiments.stages import Stage
 from ucap.experiments.table1 import BUDGET, row_budget
@@ -147,12 +147,6 @@ def shortfall(rows: list[dict]) -> int:
     pooled, single = VALIDATED
     grid = sorted({n for m, n in by if m == pooled})
     return max(grid, key=lambda n: (by[(pooled, n)] - by[(single, n)], -n))
-
-
-def sampling_se(successes: list[float], episodes: int) -> float:
-    """The standard error that the test episodes alone give a mean over agents (each agent's success a binomial
-    share of ``episodes``): with one seed, the only noise a row can state."""
-    return math.sqrt(sum(p * (1 - p) for p in successes) / episodes) / len(successes)
 
 
 def pooling_verdicts(rows: list[dict]) -> list[str]:
