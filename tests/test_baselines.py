@@ -134,7 +134,7 @@ def test_the_validation_error_counts_wrong_actions_and_decides_the_plateau_and_k
         validations = [r for r in map(json.loads, (out / "log.jsonl").read_text().splitlines()) if "val_error" in r]
         last, best = (load_checkpoint(out / f"{name}.pt", "ucap-il") for name in ("last", "best"))
         assert (last["step"], best["step"]) == _plateau(validations, metric)
-        kept[select] = best["step"]
+        kept[select] = best["step"], validations
         # the error: the share of the held-out episodes' actions (every 20th episode) the kept policy gets wrong
         policy, ds = Policy.load(out), open_dataset(data["paths"]["wsad"])
         wrong = seen = 0
@@ -143,7 +143,11 @@ def test_the_validation_error_counts_wrong_actions_and_decides_the_plateau_and_k
             acted = policy.act(episode["frames"][:-1], [episode["mission"]] * len(episode["actions"]), "wsad")
             wrong, seen = wrong + int((acted != episode["actions"]).sum()), seen + len(acted)
         assert best["metrics"]["val_error"] == pytest.approx(wrong / seen)
-    assert kept["error"] != kept["loss"]  # on this data the loss plateaus first: the option decides
+    # Both runs follow one curve (same seed and data; only where they stop differs): on the longer log, each kept
+    # the step its own metric picks, so the option decides wherever the metrics disagree (whether they do on this
+    # data depends on the CPU's arithmetic: they agreed on an AVX-512 machine, not on an AVX2 one)
+    longer = max((v for _, v in kept.values()), key=len)
+    assert kept["error"][0] == _plateau(longer, "val_error")[1] and kept["loss"][0] == _plateau(longer, "val_loss")[1]
 
 
 def test_resuming_an_il_run_from_before_the_selection_option_keeps_the_loss(data, tmp_path):
