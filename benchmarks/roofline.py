@@ -1,7 +1,7 @@
 """How close each training step and evaluation runs to what this machine can do: the roofline benchmark.
 
     python benchmarks/roofline.py [--repeats 5] [--steps 4] [--parts planner,maze,ivd,il,plan]
-                                  [--threads N] [--out roofline.json]
+                                  [--maze-draws 4] [--threads N] [--out roofline.json]
 
 On real (small, freshly generated) datasets it builds each trainer's own run, at its defaults, through the
 same builders ``ucap train`` uses (``planner_run``, ``ivd_run``, ``il_run``), and reports per step:
@@ -17,6 +17,10 @@ same builders ``ucap train`` uses (``planner_run``, ``ivd_run``, ``il_run``), an
   clipping and EMA against the fused/foreach step; the fused (flash) attention kernel in bf16 training against
   the plain one; sampling with the conditioning recomputed at every network evaluation against prepared once
   per plan; the maze's route targets searched at every step against cached.
+
+``maze`` times the maze planner twice: at its defaults, and with ``--noise-draws`` (``--maze-draws``): the
+same 64 denoiser samples a step from a quarter of the windows, so the route stage over the whole 19x19 grid
+runs on 16 of them.
 
 ``plan``: one replanning of the evaluation (a batch of 16 agents: the planner's 10-NFE DPM-Solver++ plan of
 the efficient planner, 20 in the maze, then the IVD labelling it), untrained weights (the cost does not
@@ -127,7 +131,7 @@ def planner_setup(data: str, out: Path, **settings):
     return config, planner_run(config)[0]
 
 
-def runs(data: dict[str, str], root: Path, parts: set[str]):
+def runs(data: dict[str, str], root: Path, parts: set[str], maze_draws: int = 4):
     """``name -> (config, Run)`` for each trained model asked for."""
     from ucap.train.il import ILTrainConfig, il_run
     from ucap.train.ivd import IVDTrainConfig, ivd_run
@@ -139,6 +143,9 @@ def runs(data: dict[str, str], root: Path, parts: set[str]):
         made["planner 8x8"] = planner_setup(data["pooled"], root / "planner")
     if "maze" in parts:
         made["planner maze"] = planner_setup(data["maze"], root / "maze", **maze)
+        if maze_draws > 1:
+            made[f"maze, {maze_draws} draws"] = planner_setup(data["maze"], root / "maze-draws", **maze,
+                                                               noise_draws=maze_draws)
     if "ivd" in parts:
         for precision in ("fp32", "bf16"):
             config = IVDTrainConfig(data=data["standard"], out=str(root / f"ivd-{precision}"), device="cpu",
@@ -329,6 +336,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--steps", type=int, default=4, help="training steps per timed run")
     parser.add_argument("--parts", default="planner,maze,ivd,il,plan")
+    parser.add_argument("--maze-draws", type=int, default=4, help="noise draws per window of the maze's second "
+                        "row (1: no second row)")
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's)")
     parser.add_argument("--out", help="write the report as JSON")
     args = parser.parse_args()
@@ -339,10 +348,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         data = datasets(root)
-        for name, (config, run) in runs(data, root, parts).items():
+        for name, (config, run) in runs(data, root, parts, args.maze_draws).items():
             row = bench_training(name, config, run, args.repeats, args.steps)
             report["training"].append(row)
-            print(f"{name:<14} {row['precision']:<8} {row['gflop_per_step']:7.2f} GFLOP/step "
+            print(f"{name:<17} {row['precision']:<8} {row['gflop_per_step']:7.2f} GFLOP/step "
                   f"{row['seconds_per_step'] * 1e3:8.1f} ms/step {row['samples_per_s']:8.0f} samples/s "
                   f"{row['gflop_per_s']:6.1f} GFLOP/s = {row['fraction_of_conv_peak']:.0%} of the conv peak "
                   f"({row['peak_gflop_per_s']['conv3x3']:.0f}; matmul {row['peak_gflop_per_s']['matmul']:.0f}); "

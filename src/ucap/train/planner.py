@@ -86,9 +86,15 @@ class TrainConfig(LoopConfig):
     route_loss: float = option(1.0, "weight of the route loss (with --route)", minimum=0)
     window: int = option(0, "plan only a square of this many cells a side around the agent, pasted back into the "
                             "grid (0 = the whole grid); the grounding and route stages still read the whole grid. "
-                            "For the maze: a step costs about what an 8x8 step does (ucap.models.planner.window). With "
-                            "--warm-start or finetuning, a nonzero value replaces the source planner's",
-                         minimum=0)
+                            "For the maze: the denoiser's part of a step then costs about what an 8x8 step does "
+                            "(ucap.models.planner.window), but --route input adds a stage over the whole grid that "
+                            "costs as much again (see --noise-draws). With --warm-start or finetuning, a nonzero "
+                            "value replaces the source planner's", minimum=0)
+    noise_draws: int = option(1, "noise levels drawn per window: the denoiser learns each window at this many noise "
+                                 "levels, while the grounding and route stages, which read only the window's current "
+                                 "grid, run once for them all. --batch-size counts the denoiser's samples, so a batch "
+                                 "holds batch-size / noise-draws windows. It pays where those stages are dear: in the "
+                                 "maze the route stage costs as much as the denoiser (docs/performance.md)", minimum=1)
     augment: str = option("none", AUGMENT_HELP, choices=AUGMENTATIONS)
     film: bool = option(True, "condition the U-Net by FiLM, scale and shift, or (--no-film) an added bias (the "
                               "reference)")
@@ -218,8 +224,14 @@ def planner_run(config: TrainConfig, resume: bool = False, init: dict | None = N
         examples = load_examples(config.examples, planner_config.example_frames)
     conditioner = Conditioner(planner_config, texts, examples)
 
-    if len(episodes) < config.batch_size:
-        raise UcapError(f"the dataset has fewer episodes ({len(episodes)}) than one batch ({config.batch_size})")
+    windows = config.batch_size // config.noise_draws  # per batch: each is drawn at noise_draws noise levels
+    if config.batch_size % config.noise_draws:
+        raise UcapError(f"--noise-draws {config.noise_draws} must divide --batch-size {config.batch_size}")
+    if config.noise_draws > 1 and (teacher is not None or planner_config.route == "head"):
+        raise UcapError("--noise-draws shares the conditioning between draws: not with --distill (its teacher "
+                        "prepares its own) nor --route head (the U-Net predicts the route at every draw)")
+    if len(episodes) < windows:
+        raise UcapError(f"the dataset has fewer episodes ({len(episodes)}) than one batch ({windows} windows)")
     loss_fn = build_loss(planner_config)
     if teacher is not None:
         teacher_net = load_weights(build_denoiser(saved_planner_config(teacher)), teacher["ema"], "--distill",
@@ -238,8 +250,11 @@ def planner_run(config: TrainConfig, resume: bool = False, init: dict | None = N
         else:
             cond = conditioner(batch, data.missions, rng, gen.device)
         target = conditioner.target(batch, gen.device)
-        value = loss_fn(model, target, generator=gen, **cond).mean()
         net = getattr(model, "module", model).net
+        if config.noise_draws > 1:  # the conditioning once, the denoiser at noise_draws noise levels
+            cond = {"prepared": net.prepare(**cond)["prepared"].repeated(config.noise_draws)}
+            target = target.repeat(config.noise_draws, *(1,) * (target.dim() - 1))
+        value = loss_fn(model, target, generator=gen, **cond).mean()
         if goals is not None:
             goal = goals[torch.as_tensor(batch["episode"], dtype=torch.long)]
         if config.goal_loss > 0:  # the network's goal map after the same forward pass
@@ -250,8 +265,8 @@ def planner_run(config: TrainConfig, resume: bool = False, init: dict | None = N
         return value
 
     def batches(start_step):
-        return resumable_batches(lambda epoch: training.loader(config.batch_size, [config.seed, rank, epoch],
-                                                               window=4), start_step)
+        return resumable_batches(lambda epoch: training.loader(windows, [config.seed, rank, epoch], window=4),
+                                 start_step)
 
     val_goals = functools.cache(lambda: torch.from_numpy(val.final_front_cells()))
 

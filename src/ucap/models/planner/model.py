@@ -261,6 +261,13 @@ class Prepared:
     agent: torch.Tensor | None  # (B, emb) the agent's, for agent-id and action-space conditioning
     example: torch.Tensor | None  # the example trajectory, for example conditioning
 
+    def repeated(self, times: int) -> "Prepared":
+        """The same conditioning for ``times`` copies of the batch, tiled as ``Tensor.repeat`` tiles the noisy
+        frames (training draws several noise levels per window: ``--noise-draws``)."""
+        def tile(t):
+            return None if t is None else t.repeat(times, *(1,) * (t.dim() - 1))
+        return Prepared(tile(self.x0), tile(self.text), tile(self.agent), tile(self.example))
+
 
 class PrimitiveSetEncoder(nn.Module):
     """Legal-action vectors ``(B, 19)`` -> ``(B, emb)``: the mean over the legal primitives of an MLP of

@@ -9,7 +9,10 @@ walls), as on an 8x8 level, and the planned window is pasted back into the
 current grid. What lies beyond the window, where the instruction's object is
 and which door leads there, comes from the grounding and route stages, which
 still read the whole grid and whose maps are cropped with the same window.
-A window step costs about what an 8x8 step does, whatever the grid's size.
+The denoiser's part of a window step costs about what an 8x8 step does,
+whatever the grid's size; a route stage (``--route input``) over the whole
+19x19 grid costs about as much again (docs/performance.md; ``--noise-draws``
+shares it between several noise levels of each window).
 """
 
 from __future__ import annotations
