@@ -58,6 +58,14 @@ def _single_agent(builder: Builder, seed: int, agent: str, n: int, large: bool):
     return builder.scarce(size).planner(seed, f"{agent}-train", f"{agent}-val", "none")
 
 
+def figure1_bars(builder: Builder) -> list[str]:
+    """The bars the run scale's planners can have: example conditioning reads whole-grid example frames, which a
+    planner with a planning window (the maze's) cannot, so there that bar is left out, as the paper left out
+    maze variants that did not fit."""
+    windowed = bool(builder.preset.planner.get("window"))
+    return [bar for bar in BARS if not (windowed and POOLED.get(bar) == "example")]
+
+
 def figure1_agents(builder: Builder) -> list[str]:
     """The agents of Figure 1: the run scale's ``figure1_agents``, or every training agent."""
     agents = list(builder.preset.figure1_agents) or builder.train_agents
@@ -74,11 +82,11 @@ def figure1_stages(builder: Builder, seeds: int, shortfall: int | None = None) -
     agents, plan = figure1_agents(builder), {}
     for n in figure1_grid(builder, shortfall):
         scarce = builder.scarce(n)
-        bars = {bar: [] for bar in BARS}
+        bars = {bar: [] for bar in figure1_bars(builder)}
         for seed in range(seeds):
             for bar, large in (("single-agent small", False), ("single-agent large", True)):  # the panel's IVDs
                 bars[bar].append({a: scarce.evaluate(_single_agent(builder, seed, a, n, large), [a]) for a in agents})
-            for bar, conditioning in POOLED.items():
+            for bar, conditioning in ((b, c) for b, c in POOLED.items() if b in bars):
                 model = scarce.planner(seed, conditioning=conditioning)
                 evaluation = scarce.evaluate(model, agents, examples=conditioning == "example")
                 bars[bar].append(dict.fromkeys(agents, evaluation))
