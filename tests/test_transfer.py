@@ -11,7 +11,7 @@ from conftest import run_main
 from test_reproduce import TINY
 from ucap.core.errors import UcapError
 from ucap.data.store import open_dataset
-from ucap.experiments.figure1 import BARS, figure1_grid, figure1_stages, figure1_targets
+from ucap.experiments.figure1 import BARS, figure1_bars, figure1_grid, figure1_stages, figure1_targets
 from ucap.experiments.graph import SCARCE_PLANNER, Builder
 from ucap.experiments.presets import SHORTFALL, get_preset
 from ucap.experiments.reproduce import reproduce
@@ -201,6 +201,19 @@ def test_quick_figure1_on_8x8_is_drawn_at_the_transfer_studys_n_and_the_full_siz
     assert quick.for_level("goto-distractor-large").figure1_grid == quick.for_level("goto").figure1_grid == ()
     builder = Builder(LEVEL, quick.for_level(LEVEL))
     assert figure1_grid(builder) == [5000] and figure1_grid(builder, shortfall=100) == [100, 5000]
+
+
+def test_the_maze_figure1_leaves_out_the_example_bar_its_windowed_planners_cannot_have():
+    """A planning window plans around the agent, and example frames are whole grids: `--window` refuses example
+    conditioning, so the quick maze's Figure 1 has every bar but that one (it once failed the run there)."""
+    quick = get_preset("quick")
+    maze = Builder("goto-distractor-large", quick.for_level("goto-distractor-large"))
+    assert figure1_bars(maze) == [bar for bar in BARS if bar != "pooled, example trajectory"]
+    assert figure1_bars(Builder(LEVEL, quick.for_level(LEVEL))) == BARS
+    (n, bars), = figure1_stages(maze, 1).items()
+    assert list(bars) == figure1_bars(maze)
+    planners = [s for s in closure(figure1_targets({n: bars})) if s.kind == "planner"]
+    assert planners and all(s.config["train"].get("conditioning") != "example" for s in planners)
 
 
 def test_the_full_size_is_table1s_and_figure1s_stages():
