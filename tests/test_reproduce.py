@@ -471,6 +471,30 @@ def test_ready_stages_are_submitted_longest_first(tmp_path):
     assert all(s.done(tmp_path) for s in stages)
 
 
+class _FailingIL(_Recording):
+    """A recording executor whose IL runs fail."""
+
+    def outcome(self, future):
+        if future.kind == "il":
+            (future.path(self.root) / "stage.json").unlink()
+            raise RuntimeError("the IL run diverged")
+
+
+def test_a_failed_stage_drops_the_stages_that_need_it_and_the_others_go_on(tmp_path):
+    """One bad stage of a long pipeline does not stop the independent ones (a maze run once lost two running
+    trainings that way): its evaluation is dropped, the planner and its evaluation still run, and the run ends
+    with an error that names the failed stage."""
+    builder = Builder("goto-distractor", get_preset("demo"))
+    il, planner = builder.il(0, "union"), builder.planner(0)
+    stages = [builder.evaluate(il, ["wsad"]), builder.evaluate(planner, ["wsad"])]
+    executor, lines = _FailingIL(tmp_path), []
+    with pytest.raises(UcapError, match=r"stage .* failed: the IL run diverged \(its directory: .*il-.*1 stages that"):
+        run_pipeline(stages, tmp_path, executor, report=lines.append)
+    assert executor.submitted.count("il") == 1 and executor.submitted.count("evaluate") == 1  # the planner's
+    assert not stages[0].done(tmp_path) and stages[1].done(tmp_path) and not il.done(tmp_path)
+    assert any(line.startswith("  FAILED") and "1 stages that need it dropped" in line for line in lines)
+
+
 class _OneAtATime(_Recording):
     """A recording executor with one worker: it is handed one stage at a time, and holds it until asked."""
 

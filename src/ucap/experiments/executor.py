@@ -261,7 +261,11 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
     phase before those of a later one, so an interrupted run leaves whole results behind (every model of the
     first phases and their evaluations) rather than many half-trained models; targets in no phase go last.
     ``on_phase(i)`` is called once phase ``i``'s targets are all done (at the start for those already done), so a
-    pipeline can write the results it has while later phases still run."""
+    pipeline can write the results it has while later phases still run.
+
+    A failed stage is reported when it fails; the stages that need it are dropped, and every other stage goes on
+    (hours of independent training are not thrown away for one bad stage). The run then ends with an error that
+    names each failed stage and its directory."""
     root = Path(root)
     stages = closure(targets)
     todo = stages_to_run(stages, root)
@@ -285,6 +289,7 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
 
     phases_done()
     started, total, ran = time.perf_counter(), len(todo), 0
+    failed, dropped = [], 0
     capacity = getattr(executor, "capacity", None)  # stages it takes at once; None: every ready one
     try:
         while todo or running:
@@ -303,8 +308,13 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
                 try:
                     executor.outcome(future)
                 except Exception as error:
-                    raise UcapError(f"stage {stage.label or stage.kind} failed: {error} "
-                                    f"(its directory: {stage.path(root)})") from error
+                    failed.append(f"stage {stage.label or stage.kind} failed: {error} (its directory: "
+                                  f"{stage.path(root)})")
+                    needing = [s for s in todo if any(d.key == stage.key for d in closure([s]))]
+                    todo = [s for s in todo if s not in needing]
+                    dropped += len(needing)
+                    report(f"  FAILED {failed[-1]}; {len(needing)} stages that need it dropped, the others go on")
+                    continue
                 finished.add(stage.key)
                 ran += 1
                 report(f"  done   {stage.label or stage.kind}  "
@@ -312,4 +322,6 @@ def run_pipeline(targets: list[Stage], root: str | Path, executor,
                 phases_done()
     finally:
         executor.close()
+    if failed:
+        raise UcapError("; ".join(failed) + (f"; {dropped} stages that need them did not run" if dropped else ""))
     return {s.key: s.result(root) for s in stages}
