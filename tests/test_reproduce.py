@@ -426,7 +426,7 @@ def test_workers_die_with_a_killed_pipeline():
 
 
 def test_closing_the_executor_stops_a_running_stage():
-    """A failed stage (or Ctrl-C) ends the pipeline at once: close() does not wait for the other stages."""
+    """Ctrl-C (or an error of the pipeline itself) ends it at once: close() does not wait for the running stages."""
     import time
 
     executor = LocalExecutor(1)
