@@ -14,6 +14,7 @@ from ucap.act.methods import InferenceConfig, PlanningController, build_method, 
 from ucap.core.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, PAPER_AGENTS, get_embodiment
 from ucap.core.errors import UcapError
 from ucap.data import GenerationConfig, generate
+from ucap.data.store import open_dataset
 from ucap.eval.evaluate import evaluate
 from ucap.models import dynamics
 from ucap.models.dynamics import TRUE_DYNAMICS, LearnedDynamics, _with_pose
@@ -75,6 +76,32 @@ def test_wherever_it_claims_to_know_it_agrees_with_the_true_table(model):
                         answered += 1
                         assert predicted == frames.pose_of(truth), (seed, x, y, heading, action)
     assert answered > 1000
+
+
+def test_in_the_maze_it_learns_that_a_toggle_opens_the_door_in_front(tmp_path):
+    """The maze's doors are closed: an agent gets out of its room only by toggling one. Learned from the standard
+    agent's maze episodes, the model predicts every next frame of others, doors included, as they happened;
+    saved and loaded, it predicts the same (a model that knew poses alone left the fully learned maze agent
+    in its first room: 0.22 against 0.75 with the true table, 32 validation episodes). Cells are compared by
+    object and state: a frame hides the colour of the door the agent stands in."""
+    maze = "goto-distractor-large"
+    train = generate(GenerationConfig(maze, "standard", 24), tmp_path / "train.zarr", workers=1)
+    val = generate(GenerationConfig(maze, "standard", 8, split="val"), tmp_path / "val.zarr", workers=1)
+    model = LearnedDynamics.fit([train])
+    again = LearnedDynamics.from_dict(json.loads(json.dumps(model.to_dict())))
+    toggle = get_embodiment("standard").actions[5]
+    opened = answered = 0
+    for _, episode, actions in dynamics.episodes(open_dataset(val)):
+        for before, after, action in zip(episode[:-1], episode[1:], actions):
+            predicted = model.successor(before, int(action))
+            if predicted is None:
+                continue
+            answered += 1
+            kinds = after[..., [0, 2]]
+            assert np.array_equal(predicted[..., [0, 2]], kinds)
+            assert np.array_equal(again.successor(before, int(action))[..., [0, 2]], kinds)
+            opened += int(action) == toggle and not np.array_equal(before, after)
+    assert opened > 0 and answered > 100
 
 
 def test_a_new_primitive_is_unknown_until_a_few_episodes_of_its_agent(model, data):

@@ -14,10 +14,12 @@ Two implementations, named by what they know:
 * :class:`LearnedDynamics` (``--dynamics learned``, the default; knowledge
   ``learned``): a factored forward model learned by counting the training
   agents' transitions (the data the IVDs train on). For each primitive and
-  heading it learns the pose change it makes, and for each kind of cell
-  whether the agent entered it or was stopped by it. Its prior is locality
-  alone: an action's outcome depends on the agent's heading and on the kind
-  of cell it heads for. A primitive is known by its id, so an agent made of
+  heading it learns the pose change it makes, for each kind of cell
+  whether the agent entered it or was stopped by it, and, when the agent
+  stays, what the action does to each kind of cell around it (a toggle
+  opens the closed door it faces: the maze's doors). Its prior is locality
+  alone: an action's outcome depends on the agent's heading and on the kinds
+  of cell around it. A primitive is known by its id, so an agent made of
   primitives that training agents use needs no data of its own; a new
   primitive is learned from a few of its agent's episodes
   (:meth:`LearnedDynamics.fit` on them too). What it never saw (a primitive
@@ -139,16 +141,20 @@ class LearnedDynamics:
     ``motion[(a, d)]``: how often primitive ``a`` at heading ``d`` moved the agent by ``(dx, dy)`` to heading
     ``d'``; ``stay[(a, d)]``: the headings it ended at when the agent stayed in its cell. ``entered``: how often
     the agent moved into each kind of cell; ``stopped``: how often it stayed where its action's move headed
-    for one (from the cells around each stay).
+    for one (from the cells around each stay). ``changes[(a, d, dx, dy, kind)]``: the kinds that a cell of
+    ``kind`` at offset ``(dx, dy)`` became when ``a`` at heading ``d`` left the agent in its cell (mostly
+    itself; a closed door in front of a toggle, open).
     """
 
     name = "learned"
 
-    def __init__(self, motion=None, stay=None, entered=None, stay_kinds=None, meta: dict | None = None):
+    def __init__(self, motion=None, stay=None, entered=None, stay_kinds=None, meta: dict | None = None,
+                 changes=None):
         self.motion = defaultdict(Counter, motion or {})
         self.stay = defaultdict(Counter, stay or {})
         self.entered = Counter(entered or {})
         self.stay_kinds = defaultdict(Counter, stay_kinds or {})  # (a, d) -> (dx, dy, kind there) of stays
+        self.changes = defaultdict(Counter, changes or {})  # (a, d, dx, dy, kind) -> kinds it became
         self.meta = meta or {}
         self._memo: dict = {}  # what the counts predict, asked thousands of times per episode; observe() clears it
 
@@ -157,15 +163,18 @@ class LearnedDynamics:
     def observe(self, frames: np.ndarray, actions: np.ndarray) -> None:
         """Count one episode's transitions."""
         self._memo.clear()
-        for before, (action, d, (dx, dy, nd), kind) in zip(frames[:-1], transitions(frames, actions)):
+        for before, after, (action, d, (dx, dy, nd), kind) in zip(frames[:-1], frames[1:],
+                                                                 transitions(frames, actions)):
             if kind is not None:
                 self.motion[(action, d)][(dx, dy, nd)] += 1
                 self.entered[kind] += 1
                 continue
             self.stay[(action, d)][nd] += 1
             x, y, _ = pose_of(before)
-            for ox, oy in _NEIGHBOURS:  # what surrounded the agent when it stayed
-                self.stay_kinds[(action, d)][(ox, oy, _kind(before, x + ox, y + oy))] += 1
+            for ox, oy in _NEIGHBOURS:  # what surrounded the agent when it stayed, and what became of it
+                kind = _kind(before, x + ox, y + oy)
+                self.stay_kinds[(action, d)][(ox, oy, kind)] += 1
+                self.changes[(action, d, ox, oy, kind)][_kind(after, x + ox, y + oy)] += 1
 
     @property
     def stopped(self) -> Counter:
@@ -266,7 +275,26 @@ class LearnedDynamics:
     def successor(self, frame: np.ndarray, action: int) -> np.ndarray | None:
         pose = pose_of(frame)  # one step never reads the agent's own cell (a move leaves it): no layout copy
         nxt = self.next_pose(frame, pose, action)
-        return None if nxt is None else _with_pose(frame, nxt)
+        if nxt is None:
+            return None
+        out = _with_pose(frame, nxt)
+        if nxt[:2] == pose[:2]:  # it stayed: what the action does to the cells around it (a toggle, a door)
+            x, y, d = pose
+            for ox, oy in _NEIGHBOURS:
+                kind = _kind(frame, x + ox, y + oy)
+                became = self._change(action, d, ox, oy, kind)
+                if became != kind:
+                    out[x + ox, y + oy, 0], out[x + ox, y + oy, 2] = became
+        return out
+
+    def _change(self, action: int, heading: int, ox: int, oy: int, kind: tuple[int, int]) -> tuple[int, int]:
+        """The kind a cell of ``kind`` at ``(ox, oy)`` most often became when ``action`` at ``heading`` left the
+        agent in place (``kind`` itself when nothing was seen to change it)."""
+        key = ("change", action, heading, ox, oy, kind)
+        if key not in self._memo:
+            seen = self.changes.get((action, heading, ox, oy, kind))
+            self._memo[key] = max(seen.items(), key=lambda kv: (kv[1], kv[0] == kind))[0] if seen else kind
+        return self._memo[key]
 
     # --- what it knows ----------------------------------------------------------------------------
 
@@ -306,7 +334,9 @@ class LearnedDynamics:
 
         return {"format": FORMAT, "meta": self.meta, "motion": pairs(self.motion), "stay": pairs(self.stay),
                 "entered": [[list(k), n] for k, n in sorted(self.entered.items())],
-                "stay_kinds": pairs(self.stay_kinds)}
+                "stay_kinds": pairs(self.stay_kinds),
+                "changes": [[[*key[:4], list(key[4])], [[list(k), n] for k, n in c.items()]]
+                            for key, c in sorted(self.changes.items()) if any(k != key[4] for k in c)]}
 
     @classmethod
     def from_dict(cls, d: dict, source="dynamics") -> "LearnedDynamics":
@@ -317,11 +347,13 @@ class LearnedDynamics:
             stay = {tuple(k): Counter({int(o): n for o, n in v}) for k, v in d["stay"]}
             entered = {tuple(k): n for k, n in d["entered"]}
             stay_kinds = {tuple(k): Counter({(o[0], o[1], tuple(o[2])): n for o, n in v}) for k, v in d["stay_kinds"]}
+            changes = {(*k[:4], tuple(k[4])): Counter({tuple(o): n for o, n in v})
+                       for k, v in d.get("changes", [])}  # (absent from models saved before doors were learned)
         except (KeyError, TypeError, ValueError) as error:
             raise UcapError(f"{source}: a damaged dynamics model ({type(error).__name__}: {error})") from None
         if any(not 0 <= a < NUM_PRIMITIVES for a, _ in [*motion, *stay]):
             raise UcapError(f"{source}: primitive ids outside 0..{NUM_PRIMITIVES - 1}")
-        return cls(motion, stay, entered, stay_kinds, d.get("meta", {}))
+        return cls(motion, stay, entered, stay_kinds, d.get("meta", {}), changes)
 
     def save(self, out: str | Path) -> Path:
         """Into the run directory ``out`` (``dynamics.json``, written atomically)."""
