@@ -169,7 +169,7 @@ def write_figure1(rows: list[dict], out: Path, title: str) -> list[Path]:
             ax.set_ylim(0, 1.08)
             ax.set_ylabel("test success")
             ax.set_title(f"N = {n:,} episodes per agent: {label}", fontsize=9)
-    fig.suptitle(textwrap.fill(title, 110), fontsize=9)
+    fig.suptitle(textwrap.fill(title, 55 * len(views)), fontsize=9)  # (a line as wide as the figure)
     fig.tight_layout()
     fig.savefig(out / "figure1.png", dpi=120)
     plt.close(fig)
