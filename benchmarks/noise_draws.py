@@ -1,7 +1,7 @@
 """Noise draws against one draw, at matched CPU-minutes, on validation layouts.
 
     python benchmarks/noise_draws.py --evaluation STAGES/evaluate-KEY --draws 4 --steps 9500 \\
-        --out bench-draws/ [--episodes 32]
+        --out bench-draws/ [--episodes 32] [--threads 1]
 
 ``--evaluation`` is a pipeline's evaluation stage of a planner (e.g. the quick maze's pooled action-space
 planner on agents 0-5, from ``ucap reproduce agents --level goto-distractor-large``). Its planner is the
@@ -72,8 +72,12 @@ def main() -> None:
     parser.add_argument("--draws", type=int, default=4, help="noise draws per window of the retrained run")
     parser.add_argument("--steps", type=int, required=True, help="steps of the retrained run")
     parser.add_argument("--episodes", type=int, default=32, help="validation episodes per agent and snapshot")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads; the pipelines train each stage on cores // workers threads (1 with "
+                             "--workers 2 on 2 cores), and CPU-minutes per step grow with threads, so match the baseline's")
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     from ucap.train.planner import train_planner
 
     stage = json.loads((Path(args.evaluation) / "stage.json").read_text())
