@@ -1,6 +1,6 @@
 """Choose inference settings blind: success of each setting on validation embodiments and validation layouts.
 
-    python benchmarks/choose_inference.py --planner RUN --ivd UNIVERSAL_IVD [--dynamics-model DIR]
+    python benchmarks/choose_inference.py --planner RUN --ivd UNIVERSAL_IVD|IVD,IVD,... [--dynamics-model DIR]
         [--variants snap=reach;snap=feasible;snap=none,execute=3] [--episodes 64] [--agents validation]
         [--split val] [--out report.json]
 
@@ -38,7 +38,8 @@ def _variant(spec: str) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--planner", required=True)
-    parser.add_argument("--ivd", required=True, help="a universal IVD (it labels agents without data)")
+    parser.add_argument("--ivd", required=True, help="a universal IVD (it labels agents without data), or a comma "
+                                                     "list of IVDs, one for each of --agents")
     parser.add_argument("--dynamics-model", help="the learned dynamics (default: as `ucap evaluate` finds it)")
     parser.add_argument("--level", default="goto-distractor")
     parser.add_argument("--variants", default="snap=reach;snap=feasible;snap=none,execute=3")
@@ -57,8 +58,8 @@ def main() -> None:
     results = []
     for spec in args.variants.split(";"):
         inference = base.with_overrides(**_variant(spec))
-        method = build_method(args.level, planner=args.planner, ivd=args.ivd, dynamics_model=args.dynamics_model,
-                              inference=inference)
+        method = build_method(args.level, planner=args.planner, ivd=args.ivd.split(","),
+                              dynamics_model=args.dynamics_model, inference=inference)
         start = time.perf_counter()
         report = evaluate(args.level, names, method.make, method.name, episodes=args.episodes, split=args.split)
         per_agent = {a: r["success_rate"] for a, r in report["results"].items()}
