@@ -225,6 +225,20 @@ def test_each_level_plans_with_its_measured_best_inference():
     assert paper.for_level("goto-distractor-large").inference == INFERENCE_PRESETS["reference"]
 
 
+def test_quick_planners_are_distilled_from_the_nfe_they_would_plan_with_on_their_level():
+    """The maze's planners too (500 steps held there: docs/experiments/distillation.md); the teacher samples at
+    the level's NFE, 20 in the maze, while the 8x8 stages keep the trainer's default 10 (and their keys)."""
+    quick = get_preset("quick")
+    for level, nfe in (("goto-distractor-large", 20), ("goto-distractor", None)):
+        builder = Builder(level, quick.for_level(level))
+        pooled = builder.planner(0)
+        evaluation = builder.evaluate(pooled, ["standard"])
+        distilled = evaluation.inputs["model"]
+        assert distilled.kind == "distill" and distilled.inputs["model"].key == pooled.key
+        assert distilled.config["train"].get("distill_nfe") == nfe and distilled.config["train"]["steps"] == 500
+        assert evaluation.config["inference"]["nfe"] == 1
+
+
 def test_paper_preset_plans_as_the_paper():
     builder = Builder("goto-distractor", get_preset("paper"))
     inference = InferenceConfig(**builder.evaluate(builder.planner(0), ["standard"]).config["inference"])

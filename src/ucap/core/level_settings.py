@@ -14,7 +14,7 @@ from __future__ import annotations
 LEVEL_SETTINGS: dict[str, dict[str, dict]] = {
     "goto-distractor-large": {
         "inference": {"nfe": 20},
-        "quick": {"warm_start": "goto-distractor", "episodes": 128, "curve_episodes": 32, "distill": None,
+        "quick": {"warm_start": "goto-distractor", "episodes": 128, "curve_episodes": 32,
                   "figure1_agents": ("standard",),
                   "planner": {"route": "input", "window": 9, "steps": 6000,
                               "snapshot_steps": (1000, 2000, 4000, 6000)},

@@ -135,6 +135,7 @@ class Builder:
         while source.kind != "planner":  # a finetuned planner: the pooled planner it started from
             source = source.inputs["model"]
         words = {k: v for k, v in source.config["train"].items() if k == "encoder"}  # the teacher's instructions
+        words.update(self._teacher_nfe())
         if planner is source:
             dataset = {"dataset": planner.config["dataset"], "val": planner.config["val"]}
             train = self._fitted("planner", {**words, **self.preset.distill}, dataset["dataset"])
@@ -145,6 +146,15 @@ class Builder:
         return Stage("distill", {"level": self.level, **dataset, **examples, "train": self._train(train, 0),
                                  "device": self.device},
                      {"model": planner, "data": data}, label=f"distil {planner.label}")
+
+    def _teacher_nfe(self) -> dict:
+        """The teacher samples as the pipeline would evaluate it undistilled: the level's NFE (20 in the maze),
+        set only where it differs from the trainer's default (so the 8x8 stages' keys stay as they were)."""
+        from ucap.core.options import default_of
+        from ucap.train.planner import TrainConfig
+
+        nfe = self.preset.inference.nfe
+        return {"distill_nfe": nfe} if nfe and nfe != default_of(TrainConfig, "distill_nfe") else {}
 
     @cached_property
     def warm_start_source(self) -> "Builder":
