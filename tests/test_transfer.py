@@ -296,6 +296,23 @@ def test_the_quick_maze_figure_is_the_standard_agents():
     assert get_preset("quick").for_level(LEVEL).figure1_agents == ()
 
 
+def test_the_quick_maze_trains_its_planners_at_four_noise_draws_a_window():
+    """9,500 steps of 4 draws cost what 6,000 of one did (docs/performance.md#noise-draws-in-the-maze)."""
+    maze = Builder("goto-distractor-large", get_preset("quick").for_level("goto-distractor-large"))
+    train = maze.planner(0).config["train"]
+    assert (train["noise_draws"], train["steps"], train["snapshot_steps"][-1]) == (4, 9500, 9500)
+    assert "noise_draws" not in _builder().planner(0).config["train"]
+
+
+def test_a_scarce_planner_with_noise_draws_keeps_whole_windows_in_its_batch():
+    """A batch of N windows drawn at K noise levels holds N * K samples: the cut batch stays a multiple of K."""
+    builder = _builder().scarce(N)
+    train = builder.planner(0, dataset="standard-train", val="standard-val", noise_draws=4, batch_size=64)
+    assert train.config["train"]["batch_size"] == 4 * N  # N windows, each at 4 noise levels
+    assert builder.planner(0, dataset="standard-train", val="standard-val", batch_size=64).config["train"][
+        "batch_size"] == N
+
+
 def test_scarce_refuses_more_episodes_than_the_data_has():
     with pytest.raises(UcapError, match="41 episodes per agent is more than the smoke data's 40"):
         _builder().scarce(41)

@@ -16,8 +16,11 @@ LEVEL_SETTINGS: dict[str, dict[str, dict]] = {
         "inference": {"nfe": 20},
         "quick": {"warm_start": "goto-distractor", "episodes": 128, "curve_episodes": 32,
                   "figure1_agents": ("standard",),
-                  "planner": {"route": "input", "window": 9, "steps": 6000,
-                              "snapshot_steps": (1000, 2000, 4000, 6000)},
+                  # 4 noise draws a window: 9,500 steps cost what 6,000 of one draw did (31 CPU-minutes), and
+                  # score 0.889 against 0.872 on validation layouts (docs/performance.md#noise-draws-in-the-maze);
+                  # the step-counted settings are the 6,000-step run's scaled to 9,500 steps, as that run's.
+                  "planner": {"route": "input", "window": 9, "noise_draws": 4, "steps": 9500, "warmup": 158,
+                              "val_every": 1583, "ckpt_every": 1583, "snapshot_steps": (1583, 3167, 6333, 9500)},
                   "il": {"steps": 8000, "snapshot_steps": (1000, 2000, 4000, 8000)}},
     },
 }

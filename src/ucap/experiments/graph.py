@@ -76,9 +76,9 @@ class Builder:
 
     def _fitted(self, kind: str, fields: dict, dataset: str) -> dict:
         """``fields`` as a model on data :meth:`scarce` made small trains: the batch cut to what ``dataset``
-        surely fills (a planner batch takes one window per episode, an IL or IVD batch one transition), and a
-        planner stopping at a plateau (:data:`SCARCE_PLANNER`, over the preset's). Elsewhere ``fields`` as they
-        are (the stage every pipeline shares)."""
+        surely fills (a planner batch takes one window per episode, at each of its noise draws, an IL or IVD
+        batch one transition), and a planner stopping at a plateau (:data:`SCARCE_PLANNER`, over the preset's).
+        Elsewhere ``fields`` as they are (the stage every pipeline shares)."""
         if self.per_agent is None:
             return fields
         from ucap.core.options import default_of
@@ -87,7 +87,7 @@ class Builder:
         from ucap.train.planner import TrainConfig
 
         episodes = self.per_agent * (len(self.train_agents) if dataset.startswith("pooled") else 1)
-        capacity = episodes * (1 if kind == "planner" else min_actions())
+        capacity = episodes * (fields.get("noise_draws", 1) if kind == "planner" else min_actions())
         config = {"planner": TrainConfig, "il": ILTrainConfig, "ivd": IVDTrainConfig}[kind]
         batch = fields.get("batch_size", default_of(config, "batch_size"))
         fitted = {**fields, **(SCARCE_PLANNER if kind == "planner" else {})}
