@@ -74,7 +74,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=32, help="validation episodes per agent and snapshot")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads; the pipelines train each stage on cores // workers threads (1 with "
-                             "--workers 2 on 2 cores), and CPU-minutes per step grow with threads, so match the baseline's")
+                             "--workers 2 on 2 cores), and CPU-minutes per step grow with threads: match the "
+                             "baseline's")
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

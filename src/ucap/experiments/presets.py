@@ -106,7 +106,8 @@ PRESETS = {
         nfe_grid=(3, 5, 10, 20), curve_episodes=16),
     # The trainers' own defaults, plus learning-curve snapshots; finetuning sees half the pooled runs' windows.
     # Distillation: 500 steps held on goto-distractor's validation layouts and embodiments (+0.043, +0.002 against
-    # the 10-NFE planner) and on the maze's validation layouts (+0.017 against 20 NFE: docs/experiments/distillation.md).
+    # the 10-NFE planner) and on the maze's validation layouts (+0.017 against 20 NFE):
+    # docs/experiments/distillation.md.
     "quick": ReproducePreset(data="quick", seeds=2, episodes=256, finetune_samples=256_000,
                              planner={"snapshot_steps": (1000, 2000, 4000, 8000)}, ivd={},
                              distill={"steps": 500, "val_every": 250, "ckpt_every": 250},
