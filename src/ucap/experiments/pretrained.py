@@ -3,7 +3,8 @@
 The models are the stages ``ucap reproduce table1 --preset quick`` trains
 (:class:`ucap.experiments.graph.Builder`), so the same ``--work`` directory is
 that pipeline's stage cache both ways: the data, the pooled action-space
-planner (seed 0), one IVD per paper agent, the IL-CA-Union policy (seed 0)
+planner (seed 0), distilled into one network evaluation where the preset distils (as the pipeline
+evaluates it), one IVD per paper agent, the IL-CA-Union policy (seed 0)
 and the learned dynamics model the default inference snaps plans with.
 Each run's ``best.pt`` is then cut to what inference reads (the EMA weights
 and the metadata, no optimiser state) in fp16, the dynamics model is copied
@@ -37,7 +38,10 @@ def stages(level: str, preset: str = "quick") -> dict:
 
     builder = Builder(level, get_preset(preset).for_level(level))
     agents = builder.train_agents + builder.heldout_agents
-    return {"planner/best.pt": builder.planner(0), "policy/best.pt": builder.il(0, "union"),
+    planner = builder.planner(0)
+    if builder.preset.distill:  # the planner the pipeline evaluates: one network evaluation a plan
+        planner = builder.distilled(planner)
+    return {"planner/best.pt": planner, "policy/best.pt": builder.il(0, "union"),
             "dynamics/dynamics.json": builder.dynamics(agents),
             **{f"ivd/{agent}/best.pt": builder.ivd(agent) for agent in agents}}
 
@@ -88,6 +92,21 @@ def write_set(runs: dict[str, Path], out: str | Path, **record) -> Path:
     return out / MANIFEST
 
 
+def _commit() -> str | None:
+    """The code's commit (short), where it is a git checkout with no uncommitted changes to ``src``."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[3]
+    try:
+        dirty = subprocess.run(["git", "status", "--porcelain", "src"], cwd=root, capture_output=True, text=True,
+                               timeout=30).stdout.strip()
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              timeout=30).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("-dirty" if dirty else "") if head else None
+
+
 def build(level: str, out: str | Path, work: str | Path, preset: str = "quick", workers: int = 2,
           report=print) -> Path:
     """Train (or reuse from ``work``) the stages of the set, convert them into ``out``; the manifest's path."""
@@ -103,10 +122,12 @@ def build(level: str, out: str | Path, work: str | Path, preset: str = "quick", 
         seconds = json.loads((stage.path(work) / "stage.json").read_text())["seconds"]
         return {"stage": f"{stage.kind}-{stage.key}", "seconds": round(seconds)}
 
+    sources = {f"{file} (trained)": origin(stage.inputs["model"])
+               for file, stage in parts.items() if stage.kind == "distill"}  # what a distilled planner cost first
     manifest = write_set(
         {file: stage.path(work) for file, stage in parts.items()}, out, level=level, preset=preset,
-        built=time.strftime("%Y-%m-%d %H:%M:%S"),
-        stages={"data": origin(data), **{file: origin(stage) for file, stage in parts.items()}},
+        built=time.strftime("%Y-%m-%d %H:%M:%S"), commit=_commit(),
+        stages={"data": origin(data), **sources, **{file: origin(stage) for file, stage in parts.items()}},
         command=f"python -m ucap.pretrained build --level {level} --preset {preset} --out {out} --work {work} "
                 f"--workers {workers}")
     report(f"{len(parts)} files, {json.loads(manifest.read_text())['total_bytes'] / 1e6:.2f} MB in {out}")
