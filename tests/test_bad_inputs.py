@@ -636,7 +636,6 @@ BAD_OBSERVATIONS = {
     "direction-not-the-agents": (lambda o: {**o, "direction": (o["direction"] + 1) % 4}, "not the direction"),
     "object-code-out-of-range": (lambda o: _with_code(o, 200), "object code 200"),
     "another-grid": (lambda o: _observation("goto-distractor-large"), "19x19, but goto is 8x8"),
-    "another-level": (lambda o: _observation("goto-distractor"), "it is another level's"),
     "mission-outside-the-language": (lambda o: {**o, "mission": "pick up the red ball"}, "GoTo instruction"),
     "mission-naming-no-object": (lambda o: {**o, "mission": _absent_object(o)}, "names no object of the grid"),
 }
@@ -658,3 +657,8 @@ def test_act_refuses_a_malformed_observation(name, api_agent):
 
 def test_act_takes_the_levels_observations(api_agent):
     assert 0 <= api_agent.act(_observation()) < 19
+
+
+def test_act_takes_more_distractors_on_the_same_grid(api_agent):
+    """A goto policy on goto-distractor's layouts (3 more objects): the model's business, not an error."""
+    assert 0 <= api_agent.act(_observation("goto-distractor")) < 19

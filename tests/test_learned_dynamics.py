@@ -63,14 +63,13 @@ def test_wherever_it_claims_to_know_it_agrees_with_the_true_table(model):
     for seed in split_seeds(LEVEL, "val", 6):
         env = make_env(LEVEL, "standard")
         frame = env.reset(seed=seed)[0]["image"]
-        stopped = model.stopped
         for x, y in np.argwhere(model.enterable(frame) | (frame[..., 0] == 10)):
             for heading in range(4):
                 posed = _with_pose(frame, (int(x), int(y), heading))
                 layout = posed.copy()
                 layout[x, y] = frames.under_agent(posed, x, y)
                 for action in sorted({a for agent in PAPER_AGENTS for a in get_embodiment(agent).actions}):
-                    predicted = model.next_pose(layout, (int(x), int(y), heading), action, stopped)
+                    predicted = model.next_pose(layout, (int(x), int(y), heading), action)
                     truth = TRUE_DYNAMICS.successor(posed, action)
                     if predicted is not None and truth is not None:
                         answered += 1

@@ -24,6 +24,7 @@ itself when the env has just been reset (its ``step_count`` is 0).
 from __future__ import annotations
 
 import re
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -33,10 +34,7 @@ from minigrid.core.constants import COLOR_NAMES, COLOR_TO_IDX, OBJECT_TO_IDX
 
 from ucap.core.embodiments import Embodiment, get_embodiment
 from ucap.core.errors import UcapError
-from ucap.core.grid import AGENT, BALL, BOX, KEY, MAX_COLOR, MAX_OBJECT, MAX_STATE
-
-#: The objects a GoTo layout places (doors are part of the maze).
-OBJECTS = (BALL, BOX, KEY)
+from ucap.core.grid import AGENT, MAX_COLOR, MAX_OBJECT, MAX_STATE
 
 
 @dataclass(frozen=True)
@@ -55,18 +53,18 @@ MISSION = re.compile(rf"go to (?:the|a) ({'|'.join(COLOR_NAMES)}) (ball|box|key|
 
 
 @lru_cache(maxsize=None)
-def level_shape(level: str) -> tuple[tuple[int, int], int]:
-    """A level's grid (width, height) and how many objects (balls, boxes, keys) its layouts hold."""
+def level_grid(level: str) -> tuple[int, int]:
+    """A level's grid (width, height): the one thing about an observation a model cannot take otherwise."""
     from ucap.world.envs import make_env
 
-    env = make_env(level)
-    image = env.reset(seed=0)[0]["image"]
-    return (env.unwrapped.width, env.unwrapped.height), int(np.isin(image[..., 0], OBJECTS).sum())
+    env = make_env(level).unwrapped
+    return env.width, env.height
 
 
 def check_observation(obs, level: str | None, env=None) -> None:
-    """A :class:`UcapError` saying what is wrong with ``obs``, unless it is an observation of ``level``
-    (its grid size, and as many objects, or one fewer when the agent carries one) or of ``env``: the keys
+    """A :class:`UcapError` saying what is wrong with ``obs``, unless it is an observation of ``level``'s grid
+    size (or ``env``'s), with any number of objects (more or fewer distractors are the model's business,
+    as upstream minigrid's GoToLocal levels have): the keys
     ``image`` (``(W, H, 3)`` uint8 minigrid codes, one agent cell), ``direction`` (0-3, the agent cell's)
     and ``mission``, which must be a GoTo instruction (:data:`MISSION`) naming an object of the grid:
     any other text is refused, since no model was trained on it."""
@@ -77,7 +75,7 @@ def check_observation(obs, level: str | None, env=None) -> None:
     if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         what = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
         raise UcapError(f"obs['image'] must be a (width, height, 3) uint8 array of minigrid codes, not {what}")
-    grid, objects = level_shape(level) if level is not None else (None, None)
+    grid = level_grid(level) if level is not None else None
     if env is not None:
         grid = (env.unwrapped.width, env.unwrapped.height)
     if grid is not None and image.shape[:2] != grid:
@@ -95,9 +93,6 @@ def check_observation(obs, level: str | None, env=None) -> None:
     if image[(*agents[0], 2)] != direction:
         raise UcapError(f"obs['direction'] {direction} is not the direction in the agent's cell "
                         f"({image[(*agents[0], 2)]})")
-    count = int(np.isin(image[..., 0], OBJECTS).sum())
-    if objects is not None and env is None and not objects - 1 <= count <= objects:
-        raise UcapError(f"obs['image'] holds {count} objects, a layout of {level} {objects}: it is another level's")
     words = MISSION.fullmatch(mission) if isinstance(mission, str) else None
     if words is None:
         raise UcapError(f"obs['mission'] must be a GoTo instruction, 'go to the|a COLOUR ball|box|key|door', not "
@@ -107,22 +102,62 @@ def check_observation(obs, level: str | None, env=None) -> None:
         raise UcapError(f"obs['mission'] {mission!r} names no object of the grid")
 
 
+@contextmanager
+def _torch_threads(threads: int | None):
+    """torch on ``threads`` intra-op threads for a while (None: as it is). Switching costs well under a
+    microsecond, while a network on one grid split over two threads waits for a core at every layer: on a
+    machine whose other core is busy, that wait made one act 12 times slower."""
+    if threads is None:
+        yield
+        return
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 class Agent:
     """``act(obs[, env]) -> action``: a global primitive id, legal for ``embodiment``; ``obs`` is checked
-    first (:func:`check_observation`) against ``level``, the level its models were trained on."""
+    first (:func:`check_observation`) against ``level``, the level its models were trained on.
 
-    def __init__(self, method, embodiment: Embodiment, needs_env: bool, level: str | None = None):
+    Given a vector env's batch of observations (``obs['image']`` of shape ``(N, W, H, 3)``), ``act(obs,
+    done=...)`` returns ``N`` actions, planning for all the envs that need a plan in one batch. ``done`` is
+    the last step's ``terminated | truncated``: under gymnasium's default autoreset (``NEXT_STEP``) those envs
+    ignore this step's action and restart, so they get ``done`` (a no-op) and begin a new episode at the next
+    call.
+
+    ``threads``: torch's intra-op threads while acting (default None: 1 on one observation, which is too
+    small to share, and torch's own setting, ``torch.set_num_threads``, on a batch)."""
+
+    def __init__(self, method, embodiment: Embodiment, needs_env: bool, level: str | None = None,
+                 diagnose: bool = False, threads: int | None = None):
+        from ucap.act.methods import PlanningController
+
         self.method, self.embodiment, self.needs_env, self.level = method, embodiment, needs_env, level
+        self.threads = threads
         self.name = method.name
         self.controller = method.make()
+        if not diagnose and isinstance(self.controller, PlanningController):
+            self.controller.without_diagnostics()
         self._started = False
+        self._fresh = None  # per env of a vector env: begins a new episode at the next act
 
     def reset(self) -> None:
-        """The next ``act`` starts a new episode (plans and queued actions are dropped)."""
-        self._started = False
+        """The next ``act`` starts a new episode (plans and queued actions are dropped), in every env."""
+        self._started, self._fresh = False, None
 
-    def act(self, obs: dict, env=None) -> int:
-        """The action for ``obs`` (the env's observation dict); ``env`` is needed by the expert and oracle."""
+    def act(self, obs: dict, env=None, done=None):
+        """The action for ``obs`` (the env's observation dict); ``env`` is needed by the expert and oracle.
+        A batch of observations (a vector env's) gives an array of actions (see the class docstring)."""
+        if isinstance(obs, dict) and isinstance(obs.get("image"), np.ndarray) and obs["image"].ndim == 4:
+            return self._act_batch(obs, env, done)
+        if done is not None:
+            raise UcapError("done= is for a vector env's batch of observations; one env's loop calls "
+                            "agent.reset() at a new episode")
         if env is None and self.needs_env:
             raise UcapError(f"the {self.name} agent reads the simulator: call agent.act(obs, env)")
         if env is not None and env.unwrapped.embodiment.id != self.embodiment.id:
@@ -130,14 +165,42 @@ class Agent:
                             f"{env.unwrapped.embodiment.name!r}")
         check_observation(obs, self.level, env)
         view = [env if env is not None else _Body(self.embodiment)]
-        if not self._started or (env is not None and env.unwrapped.step_count == 0):
-            self.controller.begin(view, [obs])
-            self._started = True
-        return int(self.controller.act(view, [obs], np.ones(1, dtype=bool))[0])
+        with _torch_threads(self.threads or 1):
+            if not self._started or (env is not None and env.unwrapped.step_count == 0):
+                self.controller.begin(view, [obs])
+                self._started = True
+            return int(self.controller.act(view, [obs], np.ones(1, dtype=bool))[0])
+
+    def _act_batch(self, obs: dict, env, done) -> np.ndarray:
+        if self.needs_env or env is not None:
+            raise UcapError(f"the {self.name} agent reads the simulator: a vector env's batch is for the UCAP "
+                            "agent and IL policies (`ucap evaluate` runs the expert and oracles)")
+        n = len(obs["image"])
+        if not {"direction", "mission"} <= obs.keys() or len(obs["direction"]) != n or len(obs["mission"]) != n:
+            raise UcapError(f"a batch of observations has image, direction and mission for each of its {n} envs")
+        done = np.zeros(n, dtype=bool) if done is None else np.asarray(done, dtype=bool).reshape(-1)
+        if len(done) != n:
+            raise UcapError(f"done has {len(done)} entries, the batch {n} envs")
+        each = [{"image": obs["image"][i], "direction": int(obs["direction"][i]), "mission": obs["mission"][i]}
+                for i in range(n)]
+        views = [_Body(self.embodiment)] * n
+        if self._fresh is None or len(self._fresh) != n:  # the first batch, or another vector env
+            self._fresh = np.ones(n, dtype=bool)
+        for i in np.flatnonzero(~done):  # a done env's observation ends its episode: it is not acted on
+            check_observation(each[i], self.level)
+        fresh = self._fresh & ~done
+        self._fresh = done | (self._fresh & ~fresh)
+        with _torch_threads(self.threads):
+            if fresh.all():
+                self.controller.begin(views, each)
+            elif fresh.any():
+                self.controller.begin(views, each, np.flatnonzero(fresh))
+            return self.controller.act(views, each, ~done)
 
     @property
     def diagnostics(self):
-        """Plan diagnostics so far (:class:`ucap.act.methods.Diagnostics`; None for methods that do not plan)."""
+        """Plan diagnostics so far (:class:`ucap.act.methods.Diagnostics`; None for methods that do not plan).
+        An agent from :func:`load_agent` counts plans only, unless it was loaded with ``diagnose=True``."""
         return self.controller.diagnostics
 
 
@@ -160,7 +223,8 @@ def _level_of(model, kind: str) -> str:
 
 
 def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool = False,
-               oracle_planner: bool = False, dynamics_model=None, inference=None, seed: int = 0) -> Agent:
+               oracle_planner: bool = False, dynamics_model=None, inference=None, seed: int = 0,
+               diagnose: bool = False, threads: int | None = None) -> Agent:
     """An :class:`Agent` for ``embodiment`` (name or id), from exactly one method, as ``ucap evaluate``
     takes them:
 
@@ -173,6 +237,9 @@ def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool 
     ``inference`` (:class:`ucap.act.methods.InferenceConfig`, default: the measured best on the planner's level) says
     how UCAP plans; ``dynamics_model`` is the learned dynamics it snaps plans with (default: the pretrained
     set's, or one learned from the planner's training data; :func:`ucap.act.methods.method_dynamics`).
+    ``diagnose=True`` scores every planned transition as ``ucap evaluate`` does (valid, static, feasible:
+    :attr:`Agent.diagnostics`); off by default, as those checks cost about as much as labelling the plan.
+    ``threads``: torch's threads while acting (None: 1 on one observation, torch's own on a batch; :class:`Agent`).
     """
     from ucap.act.methods import PlanningController, build_method, get_inference
     from ucap.core.pretrained import is_pretrained
@@ -186,7 +253,8 @@ def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool 
                           oracle_planner=oracle_planner, dynamics_model=dynamics_model, inference=inference,
                           seed=seed)
     checked = level if level is not None else _level_of(policy, "policy") if policy is not None else None
-    agent = Agent(method, emb, needs_env=expert or oracle_planner, level=checked)
+    agent = Agent(method, emb, needs_env=expert or oracle_planner, level=checked, diagnose=diagnose,
+                  threads=threads)
     if isinstance(agent.controller, PlanningController) and emb.id not in agent.controller.ivds:
         raise UcapError(f"no IVD for agent {emb.name!r} in {ivd}")
     return agent

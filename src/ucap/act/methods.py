@@ -125,7 +125,7 @@ class Controller(Protocol):
     name: str
     diagnostics: "Diagnostics | None"
 
-    def begin(self, envs, obs) -> None: ...
+    def begin(self, envs, obs, indices=None) -> None: ...  # indices: only these envs restart (None: all)
 
     def act(self, envs, obs, active) -> np.ndarray: ...
 
@@ -152,7 +152,7 @@ class PolicyController:
     def __init__(self, policy):
         self.policy = policy
 
-    def begin(self, envs, obs) -> None:
+    def begin(self, envs, obs, indices=None) -> None:  # a policy keeps nothing between steps
         self.agent = envs[0].unwrapped.embodiment
 
     def act(self, envs, obs, active) -> np.ndarray:
@@ -169,16 +169,20 @@ class Diagnostics:
     """Counts over planned transitions (see :mod:`ucap.act.snap`)."""
 
     planned: int = 0
-    valid: int = 0
-    static: int = 0
-    feasible: int | None = 0  # None: not measured (no dynamics model)
+    valid: int | None = 0     # None: not measured (a controller without diagnostics)
+    static: int | None = 0
+    feasible: int | None = 0  # None: not measured (no dynamics model, or no diagnostics)
     executed: int = 0
     executed_checked: int = 0
 
     def rates(self) -> dict:
         n = max(self.planned, 1)
-        return {"planned_transitions": self.planned, "valid_rate": self.valid / n, "static_rate": self.static / n,
-                "feasible_rate": None if self.feasible is None else self.feasible / n,
+
+        def rate(count):
+            return None if count is None else count / n
+
+        return {"planned_transitions": self.planned, "valid_rate": rate(self.valid),
+                "static_rate": rate(self.static), "feasible_rate": rate(self.feasible),
                 "executed_match_rate": self.executed / max(self.executed_checked, 1)}
 
 
@@ -238,6 +242,7 @@ class PlanningController:
         if dynamics is None and needs_dynamics(self.snap):
             raise UcapError(f"--snap {self.snap} needs a dynamics model (see --dynamics)")
         self.dynamics = dynamics
+        self.diagnose = True
         self.diagnostics = Diagnostics(feasible=None if dynamics is None else 0)
         self.horizon = source.horizon
         self.execute = self.horizon if inference.execute is None else inference.execute
@@ -245,7 +250,19 @@ class PlanningController:
             raise UcapError(f"--execute must be between 1 and the plan horizon ({self.horizon}), "
                             f"got {inference.execute}")
 
-    def begin(self, envs, obs) -> None:
+    def without_diagnostics(self) -> "PlanningController":
+        """Count plans only: the valid, static and feasible checks of every planned transition cost about as
+        much as labelling it, and a user's own loop never reads them (``ucap evaluate`` does)."""
+        self.diagnose = False
+        self.diagnostics = Diagnostics(valid=None, static=None, feasible=None)
+        return self
+
+    def begin(self, envs, obs, indices=None) -> None:
+        """New episodes in every env, or in ``indices`` only (a vector env's sub-envs restart one by one)."""
+        if indices is not None:
+            for i in indices:
+                self.queues[i], self.plans_log[i] = _Queued(), []
+            return
         self.queues = [_Queued() for _ in envs]
         agent = envs[0].unwrapped.embodiment
         if agent.id not in self.ivds:
@@ -276,18 +293,19 @@ class PlanningController:
         if k > 1:
             planned = self.source.choose(planned.reshape(len(need), k, *planned.shape[1:]))
         chain = np.concatenate([current[:, None], planned], axis=1)  # x0, p1, ..., pH
-        labels = [self.ivd.predict(chain[:, k], chain[:, k + 1]) for k in range(self.horizon)]
+        labels = [self.ivd.predict(chain[:, k], chain[:, k + 1]) for k in range(self.execute)]  # what will run
+        d = self.diagnostics
         for j, i in enumerate(need):
             q = self.queues[i]
             q.frames.clear()
             for k in range(self.horizon):
                 before, after = chain[j, k], chain[j, k + 1]
-                d = self.diagnostics
                 d.planned += 1
-                d.valid += int(frames.is_valid(after))
-                d.static += int(frames.static_layout_kept(after, current[j]))
-                if self.dynamics is not None:
-                    d.feasible += int(snap.feasible(before, after, self.embodiment, self.dynamics))
+                if self.diagnose:
+                    d.valid += int(frames.is_valid(after))
+                    d.static += int(frames.static_layout_kept(after, current[j]))
+                    if self.dynamics is not None:
+                        d.feasible += int(snap.feasible(before, after, self.embodiment, self.dynamics))
                 if k < self.execute:
                     q.actions.append(int(labels[k][j]))
                     q.frames.append(after)

@@ -115,19 +115,9 @@ def project_feasible(plan: np.ndarray, current: np.ndarray, embodiment: Embodime
     return np.stack(out)
 
 
-def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dynamics: "Dynamics",
-               depth: int = 8) -> np.ndarray:
-    """A plan ``(H, X, Y, 3)`` replaced by the agent's shortest chain of legal actions (under ``dynamics``)
-    to the reachable pose nearest the plan's last frame (ties: the fewer actions, then the earlier found).
-
-    Where :func:`project_feasible` follows the plan one action at a time, this keeps only where the plan
-    goes: an agent whose motion the planner imagines badly (a new action space) still gets there by its
-    own moves. The search is breadth-first over the agent's poses, at most ``depth`` actions; the chain is
-    cut or padded (with its last frame) to ``H`` frames. A plan that stays where the agent is falls back to
-    :func:`project_feasible` (standing still never helps in GoTo)."""
-    goal = pose_of(plan[-1] if is_valid(plan[-1]) else project(plan[-1], current, dynamics))
-    step = dynamics.pose_steps(current, embodiment)
-    start = pose_of(current)
+def _shortest_to_nearest(step, start, goal, depth: int) -> list[int]:
+    """The actions of the shortest chain (at most ``depth``) from pose ``start`` to the reachable pose nearest
+    ``goal`` (ties: the fewer actions, then the earlier found; none nearer than ``start``: [])."""
     best, best_actions = _pose_gap(start, goal), []
     seen, frontier = {start}, [(start, [])]
     for _ in range(depth):  # breadth-first: a pose found earlier is reached in no more actions
@@ -140,8 +130,25 @@ def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dy
                 path = actions + [action]
                 if (gap := _pose_gap(nxt, goal)) < best:
                     best, best_actions = gap, path
+                    if gap == 0:  # the goal itself: nothing found later is nearer or shorter
+                        return path
                 next_frontier.append((nxt, path))
         frontier = next_frontier
+    return best_actions
+
+
+def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dynamics: "Dynamics",
+               depth: int = 8) -> np.ndarray:
+    """A plan ``(H, X, Y, 3)`` replaced by the agent's shortest chain of legal actions (under ``dynamics``)
+    to the reachable pose nearest the plan's last frame (ties: the fewer actions, then the earlier found).
+
+    Where :func:`project_feasible` follows the plan one action at a time, this keeps only where the plan
+    goes: an agent whose motion the planner imagines badly (a new action space) still gets there by its
+    own moves. The search is breadth-first over the agent's poses, at most ``depth`` actions; the chain is
+    cut or padded (with its last frame) to ``H`` frames. A plan that stays where the agent is falls back to
+    :func:`project_feasible` (standing still never helps in GoTo)."""
+    goal = pose_of(plan[-1] if is_valid(plan[-1]) else project(plan[-1], current, dynamics))
+    best_actions = _shortest_to_nearest(dynamics.pose_steps(current, embodiment), pose_of(current), goal, depth)
     if not best_actions:
         return project_feasible(plan, current, embodiment, dynamics)
     chain, frame = [], current

@@ -235,37 +235,51 @@ class LearnedDynamics:
 
     # --- predicting -------------------------------------------------------------------------------
 
-    def next_pose(self, frame: np.ndarray, pose: Pose, action: int, stopped: Counter | None = None) -> Pose | None:
-        """Where ``action`` takes the agent from ``pose`` over ``frame``'s layout (None: unknown);
-        ``stopped``: :attr:`stopped`, when the caller asks many times."""
+    def _kinds_seen(self) -> tuple[set, set]:
+        """The kinds of cell the agent enters (entered more often than stopped at) and those that stop it."""
+        if "kinds" not in self._memo:
+            stopped = self.stopped
+            self._memo["kinds"] = ({k for k in self.entered if self.entered[k] > stopped[k]},
+                                   {k for k, n in stopped.items() if n > 0})
+        return self._memo["kinds"]
+
+    def _next(self, kind_at: Callable[[int, int], tuple[int, int]], pose: Pose, action: int) -> Pose | None:
+        """:meth:`next_pose`, reading the layout through ``kind_at(x, y)``."""
         x, y, d = pose
         move = self._move(action, d)
         if move is not None:
-            stopped = self.stopped if stopped is None else stopped
-            kind = _kind(frame, x + move[0], y + move[1])
-            if self.entered[kind] > stopped[kind]:
+            enters, stops = self._kinds_seen()
+            kind = kind_at(x + move[0], y + move[1])
+            if kind in enters:
                 return x + move[0], y + move[1], move[2]
-            if not stopped[kind]:
+            if kind not in stops:
                 return None  # a kind nobody walked into or bumped against
         heading = self._stay_heading(action, d)
         return None if heading is None else (x, y, heading)
 
+    def next_pose(self, frame: np.ndarray, pose: Pose, action: int) -> Pose | None:
+        """Where ``action`` takes the agent from ``pose`` over ``frame``'s layout (None: unknown)."""
+        return self._next(lambda x, y: _kind(frame, x, y), pose, action)
+
     def enterable(self, frame: np.ndarray) -> np.ndarray:
         width, height = frame.shape[:2]
-        stopped = self.stopped
-        kinds = {k for k in self.entered if self.entered[k] > stopped[k]}
-        return np.array([[_kind(frame, x, y) in kinds for y in range(height)] for x in range(width)])
+        enters, _ = self._kinds_seen()
+        return np.array([[_kind(frame, x, y) in enters for y in range(height)] for x in range(width)])
 
     def pose_steps(self, frame: np.ndarray, embodiment: Embodiment) -> PoseSteps:
         x, y, _ = pose_of(frame)
         layout = frame.copy()
         layout[x, y] = under_agent(frame, x, y)  # the search moves the agent: its own cell is floor
-        stopped = self.stopped
+        objects, states = layout[..., 0].tolist(), layout[..., 2].tolist()  # a search reads thousands of cells
+        width, height = layout.shape[:2]
+
+        def kind_at(i: int, j: int) -> tuple[int, int]:
+            return (objects[i][j], states[i][j]) if 0 <= i < width and 0 <= j < height else (-1, 0)
 
         def step(pose):
             out = []
             for action in embodiment.actions:  # an action unknown at this heading gives None: left out
-                nxt = self.next_pose(layout, pose, action, stopped)
+                nxt = self._next(kind_at, pose, action)
                 if nxt is not None and nxt != pose:
                     out.append((action, nxt))
             return out
@@ -315,14 +329,14 @@ class LearnedDynamics:
         from ucap.data.store import open_dataset
 
         ds = open_dataset(data) if isinstance(data, (str, Path)) else data
-        right, total, stopped = Counter(), Counter(), self.stopped
+        right, total = Counter(), Counter()
         for agent, frames, actions in episodes(ds, agents):
             for before, after, action in zip(frames[:-1], frames[1:], actions):
                 x, y, _ = pose = pose_of(before)
                 layout = before.copy()
                 layout[x, y] = under_agent(before, x, y)
                 total[agent] += 1
-                right[agent] += int(self.next_pose(layout, pose, int(action), stopped) == pose_of(after))
+                right[agent] += int(self.next_pose(layout, pose, int(action)) == pose_of(after))
         return {get_embodiment(a).name: right[a] / total[a] for a in sorted(total)}
 
     # --- files ------------------------------------------------------------------------------------

@@ -1,0 +1,117 @@
+"""How long the shipped agents take to act, as a user runs them: ``agent.act(obs)`` in a plain gymnasium loop.
+
+    python benchmarks/act_latency.py [--steps 300] [--repeats 3] [--model pretrained:goto-distractor]
+
+One process, every row timed side by side (the rows take turns, ``--repeats`` times):
+
+* per step: the median and p90 milliseconds of one ``act`` call on minigrid's own
+  ``BabyAI-GoToLocalS8N3-v0`` through ``FullyObsWrapper`` (episodes run one after
+  another, each seeded), acting on 1 torch thread (``load_agent``'s default) and on
+  2, for the UCAP agent (the bundle's default inference) and the IL policy; the
+  ``diagnose, 2 thread`` row is what every call cost before plan diagnostics
+  became optional and ``act`` chose its thread count;
+* batched: env steps per second of a gymnasium vector env (``make_vec``, sync, 1, 8
+  and 64 envs) driven by ``agent.act(batch, done=...)``, env stepping included,
+  with torch on 1 thread and on 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import gymnasium
+import minigrid  # noqa: F401  (registers the BabyAI levels)
+import numpy as np
+import torch
+from minigrid.wrappers import FullyObsWrapper
+
+import ucap
+
+LEVEL = "BabyAI-GoToLocalS8N3-v0"
+
+
+def agents(model: str) -> dict:
+    """Row name -> a fresh agent; ``threads`` is torch's while acting on one observation."""
+    rows = {}
+    for threads in (1, 2):
+        rows[f"ucap, {threads} thread"] = lambda t=threads: ucap.load_agent(model, embodiment="standard", threads=t)
+        rows[f"il, {threads} thread"] = lambda t=threads: ucap.load_agent(policy=model, embodiment="standard",
+                                                                          threads=t)
+    # what one act cost before plan diagnostics became optional and act() chose its own thread count
+    rows["ucap, diagnose, 2 thread"] = lambda: ucap.load_agent(model, embodiment="standard", diagnose=True,
+                                                               threads=2)
+    return rows
+
+
+def step_times(agent, steps: int, seed: int) -> list[float]:
+    """Seconds of each of ``steps`` act calls over consecutive seeded episodes."""
+    env = FullyObsWrapper(gymnasium.make(LEVEL))
+    times, episode = [], seed
+    obs, _ = env.reset(seed=episode)
+    agent.reset()
+    while len(times) < steps:
+        start = time.perf_counter()
+        action = agent.act(obs)
+        times.append(time.perf_counter() - start)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            episode += 1
+            obs, _ = env.reset(seed=episode)
+            agent.reset()
+    return times
+
+
+def batched_rate(agent, num_envs: int, env_steps: int, seed: int) -> float:
+    """Env steps per second of a vector env of ``num_envs`` driven by the agent's batched ``act``."""
+    envs = gymnasium.make_vec(LEVEL, num_envs=num_envs, vectorization_mode="sync", wrappers=[FullyObsWrapper])
+    obs, _ = envs.reset(seed=seed)
+    agent.reset()
+    done = np.zeros(num_envs, dtype=bool)
+    calls = max(1, env_steps // num_envs)
+    start = time.perf_counter()
+    for _ in range(calls):
+        obs, _, terminated, truncated, _ = envs.step(agent.act(obs, done=done))
+        done = terminated | truncated
+    rate = calls * num_envs / (time.perf_counter() - start)
+    envs.close()
+    return rate
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="pretrained:goto-distractor", help="planner + IVDs + policy set")
+    parser.add_argument("--steps", type=int, default=300, help="act calls per row and repeat")
+    parser.add_argument("--env-steps", type=int, default=1280, help="env steps per batched row and repeat")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--batched-only", action="store_true")
+    args = parser.parse_args()
+    made = {name: make() for name, make in agents(args.model).items()}
+    for agent in made.values():  # warm up: first calls build caches and allocate
+        step_times(agent, 10, seed=1000)
+
+    if not args.batched_only:
+        samples = {name: [] for name in made}
+        for repeat in range(args.repeats):
+            for name, agent in made.items():
+                samples[name] += step_times(agent, args.steps, seed=100 * repeat)
+        print(f"act() per step on {LEVEL} (FullyObsWrapper), {args.repeats} x {args.steps} calls per row, ms:")
+        print(f"{'agent, torch threads':<26} {'median':>8} {'p90':>8}")
+        for name, times in samples.items():
+            ms = np.array(times) * 1000
+            print(f"{name:<26} {np.median(ms):8.2f} {np.percentile(ms, 90):8.2f}")
+
+    sizes = (1, 8, 64)
+    print(f"\nbatched act (make_vec sync, FullyObsWrapper), env steps/s, median of {args.repeats}:")
+    print(f"{'agent, torch threads':<26} " + " ".join(f"{f'{n} envs':>8}" for n in sizes))
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        for kind in ("ucap", "il"):
+            agent = made[f"{kind}, 1 thread"]
+            rates = [statistics.median(batched_rate(agent, n, min(args.env_steps, 64 * n), seed=r)
+                                       for r in range(args.repeats)) for n in sizes]
+            print(f"{f'{kind}, {threads} thread':<26} " + " ".join(f"{r:8.0f}" for r in rates))
+
+if __name__ == "__main__":
+    main()
