@@ -171,7 +171,7 @@ def test_export_of_something_else_is_a_clear_error(tmp_path):
 
 
 def test_interrupted_export_leaves_no_dataset(data, tmp_path, monkeypatch):
-    def fail(_):
+    def fail(*_):
         raise KeyboardInterrupt
     monkeypatch.setattr(ucap_minari, "_ucap_metadata", fail)
     with pytest.raises(KeyboardInterrupt):

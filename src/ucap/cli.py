@@ -462,6 +462,7 @@ def cmd_evaluate(args) -> None:
         _check_out(args.out, args.force)
     method = _method(args)
     agents = parse_agents(args.agent)  # after the models, which register the agents they were trained on
+    method.note_unknown_actions(agents)
     budget = args.budget or get_level(args.level).eval_steps
     with tqdm(total=len(agents) * budget, desc=f"evaluate {method.name}", unit="step", disable=args.quiet,
               file=sys.stderr, dynamic_ncols=True) as bar:
@@ -493,6 +494,7 @@ def cmd_render(args) -> None:
     _check_out(args.out, args.force, ".gif")
     method = _method(args)
     agent = get_embodiment(args.agent)
+    method.note_unknown_actions([agent])
     images, success = render_episode(args.level, agent, args.seed, method.make(), args.budget)
     print(save_gif(images, args.out))
     print(f"{method.name}, agent {agent.name}, seed {args.seed}: {'success' if success else 'failure'} after "

@@ -391,6 +391,19 @@ class Method:
     name: str
     make: Callable[[], Controller]
     config: dict
+    dynamics: Dynamics | None = None
+
+    def note_unknown_actions(self, agents) -> None:
+        """Before any episode: one note naming the agents' primitives that a learned dynamics model has no data
+        for (its plans for them are snapped where it knows only)."""
+        unknown = getattr(self.dynamics, "unknown_actions", None)
+        gaps = {} if unknown is None else {a.name: unknown(a) for a in agents}
+        gaps = {name: actions for name, actions in gaps.items() if actions}
+        if gaps:
+            listed = "; ".join(f"{name}: {', '.join(actions)}" for name, actions in gaps.items())
+            print(f"ucap: note: the dynamics model has no data for some primitives of the agents evaluated "
+                  f"({listed}): learn them from a few of their episodes (`ucap train dynamics --data POOLED,"
+                  "AGENT_EPISODES`)", file=sys.stderr)
 
 
 def load_planner(path, inference: InferenceConfig):
@@ -534,4 +547,4 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
         config.update(planner=str(planner), conditioning=loaded.config.conditioning, codec=loaded.config.codec,
                       precision=str(loaded.amp).replace("torch.", "") if loaded.amp else "float32",
                       device=str(loaded.device))
-    return Method(name, lambda: PlanningController(name, source, ivds, inference, dynamics), config)
+    return Method(name, lambda: PlanningController(name, source, ivds, inference, dynamics), config, dynamics)

@@ -57,6 +57,13 @@ def check_output(out: str | Path, directory: bool = False) -> Path:
     return out
 
 
+def check_not_inside(out: Path, inputs: dict[str, str | None]) -> None:
+    """Refuse an ``--out`` that is one of the inputs (flag -> path) or inside one: the run would write into it."""
+    for flag, path in inputs.items():
+        if path and (Path(out).resolve() == Path(path).resolve() or Path(path).resolve() in Path(out).resolve().parents):
+            raise UcapError(f"--out {out} is inside {flag} {path}; choose a directory outside it")
+
+
 def check_file_output(out: str | Path, force: bool, same_kind: Callable[[Path], bool], what: str) -> Path:
     """:func:`check_output` for a file ``out``: a new one, or with ``force`` an existing ``what`` that
     ``same_kind`` recognises; never a directory or a file of the user's (replaced silently)."""

@@ -69,15 +69,19 @@ def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
     return None
 
 
-#: The checkpoint key holding :func:`tensor_digest` of the rest of the payload.
+#: The checkpoint key holding :func:`tensor_digest` of its tensors (checked in files from before
+#: :data:`CONTENT_KEY`), and the key holding the digest of all it holds: tensors, level, missions, configs,
+#: embodiments. A checkpoint written with the latter carries :data:`ucap.core.digests.SEALED` too.
 DIGEST_KEY = "tensor_sha256"
+CONTENT_KEY = "sha256"
 #: Checkpoints without a digest that this process has already warned about.
 _UNVERIFIED: set[Path] = set()
 
 
-def tensor_digest(payload) -> str:
+def tensor_digest(payload, everything: bool = False) -> str:
     """SHA-256 over every tensor of ``payload`` (at any depth, in key order): name, dtype, shape and bytes, so
-    that flipped, swapped or re-typed weights never load as if saved."""
+    that flipped, swapped or re-typed weights never load as if saved; with ``everything``, over every other
+    value too (strings, numbers, lists: the level, missions and configs a checkpoint records)."""
     import hashlib
 
     digest = hashlib.sha256()
@@ -89,37 +93,61 @@ def tensor_digest(payload) -> str:
             digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
         elif isinstance(value, dict):
             for key in sorted(value, key=str):
-                if key != DIGEST_KEY:
+                if key not in (DIGEST_KEY, CONTENT_KEY):
                     visit(f"{name}/{key}", value[key])
         elif isinstance(value, (list, tuple)):
             for k, item in enumerate(value):
                 visit(f"{name}/{k}", item)
+        elif everything:
+            digest.update(f"{name}={type(value).__name__}:{value!r}\n".encode())
 
     visit("", payload)
     return digest.hexdigest()
 
 
 def save_checkpoint(path: Path, payload: dict) -> None:
-    """Write ``payload`` with its :func:`tensor_digest`, atomically (a kill leaves the old file or the new)."""
+    """Write ``payload`` with its digests, atomically (a kill leaves the old file or the new; a failed write,
+    a full disk, leaves no ``.tmp``)."""
+    from ucap.core.digests import SEALED
+
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({**payload, DIGEST_KEY: tensor_digest(payload)}, tmp)
-    os.replace(tmp, path)
+    payload = {k: v for k, v in payload.items() if k not in (DIGEST_KEY, CONTENT_KEY)}
+    payload[SEALED] = True
+    try:
+        torch.save({**payload, DIGEST_KEY: tensor_digest(payload),
+                    CONTENT_KEY: tensor_digest(payload, everything=True)}, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _check_digest(path: Path, payload: dict) -> None:
-    """The tensors must be those saved. A checkpoint from before digests (no :data:`DIGEST_KEY`) loads with a
-    note, once per file: nothing can check it, except the pretrained set's manifest (checked, so no note)."""
+    """All the checkpoint holds must be what was saved. One from before digests (no :data:`DIGEST_KEY`) or
+    from before content digests (tensors only) loads with a note, once per file: nothing can check the rest,
+    except the pretrained set's manifest (checked, so no note). A sealed file without its digest is refused."""
+    from ucap.core.digests import SEALED
     from ucap.core.pretrained import ROOT
 
-    if DIGEST_KEY not in payload:
-        resolved = path.resolve()
-        if ROOT.resolve() not in resolved.parents and resolved not in _UNVERIFIED:
-            _UNVERIFIED.add(resolved)
-            print(f"ucap: note: {path} predates tensor checksums; its weights cannot be verified", file=sys.stderr)
+    def corrupted(what: str) -> UcapError:
+        return UcapError(f"{path} is corrupted: its {what} do not match the checksum saved with them; use another "
+                         "copy or retrain it")
+
+    if CONTENT_KEY in payload:
+        if payload[DIGEST_KEY if DIGEST_KEY in payload else CONTENT_KEY] != tensor_digest(payload):
+            raise corrupted("tensors")
+        if payload[CONTENT_KEY] != tensor_digest(payload, everything=True):
+            raise corrupted("level, missions or configs (not its tensors)")
         return
-    if payload[DIGEST_KEY] != tensor_digest(payload):
-        raise UcapError(f"{path} is corrupted: its tensors do not match the checksum saved with them; use another "
-                        "copy or retrain it")
+    if payload.get(SEALED) is not None:
+        raise UcapError(f"{path} is corrupted: its checksum ({CONTENT_KEY}) is missing; use another copy or "
+                        "retrain it")
+    if DIGEST_KEY in payload and payload[DIGEST_KEY] != tensor_digest(payload):
+        raise corrupted("tensors")
+    resolved = path.resolve()
+    if ROOT.resolve() not in resolved.parents and resolved not in _UNVERIFIED:
+        _UNVERIFIED.add(resolved)
+        what = "tensor checksums" if DIGEST_KEY not in payload else "checksums of its level, missions and configs"
+        print(f"ucap: note: {path} predates {what}; they cannot be verified", file=sys.stderr)
 
 
 CHECKPOINT_VERSION = 1

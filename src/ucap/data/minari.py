@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import inspect
 import json
 import os
@@ -172,6 +173,17 @@ def _episode_buffer(episode: dict):
         infos={})  # stored as an empty group: Minari's EpisodeData expects a dict
 
 
+def _digest_episode(h, frames, directions, actions, rewards, agent: int, seed: int, start_hash: int,
+                    mission: str) -> None:
+    """Add one episode to ``h`` (a SHA-256): the export records the digest of every episode, the import
+    compares the episodes it reads with it."""
+    for values, dtype in ((frames, np.uint8), (directions, np.uint8), (actions, np.uint8), (rewards, np.float32)):
+        values = np.asarray(values)
+        h.update(f"{values.shape}".encode())
+        h.update(np.ascontiguousarray(values, dtype=dtype).tobytes())
+    h.update(json.dumps([int(agent), int(seed), int(start_hash), mission]).encode())
+
+
 def _restored_attrs(dataset: Dataset) -> dict:
     """What the import writes back as the dataset's attributes (a mix becomes a plain dataset)."""
     counts = {str(int(a)): int(n) for a, n in zip(*np.unique(dataset.agents, return_counts=True))}
@@ -187,8 +199,8 @@ def _restored_attrs(dataset: Dataset) -> dict:
     return attrs
 
 
-def _ucap_metadata(dataset: Dataset) -> dict:
-    return {"format": FORMAT, "format_version": FORMAT_VERSION, "ucap_version": __version__,
+def _ucap_metadata(dataset: Dataset, episodes_sha256: str) -> dict:
+    return {"episodes_sha256": episodes_sha256, "format": FORMAT, "format_version": FORMAT_VERSION, "ucap_version": __version__,
             "kind": dataset.kind, "level": dataset.level, "gym_id": get_level(dataset.level).gym_id,
             "grid": list(dataset.grid), "split": dataset.attrs.get("split"), "missions": list(dataset.missions),
             "content_hash": dataset.content_hash, "embodiments": json.loads(embodiment_table()),
@@ -242,8 +254,11 @@ def export_minari(dataset_path: str | Path, out_dir: str | Path, dataset_id: str
     with _datasets_root(root), warnings.catch_warnings(), _minari_errors(f"cannot export to {target}"):
         warnings.filterwarnings("ignore", category=UserWarning, module=r"minari\.")  # author_email etc. unset
         try:
-            exported = None
+            exported, digest = None, hashlib.sha256()
             for batch in _episode_batches(dataset):
+                for e in batch:
+                    _digest_episode(digest, e["frames"], e["directions"], e["actions"], e["rewards"], e["agent"],
+                                    e["seed"], e["start_hash"], e["mission"])
                 buffers = [_episode_buffer(e) for e in batch]
                 if exported is None:
                     exported = minari.create_dataset_from_buffers(dataset_id, buffers, **options)
@@ -255,7 +270,7 @@ def export_minari(dataset_path: str | Path, out_dir: str | Path, dataset_id: str
                     [{"agent": e["agent"], "agent_name": get_embodiment(e["agent"]).name,
                       "start_hash": e["start_hash"]} for e in batch], range(first, first + len(batch)))
             # Last, so an interrupted export is never taken for a complete one.
-            exported.storage.update_metadata({"ucap": _ucap_metadata(dataset)})
+            exported.storage.update_metadata({"ucap": _ucap_metadata(dataset, digest.hexdigest())})
         except BaseException:
             shutil.rmtree(target, ignore_errors=True)
             raise
@@ -364,17 +379,40 @@ def import_minari(source: str | Path, out_path: str | Path) -> Path:
                                agents=[int(em["agent"]) for em in episode_meta])
         try:
             with _minari_errors(f"{source} is not a readable Minari dataset"):
-                _copy_episodes(md, episode_meta, mission_id, writer, source)
+                digest = _copy_episodes(md, episode_meta, mission_id, writer, source)
+            _check_content(meta, digest, writer, source)
             return writer.close()
         except BaseException:
             writer.abort()
             raise
 
 
-def _copy_episodes(md, episode_meta: list[dict], mission_id: dict, writer: DatasetWriter, source) -> None:
+def _check_content(meta: dict, digest: str, writer: DatasetWriter, source) -> None:
+    """The episodes read must be those exported: their digest (``episodes_sha256``), or, from an export of
+    before it, the content hash of the plain dataset exported (a mix's cannot be compared: one note)."""
+    from ucap.core.digests import note_unverified
+
+    if "episodes_sha256" in meta:
+        if meta["episodes_sha256"] != digest:
+            raise UcapError(f"{source}: its episodes do not match the digest recorded at export (episodes_sha256); "
+                            "was the dataset changed after export?")
+        return
+    if meta.get("kind") != "episodes":
+        note_unverified(source, "episodes")
+        return
+    checksums = {name: h.hexdigest() for name, h in writer.hashers.items()}
+    content = hashlib.sha256(json.dumps([checksums, writer.attrs.get("missions"), writer.attrs.get("levels")],
+                                        sort_keys=True).encode()).hexdigest()
+    if content != meta.get("content_hash"):
+        raise UcapError(f"{source}: its episodes do not match the content hash recorded at export; was the "
+                        "dataset changed after export?")
+
+
+def _copy_episodes(md, episode_meta: list[dict], mission_id: dict, writer: DatasetWriter, source) -> str:
     """Append every episode to ``writer``: step arrays in batches of about BATCH_FRAMES frames, the episode
-    table at the end (it is small)."""
+    table at the end (it is small); the digest of the episodes read (:func:`_digest_episode`)."""
     names = ("frames", "directions", "actions", "rewards")
+    digest = hashlib.sha256()
     batch: dict[str, list] = {n: [] for n in names}
     lengths, mission_ids, buffered = [], [], 0
     for i, (episode, em) in enumerate(zip(md.iterate_episodes(), episode_meta)):
@@ -385,6 +423,10 @@ def _copy_episodes(md, episode_meta: list[dict], mission_id: dict, writer: Datas
         if layout_hash(frames[0], missions[0]) != int(em["start_hash"]):
             raise UcapError(f"{source}: episode {i}'s first frame and mission do not match its start_hash "
                             "(was the dataset changed after export?)")
+        if len(episode.actions) and not 0 <= int(np.min(episode.actions)) <= int(np.max(episode.actions)) < NUM_PRIMITIVES:
+            raise UcapError(f"{source}: episode {i} holds an action outside 0..{NUM_PRIMITIVES - 1}")
+        _digest_episode(digest, frames, obs["direction"], episode.actions, episode.rewards, em["agent"], em["seed"],
+                        em["start_hash"], missions[0])
         for name, values in zip(names, (frames, obs["direction"], episode.actions, episode.rewards)):
             batch[name].append(values)
         lengths.append(len(episode.actions))
@@ -403,3 +445,4 @@ def _copy_episodes(md, episode_meta: list[dict], mission_id: dict, writer: Datas
     writer.append("episode_level", np.zeros(len(episode_meta)))
     writer.append("episode_seed", [int(em["seed"]) for em in episode_meta])
     writer.append("episode_start_hash", [int(em["start_hash"]) for em in episode_meta])
+    return digest.hexdigest()

@@ -49,6 +49,7 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from ucap.core import __version__
+from ucap.core.digests import SEALED, note_unverified
 from ucap.core.embodiments import DIR_VECTORS, embodiment_table, register_definitions
 from ucap.core.errors import UcapError
 from ucap.core.grid import AGENT
@@ -82,7 +83,9 @@ def attrs_digest(attrs: dict) -> str:
 
 
 def _finish(group, attrs: dict) -> None:
-    """Write ``attrs`` with their digest, then ``complete`` (last: only now is the dataset finished)."""
+    """Write ``attrs`` with their digest (and :data:`ucap.core.digests.SEALED`: a dataset without its digest is
+    then refused), then ``complete`` (last: only now is the dataset finished)."""
+    attrs = {**attrs, SEALED: True}
     group.attrs.update({**attrs, ATTRS_DIGEST: attrs_digest(attrs)})
     group.attrs["complete"] = True
 
@@ -204,6 +207,11 @@ def _open_group(path: Path):
         raise UcapError(f"{path} is corrupted: its attributes (zarr.json) do not match their checksum "
                         f"{ATTRS_DIGEST}; regenerate it")
     _check_fields(path, attrs, _FIELDS[attrs.get("kind")] if attrs.get("kind") in _FIELDS else {"kind": _is(str)})
+    if ATTRS_DIGEST not in attrs:
+        if attrs.get(SEALED) is not None:
+            raise UcapError(f"{path} is corrupted: the checksum of its attributes ({ATTRS_DIGEST}) is missing from "
+                            "its zarr.json; regenerate it")
+        note_unverified(path, "attributes (zarr.json)")
     return group, attrs
 
 
@@ -455,6 +463,29 @@ class Dataset:
         }
 
 
+def layout_splits(ds: Dataset) -> dict[str, int]:
+    """How many of ``ds``'s episodes start on a layout of each split: the split a layout's content hash
+    decides (:func:`ucap.world.seeds.split_of`), whatever its attributes say."""
+    from ucap.world.seeds import SPLIT_RANGES
+
+    buckets = ds.start_hashes % 1000
+    return {split: int(((buckets >= lo) & (buckets < hi)).sum()) for split, (lo, hi) in SPLIT_RANGES.items()}
+
+
+def check_training_split(ds: Dataset, flag: str = "--data") -> None:
+    """Training and validation read no test layout: a dataset (or mix) holding one is refused."""
+    test = layout_splits(ds)["test"]
+    if test:
+        raise UcapError(f"{flag} {ds.path} holds {test} episodes on test layouts (a --split test dataset, or a mix "
+                        "holding one); train and validate on train and val data only")
+
+
+def shared_layouts(train: list[Dataset], val: Dataset) -> int:
+    """How many of ``val``'s layouts some dataset of ``train`` holds too (by content hash)."""
+    seen = np.unique(np.concatenate([d.start_hashes for d in train]))
+    return int(np.isin(np.unique(val.start_hashes), seen).sum())
+
+
 def open_dataset(path: str | Path) -> Dataset:
     """Open a complete dataset or mix; raises :class:`UcapError` on anything wrong with it."""
     path = Path(path)
@@ -488,6 +519,14 @@ def write_mix(paths: list[str | Path], out: str | Path, command: str = "") -> Pa
     resolved = [s.path.resolve() for s in sources]
     if len(set(resolved)) != len(resolved):
         raise UcapError("the same dataset is listed twice")
+    hashes = [s.attrs["content_hash"] for s in sources]
+    if len(set(hashes)) != len(hashes):
+        raise UcapError("two of the datasets hold the same episodes (a copy: the same content hash); list it once")
+    agents, layouts = np.concatenate([d.agents for d in datasets]), np.concatenate([d.start_hashes for d in datasets])
+    pairs = np.unique(np.stack([agents.astype(np.int64), layouts]), axis=1).shape[1]
+    if pairs != len(agents):
+        raise UcapError(f"the datasets hold {len(agents) - pairs} episodes twice (one agent on one layout); a mix "
+                        "holds each episode once: mix datasets of other layouts or agents")
     if out.resolve() in resolved or any(out.resolve() in p.parents for p in resolved):
         raise UcapError(f"--out {out} would overwrite one of the datasets being mixed")
     with output_lock(out):

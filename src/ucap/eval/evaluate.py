@@ -98,23 +98,27 @@ def evaluate(level, agents, make_controller, method: str, episodes: int = 512, b
     }
 
 
+#: The marker of an evaluation report: only a file holding it, with its digest intact, is one.
+REPORT_FORMAT = "ucap-evaluation-report"
+
+
 def write_report(report: dict, path: str | Path) -> Path:
+    """``report`` as JSON, marked :data:`REPORT_FORMAT` and sealed (:mod:`ucap.core.digests`), atomically."""
+    from ucap.core.digests import write_json_atomic
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(json.dumps(report, indent=2))
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)  # after a failed replace: nothing left behind
-    return path
+    return write_json_atomic(path, {"format": REPORT_FORMAT, **report}, indent=2)
 
 
 def is_report(path: str | Path) -> bool:
-    """Whether ``path`` holds an evaluation report (what ``evaluate --out --force`` may replace)."""
+    """Whether ``path`` holds an evaluation report ucap wrote (what ``evaluate --out --force`` may replace): its
+    marker and its digest, never the keys a file of the user's may have too."""
+    from ucap.core.digests import DIGEST, check_sealed
+
     try:
         report = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
+        return isinstance(report, dict) and report.get("format") == REPORT_FORMAT and DIGEST in report \
+            and check_sealed(report, path)
+    except (OSError, ValueError, UcapError):
         return False
-    return isinstance(report, dict) and {"level", "results"} <= report.keys()
-

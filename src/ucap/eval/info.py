@@ -105,7 +105,9 @@ def _run(path: Path) -> dict:
 
 def _stage(path: Path) -> dict:
     """A pipeline stage: its record, and what its run or dataset holds."""
-    record = json.loads((path / "stage.json").read_text())
+    from ucap.core.digests import read_sealed_json  # (ucap.experiments.stages.read_record: a layer above)
+
+    record = read_sealed_json(path / "stage.json", "stage record")
     inner = next((p for p in (path / "run", path) if (p / "best.pt").exists()), None)
     info = _run(inner) if inner else {}
     # ucap.experiments.stages.RECORD_ONLY (a layer above this one): a stage kept as its record alone

@@ -17,7 +17,7 @@ from ucap.experiments.fewshot import summarize as summarize_fewshot
 from ucap.experiments.figure1 import figure1_stages, figure1_targets, nfe_stages, summarize_figure1, write_figure1, write_nfe
 from ucap.experiments.graph import ID_AGENTS, OOD_AGENTS, Builder
 from ucap.experiments.presets import SHORTFALL, get_preset
-from ucap.experiments.stages import Stage
+from ucap.experiments.stages import Stage, check_results_dir, claim_results_dir
 from ucap.experiments.table1 import (
     all_stages,
     curve_points,
@@ -46,17 +46,6 @@ def check_preset(scale) -> None:
             raise UcapError(f"the preset's {name} settings have unknown fields: {', '.join(sorted(unknown))}")
         config = config_class(data="", out="", **values)
         validate(apply_preset(config, set(values)) if config_class is TrainConfig else config)
-
-
-def check_results_dir(out: Path) -> None:
-    """A pipeline writes into a new or empty directory, or into one of its own (``stages/``, the cache that a
-    run of the same pipelines resumes from), never among the user's files."""
-    from ucap.core.locks import check_output
-
-    check_output(out, directory=True)
-    if out.is_dir() and any(out.iterdir()) and not (out / "stages").is_dir():
-        raise UcapError(f"--out {out} is not empty and is not a ucap reproduce directory (no stages/); choose a new "
-                        "or empty directory")
 
 
 PIPELINES = ("table1", "figure1", "nfe", "fewshot", "zeroshot", "transfer", "agents")
@@ -146,6 +135,7 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
     def executor():  # one per run_pipeline, which closes it
         return make_executor(ray, workers or os.cpu_count() or 1)
 
+    claim_results_dir(out)
     if not write_only:
         run_pipeline([s for _, targets in plans.values() for s in targets], out, executor(), report=report,
                      phases=[phase for _, phase in owned], on_phase=written_so_far)

@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -69,6 +68,49 @@ RUNTIME = frozenset({"device", "log_every", "workers"})
 #: Recipe fields that hold paths (written with forward slashes, whatever the OS).
 PATHS = frozenset({"data", "val_data", "out", "examples", "warm_start"})
 PACKAGE = Path(__file__).resolve().parents[1]
+#: The file that marks a results directory as ucap's (``reproduce --out``, ``cache import``): what lets a run
+#: write into a directory that is not empty, never the folders it happens to hold.
+RESULTS_MARKER = "ucap-reproduce.json"
+RESULTS_FORMAT = "ucap-reproduce"
+
+
+def check_results_dir(out: Path) -> None:
+    """A pipeline writes into a new or empty directory or one marked as a results directory
+    (:data:`RESULTS_MARKER`; one of before the marker: a ``stages/`` holding finished stages), never among the
+    user's files (an empty ``stages/`` beside them is not a run)."""
+    from ucap.core.digests import read_sealed_json
+    from ucap.core.locks import check_output
+
+    out = check_output(out, directory=True)
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if (out / RESULTS_MARKER).is_file():
+        if read_sealed_json(out / RESULTS_MARKER, "results directory marker").get("format") == RESULTS_FORMAT:
+            return
+    elif any((out / "stages").glob("*/stage.json")):
+        return  # a run from before the marker: its finished stages
+    raise UcapError(f"--out {out} is not empty and is not a ucap reproduce directory (no {RESULTS_MARKER}); "
+                    "choose a new or empty directory")
+
+
+def claim_results_dir(out: Path) -> None:
+    """Mark ``out`` as a results directory (after :func:`check_results_dir`)."""
+    from ucap.core.digests import write_json_atomic
+
+    out = Path(out)
+    if not (out / RESULTS_MARKER).is_file():
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out / RESULTS_MARKER, {"format": RESULTS_FORMAT, "ucap_version": __version__})
+
+
+def read_record(path: Path) -> dict:
+    """A stage's ``stage.json``, its digest checked (one from before digests: with one note)."""
+    from ucap.core.digests import read_sealed_json
+
+    record = read_sealed_json(path, "stage record")
+    if not isinstance(record.get("result"), (dict, type(None))):
+        raise UcapError(f"{path} is damaged: its result is not what ucap writes; remove the stage to run it again")
+    return record
 
 
 @lru_cache(maxsize=None)
@@ -142,7 +184,7 @@ class Stage:
         return (self.path(root) / "stage.json").exists()
 
     def result(self, root: str | Path) -> dict:
-        return json.loads((self.path(root) / "stage.json").read_text())["result"]
+        return read_record(self.path(root) / "stage.json")["result"] or {}
 
     def record_only(self, root: str | Path) -> bool:
         """Done, but its files are not here (a record: :func:`export_records`)."""
@@ -153,7 +195,10 @@ def export_records(root: str | Path, dest: str | Path) -> int:
     """Copy the record (``stage.json``) of every finished stage under ``root`` into ``dest`` (a results
     directory of records alone: kilobytes, where the stages' models and datasets are megabytes); how many."""
     count = 0
+    check_results_dir(Path(dest))
     for record in sorted(Path(root).glob("stages/*/stage.json")):
+        read_record(record)  # an edited record is not carried on
+        claim_results_dir(Path(dest))
         target = Path(dest) / "stages" / record.parent.name
         target.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(record, target / "stage.json")
@@ -171,6 +216,10 @@ def import_records(source: str | Path, root: str | Path) -> int:
     if not records:
         raise UcapError(f"{source} holds no stage record (no stages/*/stage.json)")
     count = 0
+    check_results_dir(Path(root))
+    for record in records:
+        read_record(record)
+    claim_results_dir(Path(root))
     for record in records:
         target = Path(root) / "stages" / record.parent.name
         if (target / "stage.json").exists():
@@ -203,6 +252,7 @@ def run_stage(kind: str, config: dict, inputs: dict[str, str], out: str, threads
 
     if kind not in JOBS:
         raise UcapError(f"unknown stage kind {kind!r}")
+    from ucap.core.digests import write_json_atomic
     from ucap.core.locks import output_lock
 
     out_path = Path(out)
@@ -214,9 +264,7 @@ def run_stage(kind: str, config: dict, inputs: dict[str, str], out: str, threads
         result = JOBS[kind](config, {k: Path(v) for k, v in inputs.items()}, out_path) or {}
         record = {"kind": kind, "config": config, "inputs": inputs, "result": result,
                   "seconds": time.perf_counter() - started, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
-        tmp = out_path / "stage.json.tmp"
-        tmp.write_text(json.dumps(record, indent=2))
-        os.replace(tmp, out_path / "stage.json")
+        write_json_atomic(out_path / "stage.json", record, indent=2)
     return result
 
 

@@ -343,45 +343,76 @@ class LearnedDynamics:
         if not isinstance(d, dict) or d.get("format") != FORMAT:
             raise UcapError(f"{source} is not a ucap dynamics model (expected format {FORMAT!r})")
         try:
-            motion = {tuple(k): Counter({tuple(o): n for o, n in v}) for k, v in d["motion"]}
-            stay = {tuple(k): Counter({int(o): n for o, n in v}) for k, v in d["stay"]}
-            entered = {tuple(k): n for k, n in d["entered"]}
-            stay_kinds = {tuple(k): Counter({(o[0], o[1], tuple(o[2])): n for o, n in v}) for k, v in d["stay_kinds"]}
-            changes = {(*k[:4], tuple(k[4])): Counter({tuple(o): n for o, n in v})
+            motion = {_key(k): Counter({_ints(o, 3): _count(n) for o, n in v}) for k, v in d["motion"]}
+            stay = {_key(k): Counter({_heading(o): _count(n) for o, n in v}) for k, v in d["stay"]}
+            entered = {_ints(k, 2): _count(n) for k, n in d["entered"]}
+            stay_kinds = {_key(k): Counter({(*_ints(o[:2], 2), _ints(o[2], 2)): _count(n) for o, n in v})
+                          for k, v in d["stay_kinds"]}
+            changes = {(*_key(k[:2]), *_ints(k[2:4], 2), _ints(k[4], 2)): Counter({_ints(o, 2): _count(n) for o, n in v})
                        for k, v in d.get("changes", [])}  # (absent from models saved before doors were learned)
-        except (KeyError, TypeError, ValueError) as error:
+            meta = d.get("meta", {})
+            if not isinstance(meta, dict) or not isinstance(meta.get("level", ""), (str, type(None))):
+                raise ValueError("meta is not what ucap writes")
+        except (KeyError, TypeError, ValueError, IndexError) as error:
             raise UcapError(f"{source}: a damaged dynamics model ({type(error).__name__}: {error})") from None
-        if any(not 0 <= a < NUM_PRIMITIVES for a, _ in [*motion, *stay]):
-            raise UcapError(f"{source}: primitive ids outside 0..{NUM_PRIMITIVES - 1}")
-        return cls(motion, stay, entered, stay_kinds, d.get("meta", {}), changes)
+        if any(not (abs(dx) <= 1 and abs(dy) <= 1 and 0 <= nd < 4) for c in motion.values() for dx, dy, nd in c):
+            raise UcapError(f"{source}: a damaged dynamics model (a move of more than one cell, or a heading "
+                            "outside 0-3)")
+        return cls(motion, stay, entered, stay_kinds, meta, changes)
 
     def save(self, out: str | Path) -> Path:
-        """Into the run directory ``out`` (``dynamics.json``, written atomically)."""
+        """Into the run directory ``out`` (``dynamics.json``, sealed with its digest, written atomically)."""
+        from ucap.core.digests import write_json_atomic
+
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        tmp = out / (FILE + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=1))
-        tmp.replace(out / FILE)
-        return out / FILE
+        return write_json_atomic(out / FILE, self.to_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> "LearnedDynamics":
-        """From a run directory, its ``dynamics.json`` or ``pretrained:<name>``."""
+        """From a run directory, its ``dynamics.json`` or ``pretrained:<name>``; its digest checked."""
+        from ucap.core.digests import read_sealed_json
         from ucap.core.pretrained import resolve
 
         path = Path(resolve(path, "dynamics"))
         file = path / FILE if path.is_dir() else path
         if not file.is_file():
             raise UcapError(f"no dynamics model at {path} (train one with `ucap train dynamics`)")
-        try:
-            d = json.loads(file.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-            raise UcapError(f"{file}: not readable as a dynamics model ({error})") from None
-        return cls.from_dict(d, str(file))
+        model = cls.from_dict(read_sealed_json(file, "dynamics model", "tables and level"), str(file))
+        if not model.motion and not model.stay:
+            raise UcapError(f"{file}: the dynamics model knows no action (its tables are empty); train it again")
+        return model
 
     @property
     def level(self) -> str | None:
         return self.meta.get("level")
+
+
+def _ints(value, n: int) -> tuple[int, ...]:
+    """``value`` as ``n`` ints (a list from the file), else ValueError."""
+    if not isinstance(value, (list, tuple)) or len(value) != n or not all(type(v) is int for v in value):
+        raise ValueError(f"{value!r:.40} is not {n} integers")
+    return tuple(value)
+
+
+def _key(value) -> tuple[int, int]:
+    """A ``(primitive, heading)`` key."""
+    action, heading = _ints(value, 2)
+    if not 0 <= action < NUM_PRIMITIVES:
+        raise ValueError(f"primitive id {action} outside 0..{NUM_PRIMITIVES - 1}")
+    return action, _heading(heading)
+
+
+def _heading(value) -> int:
+    if type(value) is not int or not 0 <= value < 4:
+        raise ValueError(f"heading {value!r:.20} outside 0-3")
+    return value
+
+
+def _count(value) -> int:
+    if type(value) is not int or value < 0:
+        raise ValueError(f"count {value!r:.20} is not a non-negative integer")
+    return value
 
 
 def get_dynamics(name: str, model=None) -> Dynamics:
@@ -421,14 +452,56 @@ def _paths(spec: str | None) -> list[str]:
 
 
 def train_dynamics(config: DynamicsTrainConfig, progress: bool = True) -> tuple[Path, dict]:
-    """Learn a :class:`LearnedDynamics` from ``config.data`` into ``config.out``; its path and its validation
-    accuracy per agent (empty without ``val_data``)."""
-    out = Path(config.out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise UcapError(f"{out} exists and is not an empty directory; choose a new --out")
-    model = LearnedDynamics.fit(_paths(config.data), progress=progress)
-    accuracy = {}
-    for val in _paths(config.val_data):
-        accuracy.update(model.accuracy(val))
-    model.meta.update(accuracy=accuracy, train_config=config.to_dict())
-    return model.save(out).parent, accuracy
+    """Learn a :class:`LearnedDynamics` from ``config.data`` into ``config.out`` (under its lock); its path and
+    its validation accuracy per agent (empty without ``val_data``). Checked first, as every trainer checks:
+    datasets named, ``out`` new or empty and outside them, no test layouts, validation data of the training
+    data's level and agents and of other layouts."""
+    import shutil
+
+    from ucap.core.locks import check_not_inside, check_output, output_lock, refuse_if_locked
+    from ucap.data.store import check_training_split, open_dataset, shared_layouts
+
+    data, vals = _paths(config.data), _paths(config.val_data)
+    if not data:
+        raise UcapError("--data names no dataset: give the datasets whose transitions the model learns from")
+    out = check_output(config.out, directory=True)
+    check_not_inside(out, {**{"--data": p for p in data}, **{f"--val-data {p}": p for p in vals}})
+    refuse_if_locked(out)
+
+    def check_new() -> None:
+        if out.exists() and any(out.iterdir()):
+            raise UcapError(f"{out} exists and is not an empty directory; choose a new --out")
+
+    check_new()
+    train_sets = [open_dataset(p) for p in data]
+    for ds in train_sets:
+        check_training_split(ds, "--data")
+    val_sets = [open_dataset(p) for p in vals]
+    trained = {int(a) for ds in train_sets for a in set(ds.agents.tolist())}
+    for val in val_sets:
+        check_training_split(val, "--val-data")
+        if val.level != train_sets[0].level:
+            raise UcapError(f"validation data {val.path} is from {val.level}, training data from "
+                            f"{train_sets[0].level}")
+        others = sorted(get_embodiment(a).name for a in set(val.agents.tolist()) - trained)
+        if others:
+            raise UcapError(f"validation data {val.path} holds agents the training data has no episodes of: "
+                            f"{', '.join(others)}")
+        shared = shared_layouts(train_sets, val)
+        if shared:
+            raise UcapError(f"validation data {val.path} shares {shared} layouts with the training data; validate "
+                            "on --split val data")
+    with output_lock(out):
+        check_new()  # again under the lock: another process may have written it meanwhile
+        created = not out.exists()
+        try:
+            model = LearnedDynamics.fit(train_sets, progress=progress)
+            accuracy = {}
+            for val in val_sets:
+                accuracy.update(model.accuracy(val))
+            model.meta.update(accuracy=accuracy, train_config=config.to_dict())
+            return model.save(out).parent, accuracy
+        except BaseException:
+            if created:
+                shutil.rmtree(out, ignore_errors=True)
+            raise

@@ -23,7 +23,7 @@ import torch
 import torch.distributed as dist
 
 from ucap.core.errors import UcapError
-from ucap.core.locks import check_output, output_lock, refuse_if_locked
+from ucap.core.locks import check_not_inside, check_output, output_lock, refuse_if_locked
 from ucap.core.options import default_of, flag_name, option, validate
 from ucap.core.runtime import (
     CHECKPOINT_VERSION,
@@ -152,13 +152,6 @@ def check_run_dir(out: Path, kind: str, resume: bool) -> None:
     if not resume:
         raise UcapError(f"{out} holds a run stopped before its first checkpoint; use --resume to start it again "
                         "or choose another --out")
-
-
-def check_not_inside(out: Path, inputs: dict[str, str | None]) -> None:
-    """Refuse an ``--out`` that is one of the inputs (flag -> path) or inside one: the run would write into it."""
-    for flag, path in inputs.items():
-        if path and (out == Path(path).resolve() or Path(path).resolve() in out.resolve().parents):
-            raise UcapError(f"--out {out} is inside {flag} {path}; choose a directory outside it")
 
 
 def _write_run_config(out: Path, record: dict, start: int) -> None:
@@ -539,7 +532,8 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
     runs saved before an option existed.
     """
     from ucap.core.embodiments import get_embodiment
-    from ucap.data.store import open_dataset  # here: the CLI imports this module at start-up
+    from ucap.data.store import check_training_split, open_dataset, shared_layouts  # here: the CLI imports this
+    # module at start-up
 
     validate(config)
     resolve_device(config.device)
@@ -555,6 +549,12 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
         raise UcapError(f"validation data is from {val.level}, training data from {data.level}")
     if val is not None and tuple(val.grid) != tuple(data.grid):
         raise UcapError(f"validation data has {tuple(val.grid)} grids, training data {tuple(data.grid)}")
+    check_training_split(data, "--data")
+    if val is not None:
+        check_training_split(val, "--val-data")
+        if shared := shared_layouts([data], val):
+            raise UcapError(f"--val-data {config.val_data} shares {shared} layouts with --data; validate on "
+                            "--split val data (or on none: every 20th episode is then held out)")
     if config.verify:
         problems = data.verify() + (val.verify() if val is not None else [])
         if problems:
