@@ -232,7 +232,7 @@ CASES = {
     "finetune-from-a-flipped-checkpoint": Case(["finetune", "il", "--from", "{flipped_il}", "--data", "{goto}",
                                                 "--agent", "standard", "--steps", "1", "--out", "{out}", "--quiet"],
                                                "do not match the checksum"),
-    "dataset-checksum-table-emptied": Case(with_out(IL) + ["--data", "{emptied}"], "actions (no checksum)"),
+    "dataset-checksum-table-emptied": Case(with_out(IL) + ["--data", "{emptied}"], "(attrs_sha256) is missing"),
     "dataset-level-edited": Case(with_out(IL) + ["--data", "{relevelled}"], "attributes (zarr.json) do not match"),
     "dataset-level-edited-info": Case(["data", "info", "{relevelled}"], "attributes (zarr.json) do not match"),
     "dataset-level-missing": Case(["data", "info", "{no_level}"], "attribute 'level' is missing"),
@@ -569,7 +569,8 @@ def test_every_load_path_checks_the_tensors(world):
 
 def test_a_checkpoint_from_before_checksums_loads_with_one_note(world, tmp_path, capsys):
     ckpt = torch.load(Path(world["il_run"]) / "best.pt", weights_only=True)
-    ckpt.pop("tensor_sha256")
+    for key in ("tensor_sha256", "sha256", "sealed"):  # as written before checksums
+        ckpt.pop(key)
     torch.save(ckpt, tmp_path / "old.pt")
     for _ in range(2):
         load_checkpoint(tmp_path / "old.pt", "ucap-il")

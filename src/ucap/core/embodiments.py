@@ -120,7 +120,9 @@ PRIMITIVE_BY_NAME = {p.name: p for p in PRIMITIVES}
 
 
 def primitive(action: int | str) -> Primitive:
-    """Look a primitive action up by id or name."""
+    """Look a primitive action up by id or name (True and False are neither)."""
+    if not isinstance(action, (int, str, np.integer)) or isinstance(action, bool):
+        raise UcapError(f"a primitive action is an id (int) or a name, not {action!r:.40}")
     if isinstance(action, str) and not action.isdigit():
         if action not in PRIMITIVE_BY_NAME:
             raise UcapError(f"unknown primitive action {action!r}; known: {', '.join(PRIMITIVE_BY_NAME)}")
@@ -281,6 +283,8 @@ def get_embodiment(agent: int | str | Embodiment) -> Embodiment:
     ``NAME=PRIMITIVE,PRIMITIVE,...`` (registered, see :func:`register_embodiment`)."""
     if isinstance(agent, Embodiment):
         return agent
+    if isinstance(agent, bool):
+        raise UcapError(f"an agent is a name, an id or a definition, not {agent!r}")
     if isinstance(agent, (int, np.integer)) or (isinstance(agent, str) and agent.strip().isdigit()):
         index = int(agent)
         if index not in _REGISTRY:

@@ -34,6 +34,8 @@ from ucap.core.errors import UcapError
 
 #: Locks this thread holds, with how many times it holds each (re-entrant within one thread only).
 _held = threading.local()
+#: The longest name of an output: a file system allows 255 bytes, and ``.parts`` goes beside it.
+MAX_NAME = 249
 #: How old a takeover marker must be before it counts as abandoned (a takeover takes microseconds).
 _ABANDONED_TAKEOVER_S = 60
 
@@ -45,15 +47,25 @@ def check_output(out: str | Path, directory: bool = False) -> Path:
     out = Path(os.path.abspath(out))
     if not out.name:
         raise UcapError(f"{out} cannot be an output: name a file or directory under it")
+    too_long = next((p.name for p in (out, *out.parents) if len(os.fsencode(p.name)) > MAX_NAME), None)
+    if too_long is not None:
+        raise UcapError(f"cannot write {out}: the name {too_long[:40]}... is longer than {MAX_NAME} bytes (with the "
+                        ".lock, .tmp or .parts beside it, more than a file system allows); choose a shorter one")
     if directory and out.exists() and not out.is_dir():
         raise UcapError(f"cannot write {out}: it is a file, not a directory")
-    parent = out.parent
+    parent = out
     while not parent.exists():  # also False under a regular file
+        if os.path.lexists(parent):
+            raise UcapError(f"cannot write {out}: {parent} is a symbolic link to nothing, or a loop of links")
         parent = parent.parent
+    parent = out.parent if parent == out else parent
     if not parent.is_dir():
         raise UcapError(f"cannot write {out}: {parent} is a file, not a directory")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise UcapError(f"cannot write {out}: {parent} is not writable")
+    inside = next((p for p in out.parents if (p / "zarr.json").is_file()), None)
+    if inside is not None:
+        raise UcapError(f"cannot write {out}: it is inside the dataset {inside}; choose a path outside it")
     return out
 
 

@@ -117,6 +117,8 @@ def save_checkpoint(path: Path, payload: dict) -> None:
         torch.save({**payload, DIGEST_KEY: tensor_digest(payload),
                     CONTENT_KEY: tensor_digest(payload, everything=True)}, tmp)
         os.replace(tmp, path)
+    except RuntimeError as error:  # torch's writer turns a short write (a full disk, ulimit -f) into this
+        raise UcapError(f"cannot write {path} (is the disk full?): {str(error).splitlines()[0][:160]}") from None
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -133,7 +135,7 @@ def _check_digest(path: Path, payload: dict) -> None:
                          "copy or retrain it")
 
     if CONTENT_KEY in payload:
-        if payload[DIGEST_KEY if DIGEST_KEY in payload else CONTENT_KEY] != tensor_digest(payload):
+        if DIGEST_KEY in payload and payload[DIGEST_KEY] != tensor_digest(payload):
             raise corrupted("tensors")
         if payload[CONTENT_KEY] != tensor_digest(payload, everything=True):
             raise corrupted("level, missions or configs (not its tensors)")

@@ -45,6 +45,7 @@ from typing import Callable
 
 import numpy as np
 
+from ucap.core.digests import write_json_atomic
 from ucap.core.embodiments import PRIMITIVES, get_embodiment, register_definitions, user_embodiments
 from ucap.core.errors import UcapError
 from ucap.core.locks import output_lock
@@ -544,9 +545,7 @@ def generate(config: GenerationConfig, out: str | Path, workers: int | None = No
                 raise
             manifest = {"kind": "ucap-shard", "shard": [i, n], "config": config.to_dict(), "blocks": blocks,
                         "fingerprint": config.block_fingerprint(), "command": command}
-            tmp = out / "shard.json.tmp"
-            tmp.write_text(json.dumps(manifest, indent=2))
-            os.replace(tmp, out / "shard.json")
+            write_json_atomic(out / "shard.json", manifest, indent=2)
             return out
         parts = out.with_name(out.name + ".parts")
         if out.exists():
@@ -569,18 +568,30 @@ def generate(config: GenerationConfig, out: str | Path, workers: int | None = No
         return path
 
 
+def _read_shard(d: Path) -> dict:
+    """A shard's manifest, its digest and fields checked: one line for anything wrong with it."""
+    from ucap.core.digests import read_sealed_json
+
+    if not (d / "shard.json").is_file():
+        raise UcapError(f"{d} is not a finished shard (no shard.json); re-run its generation")
+    manifest = read_sealed_json(d / "shard.json", "shard manifest")
+    shard = manifest.get("shard")
+    if not (manifest.get("kind") == "ucap-shard" and isinstance(manifest.get("config"), dict) and isinstance(
+            shard, list) and len(shard) == 2 and all(type(v) is int for v in shard) and 0 <= shard[0] < shard[1]):
+        raise UcapError(f"{d}/shard.json is damaged: not what `ucap data generate --shard` writes; re-run it")
+    return manifest
+
+
 def merge(shard_dirs: list[str | Path], out: str | Path, command: str = "") -> Path:
     """Join the shards of one generation into the dataset a single run would make."""
-    manifests = []
-    for d in map(Path, shard_dirs):
-        try:
-            manifests.append(json.loads((d / "shard.json").read_text()))
-        except (OSError, ValueError):
-            raise UcapError(f"{d} is not a finished shard (no shard.json); re-run its generation") from None
+    manifests = [_read_shard(Path(d)) for d in shard_dirs]
     configs = {json.dumps(m["config"], sort_keys=True) for m in manifests}
     if len(configs) != 1:
         raise UcapError("the shards were generated with different settings")
-    config = GenerationConfig(**manifests[0]["config"])
+    try:
+        config = GenerationConfig(**manifests[0]["config"])
+    except (TypeError, UcapError) as error:
+        raise UcapError(f"{shard_dirs[0]}/shard.json is damaged: its config is not a generation's ({error})") from None
     n = {m["shard"][1] for m in manifests}
     present = {m["shard"][0] for m in manifests}
     if len(n) != 1 or present != set(range(n.pop())):

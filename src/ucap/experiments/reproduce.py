@@ -105,6 +105,9 @@ def reproduce(what, level: str, preset: str, out: str | Path, seeds: int | None 
         from ucap.core.runtime import resolve_device
         resolve_device(device)
     seeds = seeds or scale.seeds
+    for flag, agents in (("--train-agents", train_agents), ("--heldout-agents", heldout_agents)):
+        if agents is not None and not (agents.strip(", ") if isinstance(agents, str) else list(agents)):
+            raise UcapError(f"{flag} names no agent; give agent names or ids, or leave it out for the paper's")
     builder = Builder(level, scale, device=device, train_agents=train_agents or ID_AGENTS,
                       heldout_agents=heldout_agents or OOD_AGENTS)
     if "figure1" in whats and "standard" not in builder.train_agents:

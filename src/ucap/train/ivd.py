@@ -17,6 +17,7 @@ import torch.nn.functional as F
 
 from ucap.core.embodiments import get_embodiment
 from ucap.core.errors import UcapError
+from ucap.core.locks import check_output
 from ucap.core.options import option
 from ucap.data.store import open_dataset
 from ucap.models.ivd import CHECKPOINT_FORMAT, UNIVERSAL, IVDConfig, IVDNet, accuracy, action_logits
@@ -94,10 +95,18 @@ def train_ivds(config: IVDTrainConfig, resume: bool = False, progress: bool = Tr
         return {UNIVERSAL: train_ivd(config, UNIVERSAL, resume, progress)}
     if config.agent != "all":
         return {get_embodiment(config.agent).name: train_ivd(config, config.agent, resume, progress)}
-    runs = {}
-    for k, agent_id in enumerate(sorted(set(data.agents.tolist()))):
-        name = get_embodiment(agent_id).name
-        once = config.verify and k == 0  # the same datasets for every agent: their checksums are checked once
-        runs[name] = train_ivd(replace(config, out=str(Path(config.out) / name), verify=once), agent_id, resume,
-                               progress)
+    runs, agents = {}, sorted(set(data.agents.tolist()))
+    for agent_id in agents:  # every agent's directory can be written: checked before the first trains
+        check_output(Path(config.out) / get_embodiment(agent_id).name, directory=True)
+    created = not Path(config.out).exists()
+    try:
+        for k, agent_id in enumerate(agents):
+            name = get_embodiment(agent_id).name
+            once = config.verify and k == 0  # the same datasets for every agent: their checksums are checked once
+            runs[name] = train_ivd(replace(config, out=str(Path(config.out) / name), verify=once), agent_id, resume,
+                                   progress)
+    except BaseException:
+        if created and Path(config.out).is_dir() and not any(Path(config.out).iterdir()):
+            Path(config.out).rmdir()  # a run that failed before its first agent's checkpoint leaves nothing
+        raise
     return runs

@@ -89,7 +89,7 @@ class TrainConfig(LoopConfig):
                             "For the maze: the denoiser's part of a step then costs about what an 8x8 step does "
                             "(ucap.models.planner.window), but --route input adds a stage over the whole grid that "
                             "costs as much again (see --noise-draws). With --warm-start or finetuning, a nonzero "
-                            "value replaces the source planner's", minimum=0)
+                            "value replaces the source planner's (at most the grid's side)", minimum=0, maximum=64)
     noise_draws: int = option(1, "noise levels drawn per window: the denoiser learns each window at this many noise "
                                  "levels, while the grounding and route stages, which read only the window's current "
                                  "grid, run once for them all. --batch-size counts the denoiser's samples, so a batch "
@@ -215,6 +215,9 @@ def planner_run(config: TrainConfig, resume: bool = False, init: dict | None = N
         if planner_config.route != "none":
             raise UcapError(f"--route {config.route}: the planner being continued has --route {planner_config.route}")
         planner_config = replace(planner_config, route=config.route)  # a new route stage on the --from weights
+    if config.window > max(data.grid):
+        raise UcapError(f"--window {config.window} is larger than the grid ({data.grid[0]}x{data.grid[1]}); use at "
+                        f"most {max(data.grid)}, or 0 for the whole grid")
     if state is None and config.window and config.window != planner_config.window:
         planner_config = replace(planner_config, window=config.window)  # the U-Net is convolutional: any window
     examples = {}
