@@ -60,9 +60,10 @@ def note_unverified(source, what: str = "content") -> None:
         print(f"ucap: note: {source} predates checksums; its {what} cannot be verified", file=sys.stderr)
 
 
-def read_sealed_json(path: Path, what: str, checked_content: str = "content") -> dict:
+def read_sealed_json(path: Path, what: str, checked_content: str = "content", note: bool = True) -> dict:
     """The JSON object of ``path``, a ucap ``what`` (a dict), its digest checked: one error line for a missing,
-    unreadable, non-object or edited file; a file from before digests is read with one note."""
+    unreadable, non-object or edited file; a file from before digests is read with one note (``note``: left
+    to the caller, after its own checks)."""
     try:
         record = json.loads(Path(path).read_text())
     except FileNotFoundError:
@@ -71,7 +72,7 @@ def read_sealed_json(path: Path, what: str, checked_content: str = "content") ->
         raise UcapError(f"{path} is not readable as a {what} ({type(error).__name__})") from None
     if not isinstance(record, dict):
         raise UcapError(f"{path} is not a {what} (a JSON object)")
-    if not check_sealed(record, path, what=checked_content):
+    if not check_sealed(record, path, what=checked_content) and note:
         note_unverified(path, checked_content)
     return record
 

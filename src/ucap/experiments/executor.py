@@ -80,11 +80,36 @@ def _die_with(pipeline: int) -> None:
     threading.Thread(target=wait_for_the_pipeline, name="ucap-die-with-pipeline", daemon=True).start()
 
 
+class _WorkerTerminated(BaseException):
+    """SIGTERM in a stage worker (the pipeline stopping it, or dying): raised where the stage is, so that it
+    unwinds (its lock released, its generation workers stopped) before the worker leaves."""
+
+
+def _terminated(signum, frame) -> None:
+    raise _WorkerTerminated
+
+
 def _start_worker(counter, gpus: list[str], pipeline: int) -> None:
-    """First thing in each worker process, before any stage imports torch: die with the pipeline, and take
-    the next worker number's GPU."""
+    """First thing in each worker process, before any stage imports torch: SIGTERM unwinds the stage, die with
+    the pipeline, and take the next worker number's GPU."""
+    signal.signal(signal.SIGTERM, _terminated)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the pipeline stops the stages
     _die_with(pipeline)
     _take_gpu(counter, gpus)
+
+
+def _run_stage_in_worker(*args) -> dict:
+    """:func:`run_stage` in a worker: stopped by SIGTERM, the stage unwinds, then the worker leaves at once
+    (no result to send: the pipeline is ending)."""
+    try:
+        return run_stage(*args)
+    except _WorkerTerminated:
+        pass
+    import gc
+
+    gc.collect()  # the stage's frames, gone with the exception: their semaphores are released, not leaked
+    sys.stderr.flush()
+    os._exit(143)
 
 
 def _take_gpu(counter, gpus: list[str]) -> None:
@@ -123,7 +148,7 @@ class LocalExecutor:
                                         initargs=(context.Value("i", 0), self.gpus, os.getpid()))
 
     def submit(self, stage: Stage, root: Path):
-        return self.pool.submit(run_stage, stage.kind, stage.config,
+        return self.pool.submit(_run_stage_in_worker, stage.kind, stage.config,
                                 {k: str(v.path(root)) for k, v in stage.inputs.items()}, str(stage.path(root)),
                                 self.threads, user_embodiments())
 

@@ -303,11 +303,13 @@ class LearnedDynamics:
         return all((action, d) in self.motion or (action, d) in self.stay for d in range(4))
 
     def unknown_actions(self, embodiment) -> list[str]:
-        """The agent's primitives this model has no data for at some heading (learn them from a few of its
-        episodes: ``ucap train dynamics --data POOLED --data AGENT_EPISODES``)."""
+        """The agent's moves and turns this model has no data for at some heading (learn them from a few of its
+        episodes: ``ucap train dynamics --data POOLED,AGENT_EPISODES``); interactions (pickup, toggle...), which
+        no GoTo expert needs, are left out."""
         from ucap.core.embodiments import PRIMITIVES
 
-        return [PRIMITIVES[a].name for a in get_embodiment(embodiment).actions if not self.known(a)]
+        moving = [PRIMITIVES[a] for a in get_embodiment(embodiment).actions]
+        return [p.name for p in moving if (p.move or p.turn or p.face is not None) and not self.known(p.id)]
 
     def accuracy(self, data, agents=None) -> dict[str, float]:
         """Per agent, the share of ``data``'s transitions whose next pose the model predicts (unknown counts
@@ -371,16 +373,19 @@ class LearnedDynamics:
     @classmethod
     def load(cls, path: str | Path) -> "LearnedDynamics":
         """From a run directory, its ``dynamics.json`` or ``pretrained:<name>``; its digest checked."""
-        from ucap.core.digests import read_sealed_json
+        from ucap.core.digests import DIGEST, note_unverified, read_sealed_json
         from ucap.core.pretrained import resolve
 
         path = Path(resolve(path, "dynamics"))
         file = path / FILE if path.is_dir() else path
         if not file.is_file():
             raise UcapError(f"no dynamics model at {path} (train one with `ucap train dynamics`)")
-        model = cls.from_dict(read_sealed_json(file, "dynamics model", "tables and level"), str(file))
+        record = read_sealed_json(file, "dynamics model", note=False)
+        model = cls.from_dict(record, str(file))
         if not model.motion and not model.stay:
             raise UcapError(f"{file}: the dynamics model knows no action (its tables are empty); train it again")
+        if DIGEST not in record:
+            note_unverified(file, "tables and level")
         return model
 
     @property
@@ -455,7 +460,7 @@ def train_dynamics(config: DynamicsTrainConfig, progress: bool = True) -> tuple[
     """Learn a :class:`LearnedDynamics` from ``config.data`` into ``config.out`` (under its lock); its path and
     its validation accuracy per agent (empty without ``val_data``). Checked first, as every trainer checks:
     datasets named, ``out`` new or empty and outside them, no test layouts, validation data of the training
-    data's level and agents and of other layouts."""
+    data's level and of other layouts."""
     import shutil
 
     from ucap.core.locks import check_not_inside, check_output, output_lock, refuse_if_locked
@@ -477,16 +482,11 @@ def train_dynamics(config: DynamicsTrainConfig, progress: bool = True) -> tuple[
     for ds in train_sets:
         check_training_split(ds, "--data")
     val_sets = [open_dataset(p) for p in vals]
-    trained = {int(a) for ds in train_sets for a in set(ds.agents.tolist())}
-    for val in val_sets:
+    for val in val_sets:  # (agents the training data lacks are allowed: how well it transfers to them)
         check_training_split(val, "--val-data")
         if val.level != train_sets[0].level:
             raise UcapError(f"validation data {val.path} is from {val.level}, training data from "
                             f"{train_sets[0].level}")
-        others = sorted(get_embodiment(a).name for a in set(val.agents.tolist()) - trained)
-        if others:
-            raise UcapError(f"validation data {val.path} holds agents the training data has no episodes of: "
-                            f"{', '.join(others)}")
         shared = shared_layouts(train_sets, val)
         if shared:
             raise UcapError(f"validation data {val.path} shares {shared} layouts with the training data; validate "
