@@ -570,15 +570,17 @@ def generate(config: GenerationConfig, out: str | Path, workers: int | None = No
 
 def _read_shard(d: Path) -> dict:
     """A shard's manifest, its digest and fields checked: one line for anything wrong with it."""
-    from ucap.core.digests import read_sealed_json
+    from ucap.core.digests import note_unverified, read_sealed_json
 
     if not (d / "shard.json").is_file():
         raise UcapError(f"{d} is not a finished shard (no shard.json); re-run its generation")
-    manifest = read_sealed_json(d / "shard.json", "shard manifest")
+    manifest = read_sealed_json(d / "shard.json", "shard manifest", note=False)
     shard = manifest.get("shard")
     if not (manifest.get("kind") == "ucap-shard" and isinstance(manifest.get("config"), dict) and isinstance(
             shard, list) and len(shard) == 2 and all(type(v) is int for v in shard) and 0 <= shard[0] < shard[1]):
         raise UcapError(f"{d}/shard.json is damaged: not what `ucap data generate --shard` writes; re-run it")
+    if "sha256" not in manifest:
+        note_unverified(d / "shard.json")
     return manifest
 
 
