@@ -156,7 +156,8 @@ def test_resuming_an_il_run_from_before_the_selection_option_keeps_the_loss(data
     last = load_checkpoint(cfg.out + "/last.pt", "ucap-il")
     saved = json.loads(last["train_config"])
     del saved["select"]  # a run saved before the option existed
-    torch.save({**last, "train_config": json.dumps(saved)}, cfg.out + "/last.pt")
+    old = {k: v for k, v in last.items() if k not in ("sha256", "sealed")}  # written before content digests
+    torch.save({**old, "train_config": json.dumps(saved)}, cfg.out + "/last.pt")
     with pytest.raises(UcapError, match="--select loss"):
         train_il(replace(cfg, select="error"), resume=True, progress=False)
     train_il(cfg, resume=True, progress=False)
@@ -190,8 +191,7 @@ def test_policy_load_refuses_weights_that_do_not_fit_its_config(trained, tmp_pat
 
     ckpt = load_checkpoint(trained["union"] / "best.pt", "ucap-il")
     config = json.loads(ckpt["policy_config"])
-    torch.save({**ckpt, "policy_config": json.dumps({**config, "channels": 2 * config["channels"]})},
-               tmp_path / "wider.pt")
+    save_checkpoint(tmp_path / "wider.pt", {**ckpt, "policy_config": json.dumps({**config, "channels": 2 * config["channels"]})})
     with pytest.raises(UcapError, match="do not fit the policy config"):
         Policy.load(tmp_path / "wider.pt")
 

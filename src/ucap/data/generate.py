@@ -50,6 +50,8 @@ from ucap.core.embodiments import PRIMITIVES, get_embodiment, register_definitio
 from ucap.core.errors import UcapError
 from ucap.core.locks import output_lock
 from ucap.core.options import option
+from ucap.core.resources import available_memory as _available_memory
+from ucap.core.resources import size as _size
 from ucap.data.store import DatasetWriter
 from ucap.world.envs import get_level, make_env
 from ucap.world.expert import expert_plan
@@ -473,24 +475,6 @@ def _existing_config(out: Path) -> dict | None:
         return open_dataset(out).attrs.get("config")
     except UcapError:
         return None
-
-
-def _available_memory() -> int | None:
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
-
-
-def _size(n: float) -> str:
-    for unit in ("B", "KB", "MB", "GB", "TB"):
-        if n < 1000:
-            break
-        n /= 1000
-    return f"{n:.3g} {unit}"
 
 
 def check_resources(config: GenerationConfig, out: Path, workers: int, blocks: int | None = None) -> None:
