@@ -1,8 +1,16 @@
 import contextlib
 import io
+import os
 import subprocess
 
 import pytest
+import torch
+
+# One thread per test process: `make test` runs one pytest worker per core, and torch's default of one thread
+# per core on top of that oversubscribes them (a test then waits on spin-waiting threads, several times slower).
+# Subprocesses the tests start inherit it through OMP_NUM_THREADS.
+torch.set_num_threads(1)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def run_main(args) -> subprocess.CompletedProcess:
@@ -49,7 +57,6 @@ def fresh_registry(monkeypatch):
 @pytest.fixture(autouse=True, scope="session")
 def _private_embedding_cache(tmp_path_factory):
     """Keep the tests' instruction-embedding cache out of the user's home directory."""
-    import os
 
     previous = os.environ.get("UCAP_CACHE_DIR")
     os.environ["UCAP_CACHE_DIR"] = str(tmp_path_factory.mktemp("ucap-cache"))

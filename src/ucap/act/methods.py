@@ -41,6 +41,7 @@ from ucap.core.errors import UcapError
 from ucap.core.grid import DONE
 from ucap.core.options import option, validate
 from ucap.core.runtime import DEVICE_HELP, PRECISION_HELP, PRECISIONS, resolve_device
+from ucap.core.pretrained import is_pretrained
 from ucap.models.dynamics import DYNAMICS, Dynamics, get_dynamics
 from ucap.models.planner.edm import SAMPLERS
 from ucap.models.planner.model import HORIZON, get_codec
@@ -462,7 +463,6 @@ def method_dynamics(inference: InferenceConfig, model=None, planner=None, ivd=No
     planner run (the oracle planner), from the IVDs'. None where the method needs none and has none (``--snap
     none``: the feasibility diagnostic is then not measured)."""
     if inference.dynamics == "learned" and model is None:
-        from ucap.core.pretrained import is_pretrained
         from ucap.models.dynamics import LearnedDynamics
 
         sets = [p for p in [planner, *(ivd if isinstance(ivd, (list, tuple)) else [ivd])] if is_pretrained(p)]
@@ -538,6 +538,8 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
         config = {"policy": str(policy), "variant": loaded.net.config.variant,
                   "illegal_actions": "masked to the agent's legal actions", "device": str(device)}
         return Method("il-" + loaded.net.config.variant, lambda: PolicyController(loaded), config)
+    if not ivd and planner and is_pretrained(planner):
+        ivd = planner  # a pretrained set ships its IVDs beside its planner
     if not ivd:
         raise UcapError("planning methods need --ivd DIR (see `ucap train ivd`)")
     from ucap.models.ivd import AnyAgentIVDs, load_ivds

@@ -1,0 +1,139 @@
+"""The shipped agents on minigrid's own BabyAI GoTo levels, run as a user runs them.
+
+    python benchmarks/upstream_levels.py [--episodes 50] [--out docs/upstream]
+
+For every ``BabyAI-GoTo*`` level registered by minigrid, and every shipped set
+(``pretrained:goto-distractor``, 8x8; ``pretrained:goto-distractor-large``, the
+19x19 maze), the UCAP agent and the IL policy of the standard agent (minigrid's
+own 7 actions) play ``--episodes`` seeds in a plain loop::
+
+    env = FullyObsWrapper(gymnasium.make(level))
+    obs, _ = env.reset(seed=seed); agent.reset()
+    while not done: obs, reward, terminated, truncated, _ = env.step(agent.act(obs))
+
+up to the level's own ``max_steps``. A level a set cannot take (another grid
+size, an instruction that is not one GoTo) is listed with the reason, as
+``act`` gives it. Writes ``OUT.csv`` and ``OUT.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import time
+from pathlib import Path
+
+import gymnasium
+import minigrid  # noqa: F401  (registers the BabyAI levels)
+import numpy as np
+from minigrid.wrappers import FullyObsWrapper
+
+import ucap
+from ucap.core.errors import UcapError
+
+SETS = ("pretrained:goto-distractor", "pretrained:goto-distractor-large")
+FIELDS = ("level", "grid", "objects", "set", "method", "episodes", "success", "mean_steps", "ms_per_step",
+          "taken", "reason")
+
+
+def upstream_levels() -> list[str]:
+    return sorted(name for name in gymnasium.registry if name.startswith("BabyAI-GoTo"))
+
+
+def objects(image: np.ndarray) -> int:
+    """Balls, boxes and keys on the grid (doors are part of the layout)."""
+    return int(np.isin(image[..., 0], (5, 6, 7)).sum())
+
+
+def play(level: str, agent, episodes: int) -> dict:
+    """Success rate, mean steps of the won episodes and median ms per act, over seeds 0..episodes-1."""
+    env = FullyObsWrapper(gymnasium.make(level))
+    wins, steps, times = 0, [], []
+    for seed in range(episodes):
+        obs, _ = env.reset(seed=seed)
+        agent.reset()
+        for t in range(1, env.unwrapped.max_steps + 1):
+            start = time.perf_counter()
+            action = agent.act(obs)
+            times.append(time.perf_counter() - start)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                wins += reward > 0
+                steps += [t] if reward > 0 else []
+                break
+    return {"success": wins / episodes, "mean_steps": statistics.mean(steps) if steps else None,
+            "ms_per_step": 1000 * statistics.median(times)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--out", default="docs/upstream", help="writes OUT.csv and OUT.md")
+    parser.add_argument("--levels", default=None, help="comma-separated upstream ids (default: every GoTo)")
+    parser.add_argument("--sets", default=",".join(SETS), help="comma-separated shipped sets")
+    args = parser.parse_args()
+    levels = args.levels.split(",") if args.levels else upstream_levels()
+    agents = {}
+    for shipped in args.sets.split(","):
+        try:
+            agents[shipped, "ucap"] = ucap.load_agent(shipped, embodiment="standard", threads=1)
+            agents[shipped, "il"] = ucap.load_agent(policy=shipped, embodiment="standard", threads=1)
+        except UcapError as error:
+            print(f"skipping {shipped}: {error}", flush=True)
+    rows = []
+    for level in levels:
+        env = FullyObsWrapper(gymnasium.make(level))
+        obs, _ = env.reset(seed=0)
+        grid = "x".join(map(str, obs["image"].shape[:2]))
+        for (shipped, method), agent in agents.items():
+            row = {"level": level, "grid": grid, "objects": objects(obs["image"]), "set": shipped, "method": method,
+                   "episodes": args.episodes}
+            try:
+                agent.reset()
+                agent.act(obs)  # the check act makes: a grid or an instruction the set cannot take
+            except UcapError as error:
+                rows.append({**row, "taken": False, "reason": str(error)})
+                continue
+            result = play(level, agent, args.episodes)
+            rows.append({**row, **result, "taken": True, "reason": ""})
+            print(f"{level:<30} {shipped:<34} {method:<5} success {result['success']:.2f}  "
+                  f"{result['ms_per_step']:.1f} ms/step", flush=True)
+    write(rows, Path(args.out), args.episodes)
+
+
+def write(rows: list[dict], out: Path, episodes: int) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.with_suffix(".csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.3f}" if isinstance(v, float) else v) for k, v in row.items()})
+    taken = [r for r in rows if r["taken"]]
+    lines = [f"# The shipped agents on minigrid's own GoTo levels ({episodes} seeds each)", "",
+             "Made by `python benchmarks/upstream_levels.py` (the standard agent, minigrid's own 7 actions, "
+             "`FullyObsWrapper`, a plain gymnasium loop up to the level's own `max_steps`). Objects: balls, "
+             "boxes and keys on the grid of seed 0; the shipped sets were trained with 4 (8x8) and 7 (maze). Every "
+             "shipped agent sees the full grid: no partial-view (egocentric) agent ships yet, so minigrid's raw "
+             "7x7 observation is refused (it is not the level's grid).", "",
+             "| level | grid | objects | set | UCAP | IL | UCAP ms/step | IL ms/step |", "|---|---|---|---|---|---|---|---|"]
+    for level in dict.fromkeys(r["level"] for r in taken):
+        for shipped in dict.fromkeys(r["set"] for r in taken if r["level"] == level):
+            pair = {r["method"]: r for r in taken if r["level"] == level and r["set"] == shipped}
+            u, i = pair.get("ucap"), pair.get("il")
+            lines.append(f"| {level} | {(u or i)['grid']} | {(u or i)['objects']} | {shipped} | "
+                         + " | ".join(f"{r['success']:.2f}" if r else "-" for r in (u, i)) + " | "
+                         + " | ".join(f"{r['ms_per_step']:.1f}" if r else "-" for r in (u, i)) + " |")
+    lines += ["", "Levels no shipped set takes (the reason is `act`'s own error line):", "",
+              "| level | grid | reason, per set |", "|---|---|---|"]
+    for level in dict.fromkeys(r["level"] for r in rows):
+        refused = [r for r in rows if r["level"] == level]
+        if any(r["taken"] for r in refused):
+            continue
+        reasons = "; ".join(dict.fromkeys(f"{r['set']}: {r['reason']}" for r in refused))
+        lines.append(f"| {level} | {refused[0]['grid']} | {reasons} |")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
