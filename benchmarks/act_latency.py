@@ -13,6 +13,9 @@ One process, every row timed side by side (the rows take turns, ``--repeats`` ti
 * batched: env steps per second of a gymnasium vector env (``make_vec``, sync, 1, 8
   and 64 envs) driven by ``agent.act(batch, done=...)``, env stepping included,
   with torch on 1 thread and on 2.
+
+``--before DIR`` (a copy of an earlier bundle's folder, e.g. ``src/ucap/pretrained/goto-distractor`` of an
+earlier commit) adds its UCAP agent, as ``act`` ran then and as it runs now.
 """
 
 from __future__ import annotations
@@ -32,8 +35,9 @@ import ucap
 LEVEL = "BabyAI-GoToLocalS8N3-v0"
 
 
-def agents(model: str) -> dict:
-    """Row name -> a fresh agent; ``threads`` is torch's while acting on one observation."""
+def agents(model: str, before: str | None = None) -> dict:
+    """Row name -> a fresh agent; ``threads`` is torch's while acting on one observation. ``before``: a copy
+    of an earlier pretrained set's folder, loaded by path (its planner, IVDs and dynamics)."""
     rows = {}
     for threads in (1, 2):
         rows[f"ucap, {threads} thread"] = lambda t=threads: ucap.load_agent(model, embodiment="standard", threads=t)
@@ -42,6 +46,12 @@ def agents(model: str) -> dict:
     # what one act cost before plan diagnostics became optional and act() chose its own thread count
     rows["ucap, diagnose, 2 thread"] = lambda: ucap.load_agent(model, embodiment="standard", diagnose=True,
                                                                threads=2)
+    if before:
+        def earlier(**settings):
+            return ucap.load_agent(f"{before}/planner/best.pt", ivd=f"{before}/ivd", embodiment="standard",
+                                   dynamics_model=f"{before}/dynamics", **settings)
+        rows["before: ucap, diagnose, 2 thread"] = lambda: earlier(diagnose=True, threads=2)
+        rows["before: ucap, 1 thread"] = lambda: earlier(threads=1)
     return rows
 
 
@@ -86,8 +96,10 @@ def main() -> None:
     parser.add_argument("--env-steps", type=int, default=1280, help="env steps per batched row and repeat")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--batched-only", action="store_true")
+    parser.add_argument("--before", default=None, help="a copy of an earlier pretrained set's folder: its UCAP "
+                        "agent timed beside, as act ran then (diagnose, 2 threads) and as it runs now")
     args = parser.parse_args()
-    made = {name: make() for name, make in agents(args.model).items()}
+    made = {name: make() for name, make in agents(args.model, args.before).items()}
     for agent in made.values():  # warm up: first calls build caches and allocate
         step_times(agent, 10, seed=1000)
 
@@ -97,10 +109,10 @@ def main() -> None:
             for name, agent in made.items():
                 samples[name] += step_times(agent, args.steps, seed=100 * repeat)
         print(f"act() per step on {LEVEL} (FullyObsWrapper), {args.repeats} x {args.steps} calls per row, ms:")
-        print(f"{'agent, torch threads':<26} {'median':>8} {'p90':>8}")
+        print(f"{'agent, torch threads':<34} {'median':>8} {'p90':>8}")
         for name, times in samples.items():
             ms = np.array(times) * 1000
-            print(f"{name:<26} {np.median(ms):8.2f} {np.percentile(ms, 90):8.2f}")
+            print(f"{name:<34} {np.median(ms):8.2f} {np.percentile(ms, 90):8.2f}")
 
     sizes = (1, 8, 64)
     print(f"\nbatched act (make_vec sync, FullyObsWrapper), env steps/s, median of {args.repeats}:")

@@ -118,15 +118,25 @@ def test_build_trains_the_stages_of_the_quick_table1_pipeline():
 
 # --- the shipped set ---------------------------------------------------------------------------
 
-def test_the_shipped_set_is_complete_small_and_intact():
-    manifest = pretrained.manifest("goto-distractor")
-    assert manifest["level"] == "goto-distractor" and manifest["preset"] == "quick"
+@pytest.mark.parametrize("name", ["goto-distractor", "goto-distractor-large"])
+def test_the_shipped_set_is_complete_small_and_intact(name):
+    """Each level's set: every file of today's quick pipeline, the planner distilled into one network
+    evaluation, and `ucap info` saying so, with the commit and the stage of each file."""
+    from ucap.eval.info import describe
+
+    manifest = pretrained.manifest(name)
+    assert manifest["level"] == name and manifest["preset"] == "quick"
     assert set(manifest["files"]) == {"planner/best.pt", "policy/best.pt", "dynamics/dynamics.json",
                                       *(f"ivd/{a}/best.pt" for a in AGENTS)}
     assert manifest["total_bytes"] <= LIMIT
-    pretrained.verify("goto-distractor")
-    ckpt = load_checkpoint(pretrained.ROOT / "goto-distractor" / "planner" / "best.pt", "ucap-planner")
+    pretrained.verify(name)
+    ckpt = load_checkpoint(pretrained.ROOT / name / "planner" / "best.pt", "ucap-planner")
     assert json.loads(ckpt["train_config"])["conditioning"] == "action-space"
+    assert manifest["stages"]["planner/best.pt"]["stage"].startswith("distill-")
+    info = describe(f"pretrained:{name}")
+    assert info["config"]["commit"] and info["models"]["planner"]["distilled"]["network_evaluations_per_plan"] == 1
+    assert info["models"]["dynamics"]["kind"] == "learned dynamics"
+    assert all(model["stage"]["stage"] for model in info["models"].values())
 
 
 def _episode(env, agent, seed: int, pass_env: bool) -> tuple[bool, set[int]]:

@@ -124,14 +124,31 @@ def _bundle(name: str) -> dict:
 
     bundle = manifest(name.split(":", 1)[1])
     root = ROOT / bundle["name"]
+    stages = bundle.get("stages", {})
     models = {}
-    for part in (p for p in bundle["files"] if p.endswith("best.pt")):
-        model = _checkpoint(root / part)
-        models[part.removesuffix("/best.pt")] = {k: model[k] for k in ("kind", "agents", "steps", "budget")}
+    for part in bundle["files"]:
+        origin = stages.get(part, {})
+        if part.endswith("best.pt"):
+            model = _checkpoint(root / part)
+            entry = {k: model[k] for k in ("kind", "agents", "steps", "budget")}
+        elif part.endswith("dynamics.json"):
+            meta = json.loads((root / part).read_text()).get("meta", {})
+            entry = {"kind": "learned dynamics", "sources": [{k: s.get(k) for k in ("episodes", "agents")}
+                                                              for s in meta.get("sources", [])],
+                     "accuracy": meta.get("accuracy")}
+        else:
+            continue
+        if str(origin.get("stage", "")).startswith("distill-"):  # a planner distilled into one evaluation a plan
+            trained = stages.get(f"{part} (trained)", {})
+            entry["distilled"] = {"network_evaluations_per_plan": 1, "from": trained.get("stage"),
+                                  "trained_seconds": trained.get("seconds")}
+        if origin:
+            entry["stage"] = origin
+        models[part.rsplit("/", 1)[0]] = entry
     return {"path": name, "kind": "pretrained bundle", "level": bundle["level"],
             "agents": sorted(k.split("/", 1)[1] for k in models if k.startswith("ivd/")),
             "config": {"preset": bundle.get("preset"), "dtype": bundle.get("dtype"), "built": bundle.get("built"),
-                       "command": bundle.get("command")},
+                       "commit": bundle.get("commit"), "command": bundle.get("command")},
             "models": models, "bytes": bundle.get("total_bytes")}
 
 
