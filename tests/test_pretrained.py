@@ -165,10 +165,11 @@ def test_the_expert_through_load_agent_solves_every_episode():
 
 
 @pytest.mark.parametrize("pass_env", [False, True])
-def test_the_pretrained_ucap_agent_in_a_gymnasium_loop(pass_env):
+def test_the_pretrained_ucap_agent_in_a_gymnasium_loop(pass_env, capsys):
     env = gymnasium.make("ucap/GoToDistractor-v0", agent="wsad")
     agent = ucap.load_agent(SHIPPED, embodiment="wsad")
     results = [_episode(env, agent, seed, pass_env) for seed in SEEDS]
+    assert capsys.readouterr().err == ""  # the distilled planner plans at its own NFE, with no note
     assert sum(success for success, _ in results) >= 6
     assert set().union(*(actions for _, actions in results)) <= get_embodiment("wsad").action_set
     assert agent.name == "ucap" and agent.diagnostics.planned > 0

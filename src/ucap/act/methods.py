@@ -563,6 +563,9 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
     else:
         loaded = load_planner(planner, inference)
         _check_level("the planner", planner, loaded.level, level)
+        if loaded.one_step and inference.nfe in {get_inference(n, loaded.level).nfe for n in INFERENCE_PRESETS}:
+            inference = replace(inference, nfe=1)  # a preset's NFE, not one asked for: a distilled planner's own
+            config["inference"] = inference.to_dict()
         name, source = "ucap", planner_frames(loaded, inference, seed)
         config.update(planner=str(planner), conditioning=loaded.config.conditioning, codec=loaded.config.codec,
                       precision=str(loaded.amp).replace("torch.", "") if loaded.amp else "float32",

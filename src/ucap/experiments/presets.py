@@ -1,6 +1,6 @@
 """Reproduction presets: one scale for every stage of a pipeline.
 
-* ``demo`` -- the whole Table 1 pipeline in 10 to 20 minutes on 2 CPU cores
+* ``demo`` -- the whole Table 1 pipeline in about 6 minutes on 2 CPU cores
   (tiny data and training: numbers are a smoke test, not results);
 * ``quick`` -- meaningful numbers on 2 CPU cores in about 2 hours (what a
   run cost is in docs/results.md);
@@ -98,12 +98,14 @@ def scale_settings(scale: str, **more: dict) -> dict:
 
 
 PRESETS = {
+    # Sized for `make demo` in about 6 minutes on 2 cores: the planners' training is the longest path through
+    # the pipeline and UCAP's evaluations the largest share of the rest.
     "demo": ReproducePreset(
-        data="demo", seeds=1, episodes=64, finetune_samples=19_200,
-        planner={"steps": 1500, "val_every": 500, "ckpt_every": 500, "snapshot_steps": (500, 1500)},
+        data="demo", seeds=1, episodes=32, finetune_samples=12_800,
+        planner={"steps": 1000, "val_every": 500, "ckpt_every": 500, "snapshot_steps": (500, 1000)},
         ivd={"steps": 300, "channels": 32, "val_every": 300, "ckpt_every": 300},
         il={"steps": 300, "batch_size": 128, "val_every": 150, "ckpt_every": 150, "snapshot_steps": (150, 300)},
-        nfe_grid=(3, 5, 10, 20), curve_episodes=16),
+        nfe_grid=(3, 5, 10, 20), curve_episodes=8),
     # The trainers' own defaults, plus learning-curve snapshots; finetuning sees half the pooled runs' windows.
     # Distillation: 500 steps held on goto-distractor's validation layouts and embodiments (+0.043, +0.002 against
     # the 10-NFE planner) and on the maze's validation layouts (+0.017 against 20 NFE):
