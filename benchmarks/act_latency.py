@@ -96,9 +96,13 @@ def main() -> None:
     parser.add_argument("--env-steps", type=int, default=1280, help="env steps per batched row and repeat")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--batched-only", action="store_true")
+    parser.add_argument("--profile", action="store_true", help="profile the UCAP agent's act calls on one "
+                        "thread (cProfile: where one call's time goes) and stop")
     parser.add_argument("--before", default=None, help="a copy of an earlier pretrained set's folder: its UCAP "
                         "agent timed beside, as act ran then (diagnose, 2 threads) and as it runs now")
     args = parser.parse_args()
+    if args.profile:
+        return profile(args.model, args.steps)
     made = {name: make() for name, make in agents(args.model, args.before).items()}
     for agent in made.values():  # warm up: first calls build caches and allocate
         step_times(agent, 10, seed=1000)
@@ -124,6 +128,21 @@ def main() -> None:
             rates = [statistics.median(batched_rate(agent, n, min(args.env_steps, 64 * n), seed=r)
                                        for r in range(args.repeats)) for n in sizes]
             print(f"{f'{kind}, {threads} thread':<26} " + " ".join(f"{r:8.0f}" for r in rates))
+
+def profile(model: str, steps: int) -> None:
+    """The UCAP agent's ``steps`` act calls under cProfile: the ucap and torch functions that take the time."""
+    import cProfile
+    import pstats
+
+    agent = ucap.load_agent(model, embodiment="standard", threads=1)
+    step_times(agent, 10, seed=1000)
+    profiler = cProfile.Profile()
+    profiler.enable()
+    times = step_times(agent, steps, seed=0)
+    profiler.disable()
+    print(f"{steps} act calls, median {1000 * statistics.median(times):.2f} ms (under the profiler); by cumulative time:")
+    pstats.Stats(profiler).sort_stats("cumulative").print_stats(r"ucap|torch/nn/modules/module.py", 25)
+
 
 if __name__ == "__main__":
     main()

@@ -13,7 +13,8 @@ own 7 actions) play ``--episodes`` seeds in a plain loop::
 
 up to the level's own ``max_steps``. A level a set cannot take (another grid
 size, an instruction that is not one GoTo) is listed with the reason, as
-``act`` gives it. Writes ``OUT.csv`` and ``OUT.md``.
+``act`` gives it. Writes ``OUT.csv`` and ``OUT.md``; ``--sets`` measures some sets
+and keeps the other sets' rows of an earlier ``OUT.csv``.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ from __future__ import annotations
 import argparse
 import csv
 import statistics
-import time
 from pathlib import Path
 
 import gymnasium
@@ -33,8 +33,7 @@ import ucap
 from ucap.core.errors import UcapError
 
 SETS = ("pretrained:goto-distractor", "pretrained:goto-distractor-large")
-FIELDS = ("level", "grid", "objects", "set", "method", "episodes", "success", "mean_steps", "ms_per_step",
-          "taken", "reason")
+FIELDS = ("level", "grid", "objects", "set", "method", "episodes", "success", "mean_steps", "taken", "reason")
 
 
 def upstream_levels() -> list[str]:
@@ -47,23 +46,20 @@ def objects(image: np.ndarray) -> int:
 
 
 def play(level: str, agent, episodes: int) -> dict:
-    """Success rate, mean steps of the won episodes and median ms per act, over seeds 0..episodes-1."""
+    """Success rate and mean steps of the won episodes, over seeds 0..episodes-1 (timing is
+    ``benchmarks/act_latency.py``'s, on an idle machine)."""
     env = FullyObsWrapper(gymnasium.make(level))
-    wins, steps, times = 0, [], []
+    wins, steps = 0, []
     for seed in range(episodes):
         obs, _ = env.reset(seed=seed)
         agent.reset()
         for t in range(1, env.unwrapped.max_steps + 1):
-            start = time.perf_counter()
-            action = agent.act(obs)
-            times.append(time.perf_counter() - start)
-            obs, reward, terminated, truncated, _ = env.step(action)
+            obs, reward, terminated, truncated, _ = env.step(agent.act(obs))
             if terminated or truncated:
                 wins += reward > 0
                 steps += [t] if reward > 0 else []
                 break
-    return {"success": wins / episodes, "mean_steps": statistics.mean(steps) if steps else None,
-            "ms_per_step": 1000 * statistics.median(times)}
+    return {"success": wins / episodes, "mean_steps": statistics.mean(steps) if steps else None}
 
 
 def main() -> None:
@@ -97,12 +93,27 @@ def main() -> None:
                 continue
             result = play(level, agent, args.episodes)
             rows.append({**row, **result, "taken": True, "reason": ""})
-            print(f"{level:<30} {shipped:<34} {method:<5} success {result['success']:.2f}  "
-                  f"{result['ms_per_step']:.1f} ms/step", flush=True)
-    write(rows, Path(args.out), args.episodes)
+            print(f"{level:<30} {shipped:<34} {method:<5} success {result['success']:.2f}", flush=True)
+    out = Path(args.out)
+    kept = [row for row in _read(out.with_suffix(".csv")) if row["set"] not in {s for s, _ in agents}]
+    write(kept + rows, out, args.episodes)
+
+
+def _read(path: Path) -> list[dict]:
+    """The rows of an earlier run (the sets this run does not measure are kept, so each set can be run apart)."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for row in rows:
+        row["taken"] = row["taken"] == "True"
+        for key in ("success", "mean_steps"):
+            row[key] = float(row[key]) if row.get(key) else None
+    return rows
 
 
 def write(rows: list[dict], out: Path, episodes: int) -> None:
+    rows = sorted(rows, key=lambda r: (r["level"], r["set"], r["method"]))
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_suffix(".csv"), "w", newline="") as f:
         writer = csv.DictWriter(f, FIELDS)
@@ -115,15 +126,17 @@ def write(rows: list[dict], out: Path, episodes: int) -> None:
              "`FullyObsWrapper`, a plain gymnasium loop up to the level's own `max_steps`). Objects: balls, "
              "boxes and keys on the grid of seed 0; the shipped sets were trained with 4 (8x8) and 7 (maze). Every "
              "shipped agent sees the full grid: no partial-view (egocentric) agent ships yet, so minigrid's raw "
-             "7x7 observation is refused (it is not the level's grid).", "",
-             "| level | grid | objects | set | UCAP | IL | UCAP ms/step | IL ms/step |", "|---|---|---|---|---|---|---|---|"]
+             "7x7 observation is refused (it is not the level's grid). Steps: mean steps of the won episodes; "
+             "speed is `benchmarks/act_latency.py`'s, measured on an idle machine.", "",
+             "| level | grid | objects | set | UCAP | IL | UCAP steps | IL steps |", "|---|---|---|---|---|---|---|---|"]
     for level in dict.fromkeys(r["level"] for r in taken):
         for shipped in dict.fromkeys(r["set"] for r in taken if r["level"] == level):
             pair = {r["method"]: r for r in taken if r["level"] == level and r["set"] == shipped}
             u, i = pair.get("ucap"), pair.get("il")
             lines.append(f"| {level} | {(u or i)['grid']} | {(u or i)['objects']} | {shipped} | "
                          + " | ".join(f"{r['success']:.2f}" if r else "-" for r in (u, i)) + " | "
-                         + " | ".join(f"{r['ms_per_step']:.1f}" if r else "-" for r in (u, i)) + " |")
+                         + " | ".join(f"{r['mean_steps']:.1f}" if r and r["mean_steps"] else "-" for r in (u, i))
+                         + " |")
     lines += ["", "Levels no shipped set takes (the reason is `act`'s own error line):", "",
               "| level | grid | reason, per set |", "|---|---|---|"]
     for level in dict.fromkeys(r["level"] for r in rows):
