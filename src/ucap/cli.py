@@ -310,7 +310,7 @@ def _add_data_commands(sub) -> None:
     _add_level(p)
     _add_out(p, "path of the examples dataset")
     _add_agent(p, "all")
-    p.add_argument("--per-agent", type=_positive, default=1, help="examples per agent (default: 1)")
+    p.add_argument("--per-agent", type=number(int, 1, 1000), default=1, help="examples per agent (default: 1)")
     _add_seed(p, "root seed of the layout stream")
     p.set_defaults(func=cmd_data_examples)
 
@@ -520,7 +520,7 @@ def _add_method_options(p) -> None:
 
     add_options(p, MethodChoice, defaults={"dynamics_model": "the pretrained set's when --ivd is pretrained:NAME"})
     _add_inference_options(p)
-    p.add_argument("--budget", type=_positive, help="step budget (default: the level's, 18 on 8x8 levels, 102 in "
+    p.add_argument("--budget", type=number(int, 1, 1000), help="step budget (default: the level's, 18 on 8x8 levels, 102 in "
                                                     "the maze)")
 
 

@@ -23,3 +23,23 @@ def size(n: float) -> str:
             break
         n /= 1000
     return f"{n:.3g} {unit}"
+
+
+#: Bytes of training state per parameter: fp32 weights, gradients, AdamW's two moments and the EMA copy.
+TRAINING_BYTES_PER_PARAMETER = 20
+
+
+def check_model_memory(make, hint: str) -> None:
+    """Refuse a model whose training state would not fit in the memory available, before any is allocated:
+    ``make()`` is built on torch's meta device, which holds no data (an oversized ``--channels`` was an
+    allocation traceback, or minutes of swapping). ``hint`` says which options to lower."""
+    import torch
+
+    from ucap.core.errors import UcapError
+
+    with torch.device("meta"):
+        parameters = sum(p.numel() for p in make().parameters())
+    need, free = TRAINING_BYTES_PER_PARAMETER * parameters, available_memory()
+    if free is not None and need > free:
+        raise UcapError(f"the model has {parameters:,} parameters: training it needs about {size(need)} of memory, "
+                        f"more than the {size(free)} available; {hint}")

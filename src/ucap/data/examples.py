@@ -100,12 +100,16 @@ def write_episodes(episodes: list[dict], out: str | Path, level: str, attrs: dic
         raise
 
 
+#: Examples per agent: a handful conditions a planner; more is a dataset (``ucap data generate``).
+MAX_PER_AGENT = 1000
+
+
 def generate_examples(level, agents, out: str | Path, per_agent: int = 1, seed: int = 0,
                       command: str = "") -> Path:
     """Write ``per_agent`` example trajectories of every agent in ``agents`` to ``out``."""
     spec = get_level(level)
-    if per_agent < 1:
-        raise UcapError(f"--per-agent must be >= 1, got {per_agent}")
+    if not 1 <= per_agent <= MAX_PER_AGENT:
+        raise UcapError(f"--per-agent must be 1 to {MAX_PER_AGENT}, got {per_agent}")
     check_replaceable(Path(out))  # before the work
     with output_lock(out):
         episodes = [e for agent in agents for e in example_episodes(spec, agent, per_agent, seed)]

@@ -27,6 +27,7 @@ Both send each stage the agents defined in this process
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import select
@@ -91,11 +92,28 @@ def _terminated(signum, frame) -> None:
 
 def _start_worker(counter, gpus: list[str], pipeline: int) -> None:
     """First thing in each worker process, before any stage imports torch: SIGTERM unwinds the stage, die with
-    the pipeline, and take the next worker number's GPU."""
-    signal.signal(signal.SIGTERM, _terminated)
+    the pipeline, and take the next worker number's GPU. A SIGTERM before it is done ends the worker at once:
+    no stage has started, and raised here it would print concurrent.futures' ``Exception in initializer``."""
+    signal.signal(signal.SIGTERM, _leave)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the pipeline stops the stages
     _die_with(pipeline)
     _take_gpu(counter, gpus)
+    _unnamed_locks()
+    signal.signal(signal.SIGTERM, _terminated)
+
+
+def _leave(signum, frame) -> None:
+    os._exit(128 + signum)
+
+
+def _unnamed_locks() -> None:
+    """Make this worker's default multiprocessing context fork's, whose locks have no name: libraries make theirs
+    lazily from the default context (tqdm's write lock, numcodecs' Blosc mutex), which here would be named
+    semaphores of the forkserver context that a worker stopped by SIGTERM (``os._exit``) never unlinks, and the
+    resource tracker would print a warning after ``ucap: terminated``. Stage code starts its own processes from
+    an explicit context (data generation: fork)."""
+    if sys.platform.startswith("linux"):
+        multiprocessing.set_start_method("fork", force=True)
 
 
 def _run_stage_in_worker(*args) -> dict:
@@ -148,7 +166,8 @@ class LocalExecutor:
                                         initargs=(context.Value("i", 0), self.gpus, os.getpid()))
 
     def submit(self, stage: Stage, root: Path):
-        return self.pool.submit(_run_stage_in_worker, stage.kind, stage.config,
+        with _signals_deferred():  # a worker started half-way would outlive the pipeline and fail at its exit
+            return self.pool.submit(_run_stage_in_worker, stage.kind, stage.config,
                                 {k: str(v.path(root)) for k, v in stage.inputs.items()}, str(stage.path(root)),
                                 self.threads, user_embodiments())
 
@@ -175,6 +194,30 @@ class LocalExecutor:
                 process.terminate()
         for process in processes:
             process.join(timeout=10)
+
+
+@contextlib.contextmanager
+def _signals_deferred():
+    """SIGTERM and Ctrl-C held until the block is done, then raised: one arriving while the pool starts a
+    worker (inside ``Process.start``) left a process the pool did not know of, which started after the pipeline
+    had gone and printed a traceback (its semaphores unlinked). Signals reach Python handlers in the main thread
+    only; elsewhere, and for a signal ignored, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for number, handler in previous.items():
+        if handler not in (signal.SIG_IGN, None):
+            signal.signal(number, lambda signum, frame: held.append(signum))
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            if handler not in (signal.SIG_IGN, None):
+                signal.signal(number, handler)
+        if held:
+            signal.raise_signal(held[0])
 
 
 class RayExecutor:

@@ -55,7 +55,7 @@ PIPELINES = ("table1", "figure1", "nfe", "fewshot", "zeroshot", "transfer", "age
 class ReproduceOptions:
     """How a reproduction runs (``ucap reproduce``'s options; the keyword arguments of :func:`reproduce`)."""
 
-    seeds: int | None = option(None, "training seeds", minimum=1)
+    seeds: int | None = option(None, "training seeds", minimum=1, maximum=64)
     workers: int | None = option(None, "local worker processes for independent stages, each with cores/workers "
                                        "torch threads", minimum=1, maximum=512)
     ray: str | None = option(None, "run stages on a Ray cluster instead ('auto', 'ray://host:10001', or 'local'); "

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from ucap.core.embodiments import get_embodiment
 from ucap.core.errors import UcapError
 from ucap.core.options import option
+from ucap.core.resources import check_model_memory
 from ucap.core.runtime import load_weights
 from ucap.data.augment import AUGMENT_HELP, AUGMENTATIONS, TaskPermutation
 from ucap.data.windows import WindowLoader
@@ -44,7 +45,7 @@ class ILTrainConfig(LoopConfig):
                                   metavar="PATH")
     encoder: str = option("minilm", ENCODER_HELP)
     # Chosen on validation layouts: docs/experiments/il-ablations.md.
-    channels: int = option(32, "convolution width", minimum=1)
+    channels: int = option(32, "convolution width", minimum=1, maximum=1024)
     goal_loss: float = option(0.1, "weight of the grounding stage: a map of the instruction's object that feeds "
                                    "the policy, trained on the cell the expert went to (0: no grounding stage, "
                                    "the paper's network)", minimum=0)
@@ -98,6 +99,7 @@ def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None
     if config.goal_loss > 0 and not policy_config.grounding:
         raise UcapError("--goal-loss: the policy being continued has no grounding stage; use --goal-loss 0")
     goals = {id(ds): torch.from_numpy(ds.final_front_cells()) for ds in (data, val)} if config.goal_loss else {}
+    check_model_memory(lambda: PolicyNet(policy_config), "lower --channels")
     torch.manual_seed(config.seed)  # the initial weights depend on the seed only
     net = PolicyNet(policy_config)
     if init is not None and training.state is None:  # a new head (finetuning) starts untrained

@@ -19,6 +19,7 @@ from ucap.core.embodiments import get_embodiment
 from ucap.core.errors import UcapError
 from ucap.core.locks import check_output
 from ucap.core.options import option
+from ucap.core.resources import check_model_memory
 from ucap.data.store import open_dataset
 from ucap.models.ivd import CHECKPOINT_FORMAT, UNIVERSAL, IVDConfig, IVDNet, accuracy, action_logits
 from ucap.train.loop import RUN_DIR_HELP, LoopConfig, Run, fit, open_run, resumable_batches
@@ -34,8 +35,8 @@ class IVDTrainConfig(LoopConfig):
                                "trained on all the data's agents)")
     val_data: str | None = option(None, "validation dataset (none: every 20th episode of the agent is held out)",
                                   metavar="PATH")
-    channels: int = option(64, "convolution width", minimum=1)
-    blocks: int = option(1, "residual blocks", minimum=1)
+    channels: int = option(64, "convolution width", minimum=1, maximum=1024)
+    blocks: int = option(1, "residual blocks", minimum=1, maximum=64)
     # Enough for every agent's validation accuracy to plateau (docs/performance.md, "IVDs and the harness").
     steps: int = 600
     batch_size: int = 256
@@ -80,6 +81,7 @@ def ivd_run(config: IVDTrainConfig, agent, resume: bool = False) -> tuple[Run, d
         acc, ce = accuracy(model, training.val, training.val_episodes)
         return {"val_loss": ce, "val_accuracy": acc}
 
+    check_model_memory(lambda: IVDNet(ivd_config), "lower --channels or --blocks")
     torch.manual_seed(config.seed)
     run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=IVDNet(ivd_config), loss=loss, batches=batches,
               validate=validate, desc=f"train ivd {emb.name}", meta={

@@ -116,7 +116,8 @@ class TrainConfig(LoopConfig):
                                        "well as its 10-NFE source, 2.3x faster: docs/experiments/distillation.md)",
                                  metavar="PATH")
     distill_nfe: int = option(10, "network evaluations of the planner being distilled (DPM-Solver++(2M); the "
-                                  "efficient inference: 10 on 8x8, 20 in the maze)", minimum=2)
+                                  "efficient inference: 10 on 8x8, 20 in the maze)", minimum=2,
+                              maximum=1000)  # as --nfe
     preset: str = option("default", "network size and the hyper-parameters that go with it: reference = the "
                                     "paper's (~6M parameters, fills every option you do not set)",
                          choices=PLANNER_PRESETS)
