@@ -123,7 +123,13 @@ def run_call(call: Callable, w: dict, timeout: int) -> Result:
 def ucap_process(args: list[str], **kwargs) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": SRC + os.pathsep + os.environ.get("PYTHONPATH", "")}
     return subprocess.Popen([PY, "-m", "ucap", *map(str, args)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True, env=env, **kwargs)
+                            text=True, start_new_session=True, env=env, preexec_fn=_as_in_a_terminal, **kwargs)
+
+
+def _as_in_a_terminal() -> None:
+    """Ctrl-C handled as in a terminal even where this probe runs as a background job (SIGINT ignored, which a
+    child inherits: Python then installs no KeyboardInterrupt)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def signalled(args: list[str], sig: int, when: Callable[[], bool] | float, out: Path, code: int,
@@ -289,6 +295,7 @@ def hold_lock(target: str, pid: int = 1, host: str | None = None):
 
         out = case_dir(w, name) / target
         path = lock_path(out)
+        path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({"pid": pid, "host": host or socket.gethostname(), "since": "now", "token": "t"}))
         return {"x": str(out)}
     return setup
@@ -507,7 +514,6 @@ def cases() -> list[Case]:
         ("il-best-10pc", "il", "best.pt", 0.1, [*EVAL, "--policy", "{x}"]),
         ("il-best-50pc", "il", "best.pt", 0.5, [*EVAL, "--policy", "{x}"]),
         ("il-best-90pc", "il", "best.pt", 0.9, [*EVAL, "--policy", "{x}"]),
-        ("il-best-last-byte", "il", "best.pt", 1.0, [*EVAL, "--policy", "{x}"]),
         ("il-last-resume", "il", "last.pt", 0.5, [*IL, "--data", "{goto}", "--out", "{x}", "--resume", "--steps",
                                                   "4"]),
         ("ivd-best", "ivd", "best.pt", 0.5, [*EVAL, "--oracle-planner", "--ivd", "{x}"]),
@@ -524,6 +530,9 @@ def cases() -> list[Case]:
                                                      "--steps", "4"]),
     ]:
         add("flipped bytes", name, args, setup=copy_of(source, flip(file, at)))
+    # the zip directory's comment length: a byte no reader uses, so what is loaded is still what was saved
+    add("flipped bytes", "il-best-last-byte", [*EVAL, "--policy", "{x}"], ok=True,
+        setup=copy_of("il", flip("best.pt", 1.0)))
     add("flipped bytes", "report-flipped-force", [*EVAL, "--expert", "--out", "{x}/r.json", "--force"],
         setup=lambda w, n: (shutil.copy(w["report"], case_dir(w, n) / "r.json"),
                             flip("r.json", 0.5)(case_dir(w, n)), {"x": str(case_dir(w, n))})[-1])
@@ -576,10 +585,15 @@ def cases() -> list[Case]:
          ["data", "merge", "{x}", "{shard1}", "--out", "{x}.m"]),
         ("shard-a-list", "shard0", edit_json("shard.json", lambda r: []),
          ["data", "merge", "{x}", "{shard1}", "--out", "{x}.m"]),
-        ("run-config-resume", "il", edit_json("config.json", lambda r: r.update(lr=0.5)),
-         [*IL, "--data", "{goto}", "--out", "{x}", "--resume", "--steps", "4"]),
     ]:
         add("metadata edits", name, args, setup=copy_of(source, edit))
+    # config.json is the run's record for people: the sealed checkpoint decides what a resume must match
+    add("metadata edits", "run-config-edited-resume", [*IL, "--data", "{goto}", "--out", "{x}", "--resume", "--steps",
+                                                       "4"], ok=True,
+        setup=copy_of("il", edit_json("config.json", lambda r: r["train"].update(lr=0.5))))
+    add("metadata edits", "run-config-edited-resume-other-lr", [*IL, "--data", "{goto}", "--out", "{x}", "--resume",
+                                                                "--steps", "4", "--lr", "0.5"], needle="--lr",
+        setup=copy_of("il", edit_json("config.json", lambda r: r["train"].update(lr=0.5))))
     add("metadata edits", "report-level-edited-force", [*EVAL, "--expert", "--out", "{x}/r.json", "--force"],
         needle="not a ucap evaluation report",
         setup=lambda w, n: (shutil.copy(w["report"], case_dir(w, n) / "r.json"),
@@ -640,11 +654,13 @@ def cases() -> list[Case]:
         ("train-dynamics-out-inside-data", ["train", "dynamics", "--data", "{goto}", "--out", "{goto}/dyn",
                                             "--quiet"], "inside"),
         ("generate-inside-a-dataset", [*GEN, "--out", "{goto}/inner.zarr"], "inside"),
-        ("train-il-out-inside-a-run", [*IL, "--data", "{goto}", "--out", "{il}/sub"], ""),
     ]:
         add("markers/ownership", name, args, needle=needle,
             setup=(lambda w, n: {"x": str(Path(w["mine"]) / "table1.md") if "sample" in n else
                                  str(case_dir(w, n) / "dest")}))
+    add("markers/ownership", "train-il-out-inside-a-run", [*IL, "--data", "{goto}", "--out", "{il}/sub"], ok=True)
+    add("markers/ownership", "export-into-a-new-dir", ["data", "export", "--format", "minari", "{goto}", "--out",
+                                                       "{x}"], ok=True, setup=out_in_case)
     add("markers/ownership", "evaluate-force-over-its-report", [*EVAL, "--expert", "--out", "{x}/r.json",
                                                                 "--force"], ok=True,
         setup=lambda w, n: (shutil.copy(w["report"], case_dir(w, n) / "r.json"), {"x": str(case_dir(w, n))})[-1])
@@ -655,18 +671,24 @@ def cases() -> list[Case]:
         ("mix", ["data", "mix", "{goto}", "{wsad}", "--out", "{x}"]),
         ("merge", ["data", "merge", "{shard0}", "{shard1}", "--out", "{x}"]),
         ("examples", ["data", "examples", "--level", "goto", "--out", "{x}"]),
-        ("import", ["data", "import", "--format", "minari", "{minari}", "--out", "{x}"]),
         ("train-il", [*IL, "--data", "{goto}", "--out", "{x}"]), ("train-ivd", [*IVD, "--data", "{goto}", "--out",
                                                                              "{x}"]),
         ("train-planner", [*PLANNER, "--data", "{goto}", "--out", "{x}"]),
         ("train-dynamics", ["train", "dynamics", "--data", "{goto}", "--out", "{x}", "--quiet"]),
         ("finetune", ["finetune", "il", "--from", "{il}", "--data", "{goto}", "--agent", "standard", "--steps", "1",
                       "--out", "{x}", "--quiet"]),
-        ("reproduce", ["reproduce", "table1", "--preset", "demo", "--out", "{x}", "--write-only"]),
     ]:
         add("locks", f"{name}-held-by-a-live-process", args, needle=LOCKED, setup=hold_lock("out"))
-    add("locks", "train-il-lock-of-another-host", [*IL, "--data", "{goto}", "--out", "{x}"], needle="elsewhere",
+    add("locks", "import-held-by-a-live-process", ["data", "import", "--format", "minari", "{y}", "--out", "{x}"],
+        needle=LOCKED, setup=lambda w, n: {"y": minari_edited(lambda e: None)(w, n)["x"], **hold_lock("out")(w, n)})
+    add("locks", "export-held-by-a-live-process", ["data", "export", "--format", "minari", "{goto}", "--out",
+                                                   "{x}", "--id", "ucap/goto/out-v0"], needle=LOCKED,
+        setup=lambda w, n: (hold_lock("ucap/goto/out-v0")(w, n), {"x": str(case_dir(w, n))})[-1])
+    add("locks", "train-il-lock-of-another-host", [*IL, "--data", "{goto}", "--out", "{x}"], needle="on another-host",
         setup=hold_lock("out", pid=4242, host="another-host"))
+    # by design a reproduce --out is shared by pipelines run together: each stage takes its own lock instead
+    add("locks", "reproduce-write-only-beside-another", ["reproduce", "table1", "--preset", "demo", "--out", "{x}",
+                                                         "--write-only"], ok=True, setup=hold_lock("out"))
     add("locks", "train-il-stale-lock-taken-over", [*IL, "--data", "{goto}", "--out", "{x}"], ok=True,
         setup=hold_lock("out", pid=_dead_pid()))
     add("locks", "generate-stale-lock-taken-over", [*GEN, "--out", "{x}"], ok=True, setup=hold_lock("out",
@@ -838,6 +860,7 @@ def mix_then_train(w):
     shutil.rmtree(out / "m.zarr")
     if list(out.iterdir()):
         raise Leftover(str(list(out.iterdir())))
+    out.rmdir()
     raise UcapError(result.err.strip().removeprefix("ucap: error: "))
 
 
@@ -867,7 +890,7 @@ def full_disk(args):
         out = case_dir(w, "full-disk-" + args[1]) / "out"
         env = {**os.environ, "PYTHONPATH": SRC}
         command = " ".join(f"'{a}'" for a in [PY, "-m", "ucap", *[a.format(**w) for a in args], "--out", str(out)])
-        proc = subprocess.run(["bash", "-c", f"ulimit -f 40; exec {command}"], capture_output=True, text=True,
+        proc = subprocess.run(["bash", "-c", f"ulimit -f 4; exec {command}"], capture_output=True, text=True,
                               env=env, timeout=300)
         lines = proc.stderr.strip().splitlines()
         if "Traceback" in proc.stderr:
@@ -957,6 +980,8 @@ def run_case(case: Case, w: dict, root: Path) -> tuple[str, str]:
     new += [p for p in after if p not in before]
     if case.ok:  # what a valid run wrote is its output; only stray locks and temporary files are left over
         new = [p for p in new if p.endswith((".lock", ".tmp"))]
+    if callable(case.run) and not case.setup:  # it made its own directory, and checks what it leaves itself
+        new = [p for p in new if not p.startswith(w["cases"])]
     outcome = classify(case, result, lost, new)
     for p in after:  # the world back as it was, for the next case
         if p not in before and (root / p).exists():

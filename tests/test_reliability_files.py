@@ -386,3 +386,80 @@ def test_a_dataset_is_never_written_inside_another(w):
     one_line(run_main(["data", "generate", "--level", "goto", "--agent", "standard", "--episodes", "5", "--out",
                        f"{w['goto']}/inner.zarr", "--quiet"]), "is inside the dataset")
     assert snapshot(w["goto"]) == before
+
+
+# --- requests bounded before any work; stage workers end cleanly ---------------------------------------------
+
+@pytest.mark.parametrize("name,args,needle", [
+    ("il-channels", [*IL, "--data", "{goto}", "--channels", "10000000"], "<= 1024"),
+    ("ivd-channels", ["train", "ivd", "--data", "{goto}", "--agent", "standard", "--channels", "1000000"], "<= 1024"),
+    ("ivd-blocks", ["train", "ivd", "--data", "{goto}", "--agent", "standard", "--blocks", "100000"], "<= 64"),
+    ("distill-nfe", ["train", "planner", "--data", "{goto}", "--distill", "{il}", "--distill-nfe", "1000000"],
+     "<= 1000"),
+    ("per-agent", ["data", "examples", "--level", "goto", "--per-agent", "1000000000000"], "<= 1000"),
+    ("budget", ["render", "--level", "goto", "--expert", "--budget", "1000000000000"], "<= 1000"),
+    ("seeds", ["reproduce", "table1", "--preset", "demo", "--seeds", "1000000", "--write-only"], "<= 64"),
+])
+def test_size_options_are_bounded_before_any_work(w, tmp_path, name, args, needle):
+    """--blocks 100000 built modules for minutes, --channels 10**7 was an allocation traceback, --distill-nfe and
+    --seeds hung, --per-agent searched for minutes and --budget let a GIF grow without end."""
+    out = tmp_path / ("out.gif" if name == "budget" else "out")
+    one_line(run_main([*[a.format(**w) for a in args], "--out", out]), needle, 2)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_model_too_big_for_the_memory_is_refused_before_it_is_built(w, tmp_path, monkeypatch):
+    monkeypatch.setattr("ucap.core.resources.available_memory", lambda: 1000)
+    one_line(run_main(["train", "ivd", "--data", w["goto"], "--agent", "standard", "--out", tmp_path / "ivd",
+                       "--steps", "1", "--quiet"]), "more than the 1 KB available; lower --channels or --blocks")
+    one_line(run_main([*IL, "--data", w["goto"], "--out", tmp_path / "il"]), "lower --channels")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_minari_export_never_writes_inside_a_dataset_and_takes_its_lock(w, tmp_path):
+    before = snapshot(w["goto"])
+    export = ["data", "export", "--format", "minari", w["goto"], "--id", "ucap/goto/x-v0"]
+    one_line(run_main([*export, "--out", w["goto"]]), "is inside the dataset")
+    assert snapshot(w["goto"]) == before
+    (tmp_path / "ucap" / "goto").mkdir(parents=True)
+    lock_path(tmp_path / "ucap" / "goto" / "x-v0").write_text(json.dumps(
+        {"pid": 1, "host": __import__("socket").gethostname(), "since": "now", "token": "x"}))
+    one_line(run_main([*export, "--out", tmp_path]), "being written by another ucap process (pid 1")
+    assert [p.name for p in (tmp_path / "ucap" / "goto").iterdir()] == ["x-v0.lock"]
+
+
+def test_a_stage_worker_starts_with_unnamed_locks_and_unwinds_on_sigterm():
+    """Libraries in a stage worker (tqdm's write lock, numcodecs' Blosc mutex) made named semaphores of its
+    forkserver context, which a worker stopped by SIGTERM never unlinked: `ucap reproduce` then ended with a
+    resource-tracker warning after `ucap: terminated`."""
+    import subprocess
+    import sys
+
+    script = ("import multiprocessing as mp, signal, os\n"
+              "mp.set_start_method('forkserver', force=True)\n"
+              "from ucap.experiments import executor\n"
+              "executor._start_worker(mp.get_context('fork').Value('i', 0), [], os.getppid())\n"
+              "from tqdm import tqdm\n"
+              "import numcodecs.blosc as blosc\n"
+              "tqdm(total=1, disable=True)\n"
+              "print(tqdm.get_lock().mp_lock._semlock.name, blosc.get_mutex()._semlock.name,\n"
+              "      signal.getsignal(signal.SIGTERM) is executor._terminated)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.stdout.split() == ["None", "None", "True"], done.stderr[-2000:]
+
+
+def test_a_signal_while_a_stage_worker_starts_is_raised_once_it_has_started():
+    """SIGTERM inside the pool's Process.start left a worker the pipeline did not know of: it started after the
+    pipeline had gone and printed a traceback. The signal now waits for the submission, then is raised."""
+    import os
+    import signal
+
+    from ucap.cli import Terminated, _sigterm_as_interrupt
+    from ucap.experiments.executor import _signals_deferred
+
+    done = []
+    with _sigterm_as_interrupt(), pytest.raises(Terminated):
+        with _signals_deferred():
+            os.kill(os.getpid(), signal.SIGTERM)
+            done.append("submitted")
+    assert done == ["submitted"]

@@ -235,7 +235,7 @@ def export_minari(dataset_path: str | Path, out_dir: str | Path, dataset_id: str
     dataset_id = dataset_id or default_dataset_id(dataset)
     _check_dataset_id(dataset_id)
     root = Path(out_dir)
-    target = root / dataset_id
+    target = check_output(root / dataset_id, directory=True)  # never inside a dataset, a loop of links...
     if target.exists():
         raise UcapError(f"{target} already exists; remove it or choose another --id")
     obs_space = observation_space(dataset.grid)
@@ -251,7 +251,8 @@ def export_minari(dataset_path: str | Path, out_dir: str | Path, dataset_id: str
     if "jpeg_encoding" in inspect.signature(minari.create_dataset_from_buffers).parameters:
         options["jpeg_encoding"] = False  # 0.5.4 JPEG-encodes large uint8 images by default: lossy
     root.mkdir(parents=True, exist_ok=True)
-    with _datasets_root(root), warnings.catch_warnings(), _minari_errors(f"cannot export to {target}"):
+    with output_lock(target), _datasets_root(root), warnings.catch_warnings(), \
+            _minari_errors(f"cannot export to {target}"):
         warnings.filterwarnings("ignore", category=UserWarning, module=r"minari\.")  # author_email etc. unset
         try:
             exported, digest = None, hashlib.sha256()
