@@ -28,3 +28,44 @@ def test_local_workers_that_generated_data_exit_without_leaking_semaphores(tmp_p
                           timeout=300)
     assert done.returncode == 0, done.stderr
     assert "leaked" not in done.stderr and "Warning" not in done.stderr, done.stderr
+
+
+def test_a_pipeline_stopped_by_sigterm_leaves_no_lock_no_worker_and_no_warning(tmp_path):
+    """SIGTERM of `ucap reproduce` while a stage generates data in a worker: the stage unwinds (its lock
+    released, its generation processes stopped), the worker leaves, and nothing is printed after the one line
+    (it used to print two resource-tracker warnings and leave the stage locks of dead workers)."""
+    import glob
+    import signal
+    import time
+
+    (tmp_path / "main.py").write_text(textwrap.dedent(f"""
+        import sys
+        from ucap.cli import Terminated, _sigterm_as_interrupt
+        from ucap.experiments.executor import LocalExecutor, run_pipeline
+        from ucap.experiments.graph import Builder
+        from ucap.experiments.presets import get_preset
+
+        if __name__ == "__main__":
+            with _sigterm_as_interrupt():
+                try:
+                    run_pipeline([Builder("goto", get_preset("demo")).data], r"{tmp_path}/run", LocalExecutor(1),
+                                 report=lambda line: None)
+                except Terminated:
+                    print("ucap: terminated", file=sys.stderr)
+                    sys.exit(143)
+    """))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.Popen([sys.executable, str(tmp_path / "main.py")], stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+    deadline = time.monotonic() + 240  # a safety net against a hang, not a timing requirement
+    while not glob.glob(f"{tmp_path}/run/stages/*/**/block-*.npz", recursive=True) and proc.poll() is None:
+        assert time.monotonic() < deadline, "the data stage never wrote a block"
+        time.sleep(0.05)
+    assert glob.glob(f"{tmp_path}/run/stages/*.lock")  # the stage is running, under its lock
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 143 and err == "ucap: terminated\n", err[-3000:]
+    assert not glob.glob(f"{tmp_path}/run/**/*.lock", recursive=True)
+    time.sleep(1)  # the fork server and the resource tracker leave once the pipeline has gone
+    left = subprocess.run(["ps", "-o", "pid=", "-g", str(proc.pid)], capture_output=True, text=True).stdout
+    assert left.strip() == ""

@@ -463,3 +463,27 @@ def test_a_signal_while_a_stage_worker_starts_is_raised_once_it_has_started():
             os.kill(os.getpid(), signal.SIGTERM)
             done.append("submitted")
     assert done == ["submitted"]
+
+
+@pytest.mark.parametrize("key,value,needle", [
+    ("actions", 99, "episode 0 holds an action outside 0..18"),
+    ("observations/image", 200, "first frame and mission do not match its start_hash"),
+    ("actions", 1, "do not match the digest recorded at export"),
+], ids=["action-99", "image-code-200", "another-action"])
+def test_a_minari_import_compares_the_episodes_with_their_recorded_digest(w, tmp_path, key, value, needle):
+    """An edited HDF5 (action 99, image code 200, or a plausible other action) imported with "checksums ok"."""
+    import h5py
+
+    from ucap.data.minari import export_minari
+
+    exported = export_minari(w["goto"], tmp_path / "minari")
+    with h5py.File(exported / "data" / "main_data.hdf5", "r+") as f:
+        node = f[sorted(f.keys())[0]]
+        for part in key.split("/"):
+            node = node[part]
+        array = node[()]
+        array.flat[0] = value if array.flat[0] != value else value + 1
+        node[...] = array
+    one_line(run_main(["data", "import", "--format", "minari", exported, "--out", tmp_path / "back.zarr"]),
+             needle)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["minari"]
