@@ -56,6 +56,7 @@ class Case:
     setup: Callable | None = None   # makes the case's own inputs (in its directory): returns names for templates
     env: dict = field(default_factory=dict)
     timeout: int = 120
+    passed: str = "valid and fine"  # the outcome of a call that raised nothing (a signal case: one clear line)
 
 
 class Hang(BaseException):
@@ -546,7 +547,7 @@ def cases() -> list[Case]:
         ("train-planner", [*PLANNER, "--steps", "3000", "--ckpt-every", "3", "--val-every", "3"], "last.pt",
          ["--resume", "--steps", "6"]),
         ("generate", ["data", "generate", "--level", "goto", "--agent", "standard", "--episodes", "400",
-                      "--block-size", "20", "--quiet"], ".parts/block-000001.npz", []),
+                      "--block-size", "20", "--quiet"], ".parts", []),
     ]:
         add("kill -9 then --resume", name, killed_then_again(args, marker, again), ok=True)
 
@@ -787,7 +788,7 @@ def cases() -> list[Case]:
         ("reproduce-int", ["reproduce", "table1", "--preset", "demo", "--workers", "2", "--out",
                            "{cases}/sig-r3/run"], "{cases}/sig-r3/run", 25.0, intr),
     ]:
-        add("SIGTERM", name, signal_case(args, out, when, sig, code, line))
+        add("SIGTERM", name, signal_case(args, out, when, sig, code, line), ok=True, passed="clear error")
     return C
 
 
@@ -820,9 +821,12 @@ def killed_then_again(args, marker, again):
         out = case_dir(w, "kill9-" + "-".join(a for a in args[:2])) / "out"
         proc = ucap_process([*[a.format(**w) for a in args], *([] if "generate" in args else ["--data", w["goto"]]),
                              "--out", out])
-        probe = out.with_name(out.name + marker) if marker.startswith(".") else out / marker
+        if marker.startswith("."):  # blocks written beside the output
+            ready = lambda: len(list(out.with_name(out.name + marker).glob("*.npz"))) >= 2  # noqa: E731
+        else:
+            ready = (out / marker).exists
         deadline = time.time() + 180
-        while not probe.exists() and proc.poll() is None and time.time() < deadline:
+        while not ready() and proc.poll() is None and time.time() < deadline:
             time.sleep(0.1)
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
@@ -943,7 +947,7 @@ def classify(case: Case, result: Result, lost: list, left: list) -> tuple[str, s
     lines = [line for line in result.err.strip().splitlines() if not line.startswith("ucap: note:")]
     if case.ok:
         if result.code == 0 and not left:
-            return "valid and fine", ""
+            return case.passed, ""
         if result.code == 0:
             return "leftover", f"left {left[:4]}"
         return "silent or wrong", f"a valid request refused: {result.err.strip()[-300:]}"

@@ -302,6 +302,10 @@ def test_training_refuses_test_layouts_and_validation_on_its_own_layouts(w, tmp_
              "--val-data")
     one_line(run_main([*IL, "--data", w["goto"], "--val-data", w["goto"], "--out", tmp_path / "run"]),
              "shares 40 layouts with --data")
+    for trainer in (["train", "ivd", "--agent", "standard"], ["train", "planner", "--preset", "tiny"],
+                    ["finetune", "il", "--from", w["il"], "--agent", "standard"]):
+        one_line(run_main([*trainer, "--data", w["test"], "--out", tmp_path / "run", "--steps", "1", "--quiet"]),
+                 "10 episodes on test layouts")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["with-test.zarr"]
 
 
@@ -487,3 +491,21 @@ def test_a_minari_import_compares_the_episodes_with_their_recorded_digest(w, tmp
     one_line(run_main(["data", "import", "--format", "minari", exported, "--out", tmp_path / "back.zarr"]),
              needle)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["minari"]
+
+
+def test_every_test_docs_reliability_names_exists():
+    """docs/reliability.md names, for each guarantee, the test that checks it: each name must be a test (or a
+    case of a table) that exists, so that the page cannot promise what nothing checks."""
+    import fnmatch
+    import re
+
+    root = Path(__file__).parent
+    page = (root.parent / "docs" / "reliability.md").read_text()
+    sources = "\n".join(p.read_text() for p in root.glob("test_*.py"))
+    tests = set(re.findall(r"^def (test_\w+)", sources, re.M))
+    quoted = set(re.findall(r'"([a-z0-9][a-z0-9-]*)"', sources))
+    names = set(re.findall(r"`([a-z0-9_*-]+)`", page))
+    missing = sorted(n for n in names if n.startswith("test_") and n not in tests)
+    cases = sorted(n for n in names if "-" in n and not n.startswith("-") and not n.startswith("test_")
+                   and not fnmatch.filter(quoted, n))
+    assert not missing and not cases, (missing, cases)

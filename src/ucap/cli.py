@@ -862,14 +862,14 @@ def main(argv: list[str] | None = None) -> int:
     terminated (SIGTERM); a closed output pipe (``ucap agents | head``) ends quietly. A file-system error
     that no check caught (a full disk, a permission) is one line too, as a last resort."""
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser(_command_of(argv)).parse_args(argv)
-    with _sigterm_as_interrupt():
-        return _run(args)
+    with _sigterm_as_interrupt():  # before the parser, which imports torch: seconds a SIGTERM used to kill silently
+        return _run(argv)
 
 
-def _run(args) -> int:
-    """:func:`main` after parsing."""
+def _run(argv: list[str]) -> int:
+    """:func:`main` in its SIGTERM handler."""
     try:
+        args = build_parser(_command_of(argv)).parse_args(argv)
         embodiments = getattr(args, "embodiments", None) or os.environ.get("UCAP_EMBODIMENTS")
         if embodiments:
             load_embodiments(embodiments)
