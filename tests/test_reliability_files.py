@@ -509,3 +509,15 @@ def test_every_test_docs_reliability_names_exists():
     cases = sorted(n for n in names if "-" in n and not n.startswith("-") and not n.startswith("test_")
                    and not fnmatch.filter(quoted, n))
     assert not missing and not cases, (missing, cases)
+
+
+def test_a_sigterm_while_the_command_line_is_parsed_is_one_line(monkeypatch):
+    """The parser imports torch (seconds): SIGTERM then used to kill the process with no word."""
+    import ucap.cli as cli
+
+    def terminated(command):
+        raise cli.Terminated
+
+    monkeypatch.setattr(cli, "build_parser", terminated)
+    result = run_main(["train", "planner", "--data", "x", "--out", "y"])
+    assert (result.returncode, result.stderr, result.stdout) == (143, "ucap: terminated\n", "")
