@@ -520,8 +520,8 @@ def _add_method_options(p) -> None:
 
     add_options(p, MethodChoice, defaults={"dynamics_model": "the pretrained set's when --ivd is pretrained:NAME"})
     _add_inference_options(p)
-    p.add_argument("--budget", type=number(int, 1, 1000), help="step budget (default: the level's, 18 on 8x8 levels, 102 in "
-                                                    "the maze)")
+    p.add_argument("--budget", type=number(int, 1, 1000), help="step budget (default: the level's, 18 on 8x8 "
+                                                               "levels, 102 in the maze)")
 
 
 def _add_finetune_command(sub) -> None:

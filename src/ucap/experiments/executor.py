@@ -168,8 +168,8 @@ class LocalExecutor:
     def submit(self, stage: Stage, root: Path):
         with _signals_deferred():  # a worker started half-way would outlive the pipeline and fail at its exit
             return self.pool.submit(_run_stage_in_worker, stage.kind, stage.config,
-                                {k: str(v.path(root)) for k, v in stage.inputs.items()}, str(stage.path(root)),
-                                self.threads, user_embodiments())
+                                    {k: str(v.path(root)) for k, v in stage.inputs.items()}, str(stage.path(root)),
+                                    self.threads, user_embodiments())
 
     def wait_any(self, futures: list):
         done, _ = wait(futures, return_when=FIRST_COMPLETED)
