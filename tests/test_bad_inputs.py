@@ -119,6 +119,10 @@ def damage_world(root: Path, w: dict) -> None:
     first = next(iter(ckpt["ema"]))
     ckpt["ema"][first] = -ckpt["ema"][first]  # weights changed, the saved checksum kept
     torch.save(ckpt, w["flipped_il"] / "best.pt")
+    ckpt = torch.load(copy("flipped_planner", "planner_run") / "best.pt", weights_only=True)
+    first = next(iter(ckpt["ema"]))
+    ckpt["ema"][first] = -ckpt["ema"][first]
+    torch.save(ckpt, w["flipped_planner"] / "best.pt")
     (copy("kept_il", "il_run") / "last.pt").unlink()  # kept as the pretrained bundle is: best.pt + config.json
     (copy("bad_config_il", "il_run") / "config.json").write_text("{not json")
     w["user_dir"] = root / "user-dir"
@@ -229,6 +233,9 @@ CASES = {
     # -- what is loaded is what was saved -------------------------------------------------------------
     "checkpoint-flipped-by-path": Case(["evaluate", "--level", "goto", "--policy", "{flipped_il}", "--episodes",
                                         "1", "--quiet"], "do not match the checksum saved with them"),
+    # learned dynamics, no --dynamics-model: its model is learned first; the error must still be the one line
+    "evaluate-a-flipped-planner": Case(["evaluate", "--level", "goto", "--planner", "{flipped_planner}", "--ivd",
+                                        "{ivd_run}", "--episodes", "1", "--quiet"], "do not match the checksum"),
     "finetune-from-a-flipped-checkpoint": Case(["finetune", "il", "--from", "{flipped_il}", "--data", "{goto}",
                                                 "--agent", "standard", "--steps", "1", "--out", "{out}", "--quiet"],
                                                "do not match the checksum"),

@@ -432,12 +432,18 @@ def cmd_sample(args) -> None:
 
 
 def _method(args):
-    """The method (:class:`ucap.act.methods.Method`) of --planner/--ivd/--oracle-planner/--expert/--policy."""
-    from ucap.act.methods import build_method
+    """The method (:class:`ucap.act.methods.Method`) of --planner/--ivd/--oracle-planner/--expert/--policy. What
+    building it says (``learning the dynamics model from ...``) is printed once it is built: a model refused
+    after that line (a damaged planner) is then the one error line alone."""
+    import io
 
-    from ucap.act.methods import MethodChoice
+    from ucap.act.methods import MethodChoice, build_method
 
-    return build_method(args.level, **explicit(args, MethodChoice), inference=_inference(args), seed=args.seed)
+    said = io.StringIO()
+    with contextlib.redirect_stderr(said):
+        method = build_method(args.level, **explicit(args, MethodChoice), inference=_inference(args), seed=args.seed)
+    sys.stderr.write(said.getvalue())
+    return method
 
 
 def cmd_finetune(args) -> None:
