@@ -420,7 +420,7 @@ def test_a_model_too_big_for_the_memory_is_refused_before_it_is_built(w, tmp_pat
     assert list(tmp_path.iterdir()) == []
 
 
-def test_minari_export_never_writes_inside_a_dataset_and_takes_its_lock(w, tmp_path):
+def test_minari_export_and_import_take_their_outputs_lock_and_never_write_inside_a_dataset(w, tmp_path):
     before = snapshot(w["goto"])
     export = ["data", "export", "--format", "minari", w["goto"], "--id", "ucap/goto/x-v0"]
     one_line(run_main([*export, "--out", w["goto"]]), "is inside the dataset")
@@ -430,6 +430,14 @@ def test_minari_export_never_writes_inside_a_dataset_and_takes_its_lock(w, tmp_p
         {"pid": 1, "host": __import__("socket").gethostname(), "since": "now", "token": "x"}))
     one_line(run_main([*export, "--out", tmp_path]), "being written by another ucap process (pid 1")
     assert [p.name for p in (tmp_path / "ucap" / "goto").iterdir()] == ["x-v0.lock"]
+    from ucap.data.minari import export_minari
+
+    exported = export_minari(w["goto"], tmp_path / "minari")
+    lock_path(tmp_path / "back.zarr").write_text(json.dumps(
+        {"pid": 1, "host": __import__("socket").gethostname(), "since": "now", "token": "x"}))
+    one_line(run_main(["data", "import", "--format", "minari", exported, "--out", tmp_path / "back.zarr"]),
+             "being written by another ucap process (pid 1")
+    assert not (tmp_path / "back.zarr").exists()
 
 
 def test_a_stage_worker_starts_with_unnamed_locks_and_unwinds_on_sigterm():
