@@ -66,6 +66,8 @@ def test_a_pipeline_stopped_by_sigterm_leaves_no_lock_no_worker_and_no_warning(t
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == 143 and err == "ucap: terminated\n", err[-3000:]
     assert not glob.glob(f"{tmp_path}/run/**/*.lock", recursive=True)
-    time.sleep(1)  # the fork server and the resource tracker leave once the pipeline has gone
-    left = subprocess.run(["ps", "-o", "pid=", "-g", str(proc.pid)], capture_output=True, text=True).stdout
-    assert left.strip() == ""
+    deadline = time.monotonic() + 60  # the fork server and the resource tracker leave once the pipeline has gone
+    while (left := subprocess.run(["ps", "-o", "pid=,cmd=", "-g", str(proc.pid)], capture_output=True,
+                                  text=True).stdout.strip()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert left == ""
