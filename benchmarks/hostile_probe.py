@@ -9,6 +9,7 @@ dataset and its splits, shards, a trained IL, IVD, planner and dynamics model, a
 and after: a file of the world changed is data loss, a path left by a refused command a leftover. Outcomes:
 clear error (one ``ucap: error:`` line, exit 1 or 2), valid and fine (a valid request that ran), silent or wrong
 (a mistake accepted, a valid request refused, or an unclear message), traceback, leftover, hang, data loss.
+The cases are in hostile_cases.py, what they are made of (running one, signalling one) in hostile_tools.py.
 """
 
 from __future__ import annotations
