@@ -10,7 +10,7 @@ import torch
 from ucap.act.methods import Controller, PolicyController, build_method
 from ucap.core.embodiments import get_embodiment
 from ucap.core.errors import UcapError
-from ucap.core.runtime import load_checkpoint
+from ucap.core.runtime import load_checkpoint, save_checkpoint
 from ucap.data import GenerationConfig, generate, open_dataset, write_mix
 from ucap.eval.evaluate import evaluate_agent
 from ucap.models.il import Policy

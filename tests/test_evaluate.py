@@ -507,7 +507,9 @@ def test_evaluate_cli_expert_json(tmp_path):
                             capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
-    assert report == json.loads(out.read_text())  # --json prints the very report --out writes
+    written = json.loads(out.read_text())  # the file is marked and sealed (format, sealed, sha256): --json prints
+    assert written.pop("format") == "ucap-evaluation-report" and written.pop("sealed") and written.pop("sha256")
+    assert report == written  # the very report --out writes
     assert report["level"] == "goto" and report["method"] == "expert"
     assert set(report["results"]) == {"wsad", "dir8"}
     assert report["results"]["wsad"]["episodes"] == 20 and report["results"]["wsad"]["success_rate"] == 1.0
