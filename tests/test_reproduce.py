@@ -584,12 +584,13 @@ def test_records_carry_a_run_and_are_rebuilt_only_where_a_stage_that_runs_reads_
 
 
 def test_an_imported_record_replaces_a_half_done_stage(tmp_path):
-    from ucap.experiments.stages import RECORD_ONLY, import_records
+    from ucap.experiments.stages import RECORD_ONLY, claim_results_dir, import_records
 
     builder = Builder("goto-distractor", get_preset("demo"))
     records, run = tmp_path / "records", tmp_path / "run"
     (builder.data.path(records)).mkdir(parents=True)
     (builder.data.path(records) / "stage.json").write_text(json.dumps({"result": {"episodes": 1}}))
+    claim_results_dir(run)  # as `ucap reproduce` marks its --out before its first stage
     builder.data.path(run).mkdir(parents=True)
     (builder.data.path(run) / "partial.zarr").write_text("half")
     assert import_records(records, run) == 1
