@@ -310,7 +310,7 @@ def _add_data_commands(sub) -> None:
     _add_level(p)
     _add_out(p, "path of the examples dataset")
     _add_agent(p, "all")
-    p.add_argument("--per-agent", type=_positive, default=1, help="examples per agent (default: 1)")
+    p.add_argument("--per-agent", type=number(int, 1, 1000), default=1, help="examples per agent (default: 1)")
     _add_seed(p, "root seed of the layout stream")
     p.set_defaults(func=cmd_data_examples)
 
@@ -432,12 +432,18 @@ def cmd_sample(args) -> None:
 
 
 def _method(args):
-    """The method (:class:`ucap.act.methods.Method`) of --planner/--ivd/--oracle-planner/--expert/--policy."""
-    from ucap.act.methods import build_method
+    """The method (:class:`ucap.act.methods.Method`) of --planner/--ivd/--oracle-planner/--expert/--policy. What
+    building it says (``learning the dynamics model from ...``) is printed once it is built: a model refused
+    after that line (a damaged planner) is then the one error line alone."""
+    import io
 
-    from ucap.act.methods import MethodChoice
+    from ucap.act.methods import MethodChoice, build_method
 
-    return build_method(args.level, **explicit(args, MethodChoice), inference=_inference(args), seed=args.seed)
+    said = io.StringIO()
+    with contextlib.redirect_stderr(said):
+        method = build_method(args.level, **explicit(args, MethodChoice), inference=_inference(args), seed=args.seed)
+    sys.stderr.write(said.getvalue())
+    return method
 
 
 def cmd_finetune(args) -> None:
@@ -520,8 +526,8 @@ def _add_method_options(p) -> None:
 
     add_options(p, MethodChoice, defaults={"dynamics_model": "the pretrained set's when --ivd is pretrained:NAME"})
     _add_inference_options(p)
-    p.add_argument("--budget", type=_positive, help="step budget (default: the level's, 18 on 8x8 levels, 102 in "
-                                                    "the maze)")
+    p.add_argument("--budget", type=number(int, 1, 1000), help="step budget (default: the level's, 18 on 8x8 "
+                                                               "levels, 102 in the maze)")
 
 
 def _add_finetune_command(sub) -> None:
@@ -862,14 +868,14 @@ def main(argv: list[str] | None = None) -> int:
     terminated (SIGTERM); a closed output pipe (``ucap agents | head``) ends quietly. A file-system error
     that no check caught (a full disk, a permission) is one line too, as a last resort."""
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser(_command_of(argv)).parse_args(argv)
-    with _sigterm_as_interrupt():
-        return _run(args)
+    with _sigterm_as_interrupt():  # before the parser, which imports torch: seconds a SIGTERM used to kill silently
+        return _run(argv)
 
 
-def _run(args) -> int:
-    """:func:`main` after parsing."""
+def _run(argv: list[str]) -> int:
+    """:func:`main` in its SIGTERM handler."""
     try:
+        args = build_parser(_command_of(argv)).parse_args(argv)
         embodiments = getattr(args, "embodiments", None) or os.environ.get("UCAP_EMBODIMENTS")
         if embodiments:
             load_embodiments(embodiments)
