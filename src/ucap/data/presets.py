@@ -50,8 +50,9 @@ PRESETS: dict[str, dict[str, LevelSizes]] = {
     # About 1/18 of the paper on goto-distractor (the prototype's 5,000 episodes per agent).
     "quick": {"goto": LevelSizes(1_494, 8_964, 300), "goto-distractor": LevelSizes(5_000, 30_000, 500, procedural=60),
               "goto-distractor-large": LevelSizes(1_000, 6_000, 200)},
-    # Minutes end to end, for the demo pipeline and smoke tests.
-    "demo": {"goto": LevelSizes(300, 1_800, 100, 4), "goto-distractor": LevelSizes(600, 3_600, 200, 4, 30),
+    # Minutes end to end, for the demo pipeline and smoke tests (on goto-distractor the large sets are 3x the
+    # small ones, not the pooled set's size: a smoke test of the upper-bound row in a fraction of the time).
+    "demo": {"goto": LevelSizes(300, 1_800, 100, 4), "goto-distractor": LevelSizes(500, 1_500, 200, 4, 30),
              "goto-distractor-large": LevelSizes(200, 1_200, 100, 4)},
     # Seconds: the end-to-end pipeline tests.
     "smoke": {"goto": LevelSizes(40, 80, 20, 2), "goto-distractor": LevelSizes(40, 80, 20, 2, 8),

@@ -101,11 +101,11 @@ PRESETS = {
     # Sized for `make demo` in about 6 minutes on 2 cores: the planners' training is the longest path through
     # the pipeline and UCAP's evaluations the largest share of the rest.
     "demo": ReproducePreset(
-        data="demo", seeds=1, episodes=32, finetune_samples=12_800,
-        planner={"steps": 1000, "val_every": 500, "ckpt_every": 500, "snapshot_steps": (500, 1000)},
-        ivd={"steps": 300, "channels": 32, "val_every": 300, "ckpt_every": 300},
-        il={"steps": 300, "batch_size": 128, "val_every": 150, "ckpt_every": 150, "snapshot_steps": (150, 300)},
-        nfe_grid=(3, 5, 10, 20), curve_episodes=8),
+        data="demo", seeds=1, episodes=16, finetune_samples=9_600,
+        planner={"steps": 700, "val_every": 350, "ckpt_every": 350, "snapshot_steps": (350, 700)},
+        ivd={"steps": 200, "channels": 32, "val_every": 200, "ckpt_every": 200},
+        il={"steps": 200, "batch_size": 128, "val_every": 100, "ckpt_every": 100, "snapshot_steps": (100, 200)},
+        nfe_grid=(3, 5, 10, 20), curve_episodes=8, transfer_grid=(30, 500)),
     # The trainers' own defaults, plus learning-curve snapshots; finetuning sees half the pooled runs' windows.
     # Distillation: 500 steps held on goto-distractor's validation layouts and embodiments (+0.043, +0.002 against
     # the 10-NFE planner) and on the maze's validation layouts (+0.017 against 20 NFE):
