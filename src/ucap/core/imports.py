@@ -23,7 +23,7 @@ PACKAGE = Path(__file__).resolve().parents[1]
 ROOT = "ucap"
 #: subpackage (or top-level module) -> rank; a module imports only ranks below its own, or its own subpackage.
 LAYERS = {"core": 0, "world": 1, "data": 2, "models": 3, "train": 4, "act": 4, "eval": 5, "experiments": 6,
-          "cli": 7, "pretrained": 7}
+          "cli": 7, "pretrained": 7, "__main__": 8}
 
 
 def module_files(package: Path = PACKAGE) -> dict[str, Path]:
