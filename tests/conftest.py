@@ -70,14 +70,9 @@ def _private_embedding_cache(tmp_path_factory):
 def pytest_collection_modifyitems(config, items):
     """Under ``pytest -n`` (``--dist loadgroup``), the tests that share a module-scoped fixture (a trained model,
     a pipeline's stage cache) run on one worker, so it is built once; every other test goes where there is room."""
-    grouped = set()
     for item in items:
         definitions = getattr(item, "_fixtureinfo", None)
         if definitions is None:
             continue
         if any(defs and defs[-1].scope == "module" for defs in definitions.name2fixturedefs.values()):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
-            grouped.add(item.nodeid)
-    # The groups first: each is a long unit of work that one worker must run alone, so started last it leaves
-    # the other worker idle at the end; the single tests after them fill both workers to the end.
-    items.sort(key=lambda item: item.nodeid not in grouped)
