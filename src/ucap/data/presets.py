@@ -52,7 +52,7 @@ PRESETS: dict[str, dict[str, LevelSizes]] = {
               "goto-distractor-large": LevelSizes(1_000, 6_000, 200)},
     # Minutes end to end, for the demo pipeline and smoke tests (on goto-distractor the large sets are 3x the
     # small ones, not the pooled set's size: a smoke test of the upper-bound row in a fraction of the time).
-    "demo": {"goto": LevelSizes(300, 1_800, 100, 4), "goto-distractor": LevelSizes(500, 1_500, 200, 4, 30),
+    "demo": {"goto": LevelSizes(300, 1_800, 100, 4), "goto-distractor": LevelSizes(500, 1_500, 100, 4, 30),
              "goto-distractor-large": LevelSizes(200, 1_200, 100, 4)},
     # Seconds: the end-to-end pipeline tests.
     "smoke": {"goto": LevelSizes(40, 80, 20, 2), "goto-distractor": LevelSizes(40, 80, 20, 2, 8),

@@ -102,7 +102,7 @@ PRESETS = {
     # the pipeline and UCAP's evaluations the largest share of the rest.
     "demo": ReproducePreset(
         data="demo", seeds=1, episodes=16, finetune_samples=9_600,
-        planner={"steps": 700, "val_every": 350, "ckpt_every": 350, "snapshot_steps": (350, 700)},
+        planner={"steps": 600, "val_every": 300, "ckpt_every": 300, "snapshot_steps": (300, 600)},
         ivd={"steps": 200, "channels": 32, "val_every": 200, "ckpt_every": 200},
         il={"steps": 200, "batch_size": 128, "val_every": 100, "ckpt_every": 100, "snapshot_steps": (100, 200)},
         nfe_grid=(3, 5, 10, 20), curve_episodes=8, transfer_grid=(30, 500)),
