@@ -22,7 +22,7 @@ setup: $(VENV)/.installed
 
 # The main job. First a trained agent, in seconds: the shipped pretrained UCAP agent's success on 8 test
 # episodes of each of the 8 agents, and one of its episodes as a GIF. Then the whole Table 1 pipeline at demo
-# scale (about 6 minutes on 2 CPU cores), its table printed at the end.
+# scale (about 5 minutes on 2 CPU cores), its table printed at the end.
 demo: $(VENV)/.installed
 	$(VENV)/bin/ucap evaluate --level goto-distractor --planner pretrained:goto-distractor --episodes 8 --quiet
 	$(VENV)/bin/ucap render --level goto-distractor --planner pretrained:goto-distractor --agent standard \

@@ -671,7 +671,7 @@ def _add_reproduce_command(sub) -> None:
                            "them on the shared test episodes and write the result into --out. Every stage is "
                            "cached in OUT/stages by the content of its config and inputs: running again after "
                            "an interruption, or with one setting changed, rebuilds only what changed. Presets: "
-                           "demo (about 6 minutes on 2 CPU cores, a smoke test), quick (meaningful numbers on "
+                           "demo (about 5 minutes on 2 CPU cores, a smoke test), quick (meaningful numbers on "
                            "2 CPU cores, about 2 hours for 2 seeds), paper (the reference's sizes and 4 seeds, "
                            "for GPUs). Independent stages run in parallel (--workers, or a Ray cluster). "
                            "Beyond the paper, `ucap reproduce fewshot --level goto-distractor --preset quick` "

@@ -1,6 +1,6 @@
 """Reproduction presets: one scale for every stage of a pipeline.
 
-* ``demo`` -- the whole Table 1 pipeline in about 6 minutes on 2 CPU cores
+* ``demo`` -- the whole Table 1 pipeline in about 5 minutes on 2 CPU cores
   (tiny data and training: numbers are a smoke test, not results);
 * ``quick`` -- meaningful numbers on 2 CPU cores in about 2 hours (what a
   run cost is in docs/results.md);
@@ -98,7 +98,7 @@ def scale_settings(scale: str, **more: dict) -> dict:
 
 
 PRESETS = {
-    # Sized for `make demo` in about 6 minutes on 2 cores: the planners' training is the longest path through
+    # Sized for `make demo` in about 5 minutes on 2 cores: the planners' training is the longest path through
     # the pipeline and UCAP's evaluations the largest share of the rest.
     "demo": ReproducePreset(
         data="demo", seeds=1, episodes=16, finetune_samples=9_600,
