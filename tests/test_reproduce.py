@@ -421,6 +421,11 @@ def _gone(pid: int, within: float = 30.0) -> bool:
             os.kill(pid, 0)
         except ProcessLookupError:
             return True
+        try:  # a zombie has ended (it runs nothing and holds no lock): only its reaper, maybe not init here, is late
+            if open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] == "Z":
+                return True
+        except (OSError, IndexError):
+            pass
         try:  # reap it when it is this process's child
             os.waitpid(pid, os.WNOHANG)
         except ChildProcessError:
