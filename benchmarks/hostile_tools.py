@@ -63,47 +63,48 @@ class Result:
     left: str = ""  # processes, locks or temporary files a signalled command left
 
 
-def run_cli(args: list[str], timeout: int) -> Result:
-    from ucap.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
+def _guarded(run: Callable[[io.StringIO], Result], timeout: int) -> Result:
+    """``run(err)`` under a SIGALRM deadline: a hang or an escaping exception becomes its Result."""
+    err = io.StringIO()
     previous = signal.signal(signal.SIGALRM, _alarm)
     signal.alarm(timeout)
     try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        return run(err)
+    except Hang:
+        return Result(None, err.getvalue(), hang=True)
+    except BaseException:
+        return Result(None, err.getvalue(), traceback=traceback.format_exc())
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def run_cli(args: list[str], timeout: int) -> Result:
+    from ucap.cli import main
+
+    def run(err):
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
             try:
                 code = main([str(a) for a in args])
             except SystemExit as exit_:
                 code = exit_.code
         return Result(code, err.getvalue())
-    except Hang:
-        return Result(None, err.getvalue(), hang=True)
-    except BaseException:
-        return Result(None, err.getvalue(), traceback=traceback.format_exc())
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, previous)
+
+    return _guarded(run, timeout)
 
 
 def run_call(call: Callable, w: dict, timeout: int) -> Result:
     from ucap.core.errors import UcapError
 
-    err = io.StringIO()
-    previous = signal.signal(signal.SIGALRM, _alarm)
-    signal.alarm(timeout)
-    try:
-        with contextlib.redirect_stderr(err):
-            call(w)
-        return Result(0, err.getvalue())
-    except UcapError as error:
-        return Result(1, err.getvalue() + f"ucap: error: {error}\n")
-    except Hang:
-        return Result(None, err.getvalue(), hang=True)
-    except BaseException:
-        return Result(None, err.getvalue(), traceback=traceback.format_exc())
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, previous)
+    def run(err):
+        try:
+            with contextlib.redirect_stderr(err):
+                call(w)
+            return Result(0, err.getvalue())
+        except UcapError as error:
+            return Result(1, err.getvalue() + f"ucap: error: {error}\n")
+
+    return _guarded(run, timeout)
 
 
 def ucap_process(args: list[str], **kwargs) -> subprocess.Popen:
