@@ -141,7 +141,7 @@ def _take_gpu(counter, gpus: list[str]) -> None:
 
 
 #: What a Linux stage worker starts with: imported once in the fork server, not in every worker.
-PRELOAD = ["torch", "numpy", "ucap.experiments.stages", "ucap.train.loop", "ucap.eval.evaluate"]
+PRELOAD = ["torch", "torch._dynamo", "numpy", "ucap.experiments.stages", "ucap.train.loop", "ucap.eval.evaluate"]
 
 
 def worker_context():
