@@ -25,11 +25,12 @@ COMMANDS = [
     (("train", "il"), ILTrainConfig, {"--resume", "--quiet"}),
     (("train", "dynamics"), DynamicsTrainConfig, {"--quiet"}),
     (("evaluate",), InferenceConfig, {"--level", "--agent", "--episodes", "--planner", "--ivd", "--policy", "--expert",
-                                      "--oracle-planner", "--grounded-path", "--dynamics-model", "--inference",
-                                      "--budget", "--seed", "--split", "--json", "--out", "--force", "--quiet"}),
+                                      "--oracle-planner", "--grounded-path", "--learned-path", "--dynamics-model",
+                                      "--inference", "--budget", "--seed", "--split", "--json", "--out", "--force",
+                                      "--quiet"}),
     (("render",), InferenceConfig, {"--level", "--agent", "--seed", "--out", "--planner", "--ivd", "--policy",
-                                    "--expert", "--oracle-planner", "--grounded-path", "--dynamics-model",
-                                    "--inference", "--budget", "--force"}),
+                                    "--expert", "--oracle-planner", "--grounded-path", "--learned-path",
+                                    "--dynamics-model", "--inference", "--budget", "--force"}),
     (("data", "generate"), GenerationConfig, {"--out", "--workers", "--shard", "--preset", "--quiet"}),
 ]
 

@@ -498,28 +498,32 @@ class MethodChoice:
     grounded_path: bool = option(False, "an oracle ceiling with --planner: the shortest path on the true dynamics "
                                         "(hand-written knowledge) to face the cell the planner's learned grounding "
                                         "stage picks; no plans")
+    learned_path: bool = option(False, "a fully learned ceiling with --planner (knowledge learned, not UCAP): the "
+                                       "shortest path on the learned dynamics (--dynamics-model) to face the cell "
+                                       "the planner's learned grounding stage picks; no plans, no IVD")
     dynamics_model: str | None = option(None, "the learned dynamics model of --dynamics learned (from `ucap train "
                                               "dynamics`; default: the pretrained set's when --ivd is "
                                               "pretrained:NAME)", metavar="DIR")
 
 
 def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = False, oracle_planner: bool = False,
-                 grounded_path: bool = False, dynamics_model=None, inference: InferenceConfig = InferenceConfig(),
-                 seed: int = 0) -> Method:
+                 grounded_path: bool = False, learned_path: bool = False, dynamics_model=None,
+                 inference: InferenceConfig = InferenceConfig(), seed: int = 0) -> Method:
     """Exactly one method: ``planner`` + ``ivd`` (UCAP), ``oracle_planner`` + ``ivd``, ``grounded_path`` +
-    ``planner`` (an oracle ceiling: :class:`GroundedPathController`), ``policy`` (IL) or ``expert``, for
+    ``planner`` (an oracle ceiling: :class:`GroundedPathController`), ``learned_path`` + ``planner`` (the learned
+    ceiling: :mod:`ucap.act.ceiling`), ``policy`` (IL) or ``expert``, for
     ``level`` (every model must have been trained on it; ``None`` skips that check). ``ivd`` is one IVD
     directory or a list of them; ``dynamics_model`` the learned dynamics of ``inference.dynamics ==
     "learned"``. Every network (planner, IVDs, policy) runs on ``inference.device``; controllers still see
     numpy arrays."""
     from ucap.world.envs import get_level
 
-    chosen = [m for m, v in (("planner", planner and not grounded_path), ("expert", expert),
-                             ("oracle_planner", oracle_planner), ("policy", policy), ("grounded_path", grounded_path))
-              if v]
+    chosen = [m for m, v in (("planner", planner and not (grounded_path or learned_path)), ("expert", expert),
+                             ("oracle_planner", oracle_planner), ("policy", policy), ("grounded_path", grounded_path),
+                             ("learned_path", learned_path)) if v]
     if len(chosen) != 1:
         raise UcapError("choose one method: --planner DIR --ivd DIR, --oracle-planner --ivd DIR, --grounded-path "
-                        "--planner DIR, --policy DIR or --expert")
+                        "--planner DIR, --learned-path --planner DIR, --policy DIR or --expert")
     level = get_level(level).name if level is not None else None
     if expert:
         return Method("expert", ExpertController, {})
@@ -531,6 +535,9 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
         _check_level("the planner", planner, loaded.level, level)
         return Method("grounded-path", lambda: GroundedPathController(loaded),
                       {"planner": str(planner), "knowledge": "oracle", "device": str(loaded.device)})
+    if learned_path:
+        from ucap.act.ceiling import learned_path_method
+        return learned_path_method(planner, dynamics_model, inference, level)
     if policy:
         from ucap.models.il import Policy
         loaded = Policy.load(policy).to(device)
