@@ -44,7 +44,7 @@ from ucap.core.runtime import DEVICE_HELP, PRECISION_HELP, PRECISIONS, resolve_d
 from ucap.core.pretrained import is_pretrained
 from ucap.models.dynamics import DYNAMICS, Dynamics, get_dynamics
 from ucap.models.planner.edm import SAMPLERS
-from ucap.models.planner.model import HORIZON, get_codec
+from ucap.models.planner.model import HORIZON
 from ucap.world import frames
 from ucap.world.expert import expert_plan
 
@@ -203,6 +203,7 @@ class PlanSource:
     frames: Callable
     candidates: int = 1  # plans per env that ``frames`` returns, env by env: ``(len(indices) * candidates, ...)``
     choose: Callable | None = None  # ``(B, candidates, H, X, Y, 3) snapped plans -> (B, H, X, Y, 3)``
+    planner: object = None  # the diffusion planner behind ``frames`` (None: the oracle's)
 
 
 def voted_candidate(candidates: np.ndarray, executed: int) -> np.ndarray:
@@ -243,6 +244,7 @@ class PlanningController:
         if dynamics is None and needs_dynamics(self.snap):
             raise UcapError(f"--snap {self.snap} needs a dynamics model (see --dynamics)")
         self.dynamics = dynamics
+        self.trace = None  # or ``trace(envs, need, current, sampled, snapped, planned, labels)`` (ucap.act.trace)
         self.diagnose = True
         self.diagnostics = Diagnostics(feasible=None if dynamics is None else 0)
         self.horizon = source.horizon
@@ -289,12 +291,14 @@ class PlanningController:
     def _replan(self, envs, obs, need: list[int]) -> None:
         current = np.stack([obs[i]["image"] for i in need])
         k = self.source.candidates
-        planned = snap_plans(self.source.frames(envs, obs, need), np.repeat(current, k, 0), self.snap,
-                             self.embodiment, self.dynamics)
+        sampled = self.source.frames(envs, obs, need)
+        planned = snapped = snap_plans(sampled, np.repeat(current, k, 0), self.snap, self.embodiment, self.dynamics)
         if k > 1:
             planned = self.source.choose(planned.reshape(len(need), k, *planned.shape[1:]))
         chain = np.concatenate([current[:, None], planned], axis=1)  # x0, p1, ..., pH
         labels = [self.ivd.predict(chain[:, k], chain[:, k + 1]) for k in range(self.execute)]  # what will run
+        if self.trace is not None:  # off unless asked: what each stage decided (attribution of failures)
+            self.trace(envs, need, current, sampled, snapped, planned, labels)
         d = self.diagnostics
         for j, i in enumerate(need):
             q = self.queues[i]
@@ -315,18 +319,15 @@ class PlanningController:
 
 def grounded_cells(planner, frames: np.ndarray, missions: list[str], agents) -> np.ndarray:
     """``(B, 2)``: the cell of each grid that the planner's grounding stage scores highest for its instruction
-    (one network evaluation; the grounding stage reads only the current grid and the instruction)."""
+    (the grounding stage reads only the current grid and the instruction: the network's conditioning alone,
+    ``prepare``, computes it, without a U-Net evaluation)."""
     import torch
 
     if not planner.config.goal_head:
         raise UcapError("this planner has no grounding stage (train it with --goal-loss above 0)")
     cond = planner.conditioner.inputs(frames, list(missions), list(agents), None, planner.device)
-    size = planner.config.window
-    shape = (len(frames), get_codec(planner.config.codec).channels, planner.config.horizon,
-             *((size, size) if size else planner.config.grid))
     with torch.no_grad(), torch.autocast(planner.device.type, dtype=planner.amp, enabled=planner.amp is not None):
-        planner.denoiser(torch.zeros(shape, device=planner.device), torch.ones(len(frames), device=planner.device),
-                         **cond)
+        planner.denoiser.net.prepare(**cond)
     logits = planner.denoiser.net.goal_logits.float().flatten(1).cpu().numpy()
     return np.stack(np.unravel_index(logits.argmax(1), tuple(planner.config.grid)), axis=1)
 
@@ -397,7 +398,7 @@ def planner_frames(planner, inference: InferenceConfig = InferenceConfig(), seed
         return planner.plan(current, missions, agents, sampler=inference.sampler, nfe=inference.nfe,
                             seed=seed + calls["n"])
 
-    return PlanSource(planner.config.horizon, frames, k, choose)
+    return PlanSource(planner.config.horizon, frames, k, choose, planner)
 
 
 # --- the factory --------------------------------------------------------------------------------
