@@ -40,6 +40,9 @@ from ucap.world.envs import get_level, make_env
 from ucap.world.seeds import split_seeds
 
 BLAMED = STAGES  # plan, snap, dynamics, ivd, budget, unexplained
+#: What the JSON keeps of a lost episode's first wasted step (--traces keeps every step's whole record).
+WASTED_FIELDS = ("distance", "plan_end_distance", "plan_detour", "plan_valid", "plan_end_faces", "grounding_moved",
+                 "snap_found", "needed", "believed", "action", "next_distance")
 
 
 def agent_groups(level: str, spec: str) -> list[tuple[str, str]]:
@@ -117,8 +120,10 @@ def attribute(level, group, agent, ucap, seeds, budget, labeller: str) -> tuple[
         blamed[verdict["stage"]] += 1
         waste.update(verdict["waste_by_stage"])
         walking += verdict["ended_progressing"]
+        first = records[verdict["first_wasted_step"]] if verdict["first_wasted_step"] is not None else {}
         verdicts.append({"agent": agent, "episode": e, "seed": seeds[e], **verdict,
-                         "steps": [{k: v for k, v in r.items() if k not in ("pose",)} for r in records]})
+                         "first_wasted": {k: first[k] for k in WASTED_FIELDS if k in first},
+                         "steps": records})
     lost = sum(blamed.values())
     row = {"agent": agent, "group": group, "labeller": used, "episodes": len(seeds),
            "ucap": float(won.mean()), "learned_path": float(learned.mean()), "oracle": float(oracle.mean()),
@@ -150,7 +155,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="the harness's seed root (`ucap evaluate --seed`)")
     parser.add_argument("--labeller", choices=("auto", "ivd", "dynamics"), default="auto")
     parser.add_argument("--csv", help="write the per-agent table here")
-    parser.add_argument("--json", help="write the table and every lost episode's trace here")
+    parser.add_argument("--json", help="write the table, the reasons and every lost episode's verdict here")
+    parser.add_argument("--traces", help="write every lost episode's whole trace here (JSON)")
     args = parser.parse_args()
     agents = agent_groups(args.level, args.agents)
     inference = get_inference("efficient", args.level)
@@ -166,24 +172,30 @@ def main() -> None:
         row, lost = attribute(spec.name, group, agent, ucap, seeds, spec.eval_steps, args.labeller)
         rows.append(row)
         verdicts += lost
-        row_reasons = Counter(f"{v['stage']}: {v['why']}" for v in lost)
+        row_reasons = Counter(f"{v['stage']}: {v['why']}" + (f"; its end faces {v['first_wasted']['plan_end_faces']}"
+                                                             if v["stage"] == "plan" else "") for v in lost)
         reasons[agent] = dict(row_reasons.most_common())
         print(f"  {agent:<22} {row['labeller']:<8} ucap {row['ucap']:.3f}  learned-path {row['learned_path']:.3f}  "
               f"oracle {row['oracle']:.3f}  lost {row['lost']}: " +
               ", ".join(f"{s} {row[s]}" for s in BLAMED if row[s]) + f"  ({row['seconds']:.0f} s)", flush=True)
     command = "python benchmarks/attribution.py " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v is not None and k not in ("csv", "json"))
+        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
+        if v is not None and k not in ("csv", "json", "traces"))
     if args.csv:
         with open(args.csv, "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]))
             writer.writeheader()
             writer.writerows(rows)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"command": command, "level": spec.name, "split": args.split, "episodes": args.episodes,
-                       "inference": ucap.config["inference"], "rows": rows, "reasons": reasons,
-                       "lost": verdicts}, f, indent=1,
-                      default=lambda v: None if v == float("inf") else str(v))
+    for agent, counted in reasons.items():
+        for reason, n in counted.items():
+            print(f"  {agent:<22} {n:>3}  {reason}")
+    head = {"command": command, "level": spec.name, "split": args.split, "episodes": args.episodes,
+            "inference": ucap.config["inference"], "rows": rows, "reasons": reasons}
+    for path, lost in ((args.json, [{k: v for k, v in e.items() if k != "steps"} for e in verdicts]),
+                       (args.traces, verdicts)):
+        if path:
+            with open(path, "w") as f:
+                json.dump({**head, "lost": lost}, f, indent=1, default=str)
 
 
 if __name__ == "__main__":

@@ -53,6 +53,8 @@ def test_true_distance_counts_the_agents_own_actions_to_face_the_goal():
 
 def test_each_stage_is_blamed_where_it_first_went_wrong():
     assert stage_error(record(frame(4, 2, 0), AHEAD)) == (None, "")  # all right
+    assert record(frame(4, 2, 0), AHEAD)["plan_end_faces"] == "goal"
+    assert record(frame(1, 2, 2), AHEAD)["plan_end_faces"] == "a wall"
     assert stage_error(record(frame(2, 2, 1), AHEAD)) == ("plan", "the plan ends no nearer")
     assert stage_error(record(START, AHEAD))[1] == "the plan stays"
     assert stage_error(record(frame(3, 3, 0), AHEAD)) == ("plan", "the plan ends no nearer")

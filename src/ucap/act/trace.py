@@ -48,9 +48,12 @@ import numpy as np
 
 from ucap.act.snap import SNAPS, _shortest_to_nearest, project
 from ucap.core.embodiments import DIR_VECTORS, Embodiment
+from ucap.core.grid import BALL, BOX, KEY, WALL
 from ucap.models.dynamics import TRUE_DYNAMICS
 from ucap.world.frames import agent_cells, is_valid, pose_of, pose_steps, same_ignoring_hidden
 
+#: What the plan's last pose faces, other than the goal: another object, a wall, or floor.
+_FACED = {BALL: "another object", BOX: "another object", KEY: "another object", WALL: "a wall"}
 #: What an episode is blamed on, in the pipeline's order; ``unexplained``: a wasted step no stage is blamed for.
 STAGES = ("plan", "snap", "dynamics", "ivd", "budget", "unexplained")
 INF = math.inf
@@ -130,7 +133,11 @@ def step_record(current, plan, snapped, true_snapped, action: int, embodiment: E
         pose = _pose(frame)
         return pose is not None and dist.get(pose, INF) == now - 1
 
+    fx, fy = end[0] + DIR_VECTORS[end[2]][0], end[1] + DIR_VECTORS[end[2]][1]
+    inside = 0 <= fx < current.shape[0] and 0 <= fy < current.shape[1]
+    faced = "goal" if (fx, fy) == tuple(goal) else _FACED.get(int(current[fx, fy, 0]) if inside else WALL, "floor")
     return {"pose": here, "distance": now, "plan_end": end, "plan_end_distance": dist.get(end, INF),
+            "plan_valid": bool(is_valid(plan[-1])), "plan_end_faces": faced,
             "plan_detour": detour, "plan_on_course": end != here and detour == 0,
             "grounding_moved": None if grounded is None else tuple(int(v) for v in grounded) != tuple(goal),
             "snap_found": found, "snapped_pose": _pose(first), "snap_progress": nearer(first),
