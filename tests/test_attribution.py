@@ -15,7 +15,8 @@ from ucap.core.grid import AGENT, BALL, EMPTY, WALL
 from ucap.eval.evaluate import evaluate
 from ucap.models.dynamics import TRUE_DYNAMICS
 
-spec = importlib.util.spec_from_file_location("attribution", Path(__file__).parents[1] / "benchmarks" / "attribution.py")
+spec = importlib.util.spec_from_file_location("attribution",
+                                              Path(__file__).parents[1] / "benchmarks" / "attribution.py")
 attribution = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(attribution)
 
@@ -66,7 +67,8 @@ def test_each_stage_is_blamed_where_it_first_went_wrong():
         "snap", "no chain found")
     assert stage_error(record(frame(4, 2, 0), frame(2, 2, 1), frame(2, 2, 1))) == ("snap", "the wrong chain")
     # a nearer first frame no action makes (moved and turned at once)
-    assert stage_error(record(frame(4, 2, 0), frame(4, 2, 1))) == ("dynamics", "no action makes the chain's first frame")
+    assert stage_error(record(frame(4, 2, 0), frame(4, 2, 1))) == ("dynamics",
+                                                                   "no action makes the chain's first frame")
     assert stage_error(record(frame(4, 2, 0), AHEAD, action=LEFT)) == ("ivd", "labelled 0, the chain needs [2]")
 
 
@@ -140,8 +142,10 @@ def test_the_grounding_read_from_a_plan_is_the_grounding_stages_own(methods):
     planner = methods.make().source.planner
     envs = [make_env("goto-distractor", "dir8") for _ in range(5)]
     obs = [env.reset(seed=s)[0] for env, s in zip(envs, split_seeds("goto-distractor", "val", 5))]
-    frames, missions, agents = np.stack([o["image"] for o in obs]), [o["mission"] for o in obs], [envs[0].unwrapped.embodiment] * 5
+    frames, missions = np.stack([o["image"] for o in obs]), [o["mission"] for o in obs]
+    agents = [envs[0].unwrapped.embodiment] * 5
     expected = grounded_cells(planner, frames, missions, agents)
-    planner.plan(np.repeat(frames, 2, 0), [m for m in missions for _ in range(2)], agents * 2, sampler="dpmpp_2m", nfe=1)
+    planner.plan(np.repeat(frames, 2, 0), [m for m in missions for _ in range(2)], agents * 2, sampler="dpmpp_2m",
+                 nfe=1)
     assert np.array_equal(last_grounding(planner, candidates=2), expected)
     assert all(tuple(c) in env.unwrapped.target_cells for c, env in zip(expected, envs))  # (these layouts)
