@@ -17,7 +17,7 @@ from ucap.experiments.graph import Builder
 from ucap.experiments.presets import get_preset
 from ucap.experiments.reproduce import reproduce
 from ucap.experiments.stages import Stage, recipe
-from ucap.experiments.table1 import KNOWLEDGE, ROWS
+from ucap.experiments.table1 import CEILING, KNOWLEDGE, ORACLE, ROWS
 from ucap.train.planner import TrainConfig, apply_preset
 
 TINY = {
@@ -61,7 +61,7 @@ def test_table1_has_every_row_and_column(table1):
         for column in ("id", "ood") + (("paper_id", "paper_ood") if r["paper_id"] else ()):
             assert 0.0 <= float(r[column]) <= 1.0
         # the budget per model: finetuned rows add the finetuning run to their pooled model's
-        planner = "UCAP" in r["method"] or r["knowledge"] == "oracle"  # the oracle reads the planner's grounding
+        planner = "UCAP" in r["method"] or r["method"] in (ORACLE, CEILING)  # the ceilings read its grounding
         steps = (TINY["planner"]["steps"] if planner else TINY["il"]["steps"]) + (
             TINY["finetune_steps"] if "Finetuned" in r["method"] else 0)
         assert float(r["steps"]) == steps and 0 < float(r["best_step"]) <= steps
@@ -98,7 +98,11 @@ def test_table1_has_every_row_and_column(table1):
     dynamics = next((out / "stages").glob("dynamics-*"))
     assert set(json.loads((dynamics / "stage.json").read_text())["result"]["accuracy"]) == {
         "standard", "crab", "left_right"}
-    assert {r["method"] for r in reports if "knowledge" in r["config"]} == {"grounded-path"}  # the oracle row
+    # the ceilings: the oracle's search on the true dynamics, the learned one's on the pooled planner's dynamics
+    ceilings = {r["method"]: r["config"] for r in reports if "knowledge" in r["config"]}
+    assert set(ceilings) == {"grounded-path", "learned-path"}
+    assert ceilings["grounded-path"]["knowledge"] == "oracle" and ceilings["learned-path"]["knowledge"] == "learned"
+    assert ceilings["learned-path"]["dynamics_model"] in {r["config"]["dynamics_model"] for r in snapped}
 
 
 
@@ -405,8 +409,10 @@ _ORPHAN = """
 import os, sys, time
 from ucap.experiments.executor import LocalExecutor
 executor = LocalExecutor(1)
-print(executor.pool.submit(os.getpid).result(), flush=True)
-executor.pool.submit(time.sleep, 120)  # a long stage
+worker = executor.pool.submit(os.getpid).result()
+executor.pool.submit(time.sleep, 120)  # a long task, and not a stage: it does not unwind on SIGTERM
+time.sleep(1)  # the worker is in it
+print(worker, flush=True)
 time.sleep(120)
 """
 
@@ -436,7 +442,8 @@ def _gone(pid: int, within: float = 30.0) -> bool:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the kernel's parent-death signal is Linux's")
 def test_workers_die_with_a_killed_pipeline():
-    """kill -9 of `ucap reproduce` leaves no worker training on, holding its stage's lock."""
+    """kill -9 of `ucap reproduce` leaves no worker training on, holding its stage's lock: not even one running
+    code that does not unwind on SIGTERM (it is ended outright, UNWIND_SECONDS later)."""
     parent = subprocess.Popen([sys.executable, "-c", _ORPHAN], stdout=subprocess.PIPE, text=True)
     worker = int(parent.stdout.readline())
     parent.kill()

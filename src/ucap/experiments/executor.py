@@ -59,6 +59,10 @@ def gpu_of_worker(worker: int, gpus: list[str]) -> str | None:
     return gpus[worker % len(gpus)] if len(gpus) > 1 else None
 
 
+#: How long a worker whose pipeline died may take to unwind its stage before it is ended outright.
+UNWIND_SECONDS = 5.0
+
+
 def _die_with(pipeline: int) -> None:
     """On Linux, end this worker (SIGTERM) when the pipeline's process dies, even by SIGKILL: an orphaned worker
     would go on training a stage nobody waits for, holding its lock and the cores. A forked worker's parent is
@@ -77,6 +81,8 @@ def _die_with(pipeline: int) -> None:
     def wait_for_the_pipeline() -> None:
         select.select([handle], [], [])
         os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(UNWIND_SECONDS)  # the stage unwinds and the worker leaves; one that did not (a signal caught
+        os._exit(128 + signal.SIGTERM)  # between two calls, or in code that swallows it) is ended here
 
     threading.Thread(target=wait_for_the_pipeline, name="ucap-die-with-pipeline", daemon=True).start()
 

@@ -239,3 +239,13 @@ class Builder:
                   "device": self.device, "split": split, "checkpoint": None}
         return Stage("evaluate", config, {"model": planner},
                      label=f"evaluate grounded shortest paths of {planner.label} on {', '.join(agents)} ({split})")
+
+    def learned_path(self, planner: Stage, agents: list[str], split: str = "test") -> Stage:
+        """The fully learned ceiling: shortest paths on the *learned* dynamics (those UCAP's own evaluation
+        of ``planner`` snaps with) to the cell ``planner``'s grounding picks; no plans, no IVD."""
+        config = {"level": self.level, "agents": agents, "episodes": self.preset.episodes, "method": "learned-path",
+                  "device": self.device, "split": split, "checkpoint": None}
+        dynamics = self.dynamics(agents, planner.config.get("dataset", "pooled-train"), planner.inputs["data"])
+        return Stage("evaluate", config, {"model": planner, "dynamics": dynamics},
+                     label=f"evaluate learned-dynamics shortest paths of {planner.label} on {', '.join(agents)} "
+                           f"({split})")

@@ -200,7 +200,7 @@ ENTRIES = {
     **{kind: (trainer,) for kind, trainer in _TRAINERS.items()},
     "distill": (_TRAINERS["planner"],),
     **{f"finetune {kind}": ("ucap.train.finetune", _TRAINERS[kind]) for kind in ("planner", "il")},
-    **{f"evaluate {method}": _EVALUATION for method in ("ucap", "grounded-path", "il")},
+    **{f"evaluate {method}": _EVALUATION for method in ("ucap", "grounded-path", "learned-path", "il")},
     "dynamics": ("ucap.models.dynamics",),
     "fewshot-data": ("ucap.data.generate",),
     "subset": ("ucap.data.presets",),
@@ -299,6 +299,9 @@ def evaluate(config: dict, inputs: dict, out: Path) -> dict:
                               dynamics_model=inputs.get("dynamics"))
     elif config["method"] == "grounded-path":
         method = build_method(config["level"], planner=model, grounded_path=True, inference=_inference(config))
+    elif config["method"] == "learned-path":
+        method = build_method(config["level"], planner=model, learned_path=True, dynamics_model=inputs["dynamics"],
+                              inference=_inference(config))
     else:
         method = build_method(config["level"], policy=model, inference=_inference(config))  # on its device
     report = run(config["level"], config["agents"], method.make, method.name, episodes=config["episodes"],

@@ -30,8 +30,11 @@ learned dynamics model (:mod:`ucap.models.dynamics`). Rows beyond the paper (mar
   6-7 are a new point among many rather than beyond six;
 * the pooled and the procedural planner with the hand-coded primitive table
   (``dynamics="true"``) instead of the learned dynamics;
-* an oracle ceiling: the shortest path on the true dynamics to the cell the
-  pooled planner's learned grounding stage picks, with no plans at all.
+* a fully learned ceiling: the shortest path on the learned dynamics (those
+  UCAP snaps with) to the cell the pooled planner's learned grounding stage
+  picks, with no plans and no IVD: what UCAP loses below it is lost between its
+  plans, its snapping and its IVDs (docs/experiments/attribution.md);
+* an oracle ceiling: the same search on the true dynamics.
 
 The ``knowledge`` column says what each row knows (:data:`KNOWLEDGE`).
 
@@ -76,7 +79,9 @@ OURS = {
 }
 #: The oracle ceiling row (:meth:`Builder.grounded_path` on the pooled planner).
 ORACLE = "Oracle: learned grounding + shortest path on the true dynamics, no planner"
-ROWS = [*PAPER, *OURS, ORACLE]
+#: The fully learned ceiling row (:meth:`Builder.learned_path`): what UCAP's learned parts solve without plans.
+CEILING = "Learned ceiling: learned grounding + shortest path on the learned dynamics, no planner (ours)"
+ROWS = [*PAPER, *OURS, CEILING, ORACLE]
 #: What a row knows: ``learned`` (every step at inference is learned), ``learned + true dynamics`` (learned
 #: models, plans snapped with the hand-coded primitive table) or ``oracle`` (a ceiling, not a method).
 KNOWLEDGE = {row: "learned" for row in ROWS} | {
@@ -112,6 +117,8 @@ def table1_stages(builder: Builder, seeds: int) -> dict:
                               for column, agents in (("id", train), ("ood", heldout))})
         plan[ORACLE].append({column: [builder.grounded_path(pooled["UCAP (action-space)"], agents)]
                              for column, agents in (("id", train), ("ood", heldout))})
+        plan[CEILING].append({column: [builder.learned_path(pooled["UCAP (action-space)"], agents)]
+                              for column, agents in (("id", train), ("ood", heldout))})
         for row, model in pooled.items():
             plan[row].append({"id": [builder.evaluate(model, train)], "ood": [builder.evaluate(model, heldout)]})
             kind = "planner" if model.kind == "planner" else "il"
@@ -128,7 +135,7 @@ def curve_stages(builder: Builder, plan: dict) -> dict:
     snapshot of each model (the preset's ``snapshot_steps``) on ``preset.curve_episodes`` per agent."""
     curves = {}
     for row, runs in plan.items():
-        if "Finetuned" in row or row == ORACLE or row in OURS and "il" not in OURS[row]:
+        if "Finetuned" in row or row in (ORACLE, CEILING) or row in OURS and "il" not in OURS[row]:
             continue
         curves[row] = []
         for run in runs:

@@ -16,8 +16,9 @@ labels any agent, so a new agent needs nothing but its action list):
 * UCAP, procedural embodiments: the planner trained on the training agents
   plus random embodiments (:mod:`ucap.world.procedural`), the presets' inference,
   with the true dynamics, and with its plans executed as sampled;
-* the oracle ceiling of Table 1: shortest paths on the true dynamics to the
-  cell the pooled planner's grounding picks (no IVD).
+* the ceilings of Table 1: shortest paths to the cell the pooled planner's
+  grounding picks (no plans, no IVD), on the learned dynamics (fully learned)
+  and on the true dynamics (the oracle).
 
 A new agent with a primitive no training agent has (reverser's
 ``turn_around``) gives the learned dynamics its first
@@ -38,7 +39,7 @@ import numpy as np
 
 from ucap.core.embodiments import register_embodiment
 from ucap.experiments.graph import NEW_PRIMITIVE_EPISODES, Builder
-from ucap.experiments.table1 import KNOWLEDGE_NOTE, ORACLE
+from ucap.experiments.table1 import CEILING, KNOWLEDGE_NOTE, ORACLE
 
 _INTERACTIONS = ["pickup", "drop", "toggle", "done"]
 #: Three new agents: their moves and turns (plus the interactions every paper agent has).
@@ -87,8 +88,9 @@ def zeroshot_stages(builder: Builder, seeds: int, extra_agents: list[str]) -> di
             plan.setdefault((row, "universal"), []).append(builder.evaluate(
                 model, [*builder.heldout_agents, *extra_agents], ivd="universal", **inference))
     for seed in range(seeds):
-        plan.setdefault((ORACLE, "none"), []).append(builder.grounded_path(
-            builder.planner(seed), [*builder.heldout_agents, *extra_agents]))
+        agents = [*builder.heldout_agents, *extra_agents]
+        plan.setdefault((CEILING, "none"), []).append(builder.learned_path(builder.planner(seed), agents))
+        plan.setdefault((ORACLE, "none"), []).append(builder.grounded_path(builder.planner(seed), agents))
     return plan
 
 
