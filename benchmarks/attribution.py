@@ -2,10 +2,12 @@
 
     python benchmarks/attribution.py [--planner pretrained:goto-distractor] [--ivd PLANNER's] [--dynamics-model DIR]
         [--agents train,validation] [--split val] [--episodes 64] [--labeller auto|ivd|dynamics]
+        [--inference efficient|reference] [--set snap=reach_cell,candidates=8,choose=grounded,...]
         [--csv attribution.csv] [--json attribution.json]
 
 For each agent, on the same episodes (the harness's seeds and budget: ``ucap evaluate --split``), three
-controllers run: UCAP (the default inference, traced by :class:`ucap.act.trace.Tracer`), the learned
+controllers run: UCAP (the default inference, or ``--inference`` with ``--set`` overrides, traced by
+:class:`ucap.act.trace.Tracer`; with ``execute`` above 1 only each plan's first step is traced), the learned
 ceiling (``--learned-path``: learned grounding + the shortest path on the learned dynamics) and the oracle
 ceiling (``--grounded-path``: the same on the true dynamics). Every episode UCAP loses and the oracle wins
 is blamed on one stage by :func:`ucap.act.trace.classify` (plan, snap, dynamics, ivd, budget; its module
@@ -28,6 +30,7 @@ import csv
 import json
 import time
 from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 
@@ -109,6 +112,7 @@ def attribute(level, group, agent, ucap, seeds, budget, labeller: str) -> tuple[
     tracer = Tracer(controller)
     started = time.perf_counter()
     won = run(level, agent, controller, seeds, budget, tracer)
+    ucap_seconds = time.perf_counter() - started  # UCAP and its tracer only, not the ceilings
     learned = run(level, agent, LearnedPathController(planner, controller.dynamics), seeds, budget)
     oracle = run(level, agent, GroundedPathController(planner), seeds, budget)
     verdicts, blamed, waste, walking = [], Counter(), Counter(), 0
@@ -138,8 +142,24 @@ def attribute(level, group, agent, ucap, seeds, budget, labeller: str) -> tuple[
                **{f"{s}_errors_all_steps": errors[s] for s in ("plan", "snap", "dynamics", "ivd")},
                unexplained_wasted_all_steps=sum(not r["progress"] and r["error"] is None for r in steps),
                executed_mispredicted=sum(not r["dynamics_right"] for r in steps),
+               ucap_seconds_per_episode=round(ucap_seconds / len(seeds), 4),
                seconds=round(time.perf_counter() - started, 1))
     return row, verdicts
+
+
+def _overrides(spec: str) -> dict:
+    """``field=value,...`` -> InferenceConfig overrides (``none`` is None for nfe and execute)."""
+    from dataclasses import fields
+
+    from ucap.act.methods import InferenceConfig
+
+    types = {f.name: str(f.type) for f in fields(InferenceConfig)}
+    out = {}
+    for item in filter(None, spec.split(",")):
+        key, value = item.split("=")
+        out[key] = None if value == "none" and key in ("nfe", "execute") else (
+            int(value) if "int" in types[key] and value.isdigit() else value)
+    return out
 
 
 def main() -> None:
@@ -154,12 +174,16 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0, help="the harness's seed root (`ucap evaluate --seed`)")
     parser.add_argument("--labeller", choices=("auto", "ivd", "dynamics"), default="auto")
+    parser.add_argument("--inference", default="efficient", help="UCAP's inference preset (efficient: the "
+                                                                 "default; reference: the paper's protocol)")
+    parser.add_argument("--set", default="", help="InferenceConfig overrides of the preset, field=value,... "
+                                                  "(e.g. snap=reach_cell,candidates=8,choose=grounded)")
     parser.add_argument("--csv", help="write the per-agent table here")
     parser.add_argument("--json", help="write the table, the reasons and every lost episode's verdict here")
     parser.add_argument("--traces", help="write every lost episode's whole trace here (JSON)")
     args = parser.parse_args()
     agents = agent_groups(args.level, args.agents)
-    inference = get_inference("efficient", args.level)
+    inference = replace(get_inference(args.inference, args.level), **_overrides(args.set))
     ucap = build_method(args.level, planner=args.planner, ivd=args.ivd.split(",") if args.ivd else None,
                         dynamics_model=args.dynamics_model, inference=inference, seed=0)
     ucap.note_unknown_actions([get_embodiment(a) for _, a in agents])
@@ -180,7 +204,7 @@ def main() -> None:
               ", ".join(f"{s} {row[s]}" for s in BLAMED if row[s]) + f"  ({row['seconds']:.0f} s)", flush=True)
     command = "python benchmarks/attribution.py " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
-        if v is not None and k not in ("csv", "json", "traces"))
+        if v not in (None, "") and k not in ("csv", "json", "traces"))
     if args.csv:
         with open(args.csv, "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]))

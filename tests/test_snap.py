@@ -31,7 +31,7 @@ def _teleporting_plan(current: np.ndarray, enterable: np.ndarray, rng, horizon: 
     return np.stack(plan)
 
 
-@pytest.mark.parametrize("snap", ["feasible", "reach"])
+@pytest.mark.parametrize("snap", ["feasible", "reach", "reach_cell"])
 @pytest.mark.parametrize("level", ["goto-distractor", "goto-distractor-large"])
 def test_every_snapped_step_is_a_legal_action_of_the_agent_and_the_env_agrees(level, snap, paper_agent):
     emb, rng = get_embodiment(paper_agent), np.random.default_rng(paper_agent)
@@ -64,4 +64,4 @@ def test_project_makes_every_frame_a_valid_grid_of_the_current_layout(paper_agen
         plan = _teleporting_plan(current, TRUE_DYNAMICS.enterable(current), rng)
         for frame in snap_plans(plan[None], current[None], "project", emb, TRUE_DYNAMICS)[0]:
             assert is_valid(frame) and static_layout_kept(frame, current)
-    assert set(SNAPS) == {"none", "project", "feasible", "reach"}
+    assert set(SNAPS) == {"none", "project", "feasible", "reach", "reach_cell"}

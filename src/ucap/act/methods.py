@@ -48,8 +48,9 @@ from ucap.models.planner.model import HORIZON
 from ucap.world import frames
 from ucap.world.expert import expert_plan
 
-#: How one of several candidate plans is chosen (:func:`voted_candidate`, :func:`nearest_candidate`).
-CHOICES = ("vote", "route")
+#: How one of several candidate plans is chosen (:func:`voted_candidate`, :func:`nearest_candidate`,
+#: :func:`ucap.act.steer.grounded_candidate`).
+CHOICES = ("vote", "route", "grounded")
 
 
 #: Bounds of a plan's cost: network evaluations per plan (the reference's heun 64 is 127) and candidate plans
@@ -79,7 +80,9 @@ class InferenceConfig:
     choose: str = option("vote", "which of several candidate plans runs: vote = the executed frames most of them "
                                  "agree on (the planner's own mode); route = the one whose frames bring the agent "
                                  "nearest the instruction's object by the planner's learned route map (planners "
-                                 "trained with --route input)", choices=CHOICES)
+                                 "trained with --route input); grounded = the one whose chain ends fewest actions "
+                                 "from facing the cell the planner's grounding picks, by --dynamics",
+                   choices=CHOICES)
     precision: str = option("auto", f"of the planner's network evaluations: {PRECISION_HELP}", choices=PRECISIONS)
     examples: str | None = option(None, "example trajectories for an example-conditioned planner "
                                         "(`ucap data examples`)", metavar="PATH")
@@ -202,7 +205,7 @@ class PlanSource:
     horizon: int
     frames: Callable
     candidates: int = 1  # plans per env that ``frames`` returns, env by env: ``(len(indices) * candidates, ...)``
-    choose: Callable | None = None  # ``(B, candidates, H, X, Y, 3) snapped plans -> (B, H, X, Y, 3)``
+    choose: Callable | None = None  # ``(B, candidates, H, X, Y, 3) snapped plans, current, agent, dynamics -> (B, H, ..)``
     planner: object = None  # the diffusion planner behind ``frames`` (None: the oracle's)
 
 
@@ -294,7 +297,8 @@ class PlanningController:
         sampled = self.source.frames(envs, obs, need)
         planned = snapped = snap_plans(sampled, np.repeat(current, k, 0), self.snap, self.embodiment, self.dynamics)
         if k > 1:
-            planned = self.source.choose(planned.reshape(len(need), k, *planned.shape[1:]))
+            planned = self.source.choose(planned.reshape(len(need), k, *planned.shape[1:]), current, self.embodiment,
+                                         self.dynamics)
         chain = np.concatenate([current[:, None], planned], axis=1)  # x0, p1, ..., pH
         labels = [self.ivd.predict(chain[:, k], chain[:, k + 1]) for k in range(self.execute)]  # what will run
         if self.trace is not None:  # off unless asked: what each stage decided (attribution of failures)
@@ -383,11 +387,18 @@ def planner_frames(planner, inference: InferenceConfig = InferenceConfig(), seed
     if k > 1 and inference.choose == "route" and planner.config.route != "input":
         raise UcapError("--choose route reads the planner's learned route map: this planner has none (train one "
                         "with --route input); use --choose vote")
+    if k > 1 and inference.choose == "grounded" and not planner.config.goal_head:
+        raise UcapError("--choose grounded reads the planner's grounding stage: this planner has none (train it "
+                        "with --goal-loss above 0); use --choose vote")
     executed = planner.config.horizon if inference.execute is None else inference.execute
 
-    def choose(candidates):
+    def choose(candidates, current=None, embodiment=None, dynamics=None):
         if inference.choose == "vote":
             return voted_candidate(candidates, executed)
+        if inference.choose == "grounded":  # the grounding of the plan just sampled: one per env
+            from ucap.act.steer import grounded_candidate
+            from ucap.act.trace import last_grounding
+            return grounded_candidate(candidates, current, last_grounding(planner, k), embodiment, dynamics)
         return nearest_candidate(candidates, planner.distances()[::k])  # one map per env: grid and instruction
 
     def frames(envs, obs, indices):
@@ -463,6 +474,7 @@ def method_dynamics(inference: InferenceConfig, model=None, planner=None, ivd=No
     learned now from the planner's training data (the training agents' transitions; seconds), or, without a
     planner run (the oracle planner), from the IVDs'. None where the method needs none and has none (``--snap
     none``: the feasibility diagnostic is then not measured)."""
+    needs = needs_dynamics(inference.snap) or (inference.candidates > 1 and inference.choose == "grounded")
     if inference.dynamics == "learned" and model is None:
         from ucap.models.dynamics import LearnedDynamics
 
@@ -473,11 +485,11 @@ def method_dynamics(inference: InferenceConfig, model=None, planner=None, ivd=No
         kind, data = found[0] if found else (None, None)
         if sets:
             model = sets[0]
-        elif data is not None and needs_dynamics(inference.snap):
+        elif data is not None and needs:
             print(f"learning the dynamics model from the {kind}'s training data {data} (save it for next time: "
                   f"ucap train dynamics --data {data} --out DIR, then --dynamics-model DIR)", file=sys.stderr)
             model = LearnedDynamics.fit([data])
-        elif not needs_dynamics(inference.snap):
+        elif not needs:
             return None
     dynamics = get_dynamics(inference.dynamics, model)
     _check_level("the dynamics model", model, getattr(dynamics, "level", None) or level, level)

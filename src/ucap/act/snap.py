@@ -115,10 +115,15 @@ def project_feasible(plan: np.ndarray, current: np.ndarray, embodiment: Embodime
     return np.stack(out)
 
 
-def _shortest_to_nearest(step, start, goal, depth: int) -> list[int]:
+def _cell_gap(a: tuple[int, int, int], b: tuple[int, int, int]) -> int:
+    """Cells between two poses, whatever their headings."""
+    return abs(a[0] - b[0]) + abs(a[1] - b[1])
+
+
+def _shortest_to_nearest(step, start, goal, depth: int, gap=_pose_gap) -> list[int]:
     """The actions of the shortest chain (at most ``depth``) from pose ``start`` to the reachable pose nearest
-    ``goal`` (ties: the fewer actions, then the earlier found; none nearer than ``start``: [])."""
-    best, best_actions = _pose_gap(start, goal), []
+    ``goal`` by ``gap`` (ties: the fewer actions, then the earlier found; none nearer than ``start``: [])."""
+    best, best_actions = gap(start, goal), []
     seen, frontier = {start}, [(start, [])]
     for _ in range(depth):  # breadth-first: a pose found earlier is reached in no more actions
         next_frontier = []
@@ -128,9 +133,9 @@ def _shortest_to_nearest(step, start, goal, depth: int) -> list[int]:
                     continue
                 seen.add(nxt)
                 path = actions + [action]
-                if (gap := _pose_gap(nxt, goal)) < best:
-                    best, best_actions = gap, path
-                    if gap == 0:  # the goal itself: nothing found later is nearer or shorter
+                if (found := gap(nxt, goal)) < best:
+                    best, best_actions = found, path
+                    if found == 0:  # the goal itself: nothing found later is nearer or shorter
                         return path
                 next_frontier.append((nxt, path))
         frontier = next_frontier
@@ -138,7 +143,7 @@ def _shortest_to_nearest(step, start, goal, depth: int) -> list[int]:
 
 
 def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dynamics: "Dynamics",
-               depth: int = 8) -> np.ndarray:
+               depth: int = 8, cell: bool = False) -> np.ndarray:
     """A plan ``(H, X, Y, 3)`` replaced by the agent's shortest chain of legal actions (under ``dynamics``)
     to the reachable pose nearest the plan's last frame (ties: the fewer actions, then the earlier found).
 
@@ -146,9 +151,10 @@ def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dy
     goes: an agent whose motion the planner imagines badly (a new action space) still gets there by its
     own moves. The search is breadth-first over the agent's poses, at most ``depth`` actions; the chain is
     cut or padded (with its last frame) to ``H`` frames. A plan that stays where the agent is falls back to
-    :func:`project_feasible` (standing still never helps in GoTo)."""
-    goal = pose_of(plan[-1] if is_valid(plan[-1]) else project(plan[-1], current, dynamics))
-    best_actions = _shortest_to_nearest(dynamics.pose_steps(current, embodiment), pose_of(current), goal, depth)
+    :func:`project_feasible` (standing still never helps in GoTo). ``cell``: :func:`reach_cell_plan`."""
+    goal, start = pose_of(plan[-1] if is_valid(plan[-1]) else project(plan[-1], current, dynamics)), pose_of(current)
+    gap = _cell_gap if cell and goal[:2] != start[:2] else _pose_gap
+    best_actions = _shortest_to_nearest(dynamics.pose_steps(current, embodiment), start, goal, depth, gap)
     if not best_actions:
         return project_feasible(plan, current, embodiment, dynamics)
     chain, frame = [], current
@@ -156,6 +162,15 @@ def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dy
         frame = dynamics.successor(frame, action)
         chain.append(frame)
     return np.stack(chain + [chain[-1]] * (len(plan) - len(chain)))
+
+
+def reach_cell_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dynamics: "Dynamics",
+                    depth: int = 8) -> np.ndarray:
+    """:func:`reach_plan` to the plan's last *cell*, in whatever heading the agent's shortest chain arrives:
+    with ``reach``, successive plans that end on one cell with other headings each cost the agent a turn
+    (docs/experiments/attribution.md: 44 of 49 lost episodes turned in place). The heading counts only when
+    the plan ends on the agent's own cell: then a turn is all it asks (to face the goal, at the end)."""
+    return reach_plan(plan, current, embodiment, dynamics, depth, cell=True)
 
 
 def _project_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dynamics: "Dynamics") -> np.ndarray:
@@ -179,6 +194,8 @@ SNAPS: dict[str, Snap] = {
                      project_feasible),
     "reach": Snap("replace it by the agent's shortest chain of legal actions to the pose nearest the plan's last "
                   "frame", reach_plan),
+    "reach_cell": Snap("as reach, to the plan's last cell in any heading (the heading counts only where the plan "
+                       "ends on the agent's own cell: a turn)", reach_cell_plan),
 }
 
 

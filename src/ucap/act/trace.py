@@ -46,7 +46,7 @@ from collections import Counter, deque
 
 import numpy as np
 
-from ucap.act.snap import SNAPS, _shortest_to_nearest, project
+from ucap.act.snap import SNAPS, _cell_gap, _pose_gap, _shortest_to_nearest, project
 from ucap.core.embodiments import DIR_VECTORS, Embodiment
 from ucap.core.grid import BALL, BOX, KEY, WALL
 from ucap.models.dynamics import TRUE_DYNAMICS
@@ -231,10 +231,11 @@ class Tracer:
             plan = sampled[j * k + c]
             true = plan if apply is None else apply(plan, current[j], emb, TRUE_DYNAMICS)
             found = None
-            if self.snap == "reach":
+            if self.snap in ("reach", "reach_cell"):
                 goal = pose_of(plan[-1] if is_valid(plan[-1]) else project(plan[-1], current[j], self.dynamics))
-                found = bool(_shortest_to_nearest(self.dynamics.pose_steps(current[j], emb), pose_of(current[j]),
-                                                  goal, 8))
+                start = pose_of(current[j])
+                gap = _cell_gap if self.snap == "reach_cell" and goal[:2] != start[:2] else _pose_gap
+                found = bool(_shortest_to_nearest(self.dynamics.pose_steps(current[j], emb), start, goal, 8, gap))
             self.records[i].append(step_record(current[j], plan, planned[j], true, labels[0][j], emb,
                                                self.goals[i], self.dynamics, found, grounded[j]))
             self._current[i] = current[j]

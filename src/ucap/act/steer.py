@@ -1,0 +1,72 @@
+"""``--choose grounded``: of several candidate plans, the one whose chain ends nearest the planner's own grounded
+goal, by the learned dynamics.
+
+Why: every episode UCAP lost on validation layouts was first wasted by a plan that did not end on a shortest
+path to the goal, while the planner's grounding stage (the network's own head, learned) picked the right cell
+at that step 49 times of 49 (docs/experiments/attribution.md). So the planner still proposes the plans (its
+candidates, each from its own noise) and its grounding, with the learned dynamics, ranks them: nothing true
+or hand-written is read. Unlike ``--learned-path`` (a ceiling that plans nothing), a step can only go where
+one of the planner's candidates goes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from ucap.core.embodiments import DIR_VECTORS, Embodiment
+from ucap.world.frames import agent_cells, is_valid, pose_of
+
+INF = math.inf
+
+
+def goal_distances(frame: np.ndarray, embodiment: Embodiment, goal, dynamics) -> dict:
+    """Per pose of the agent over ``frame``'s layout, the fewest of its actions to face ``goal`` under
+    ``dynamics`` (a breadth-first search backward from the poses that face it; poses that cannot reach it,
+    and cells the agent cannot stand on, are absent)."""
+    free = np.asarray(dynamics.enterable(frame)).copy()
+    (x, y), = agent_cells(frame)
+    free[x, y] = True
+    poses = [(int(i), int(j), d) for i, j in np.argwhere(free) for d in range(4)]
+    step = dynamics.pose_steps(frame, embodiment)
+    back: dict = {}
+    for pose in poses:
+        for _, nxt in step(pose):
+            back.setdefault(nxt, []).append(pose)
+    gx, gy = int(goal[0]), int(goal[1])
+    dist = {p: 0 for p in poses if (p[0] + DIR_VECTORS[p[2]][0], p[1] + DIR_VECTORS[p[2]][1]) == (gx, gy)}
+    frontier = deque(dist)
+    while frontier:
+        here = frontier.popleft()
+        for prev in back.get(here, ()):
+            if prev not in dist:
+                dist[prev] = dist[here] + 1
+                frontier.append(prev)
+    return dist
+
+
+def plan_score(plan: np.ndarray, current: np.ndarray, dist: dict) -> tuple[float, int]:
+    """``(distance of the plan's last pose to the goal, actions until it is first there)``; an invalid last
+    frame is infinitely far, and a plan that never leaves the agent's pose scores as far as the agent is."""
+    if not is_valid(plan[-1]):
+        return INF, len(plan)
+    end = pose_of(plan[-1])
+    steps = next(k + 1 for k, frame in enumerate(plan) if is_valid(frame) and pose_of(frame) == end)
+    if end == pose_of(current):
+        steps = 0
+    return dist.get(end, INF), steps
+
+
+def grounded_candidate(candidates: np.ndarray, current: np.ndarray, goals: np.ndarray, embodiment: Embodiment,
+                       dynamics) -> np.ndarray:
+    """Of each env's candidate plans ``(B, K, H, X, Y, 3)`` (snapped, or as sampled), the one whose last pose is
+    fewest actions from facing the env's grounded goal ``goals (B, 2)`` under ``dynamics``, ties to the one
+    that gets there in fewer actions, then to the earlier candidate -> ``(B, H, X, Y, 3)``."""
+    best = []
+    for plans_k, now, goal in zip(candidates, current, goals):
+        dist = goal_distances(now, embodiment, goal, dynamics)
+        scores = [plan_score(plan, now, dist) for plan in plans_k]
+        best.append(min(range(len(scores)), key=lambda j: scores[j]))
+    return candidates[np.arange(len(candidates)), best]
