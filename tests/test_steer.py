@@ -106,3 +106,20 @@ def test_grounded_choice_needs_a_grounding_stage():
     planner_frames(Plain(), InferenceConfig(choose="grounded"))  # one plan chooses nothing
     with pytest.raises(UcapError, match="grounding"):
         planner_frames(Plain(), InferenceConfig(candidates=2, choose="grounded"))
+
+
+class _FirstOrLeft:  # an "IVD" that labels a transition with an action that makes it, else turns left
+    def predict(self, before, after):
+        return np.array([next((a for a in STANDARD.actions if (n := frames.step_frame(b, a)) is not None
+                               and frames.same_ignoring_hidden(n, c)), 0) for b, c in zip(before, after)])
+
+
+def test_plans_run_as_sampled_are_scored_by_where_their_actions_lead():
+    current = _room((2, 2, 0))
+    teleport = np.stack([_room((4, 2, 0))] * 3)  # imagined at the goal at once: no action gets there
+    walk = np.stack([_room((3, 2, 0)), _room((4, 2, 0)), _room((4, 2, 0))])
+    candidates = np.stack([np.stack([teleport, walk])])
+    goal = np.array([(5, 2)])
+    by_frames = grounded_candidate(candidates, current[None], goal, STANDARD, TRUE_DYNAMICS)
+    by_outcome = grounded_candidate(candidates, current[None], goal, STANDARD, TRUE_DYNAMICS, ivd=_FirstOrLeft())
+    assert np.array_equal(by_frames[0], teleport) and np.array_equal(by_outcome[0], walk)

@@ -205,7 +205,7 @@ class PlanSource:
     horizon: int
     frames: Callable
     candidates: int = 1  # plans per env that ``frames`` returns, env by env: ``(len(indices) * candidates, ...)``
-    choose: Callable | None = None  # ``(B, candidates, H, X, Y, 3) snapped plans, current, agent, dynamics -> (B, H, ..)``
+    choose: Callable | None = None  # ``(B, candidates, H, X, Y, 3) snapped plans, current, controller -> (B, H, ...)``
     planner: object = None  # the diffusion planner behind ``frames`` (None: the oracle's)
 
 
@@ -297,8 +297,7 @@ class PlanningController:
         sampled = self.source.frames(envs, obs, need)
         planned = snapped = snap_plans(sampled, np.repeat(current, k, 0), self.snap, self.embodiment, self.dynamics)
         if k > 1:
-            planned = self.source.choose(planned.reshape(len(need), k, *planned.shape[1:]), current, self.embodiment,
-                                         self.dynamics)
+            planned = self.source.choose(planned.reshape(len(need), k, *planned.shape[1:]), current, self)
         chain = np.concatenate([current[:, None], planned], axis=1)  # x0, p1, ..., pH
         labels = [self.ivd.predict(chain[:, k], chain[:, k + 1]) for k in range(self.execute)]  # what will run
         if self.trace is not None:  # off unless asked: what each stage decided (attribution of failures)
@@ -392,13 +391,14 @@ def planner_frames(planner, inference: InferenceConfig = InferenceConfig(), seed
                         "with --goal-loss above 0); use --choose vote")
     executed = planner.config.horizon if inference.execute is None else inference.execute
 
-    def choose(candidates, current=None, embodiment=None, dynamics=None):
+    def choose(candidates, current=None, controller=None):
         if inference.choose == "vote":
             return voted_candidate(candidates, executed)
         if inference.choose == "grounded":  # the grounding of the plan just sampled: one per env
             from ucap.act.steer import grounded_candidate
             from ucap.act.trace import last_grounding
-            return grounded_candidate(candidates, current, last_grounding(planner, k), embodiment, dynamics)
+            return grounded_candidate(candidates, current, last_grounding(planner, k), controller.embodiment,
+                                      controller.dynamics, controller.ivd if controller.snap == "none" else None)
         return nearest_candidate(candidates, planner.distances()[::k])  # one map per env: grid and instruction
 
     def frames(envs, obs, indices):

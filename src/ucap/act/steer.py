@@ -59,13 +59,33 @@ def plan_score(plan: np.ndarray, current: np.ndarray, dist: dict) -> tuple[float
     return dist.get(end, INF), steps
 
 
+def predicted_outcome(plans: np.ndarray, current: np.ndarray, ivd, dynamics) -> np.ndarray:
+    """Plans ``(N, H, X, Y, 3)`` from grids ``(N, X, Y, 3)`` -> the frames their IVD labels lead to, one action
+    after another, by ``dynamics`` (an action it does not know leaves the frame as it was)."""
+    chain = np.concatenate([current[:, None], plans], axis=1)
+    labels = [ivd.predict(chain[:, k], chain[:, k + 1]) for k in range(plans.shape[1])]
+    out = np.empty_like(plans)
+    for n, frame in enumerate(current):
+        for k in range(plans.shape[1]):
+            nxt = dynamics.successor(frame, int(labels[k][n]))
+            frame = frame if nxt is None else nxt
+            out[n, k] = frame
+    return out
+
+
 def grounded_candidate(candidates: np.ndarray, current: np.ndarray, goals: np.ndarray, embodiment: Embodiment,
-                       dynamics) -> np.ndarray:
+                       dynamics, ivd=None) -> np.ndarray:
     """Of each env's candidate plans ``(B, K, H, X, Y, 3)`` (snapped, or as sampled), the one whose last pose is
     fewest actions from facing the env's grounded goal ``goals (B, 2)`` under ``dynamics``, ties to the one
-    that gets there in fewer actions, then to the earlier candidate -> ``(B, H, X, Y, 3)``."""
+    that gets there in fewer actions, then to the earlier candidate -> ``(B, H, X, Y, 3)``. With ``ivd``
+    (plans run as sampled, ``--snap none``: their frames may be ones no action reaches) each plan is scored
+    by where its IVD's actions take the agent (:func:`predicted_outcome`), not by the frames it imagines."""
+    b, k = candidates.shape[:2]
+    scored = candidates if ivd is None else predicted_outcome(
+        candidates.reshape(b * k, *candidates.shape[2:]), np.repeat(current, k, 0), ivd, dynamics
+    ).reshape(candidates.shape)
     best = []
-    for plans_k, now, goal in zip(candidates, current, goals):
+    for plans_k, now, goal in zip(scored, current, goals):
         dist = goal_distances(now, embodiment, goal, dynamics)
         scores = [plan_score(plan, now, dist) for plan in plans_k]
         best.append(min(range(len(scores)), key=lambda j: scores[j]))
