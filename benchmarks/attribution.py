@@ -30,6 +30,7 @@ import csv
 import json
 import time
 from collections import Counter
+from itertools import groupby
 from dataclasses import replace
 
 import numpy as np
@@ -125,6 +126,8 @@ def attribute(level, group, agent, ucap, seeds, budget, labeller: str) -> tuple[
         waste.update(verdict["waste_by_stage"])
         walking += verdict["ended_progressing"]
         first = records[verdict["first_wasted_step"]] if verdict["first_wasted_step"] is not None else {}
+        cells = [tuple(r["pose"][:2]) for r in records]
+        verdict["in_place"] = max((len(list(run)) for _, run in groupby(cells)), default=0)  # longest stay in a cell
         verdicts.append({"agent": agent, "episode": e, "seed": seeds[e], **verdict,
                          "first_wasted": {k: first[k] for k in WASTED_FIELDS if k in first},
                          "steps": records})
@@ -137,7 +140,8 @@ def attribute(level, group, agent, ucap, seeds, budget, labeller: str) -> tuple[
     row.update({f"{s}_share": round(blamed[s] / lost, 3) if lost else 0.0 for s in BLAMED})
     row.update({f"{s}_wasted_steps": waste[s] for s in BLAMED if s != "budget"})
     errors = Counter(r["error"] for r in steps)
-    row.update(lost_still_walking=walking, steps_traced=len(steps),
+    row.update(lost_still_walking=walking, lost_in_place_4=sum(v["in_place"] >= 4 for v in verdicts),
+               steps_traced=len(steps),
                steps_wasted=sum(not r["progress"] for r in steps),
                **{f"{s}_errors_all_steps": errors[s] for s in ("plan", "snap", "dynamics", "ivd")},
                unexplained_wasted_all_steps=sum(not r["progress"] and r["error"] is None for r in steps),
