@@ -174,7 +174,8 @@ def test_embodiments_files(fresh_registry, tmp_path, suffix, text):
     ("agents.yaml", "crab: [forward]", "name it \\*.toml or \\*.json"),
     ("agents.toml", "crab = [forward", "is not valid TOML"),
     ("agents.json", "{crab: 1}", "is not valid JSON"),
-    ("agents.toml", "[crab]\nactions = ['forward']", "expected one entry per agent"),
+    ("agents.toml", "[crab]\nmoves = ['forward']", "expected one entry per agent"),  # a table: actions, observation
+    ("agents.toml", "[crab]\nactions = ['forward']\nobservation = 'xray'", "unknown observation 'xray'"),
     ("agents.json", '["crab"]', "expected one entry per agent"),
     ("agents.toml", "crab = ['teleport']", "agents.toml: unknown primitive action 'teleport'"),
     ("agents.toml", "missing", "cannot read embodiments file"),

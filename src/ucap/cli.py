@@ -20,10 +20,12 @@ from tqdm import tqdm
 
 from ucap.core.embodiments import PRIMITIVES, all_embodiments, load_embodiments, parse_agents
 from ucap.core.errors import UcapError
+from ucap.core.observations import OBSERVATIONS
 from ucap.core.options import add_options, explicit, number
 
-EMBODIMENTS_HELP = ("a TOML or JSON file of new agents, one NAME = [PRIMITIVE, ...] each, that every agent option "
-                    "then accepts by name (default: $UCAP_EMBODIMENTS)")
+EMBODIMENTS_HELP = ("a TOML or JSON file of new agents, one NAME = [PRIMITIVE, ...] each (or NAME = {actions = [...], "
+                    "observation = \"egocentric\"}), that every agent option then accepts by name (default: "
+                    "$UCAP_EMBODIMENTS)")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -50,8 +52,10 @@ _fraction = number(float, above=0, below=1)
 # --- arguments shared by several commands: each name, help and default is written here once ----------
 
 AGENTS_HELP = ("agent name or id, a comma list, or 'all' for the 8 paper agents; the union embodiment is '8' or "
-               "'union'; a new agent is NAME=PRIMITIVE,PRIMITIVE,... (see `ucap agents`)")
-AGENT_HELP = "agent name or id, or a new agent NAME=PRIMITIVE,PRIMITIVE,..."
+               "'union'; a new agent is NAME=PRIMITIVE,PRIMITIVE,... and one that sees only its 7x7 view ends in "
+               "@egocentric (codes) or @pixels (RGB 56x56), e.g. eye=left,right,forward,done@egocentric (see "
+               "`ucap agents`)")
+AGENT_HELP = "agent name or id, or a new agent NAME=PRIMITIVE,PRIMITIVE,...[@egocentric|@pixels]"
 LEVEL_HELP = "goto, goto-distractor or goto-distractor-large"
 
 
@@ -105,10 +109,13 @@ def cmd_agents(args) -> None:
     if args.json:
         print(json.dumps(table, indent=2))
         return
-    print(f"{'id':>2}  {'name':<13} legal actions")
+    print(f"{'id':>2}  {'name':<13} {'sees':<10} legal actions")
     for row in table:
         names = ", ".join(f"{a}:{n}" for a, n in zip(row["actions"], row["action_names"]))
-        print(f"{row['id']:>2}  {row['name']:<13} {names}")
+        print(f"{row['id']:>2}  {row['name']:<13} {row.get('observation', 'full'):<10} {names}")
+    print("\nobservations (NAME=PRIMITIVE,...@OBSERVATION; full unless given):")
+    for name, what in OBSERVATIONS.items():
+        print(f"    {name:<10} {what}")
     print("\nprimitive actions:")
     for p in PRIMITIVES:
         print(f"{p.id:>2}  {p.name:<25} {p.description}")

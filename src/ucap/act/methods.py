@@ -352,7 +352,7 @@ class GroundedPathController:
         self.queues = []
         for env, goal in zip(envs, goals):
             base = env.unwrapped
-            path = shortest_plan(base.gen_obs()["image"], base.agent_pos, base.agent_dir, [tuple(goal)],
+            path = shortest_plan(base.full_grid(), base.agent_pos, base.agent_dir, [tuple(goal)],
                                  base.embodiment)
             self.queues.append(deque(path or [DONE]))
 

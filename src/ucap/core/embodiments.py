@@ -1,10 +1,11 @@
 """Primitive actions, agent embodiments (action spaces) and their registry.
 
-Every agent in ucap lives in the same grid world and sees the same
-observation; agents differ only in *which* of the 19 primitive actions they
-may use. This module is the one place that knows what an agent can do: the
-environment dynamics, the expert, the action-space vector used to condition
-the planner, and (later) IVD and policy heads all ask it.
+Every agent in ucap lives in the same grid world; agents differ in *which* of
+the 19 primitive actions they may use and in what they see (their observation
+space, :mod:`ucap.core.observations`: ``full`` by default, ``egocentric`` or
+``pixels``). This module is the one place that knows what an agent can do and
+see: the environment dynamics and observations, the expert, the action-space
+vector used to condition the planner, the IVDs and the policy heads all ask it.
 
 Directions follow minigrid: 0 = east (+x), 1 = south (+y), 2 = west (-x),
 3 = north (-y). A move is described relative to the agent's facing, as
@@ -16,9 +17,10 @@ Define your own embodiment in one line, in Python, on the command line or in a f
     knight = register_embodiment("knightish", ["diagonal_left", "diagonal_right", "right", "toggle"])
 
     ucap expert --level goto --agent 'crab=left_move_no_turn,right_move_no_turn,forward,done'
+    ucap expert --level goto --agent 'eye=left,right,forward,done@egocentric'   # what it sees: @OBSERVATION
     ucap expert --level goto --agent crab --embodiments agents.toml    # or UCAP_EMBODIMENTS=agents.toml
     # agents.toml: crab = ["left_move_no_turn", "right_move_no_turn", "forward", "done"]
-    # (JSON: {"crab": [...]})
+    # (JSON: {"crab": [...]}); an observation: eye = {actions = ["left", ...], observation = "egocentric"}
 
 and it works with the levels, the expert, the action-space vector, datasets,
 IVDs, planners and ``ucap reproduce``. (The command line reads the file and
@@ -52,6 +54,7 @@ from typing import Iterable
 import numpy as np
 
 from ucap.core.errors import UcapError
+from ucap.core.observations import FULL, check_observation_name
 
 #: Direction vectors indexed by minigrid direction.
 DIR_VECTORS: tuple[tuple[int, int], ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
@@ -150,15 +153,17 @@ def move_offset(prim: Primitive, direction: int) -> tuple[int, int, int]:
 
 @dataclass(frozen=True)
 class Embodiment:
-    """An agent type: a name and the primitive actions it may use (in order).
+    """An agent type: a name, the primitive actions it may use (in order) and what it sees.
 
     The order of ``actions`` is the order of the agent's local action indices
     (used by per-agent model heads) and the expert's tie-breaking order.
+    ``observation`` names its observation space (:data:`ucap.core.observations.OBSERVATIONS`).
     """
 
     id: int
     name: str
     actions: tuple[int, ...]
+    observation: str = FULL
 
     @property
     def action_set(self) -> frozenset[int]:
@@ -180,8 +185,16 @@ class Embodiment:
         return self.actions.index(action)
 
     def to_dict(self) -> dict:
-        return {"id": self.id, "name": self.name, "actions": list(self.actions),
-                "action_names": [PRIMITIVES[a].name for a in self.actions]}
+        """The definition datasets, checkpoints and stage keys record: ``observation`` only when it is not
+        ``full``, so that every full-view agent's record (and every key hashing one) is what it was."""
+        d = {"id": self.id, "name": self.name, "actions": list(self.actions),
+             "action_names": [PRIMITIVES[a].name for a in self.actions]}
+        return d if self.observation == FULL else {**d, "observation": self.observation}
+
+    def definition(self) -> str:
+        """``NAME=PRIMITIVE,...[@OBSERVATION]``: what defines this agent on a command line."""
+        seen = "" if self.observation == FULL else f"@{self.observation}"
+        return f"{self.name}={_names(self.actions)}{seen}"
 
 
 _REGISTRY: dict[int, Embodiment] = {}
@@ -209,8 +222,9 @@ def _names(actions: Iterable[int]) -> str:
 
 
 def register_embodiment(name: str, actions: Iterable[int | str], id: int | None = None,
-                        aliases: Iterable[str] = ()) -> Embodiment:
-    """Register a new embodiment from a name and its primitive actions (ids or names).
+                        aliases: Iterable[str] = (), observation: str = FULL) -> Embodiment:
+    """Register a new embodiment from a name, its primitive actions (ids or names) and its observation
+    space (``full``, ``egocentric`` or ``pixels``: :mod:`ucap.core.observations`).
 
     Returns the :class:`Embodiment`; its id is :func:`user_id` of its name unless given.
     Re-registering an identical embodiment is a no-op, so modules, files, datasets and
@@ -220,22 +234,24 @@ def register_embodiment(name: str, actions: Iterable[int | str], id: int | None 
         raise UcapError(f"invalid embodiment name {name!r}: use letters, digits, '_' and '-' (not first), and "
                         "not a primitive action's name; define an agent as NAME=PRIMITIVE,PRIMITIVE,...")
     ids = tuple(primitive(a).id for a in actions)
+    check_observation_name(observation, name)
     if not ids:
         raise UcapError(f"embodiment {name!r} needs at least one action")
     if len(set(ids)) != len(ids):
         raise UcapError(f"embodiment {name!r} lists an action twice: {list(ids)}")
     if name in _ALIASES:
         existing = _REGISTRY[_ALIASES[name]]
-        if existing.actions == ids and (id is None or id == existing.id):
+        if existing.actions == ids and existing.observation == observation and (id is None or id == existing.id):
             return existing
-        raise UcapError(f"agent {name!r} is already defined as {_names(existing.actions)} (id {existing.id}), not "
-                        f"as {_names(ids)} (id {user_id(name) if id is None else id})")
+        new = Embodiment(user_id(name) if id is None else id, name, ids, observation)
+        raise UcapError(f"agent {name!r} is already defined as {existing.definition().partition('=')[2]} (id "
+                        f"{existing.id}), not as {new.definition().partition('=')[2]} (id {new.id})")
     if id is None:
         id = user_id(name)
     if id in _REGISTRY:
         raise UcapError(f"embodiment id {id} of {name!r} is taken by {_REGISTRY[id].name!r}; rename one of them "
                         "(a new agent's id comes from its name)")
-    emb = Embodiment(id=id, name=name, actions=ids)
+    emb = Embodiment(id=id, name=name, actions=ids, observation=observation)
     _REGISTRY[id] = emb
     for alias in (name, *aliases):
         _ALIASES[alias] = id
@@ -246,7 +262,7 @@ def register_definitions(definitions: Iterable[dict]) -> None:
     """Register embodiments as :meth:`Embodiment.to_dict` records them (:func:`user_embodiments`, a
     dataset's or a checkpoint's table); known ones are a no-op, conflicting ones a UcapError."""
     for d in definitions:
-        register_embodiment(d["name"], d["actions"], id=d["id"])
+        register_embodiment(d["name"], d["actions"], id=d["id"], observation=d.get("observation", FULL))
 
 
 def user_embodiments() -> list[dict]:
@@ -257,7 +273,8 @@ def user_embodiments() -> list[dict]:
 
 def load_embodiments(path: str | Path) -> list[Embodiment]:
     """Register the agents of an embodiments file: TOML (``crab = ["forward", "right"]``) or JSON
-    (``{"crab": ["forward", "right"]}``), one entry per agent, its primitive actions by name or id."""
+    (``{"crab": ["forward", "right"]}``), one entry per agent, its primitive actions by name or id; an agent
+    that does not see the full grid is a table, ``eye = {actions = [...], observation = "egocentric"}``."""
     path = Path(path)
     kind = path.suffix.lower().lstrip(".")
     if kind not in ("toml", "json"):
@@ -269,18 +286,24 @@ def load_embodiments(path: str | Path) -> list[Embodiment]:
         raise UcapError(f"cannot read embodiments file {path}: {error.strerror or error}") from None
     except ValueError as error:  # TOMLDecodeError and JSONDecodeError
         raise UcapError(f"embodiments file {path} is not valid {kind.upper()}: {error}") from None
-    if not isinstance(table, dict) or not all(isinstance(v, list) and all(isinstance(a, (str, int)) for a in v)
-                                              for v in table.values()):
-        raise UcapError(f"embodiments file {path}: expected one entry per agent, NAME = [PRIMITIVE, ...]")
+    def actions_of(v):
+        return v.get("actions") if isinstance(v, dict) and set(v) <= {"actions", "observation"} else v
+
+    if not isinstance(table, dict) or not all(isinstance(actions_of(v), list) and all(
+            isinstance(a, (str, int)) for a in actions_of(v)) for v in table.values()):
+        raise UcapError(f"embodiments file {path}: expected one entry per agent, NAME = [PRIMITIVE, ...] or "
+                        "NAME = {actions = [PRIMITIVE, ...], observation = \"egocentric\"}")
     try:
-        return [register_embodiment(name, actions) for name, actions in table.items()]
+        return [register_embodiment(name, actions_of(v), observation=v.get("observation", FULL)
+                                    if isinstance(v, dict) else FULL) for name, v in table.items()]
     except UcapError as error:
         raise UcapError(f"embodiments file {path}: {error}") from None
 
 
 def get_embodiment(agent: int | str | Embodiment) -> Embodiment:
     """Accept an agent by :class:`Embodiment`, id (int or digit string), name, or definition
-    ``NAME=PRIMITIVE,PRIMITIVE,...`` (registered, see :func:`register_embodiment`)."""
+    ``NAME=PRIMITIVE,PRIMITIVE,...[@OBSERVATION]`` (registered, see :func:`register_embodiment`; the
+    observation space is ``full`` unless ``@egocentric`` or ``@pixels`` ends the definition)."""
     if isinstance(agent, Embodiment):
         return agent
     if isinstance(agent, bool):
@@ -292,11 +315,14 @@ def get_embodiment(agent: int | str | Embodiment) -> Embodiment:
         return _REGISTRY[index]
     if isinstance(agent, str) and "=" in agent:
         name, _, actions = agent.partition("=")
-        return register_embodiment(name.strip(), [a.strip() for a in actions.split(",") if a.strip()])
+        actions, at, observation = actions.partition("@")
+        return register_embodiment(name.strip(), [a.strip() for a in actions.split(",") if a.strip()],
+                                   observation=observation.strip() if at else FULL)
     if isinstance(agent, str) and agent in _ALIASES:
         return _REGISTRY[_ALIASES[agent]]
     known = ", ".join(f"{e.id}={e.name}" for e in all_embodiments())
-    raise UcapError(f"unknown agent {agent!r}; known agents: {known} (or define one: NAME=PRIMITIVE,PRIMITIVE,...)")
+    raise UcapError(f"unknown agent {agent!r}; known agents: {known} (or define one: "
+                    "NAME=PRIMITIVE,PRIMITIVE,...[@OBSERVATION])")
 
 
 def all_embodiments() -> list[Embodiment]:
@@ -305,7 +331,8 @@ def all_embodiments() -> list[Embodiment]:
 
 def parse_agents(spec: str | int | Iterable[int | str]) -> list[Embodiment]:
     """Agents named on a command line: ``all`` (the paper's 8 agents), or a comma list of names, ids
-    and definitions (a definition ``NAME=PRIMITIVE,...`` takes the primitive names that follow it).
+    and definitions (a definition ``NAME=PRIMITIVE,...[@OBSERVATION]`` takes the primitive names that
+    follow it, the last one possibly ending in ``@OBSERVATION``).
 
     On the command line ``all`` means *every paper agent* (ids 0-7); the union
     embodiment (id 8, also named ``all`` in the registry) is chosen there by
@@ -316,7 +343,8 @@ def parse_agents(spec: str | int | Iterable[int | str]) -> list[Embodiment]:
             return [get_embodiment(i) for i in PAPER_AGENTS]
         items = []
         for item in (s.strip() for s in spec.split(",")):
-            if items and "=" in items[-1] and item in PRIMITIVE_BY_NAME:
+            defining = items and "=" in items[-1] and "@" not in items[-1]  # "@OBSERVATION" ends a definition
+            if defining and item.partition("@")[0] in PRIMITIVE_BY_NAME:
                 items[-1] += "," + item
             elif item:
                 items.append(item)

@@ -59,7 +59,7 @@ def example_episodes(level, agent, count: int, seed: int = 0) -> list[dict]:
         layout_seed = candidate_seed(seed, stream, 0, index)
         index += 1
         obs, _ = env.reset(seed=layout_seed)
-        h = layout_hash(obs["image"], obs["mission"])
+        h = layout_hash(env.full_grid(), obs["mission"])
         if split_of(h) != "train":
             continue
         shown = _demonstrate(env, actions)

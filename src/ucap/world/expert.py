@@ -188,7 +188,7 @@ def expert_plan(env) -> list[int] | None:
     a step, so the plan is ``[done]`` (when the agent has ``done``).
     """
     base = env.unwrapped
-    plan = shortest_plan(base.gen_obs()["image"], base.agent_pos, base.agent_dir,
+    plan = shortest_plan(base.full_grid(), base.agent_pos, base.agent_dir,
                          base.target_cells, base.embodiment)
     if plan == [] and DONE in base.embodiment.action_set:
         return [DONE]

@@ -16,11 +16,19 @@ the full symbolic grid:
 * ``truncated`` is a boolean and the reward is in ``reward`` (the reference
   returns the reward in ``truncated`` for wsad moves).
 
-Observation: ``{"image": W x H x 3 uint8, "direction": int, "mission": str}``
-where ``image`` equals minigrid's ``FullyObsWrapper`` grid (indexed
-``[x, y]``, agent written as ``(10, 0, direction)``). The static encoding of
-the grid is cached and re-encoded only after an interaction (pickup, drop,
-toggle) can have changed it: moving never changes the grid.
+Observation: ``{"image": ..., "direction": int, "mission": str}``, ``image``
+what the agent's observation space (:mod:`ucap.core.observations`) says:
+
+* ``full``: minigrid's ``FullyObsWrapper`` grid, ``W x H x 3`` uint8 (indexed
+  ``[x, y]``, agent written as ``(10, 0, direction)``). The static encoding of
+  the grid is cached and re-encoded only after an interaction (pickup, drop,
+  toggle) can have changed it: moving never changes the grid;
+* ``egocentric``: minigrid's own ``MiniGridEnv.gen_obs()['image']``, 7 x 7 x 3;
+* ``pixels``: minigrid's ``get_frame(tile_size=8, agent_pov=True)``, 56 x 56 x 3
+  RGB (``RGBImgPartialObsWrapper``'s image).
+
+:meth:`EmbodiedMixin.full_grid` is the full grid whatever the agent sees: the
+expert and the layout splits read the simulator, never the agent's view.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ from gymnasium import spaces
 
 from ucap.core.embodiments import NUM_PRIMITIVES, PRIMITIVES, Primitive, get_embodiment, move_offset
 from ucap.core.grid import AGENT
+from ucap.core.observations import FULL, TILE, frame_shape
 
 
 class EmbodiedMixin:
@@ -40,9 +49,10 @@ class EmbodiedMixin:
     def _setup_embodiment(self, agent) -> None:
         """Call at the end of ``__init__``, once ``width``/``height`` are known."""
         self.embodiment = get_embodiment(agent)
+        self.observation = self.embodiment.observation
         self.action_space = spaces.Discrete(NUM_PRIMITIVES)
         self.observation_space = spaces.Dict({
-            "image": spaces.Box(0, 255, (self.width, self.height, 3), dtype=np.uint8),
+            "image": spaces.Box(0, 255, frame_shape(self.observation, (self.width, self.height)), dtype=np.uint8),
             "direction": spaces.Discrete(4),
             "mission": self.observation_space["mission"],
         })
@@ -70,12 +80,23 @@ class EmbodiedMixin:
         return self.gen_obs(), float(reward), bool(terminated), bool(truncated), info
 
     def gen_obs(self):
+        """The agent's own observation (its embodiment's observation space)."""
+        if getattr(self, "observation", FULL) == FULL:  # FULL also while minigrid's __init__ resets
+            image = self.full_grid()
+        elif self.observation == "egocentric":
+            image = super().gen_obs()["image"]
+        else:
+            image = self.get_frame(tile_size=TILE, agent_pov=True)
+        return {"image": image, "direction": int(self.agent_dir), "mission": self.mission}
+
+    def full_grid(self) -> np.ndarray:
+        """The whole grid as minigrid codes, the agent in its cell, whatever the agent sees."""
         if self._grid_code is None:
             self._grid_code = self.grid.encode()
         image = self._grid_code.copy()
         x, y = self.agent_pos
         image[x, y] = (AGENT, 0, self.agent_dir)
-        return {"image": image, "direction": int(self.agent_dir), "mission": self.mission}
+        return image
 
     # --- dynamics ------------------------------------------------------------
 
