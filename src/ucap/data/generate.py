@@ -52,6 +52,7 @@ from ucap.core.locks import output_lock
 from ucap.core.options import option
 from ucap.core.resources import available_memory as _available_memory
 from ucap.core.resources import size as _size
+from ucap.data.observed import observation_attrs
 from ucap.data.store import DatasetWriter
 from ucap.world.envs import get_level, make_env
 from ucap.world.expert import expert_plan
@@ -75,7 +76,7 @@ class GenerationConfig:
     """Everything that determines a dataset's content."""
 
     level: str = option(help="goto, goto-distractor or goto-distractor-large")
-    agent: str = option(help="agent name, id or definition NAME=PRIMITIVE,PRIMITIVE,...")
+    agent: str = option(help="agent name, id or definition NAME=PRIMITIVE,PRIMITIVE,...[@egocentric|@pixels]")
     episodes: int = option(help="number of episodes", minimum=1)
     split: str = option("train", "the split whose layouts to use (splits are disjoint by layout content)",
                         choices=SPLITS)
@@ -123,7 +124,7 @@ class GenerationConfig:
         emb = get_embodiment(self.agent)
         key = {"v": GENERATOR_VERSION, "level": self.level, "agent": emb.name, "actions": emb.actions,
                "split": self.split, "seed": self.seed, "min_length": self.min_length,
-               "block_size": self.block_size}
+               "block_size": self.block_size, **observation_attrs(emb)}
         return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
     def to_dict(self) -> dict:
@@ -198,7 +199,7 @@ def generate_block(config: GenerationConfig, block: int, count: int | None = Non
         seed = candidate_seed(config.seed, config.stream, block, index)
         index += 1
         obs, _ = env.reset(seed=seed)
-        h = layout_hash(obs["image"], obs["mission"])
+        h = layout_hash(env.full_grid(), obs["mission"])  # the layout, whatever the agent sees
         if split_of(h) != config.split:
             continue
         tried += 1
@@ -425,8 +426,9 @@ def assemble(config: GenerationConfig, parts_dirs: list[Path], out: Path, attrs:
     mission_id = {m: k for k, m in enumerate(missions)}
     num_frames = int(lengths.sum()) + config.episodes
     agent = get_embodiment(config.agent)
+    seen = observation_attrs(agent, grid)  # the agent's own observations: frames of its view, no full grid
     writer = DatasetWriter(out, num_episodes=config.episodes, num_frames=num_frames, grid=grid, attrs={
-        **attrs, "level": config.level, "grid": list(grid), "split": config.split,
+        **attrs, **seen, "level": config.level, "grid": list(grid), "split": config.split,
         "num_episodes": config.episodes, "num_frames": num_frames, "missions": missions,
         "levels": [config.level], "agent_counts": {str(agent.id): config.episodes},
         "config": config.to_dict(), "generator_version": GENERATOR_VERSION,
@@ -485,8 +487,8 @@ def check_resources(config: GenerationConfig, out: Path, workers: int, blocks: i
     blocks being generated at once plus the assembly's tables (some 64 bytes per episode) against the
     available memory. ``blocks``: how many blocks this call makes (a shard's share; default all).
     """
-    env = make_env(config.level)
-    frame_bytes = env.width * env.height * 3
+    env = make_env(config.level, config.agent)
+    frame_bytes = int(np.prod(env.observation_space["image"].shape))
     episode_bytes = (max(config.min_length, 1) + 1) * frame_bytes
     blocks = config.num_blocks if blocks is None else blocks
     disk = min(blocks * config.block_size, config.episodes) * episode_bytes

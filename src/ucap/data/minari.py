@@ -48,6 +48,7 @@ from ucap.core import __version__
 from ucap.core.embodiments import NUM_PRIMITIVES, embodiment_table, get_embodiment, register_embodiment
 from ucap.core.errors import UcapError
 from ucap.core.locks import check_output, output_lock
+from ucap.data.observed import require_full
 from ucap.data.store import FORMAT, FORMAT_VERSION, Dataset, DatasetWriter, open_dataset
 from ucap.world.envs import get_level
 from ucap.world.seeds import layout_hash
@@ -232,6 +233,7 @@ def export_minari(dataset_path: str | Path, out_dir: str | Path, dataset_id: str
     """
     minari = _minari()
     dataset = open_dataset(dataset_path)
+    require_full(dataset.observation, "the Minari export (a full-grid observation space)")
     dataset_id = dataset_id or default_dataset_id(dataset)
     _check_dataset_id(dataset_id)
     root = Path(out_dir)

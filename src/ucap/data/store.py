@@ -9,7 +9,8 @@ which shrinks the mostly static grids more than 20x.
 
 Layout of a dataset ``NAME.zarr`` (``E`` episodes, ``F`` frames, ``A = F - E`` actions)::
 
-    frames               (F, W, H, 3) uint8   full symbolic grids, episodes back to back
+    frames               (F, W, H, 3) uint8   full symbolic grids, episodes back to back (the agent's own
+                                              views for a partial-view agent: attrs observation, frame_shape)
     directions           (F,)         uint8   agent direction of each frame
     actions              (A,)         uint8   primitive action ids (global, 0..18)
     rewards              (A,)         float32 reward of each step
@@ -54,6 +55,7 @@ from ucap.core.embodiments import DIR_VECTORS, embodiment_table, register_defini
 from ucap.core.errors import UcapError
 from ucap.core.grid import AGENT
 from ucap.core.locks import output_lock
+from ucap.data.observed import check_one_observation, observation_of, require_full
 
 FORMAT = "ucap-episodes"
 FORMAT_VERSION = 1
@@ -133,10 +135,9 @@ class DatasetWriter:
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
         self.group = zarr.open_group(str(self.tmp), mode="w")
-        width, height = grid
+        width, height, _ = frame = tuple(attrs.get("frame_shape", (*grid, 3)))  # the agent's own observations
         num_actions = num_frames - num_episodes
-        shapes = {"frames": ((num_frames, width, height, 3), np.uint8,
-                             (frames_per_chunk(width, height), width, height, 3)),
+        shapes = {"frames": ((num_frames, *frame), np.uint8, (frames_per_chunk(width, height), *frame)),
                   "directions": ((num_frames,), np.uint8, (1 << 18,))}
         shapes.update({k: ((num_actions,), t, (1 << 18,)) for k, t in STEP_ARRAYS.items()})
         wide = any(not -(1 << 15) <= int(a) < (1 << 15) for a in agents)
@@ -343,6 +344,7 @@ class Dataset:
         if len(levels) != 1:
             raise UcapError(f"{path} mixes levels {sorted(levels)}")
         self.level = levels.pop()
+        self.observation = check_one_observation({str(s.path): observation_of(s.attrs) for s in sources})
         self.grid = tuple(sources[0].attrs["grid"])
         self.missions = sorted({m for s in sources for m in s.attrs["missions"]})
         mission_index = {m: i for i, m in enumerate(self.missions)}
@@ -408,6 +410,8 @@ class Dataset:
 
         Reads the frames once, sequentially, in blocks of ``block`` frames.
         """
+        require_full(self.observation, "the grounding stage (the cell each episode went to)",
+                     "; train with --goal-loss 0")
         width, height = self.grid
         out = []
         for source in self.sources:
@@ -449,6 +453,7 @@ class Dataset:
         problems = self.verify() if verify else None
         return {
             "path": str(self.path), "kind": self.kind, "level": self.level, "grid": list(self.grid),
+            "observation": self.observation,
             "split": self.attrs.get("split"), "episodes": self.num_episodes, "frames": self.num_frames,
             "agents": counts,
             "mean_length": float(self.lengths.mean()) if self.num_episodes else 0.0,
@@ -514,6 +519,7 @@ def write_mix(paths: list[str | Path], out: str | Path, command: str = "") -> Pa
     levels = {d.level for d in datasets}
     if len(levels) != 1:
         raise UcapError(f"cannot mix datasets of different levels: {', '.join(sorted(levels))}")
+    check_one_observation({str(d.path): d.observation for d in datasets})
     splits = {d.attrs.get("split") for d in datasets}
     sources = [s for d in datasets for s in d.sources]
     resolved = [s.path.resolve() for s in sources]
@@ -554,6 +560,7 @@ def _write_mix(datasets: list[Dataset], sources: list[_Source], level: str, spli
         counts[a] = counts.get(a, 0) + 1
     _finish(group, {
         "format": FORMAT, "format_version": FORMAT_VERSION, "kind": "mix", "level": level,
+        **({} if datasets[0].observation == "full" else {"observation": datasets[0].observation}),
         "split": splits.pop() if len(splits) == 1 else "mixed",
         "sources": [{"path": os.path.relpath(s.path.resolve(), out.resolve()),
                      "content_hash": s.attrs["content_hash"], "episodes": s.attrs["num_episodes"]}

@@ -1,6 +1,7 @@
 """``ucap info PATH``: what a dataset, run directory, checkpoint, stage or pretrained bundle holds.
 
-Every answer has the same keys where they apply: ``kind``, ``level``, ``agents``, ``config`` (the settings that
+Every answer has the same keys where they apply: ``kind``, ``level``, ``agents``, ``observation`` (what the
+data's or the model's agents see: ``full``, ``egocentric`` or ``pixels``), ``config`` (the settings that
 decide the result), ``steps`` and ``budget`` (samples seen, CPU-minutes, the step validation kept). It reads
 only what the writers record (dataset attributes, checkpoint fields, ``stage.json``, the pretrained manifest),
 through their own loaders; a dataset's checksums are not recomputed (``ucap data info`` does that).
@@ -46,7 +47,7 @@ def _dataset(path: Path) -> dict:
     dataset = open_dataset(path)
     summary = dataset.summary(verify=False)
     return {"path": str(path), "kind": f"dataset ({summary['kind']})", "level": summary["level"],
-            "agents": summary["agents"], "config": dataset.attrs.get("config"),
+            "agents": summary["agents"], "observation": summary["observation"], "config": dataset.attrs.get("config"),
             "episodes": summary["episodes"], "split": summary["split"], "command": dataset.attrs.get("command")}
 
 
@@ -86,7 +87,8 @@ def _checkpoint(path: Path) -> dict:
     if "cpu_seconds" in payload:
         budget["cpu_minutes"] = round(float(payload["cpu_seconds"]) / 60, 1)
     return {"path": str(path), "kind": f"{MODELS[payload['format']]} checkpoint", "level": payload["level"],
-            "agents": _agents(payload), "config": {"model": model, "train": train}, "steps": payload["step"],
+            "agents": _agents(payload), "observation": model.get("observation", "full"),
+            "config": {"model": model, "train": train}, "steps": payload["step"],
             "budget": budget, "metrics": payload.get("metrics")}
 
 

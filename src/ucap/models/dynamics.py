@@ -48,6 +48,7 @@ from ucap.core.embodiments import NUM_PRIMITIVES, Embodiment, get_embodiment
 from ucap.core.errors import UcapError
 from ucap.core.grid import AGENT, DOOR, DOOR_OPEN, ENTERABLE
 from ucap.core.options import option, validate
+from ucap.data.observed import require_full
 from ucap.world.frames import pose_of, pose_steps, step_frame, under_agent
 
 Pose = tuple[int, int, int]
@@ -495,6 +496,7 @@ def train_dynamics(config: DynamicsTrainConfig, progress: bool = True) -> tuple[
     train_sets = [open_dataset(p) for p in data]
     for ds in train_sets:
         check_training_split(ds, "--data")
+        require_full(ds.observation, "the learned dynamics (cell transitions of whole grids)")
     val_sets = [open_dataset(p) for p in vals]
     for val in val_sets:  # (agents the training data lacks are allowed: how well it transfers to them)
         check_training_split(val, "--val-data")

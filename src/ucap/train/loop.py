@@ -549,6 +549,8 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
         raise UcapError(f"validation data is from {val.level}, training data from {data.level}")
     if val is not None and tuple(val.grid) != tuple(data.grid):
         raise UcapError(f"validation data has {tuple(val.grid)} grids, training data {tuple(data.grid)}")
+    if val is not None and val.observation != data.observation:
+        raise UcapError(f"validation data is {val.observation} observations, training data {data.observation}")
     check_training_split(data, "--data")
     if val is not None:
         check_training_split(val, "--val-data")

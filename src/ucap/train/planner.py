@@ -34,6 +34,7 @@ from ucap.core.errors import UcapError
 from ucap.core.options import option
 from ucap.core.runtime import load_checkpoint, load_weights
 from ucap.data.augment import AUGMENT_HELP, AUGMENTATIONS, TaskPermutation
+from ucap.data.observed import require_full
 from ucap.data.store import Dataset
 from ucap.data.windows import WindowLoader
 from ucap.models.grounding import grounding_loss
@@ -187,6 +188,7 @@ def planner_run(config: TrainConfig, resume: bool = False, init: dict | None = N
     state it resumes from (``benchmarks/roofline.py`` times its steps)."""
     training = open_run(config, CHECKPOINT_FORMAT, resume=resume, defaults=OLD_RUN_DEFAULTS)
     data, episodes, val, val_episodes = training.data, training.episodes, training.val, training.val_episodes
+    require_full(data.observation, "the planner", "; planning in partial views is designed in docs/observations.md")
     if config.distill and config.warm_start:
         raise UcapError("--distill starts from the planner it distils: leave out --warm-start")
     teacher = warm_start(config.distill, tuple(data.grid)) if config.distill else None
