@@ -15,13 +15,18 @@ agent's legal actions. The primitives mean the same move for every agent, so
 the network learns what each one does to a grid, and it labels an agent it
 never saw (masked to that agent's actions) as long as each of its primitives
 was seen in some training agent: a new agent then needs no data at all.
+
+**Partial views** (an ``egocentric`` or ``pixels`` agent, :mod:`ucap.core.observations`): the IVD reads
+the agent's own two consecutive views, which hold no agent cell, so the two pose maps are replaced by the
+two observed directions (minigrid's compass) as constant one-hot planes: a turn rotates the view and
+changes the compass, a wsad move says which way it faced. The network is otherwise the same.
 """
 
 from __future__ import annotations
 
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +36,8 @@ from torch import nn
 
 from ucap.core.embodiments import Embodiment, get_embodiment
 from ucap.core.errors import UcapError
-from ucap.core.grid import agent_pose_normalized, normalize
+from ucap.core.grid import agent_pose_normalized
+from ucap.core.observations import FULL, direction_planes, network_frames
 from ucap.core.pretrained import resolve
 from ucap.core.runtime import load_checkpoint, load_weights
 from ucap.data.store import Dataset
@@ -49,6 +55,12 @@ class IVDConfig:
     channels: int = 128
     blocks: int = 1
     universal: bool = False  # over all primitives, for any agent (masked to its legal actions)
+    observation: str = FULL  # what the agent sees (ucap.core.observations): its frames and their directions
+
+    def to_dict(self) -> dict:
+        """What a checkpoint records (a full-view IVD's record as before observation spaces)."""
+        d = asdict(self)
+        return {k: v for k, v in d.items() if k != "observation"} if self.observation == FULL else d
 
     @classmethod
     def from_dict(cls, d: dict) -> "IVDConfig":
@@ -69,8 +81,9 @@ class IVDNet(nn.Module):
     """``(s, s')`` as ``(B, 3, X, Y)`` normalised frames -> logits over the agent's actions.
 
     Input channels: both frames, their difference and both agent poses
-    (one-hot direction at the agent's cell); 3x3 convolution, residual
-    blocks, global mean and max pooling, linear head.
+    (one-hot direction at the agent's cell; for a partial view, both observed
+    directions as constant planes); 3x3 convolution, residual blocks, global
+    mean and max pooling, linear head.
     """
 
     def __init__(self, config: IVDConfig):
@@ -80,16 +93,23 @@ class IVDNet(nn.Module):
         self.blocks = nn.Sequential(*[_ResBlock(config.channels) for _ in range(config.blocks)])
         self.head = nn.Linear(2 * config.channels, len(config.actions))
 
-    def forward(self, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([before, after, after - before, agent_pose_normalized(before),
-                       agent_pose_normalized(after)], dim=1)
+    def forward(self, before: torch.Tensor, after: torch.Tensor, directions: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        """``directions`` ``(B, 2)``: the observed directions of both frames (partial views only)."""
+        if self.config.observation == FULL:
+            poses = [agent_pose_normalized(before), agent_pose_normalized(after)]
+        else:
+            if directions is None:
+                raise UcapError(f"a {self.config.observation} IVD labels views with their directions: give them")
+            poses = [direction_planes(directions[:, k], before.shape[2:]).to(before) for k in (0, 1)]
+        x = torch.cat([before, after, after - before, *poses], dim=1)
         h = F.relu(self.blocks(self.inp(x)))
         return self.head(torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1))
 
 
-def _pair(frames: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+def _pair(frames: np.ndarray, observation: str = FULL) -> tuple[torch.Tensor, torch.Tensor]:
     """uint8 windows ``(B, 2, X, Y, 3)`` -> normalised ``(B, 3, X, Y)`` before / after."""
-    x = normalize(frames)  # (B, 3, 2, X, Y)
+    x = network_frames(frames, observation)  # (B, 3, 2, X, Y)
     return x[:, :, 0], x[:, :, 1]
 
 
@@ -125,6 +145,9 @@ class IVD:
         config = IVDConfig.from_dict(json.loads(ckpt["ivd_config"]))
         net = load_weights(IVDNet(config), ckpt["ema"], path, "IVD config")
         emb = get_embodiment(config.agent)
+        if not config.universal and emb.observation != config.observation:
+            raise UcapError(f"{path}: agent {config.agent!r} now sees {emb.observation}, the IVD was trained on "
+                            f"{config.observation} observations")
         if emb.actions != config.actions:
             raise UcapError(f"{path}: agent {config.agent!r} now has actions {list(emb.actions)}, the IVD was "
                             f"trained for {list(config.actions)}")
@@ -133,10 +156,13 @@ class IVD:
         return cls(net, emb, ckpt["level"], ckpt.get("metrics"))
 
     @torch.no_grad()
-    def predict(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
-        """Global primitive ids for transitions ``before -> after`` (uint8 ``(B, X, Y, 3)`` each)."""
-        x = normalize(torch.as_tensor(np.stack([before, after], axis=1)).to(self.device))  # uint8 over the bus
-        logits = self.net(x[:, :, 0], x[:, :, 1])
+    def predict(self, before: np.ndarray, after: np.ndarray, directions: np.ndarray | None = None) -> np.ndarray:
+        """Global primitive ids for transitions ``before -> after`` (uint8 ``(B, X, Y, 3)`` each; a partial
+        view's IVD also takes both frames' observed ``directions``, ``(B, 2)``)."""
+        frames = torch.as_tensor(np.stack([before, after], axis=1)).to(self.device)  # uint8 over the bus
+        x = network_frames(frames, self.net.config.observation)
+        dirs = None if directions is None else torch.as_tensor(np.asarray(directions)).to(self.device)
+        logits = self.net(x[:, :, 0], x[:, :, 1], dirs)
         if self._legal is not None:
             logits = logits.masked_fill(~self._legal.to(logits.device), -torch.inf)
         return self._global[logits.argmax(dim=1).cpu()].numpy()
@@ -196,9 +222,10 @@ def _legal_mask(net: IVDNet, agents: np.ndarray, device) -> torch.Tensor:
 def action_logits(net: IVDNet, batch: dict, device) -> torch.Tensor:
     """The network's logits for a batch of windows (a universal IVD's masked to each sample's agent);
     ``net`` may be wrapped by DDP."""
-    before, after = _pair(batch["frames"])
-    logits = net(before.to(device), after.to(device)).float()
     inner = getattr(net, "module", net)
+    before, after = _pair(batch["frames"], inner.config.observation)
+    directions = torch.as_tensor(batch["directions"][:, :2]).to(device)
+    logits = net(before.to(device), after.to(device), directions).float()
     if inner.config.universal:
         logits = logits.masked_fill(~_legal_mask(inner, batch["agent"], device), -torch.inf)
     return logits

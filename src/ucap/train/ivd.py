@@ -9,7 +9,7 @@ each sample's logits masked to its agent's legal actions.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -62,7 +62,7 @@ def ivd_run(config: IVDTrainConfig, agent, resume: bool = False) -> tuple[Run, d
                         same={"agent": emb.name})
     data = training.data
     ivd_config = IVDConfig(agent=emb.name, actions=emb.actions, grid=tuple(data.grid), channels=config.channels,
-                           blocks=config.blocks, universal=universal)
+                           blocks=config.blocks, universal=universal, observation=data.observation)
     local = {a: i for i, a in enumerate(emb.actions)}
 
     def loss(model, batch, rng, gen):
@@ -86,7 +86,7 @@ def ivd_run(config: IVDTrainConfig, agent, resume: bool = False) -> tuple[Run, d
     run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=IVDNet(ivd_config), loss=loss, batches=batches,
               validate=validate, desc=f"train ivd {emb.name}", meta={
                   **training.meta, "agent": emb.name,
-                  "ivd_config": json.dumps(asdict(ivd_config)), "train_config": json.dumps(config.to_dict())})
+                  "ivd_config": json.dumps(ivd_config.to_dict()), "train_config": json.dumps(config.to_dict())})
     return run, training.state
 
 
