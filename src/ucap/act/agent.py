@@ -35,6 +35,7 @@ from minigrid.core.constants import COLOR_NAMES, COLOR_TO_IDX, OBJECT_TO_IDX
 from ucap.core.embodiments import Embodiment, get_embodiment
 from ucap.core.errors import UcapError
 from ucap.core.grid import AGENT, MAX_COLOR, MAX_OBJECT, MAX_STATE
+from ucap.core.observations import frame_shape
 
 
 @dataclass(frozen=True)
@@ -61,13 +62,14 @@ def level_grid(level: str) -> tuple[int, int]:
     return env.width, env.height
 
 
-def check_observation(obs, level: str | None, env=None) -> None:
+def check_observation(obs, level: str | None, env=None, observation: str = "full") -> None:
     """A :class:`UcapError` saying what is wrong with ``obs``, unless it is an observation of ``level``'s grid
     size (or ``env``'s), with any number of objects (more or fewer distractors are the model's business,
     as upstream minigrid's GoToLocal levels have): the keys
     ``image`` (``(W, H, 3)`` uint8 minigrid codes, one agent cell), ``direction`` (0-3, the agent cell's)
     and ``mission``, which must be a GoTo instruction (:data:`MISSION`) naming an object of the grid:
-    any other text is refused, since no model was trained on it."""
+    any other text is refused, since no model was trained on it. A partial-view agent's ``image`` is its own
+    view (``observation``: :func:`ucap.core.observations.frame_shape`), with no agent cell to check."""
     if not isinstance(obs, dict) or not {"image", "direction", "mission"} <= obs.keys():
         got = sorted(obs) if isinstance(obs, dict) else type(obs).__name__
         raise UcapError(f"an observation is a dict with image, direction and mission (the env's); got {got}")
@@ -78,6 +80,9 @@ def check_observation(obs, level: str | None, env=None) -> None:
     grid = level_grid(level) if level is not None else None
     if env is not None:
         grid = (env.unwrapped.width, env.unwrapped.height)
+    if observation != "full":
+        _check_view(image, direction, mission, frame_shape(observation, grid or (0, 0)), observation)
+        return
     if grid is not None and image.shape[:2] != grid:
         raise UcapError(f"obs['image'] is {image.shape[0]}x{image.shape[1]}, but {level or 'the env'} is "
                         f"{grid[0]}x{grid[1]}")
@@ -100,6 +105,17 @@ def check_observation(obs, level: str | None, env=None) -> None:
     colour, kind = COLOR_TO_IDX[words[1]], OBJECT_TO_IDX[words[2]]
     if not ((image[..., 0] == kind) & (image[..., 1] == colour)).any():
         raise UcapError(f"obs['mission'] {mission!r} names no object of the grid")
+
+
+def _check_view(image: np.ndarray, direction, mission, shape: tuple, observation: str) -> None:
+    """:func:`check_observation` of a partial view: its shape, the compass and the instruction."""
+    if image.shape != shape:
+        raise UcapError(f"obs['image'] is {image.shape}, but the {observation} view is {shape}")
+    if not isinstance(direction, (int, np.integer)) or isinstance(direction, bool) or not 0 <= direction < 4:
+        raise UcapError(f"obs['direction'] must be an int 0-3 (east, south, west, north), not {direction!r}")
+    if not isinstance(mission, str) or MISSION.fullmatch(mission) is None:
+        raise UcapError(f"obs['mission'] must be a GoTo instruction, 'go to the|a COLOUR ball|box|key|door', not "
+                        f"{mission!r}")
 
 
 @contextmanager
@@ -163,7 +179,7 @@ class Agent:
         if env is not None and env.unwrapped.embodiment.id != self.embodiment.id:
             raise UcapError(f"this agent acts for {self.embodiment.name!r}, the env's agent is "
                             f"{env.unwrapped.embodiment.name!r}")
-        check_observation(obs, self.level, env)
+        check_observation(obs, self.level, env, self.embodiment.observation)
         view = [env if env is not None else _Body(self.embodiment)]
         with _torch_threads(self.threads or 1):
             if not self._started or (env is not None and env.unwrapped.step_count == 0):
@@ -187,7 +203,7 @@ class Agent:
         if self._fresh is None or len(self._fresh) != n:  # the first batch, or another vector env
             self._fresh = np.ones(n, dtype=bool)
         for i in np.flatnonzero(~done):  # a done env's observation ends its episode: it is not acted on
-            check_observation(each[i], self.level)
+            check_observation(each[i], self.level, observation=self.embodiment.observation)
         fresh = self._fresh & ~done
         self._fresh = done | (self._fresh & ~fresh)
         with _torch_threads(self.threads):

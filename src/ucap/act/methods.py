@@ -145,21 +145,31 @@ class ExpertController:
 
 
 class PolicyController:
-    """Drives a batch of envs of one agent with an IL policy (:class:`ucap.models.il.Policy`)."""
+    """Drives a batch of envs of one agent with an IL policy (:class:`ucap.models.il.Policy`); a policy of a
+    partial view acts on each env's last views (:class:`ucap.models.il.FrameStack`, emptied at each begin)."""
 
     name = "policy"
     diagnostics = None
 
     def __init__(self, policy):
-        self.policy = policy
+        from ucap.models.il import FrameStack
 
-    def begin(self, envs, obs, indices=None) -> None:  # a policy keeps nothing between steps
+        self.policy = policy  # any object with act(); one without an observation sees the full grid
+        partial = getattr(policy, "observation", "full") != "full"
+        self.stack = FrameStack(policy.net.config.history) if partial else None
+
+    def begin(self, envs, obs, indices=None) -> None:  # a full-view policy keeps nothing between steps
         self.agent = envs[0].unwrapped.embodiment
+        if self.stack is not None:
+            self.stack.reset(obs, indices)
 
     def act(self, envs, obs, active) -> np.ndarray:
         actions = np.full(len(envs), DONE)
         idx = np.flatnonzero(active)
-        if len(idx):
+        if len(idx) and self.stack is not None:
+            actions[idx] = self.policy.act(self.stack.push(obs, idx), [obs[i]["mission"] for i in idx], self.agent,
+                                           np.array([obs[i]["direction"] for i in idx]))
+        elif len(idx):
             actions[idx] = self.policy.act(np.stack([obs[i]["image"] for i in idx]),
                                            [obs[i]["mission"] for i in idx], self.agent)
         return actions
@@ -268,6 +278,9 @@ class PlanningController:
             return
         self.queues = [_Queued() for _ in envs]
         agent = envs[0].unwrapped.embodiment
+        if agent.observation != "full":
+            raise UcapError(f"the planner plans whole grids; agent {agent.name!r} sees {agent.observation} (planning "
+                            "in partial views: docs/observations.md); evaluate it with --policy")
         if agent.id not in self.ivds:
             raise UcapError(f"no IVD for agent {agent.name!r} (train one with `ucap train ivd --agent {agent.name}`)")
         self.ivd, self.embodiment = self.ivds[agent.id], agent

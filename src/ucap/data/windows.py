@@ -13,6 +13,11 @@ Frame 0 of a window is the planner's clean condition; frames 1.. are its
 targets; ``actions[k]`` labels the transition from frame ``k`` to ``k + 1``
 (``-1`` for padding).
 
+``history=K`` puts the ``K`` frames before ``t`` in front of the window (the
+frame stack of a partial-view policy), all zeros before the episode's first
+frame, their actions ``-1``: frame ``K`` is then step ``t``, labelled by
+``actions[K]``.
+
 Memory stays bounded whatever the dataset size: episodes are visited in
 *groups* that share one storage chunk of frames, each group is read with a
 single range read, and only ``buffer_groups`` groups are decoded at once. An
@@ -61,16 +66,16 @@ def _groups(dataset: Dataset, episodes: np.ndarray) -> list[_Group]:
 class WindowLoader:
     """Iterate over batches of training windows, one epoch per ``iter()``.
 
-    Each batch is a dict of numpy arrays: ``frames (B, window, W, H, 3) uint8``,
-    ``directions (B, window)``, ``actions (B, window - 1)`` (``-1`` = padding),
+    Each batch is a dict of numpy arrays: ``frames (B, history + window, W, H, 3) uint8``,
+    ``directions (B, history + window)``, ``actions (B, history + window - 1)`` (``-1`` = padding),
     ``agent (B,)``, ``mission (B,)`` (index into ``dataset.missions``),
     ``episode (B,)`` and ``start (B,)``.
     """
 
     def __init__(self, dataset: Dataset, batch_size: int = 64, window: int = 4, seed: int = 0,
                  episodes: np.ndarray | None = None, buffer_groups: int = 4, drop_last: bool = True,
-                 every_start: bool = False):
-        self.dataset, self.batch_size, self.window = dataset, batch_size, window
+                 every_start: bool = False, history: int = 0):
+        self.dataset, self.batch_size, self.window, self.history = dataset, batch_size, window, history
         self.every_start = every_start
         self.episodes = np.arange(dataset.num_episodes) if episodes is None else np.asarray(episodes)
         self.groups = _groups(dataset, self.episodes)
@@ -99,14 +104,18 @@ class WindowLoader:
             local, starts, lengths, episodes = (np.repeat(v, repeat) for v in (local, starts, lengths, episodes))
         else:
             t = (self.rng.random(len(local)) * lengths).astype(np.int64)      # uniform in 0..T-1
-        offsets = np.arange(self.window)
-        step = np.minimum(t[:, None] + offsets, lengths[:, None])              # clip: repeat last frame
+        offsets = np.arange(-self.history, self.window)
+        before = t[:, None] + offsets < 0                                       # history before the first frame
+        step = np.clip(t[:, None] + offsets, 0, lengths[:, None])              # clip: repeat last frame
         frame_idx = starts[:, None] + step
         action_starts = starts - (local - first_local)
-        valid = (t[:, None] + offsets[:-1]) < lengths[:, None]
-        action_idx = action_starts[:, None] + np.minimum(t[:, None] + offsets[:-1], lengths[:, None] - 1)
+        valid = ((t[:, None] + offsets[:-1]) < lengths[:, None]) & ~before[:, :-1]
+        action_idx = action_starts[:, None] + np.minimum(step[:, :-1], lengths[:, None] - 1)
+        window_frames, window_dirs = frames[frame_idx], directions[frame_idx]
+        if self.history:
+            window_frames[before], window_dirs[before] = 0, 0
         return {
-            "frames": frames[frame_idx], "directions": directions[frame_idx],
+            "frames": window_frames, "directions": window_dirs,
             "actions": np.where(valid, actions[action_idx], -1),
             "agent": ds.agents[episodes], "mission": ds.mission_ids[episodes],
             "episode": episodes, "start": t,

@@ -16,12 +16,19 @@ agent's legal actions*, so it always picks the best legal action. A
 ``heads`` policy asked to act for an agent it has no head for (an unseen
 agent, before finetuning) borrows the head of the training agent that shares
 most legal actions with it, masked to the shared actions.
+
+**Partial views** (``egocentric`` and ``pixels`` agents, :mod:`ucap.core.observations`): the policy sees
+a frame stack, the current view and the :data:`ucap.core.observations.HISTORY` ``- 1`` before it (zeros
+before the episode's first frame: :class:`FrameStack` when acting, the windows' ``history`` when
+training), on channels, with the observed direction as constant planes: what left the view a few steps
+ago, the target among it, is still an input. Those policies have no grounding stage (its target, the
+cell the episode went to, is a cell of the whole grid).
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +39,7 @@ from torch import nn
 from ucap.core.embodiments import NUM_PRIMITIVES, UNION, get_embodiment
 from ucap.core.errors import UcapError
 from ucap.core.grid import agent_pose, normalize
+from ucap.core.observations import FULL, HISTORY, direction_planes, network_frames
 from ucap.core.pretrained import resolve
 from ucap.core.runtime import load_checkpoint, load_weights
 from ucap.models.grounding import CellGrounding, heat_plane
@@ -53,6 +61,13 @@ class PolicyConfig:
     channels: int = 64
     film_layers: int = 2
     grounding: bool = False  # a grounding stage (ucap.models.grounding) whose goal map is one more input plane
+    observation: str = FULL  # what the agents see (ucap.core.observations)
+    history: int = 1  # frames stacked on channels: the current one and those before it (partial views)
+
+    def to_dict(self) -> dict:
+        """What a checkpoint records (a full-view policy's record as before observation spaces)."""
+        d = asdict(self)
+        return {k: v for k, v in d.items() if k not in ("observation", "history")} if self.observation == FULL else d
 
     @classmethod
     def from_dict(cls, d: dict) -> "PolicyConfig":
@@ -87,7 +102,8 @@ class PolicyNet(nn.Module):
         if config.grounding:
             self.grounding = CellGrounding(config.text_dim)
         self.goal_logits: torch.Tensor | None = None  # (B, X, Y) of the last forward, for the auxiliary loss
-        self.stem = nn.Sequential(nn.Conv2d(7 + int(config.grounding), c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU(),
+        planes = 7 + int(config.grounding) if config.observation == FULL else 3 * config.history + 4
+        self.stem = nn.Sequential(nn.Conv2d(planes, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU(),
                                   nn.Conv2d(c, c, 3, padding=1), nn.BatchNorm2d(c), nn.ReLU())
         self.films = nn.ModuleList([_FiLM(c, cond_dim) for _ in range(config.film_layers)])
         self.trunk = nn.Sequential(nn.Linear(c, c), nn.ReLU())
@@ -96,8 +112,17 @@ class PolicyNet(nn.Module):
         else:
             self.heads = nn.ModuleDict({k: nn.Linear(c, len(v)) for k, v in config.agents.items()})
 
-    def features(self, frames: torch.Tensor, text: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
-        planes = [normalize(frames[:, None])[:, :, 0], agent_pose(frames)]  # (B, 3 + 4, X, Y)
+    def features(self, frames: torch.Tensor, text: torch.Tensor, agents: torch.Tensor,
+                 directions: torch.Tensor | None = None) -> torch.Tensor:
+        """``frames`` ``(B, X, Y, 3)``; a partial view's ``(B, history, X, Y, 3)`` and its current ``directions``."""
+        if self.config.observation == FULL:
+            planes = [normalize(frames[:, None])[:, :, 0], agent_pose(frames)]  # (B, 3 + 4, X, Y)
+        else:
+            if directions is None or frames.ndim != 5 or frames.shape[1] != self.config.history:
+                raise UcapError(f"a {self.config.observation} policy takes a stack of {self.config.history} "
+                                "views and the current direction")
+            stack = network_frames(frames, self.config.observation)  # (B, 3, K, X, Y)
+            planes = [stack.flatten(1, 2), direction_planes(directions, stack.shape[3:]).to(stack)]
         if self.config.grounding:
             self.goal_logits = self.grounding(frames, text)
             planes.append(heat_plane(self.goal_logits))
@@ -113,9 +138,10 @@ class PolicyNet(nn.Module):
     def logits(self, features: torch.Tensor, head: str) -> torch.Tensor:
         return self.heads[head](features)
 
-    def forward(self, frames: torch.Tensor, text: torch.Tensor, agents: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, frames: torch.Tensor, text: torch.Tensor, agents: torch.Tensor,
+                directions: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Every head's logits for every sample (so DDP sees all parameters used)."""
-        features = self.features(frames, text, agents)
+        features = self.features(frames, text, agents, directions)
         return {name: head(features) for name, head in self.heads.items()}
 
 
@@ -156,6 +182,11 @@ class Policy:
         self.net, self.text, self.level = net.eval(), text, level
         self.device = torch.device("cpu")
 
+    @property
+    def observation(self) -> str:
+        """What the policy's agents see (a partial view's policy acts on :class:`FrameStack` stacks)."""
+        return self.net.config.observation
+
     def to(self, device) -> "Policy":
         """Run the network on ``device``; :meth:`act` still takes and returns numpy arrays."""
         self.device = torch.device(device)
@@ -172,9 +203,13 @@ class Policy:
         return cls(net, MissionTable(ckpt["encoder"], list(ckpt["missions"]), ckpt["text"].numpy()), ckpt["level"])
 
     @torch.no_grad()
-    def act(self, frames: np.ndarray, missions: list[str], agent) -> np.ndarray:
+    def act(self, frames: np.ndarray, missions: list[str], agent, directions: np.ndarray | None = None) -> np.ndarray:
+        """Actions for ``frames`` (a partial view's: :class:`FrameStack` stacks and ``directions``)."""
         emb = get_embodiment(agent)
         config = self.net.config
+        if emb.observation != config.observation:
+            raise UcapError(f"this policy acts on {config.observation} observations; agent {emb.name!r} sees "
+                            f"{emb.observation}")
         head = head_of(config, emb.id)
         if config.variant == "sa" and str(emb.id) not in config.agents:
             raise UcapError(f"this sa policy is for another agent, not {emb.name!r}")
@@ -183,7 +218,8 @@ class Policy:
         frames_t = torch.as_tensor(np.asarray(frames)).to(self.device)
         agents = torch.full((len(frames),), emb.id, device=self.device)
         text = torch.from_numpy(self.text.lookup(missions)).to(self.device)
-        logits = self.net.logits(self.net.features(frames_t, text, agents), head)
+        dirs = None if directions is None else torch.as_tensor(np.asarray(directions)).to(self.device)
+        logits = self.net.logits(self.net.features(frames_t, text, agents, dirs), head)
         if head == head_of(config, emb.id):
             logits, actions = legal_logits(config, logits, emb.id)
         else:  # a borrowed head: only the actions the agent also has
@@ -201,6 +237,29 @@ def borrowed_head(config: PolicyConfig, emb) -> str:
     if shared[head] == 0:
         raise UcapError(f"this heads policy shares no action with agent {emb.name!r}; finetune it first")
     return head
+
+
+class FrameStack:
+    """The last ``history`` views of each of a batch of envs, zeros before an episode's first frame: what a
+    partial-view policy acts on (the training windows' ``history`` pads the same way)."""
+
+    def __init__(self, history: int = HISTORY):
+        self.history, self.frames = history, None
+
+    def reset(self, obs: list[dict], indices=None) -> None:
+        """A new episode in the envs ``indices`` (None: all): their stacks are emptied."""
+        shape = np.asarray(obs[0]["image"]).shape
+        if self.frames is None or len(self.frames) != len(obs) or indices is None:
+            self.frames = np.zeros((len(obs), self.history, *shape), dtype=np.uint8)
+        else:
+            self.frames[list(indices)] = 0
+
+    def push(self, obs: list[dict], indices) -> np.ndarray:
+        """Append the current views of envs ``indices``; their stacks ``(len(indices), history, X, Y, C)``."""
+        idx = list(indices)
+        self.frames[idx] = np.roll(self.frames[idx], -1, axis=1)
+        self.frames[idx, -1] = np.stack([obs[i]["image"] for i in idx])
+        return self.frames[idx].copy()
 
 
 # --- training ---------------------------------------------------------------------------------

@@ -1,12 +1,13 @@
 """Training the imitation-learning baselines (:mod:`ucap.models.il`) on expert transitions: every variant
 (``sa``, ``union``, ``heads``) through the shared loop, with the grounding stage's loss and task-preserving
-relabelling where configured; finetuning continues these runs (:mod:`ucap.train.finetune`).
+relabelling where configured; finetuning continues these runs (:mod:`ucap.train.finetune`). On a
+partial-view agent's data each sample is a frame stack (the windows' ``history``), as the policy acts.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ import torch.nn.functional as F
 
 from ucap.core.embodiments import get_embodiment
 from ucap.core.errors import UcapError
+from ucap.core.observations import HISTORY
 from ucap.core.options import option
 from ucap.core.resources import check_model_memory
 from ucap.core.runtime import load_weights
@@ -85,6 +87,13 @@ def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None
     data, val, present = training.data, training.val, training.agents
     if config.variant == "sa" and len(present) > 1:
         raise UcapError("an sa policy is for one agent: pass --agent (the data has several)")
+    partial = data.observation != "full"
+    if data.observation == "pixels" and config.augment != "none":
+        raise UcapError(f"--augment {config.augment} relabels minigrid codes; pixels are RGB: use --augment none")
+    if partial and config.goal_loss > 0:
+        raise UcapError(f"--goal-loss: the grounding stage finds the goal cell of the whole grid; this data is "
+                        f"{data.observation} (an agent's own partial view): use --goal-loss 0")
+    history = HISTORY if partial else 1
     relabel = TaskPermutation(config.augment, list(data.missions))
     missions = list(dict.fromkeys([*training.missions, *relabel.vocabulary()]))
     text = MissionTable(config.encoder, missions)
@@ -93,7 +102,8 @@ def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None
         base = PolicyConfig.from_dict(json.loads(init["policy_config"]))
         agents_table = {**base.agents, **agents_table}
     policy_config = PolicyConfig(variant=config.variant, grid=tuple(data.grid), text_dim=text.dim,
-                                 agents=agents_table, channels=config.channels, grounding=config.goal_loss > 0)
+                                 agents=agents_table, channels=config.channels, grounding=config.goal_loss > 0,
+                                 observation=data.observation, history=history)
     if training.state is not None:
         policy_config = PolicyConfig.from_dict(json.loads(training.state["policy_config"]))
     if config.goal_loss > 0 and not policy_config.grounding:
@@ -107,19 +117,22 @@ def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None
 
     def step_loss(model, batch, ds, rng=None, wrong=None):
         device = next(model.parameters()).device  # the batch comes as numpy: onto the model's device
-        frames, words = batch["frames"][:, 0], [ds.missions[m] for m in batch["mission"].tolist()]
+        now = history - 1  # the current frame of each sample (after its stack)
+        frames = batch["frames"][:, :history] if partial else batch["frames"][:, 0]
+        words = [ds.missions[m] for m in batch["mission"].tolist()]
         if rng is not None and config.augment != "none":
             frames, words = relabel(frames, batch["mission"], rng)
         frames = torch.as_tensor(frames).to(device)
         text_rows = torch.from_numpy(text.lookup(words)).to(device)
-        outputs = model(frames, text_rows, torch.as_tensor(batch["agent"]).to(device))
+        directions = torch.as_tensor(batch["directions"][:, now]).to(device) if partial else None
+        outputs = model(frames, text_rows, torch.as_tensor(batch["agent"]).to(device), directions)
         total = 0.0
         for a in np.unique(batch["agent"]).tolist():
             pick = batch["agent"] == a
             rows = outputs[head_of(policy_config, a)][torch.as_tensor(pick).to(device)]
             logits, actions = legal_logits(policy_config, rows, a)
             local = {g: i for i, g in enumerate(actions)}
-            labels = torch.tensor([local[int(g)] for g in batch["actions"][pick, 0]], device=device)
+            labels = torch.tensor([local[int(g)] for g in batch["actions"][pick, now]], device=device)
             total = total + F.cross_entropy(logits.float(), labels, reduction="sum")
             if wrong is not None:  # validation counts the actions the policy would get wrong
                 wrong.append(int((logits.argmax(dim=1) != labels).sum()))
@@ -135,13 +148,14 @@ def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None
 
     def batches(start_step):
         return resumable_batches(lambda epoch: training.loader(config.batch_size, [config.seed, training.rank, epoch],
-                                                               window=2, every_start=True), start_step)
+                                                               window=2, every_start=True, history=history - 1),
+                                 start_step)
 
     @torch.no_grad()
     def validate(model, amp):
         model.eval()
         losses, goal_losses, wrong, seen = [], [], [], 0
-        for k, batch in enumerate(WindowLoader(val, batch_size=config.batch_size, window=2,
+        for k, batch in enumerate(WindowLoader(val, batch_size=config.batch_size, window=2, history=history - 1,
                                                episodes=training.val_episodes,
                                                every_start=True, seed=0, drop_last=False)):
             if k >= config.val_batches:
@@ -157,7 +171,7 @@ def il_run(config: ILTrainConfig, resume: bool = False, init: dict | None = None
     run = Run(kind=CHECKPOINT_FORMAT, out=training.out, model=net, loss=loss, batches=batches, validate=validate,
               best=SELECTIONS[config.select],
               desc=f"train il {config.variant}", meta={
-                  **training.meta, "policy_config": json.dumps(asdict(policy_config)),
+                  **training.meta, "policy_config": json.dumps(policy_config.to_dict()),
                   "train_config": json.dumps(config.to_dict()), "missions": missions, "text": torch.from_numpy(text.vectors),
                   "encoder": config.encoder})
     return run, training.state
