@@ -106,7 +106,8 @@ def render_episode(level, agent, seed: int, controller, budget: int | None = Non
     """Run one episode and draw each step: the real grid, then the plan being executed (if any), under a caption
     with the instruction and the step; the last frame's caption says how the episode ended.
 
-    Returns (list of RGB images, success).
+    Returns (list of RGB images, success). The real grid is the simulator's (``env.full_grid()``), also for an
+    agent that sees only its view: a picture for people, never an input of the agent.
     """
     from ucap.models.planner.model import HORIZON
     from ucap.world.envs import get_level, make_env
@@ -116,7 +117,7 @@ def render_episode(level, agent, seed: int, controller, budget: int | None = Non
     obs, _ = env.reset(seed=seed)
     controller.begin([env], [obs])
     images, success = [], False
-    blank = np.zeros_like(obs["image"])
+    blank = np.zeros_like(env.full_grid())
     horizon = getattr(controller, "horizon", HORIZON)  # blank plans as wide as the real ones
     budget = budget or spec.eval_steps
     mission = obs["mission"]
@@ -124,14 +125,15 @@ def render_episode(level, agent, seed: int, controller, budget: int | None = Non
         action = int(controller.act([env], [obs], np.array([True]))[0])
         plan = controller.plans_log[0][-1] if getattr(controller, "plans_log", None) and controller.plans_log[0] \
             else [blank] * horizon
-        images.append(caption(render_strip([obs["image"], *plan], tile_size), f"{mission} | step {step} of {budget}"))
+        strip = render_strip([env.full_grid(), *plan], tile_size)
+        images.append(caption(strip, f"{mission} | step {step} of {budget}"))
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             success = info["success"]
             break
     steps = len(images)
     outcome = f"success after {steps} steps" if success else f"failure: {steps} of {budget} steps, target not reached"
-    images.append(caption(render_strip([obs["image"], *[blank] * horizon], tile_size), f"{mission} | {outcome}"))
+    images.append(caption(render_strip([env.full_grid(), *[blank] * horizon], tile_size), f"{mission} | {outcome}"))
     return images, success
 
 
