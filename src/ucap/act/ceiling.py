@@ -20,6 +20,7 @@ from collections import deque
 import numpy as np
 
 from ucap.core.embodiments import DIR_VECTORS, Embodiment
+from ucap.core.errors import UcapError
 from ucap.core.grid import DONE
 from ucap.world.frames import pose_of, static_layout_kept
 
@@ -80,6 +81,10 @@ class LearnedPathController:
         from ucap.act.methods import grounded_cells
 
         indices = range(len(envs)) if indices is None else indices
+        seen = envs[0].unwrapped.embodiment.observation
+        if seen != "full":  # it grounds and walks the agent's own frame: a whole grid
+            raise UcapError(f"the learned ceiling reads whole grids; agent {envs[0].unwrapped.embodiment.name!r} "
+                            f"sees {seen}")
         if not hasattr(self, "goals") or len(self.goals) != len(envs):
             self.goals, self.queues = [None] * len(envs), [deque() for _ in envs]
         images = np.stack([obs[i]["image"] for i in indices])
