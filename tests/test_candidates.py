@@ -4,7 +4,8 @@ learned route map rates nearest, runs."""
 import numpy as np
 import pytest
 
-from ucap.act.methods import InferenceConfig, PlanningController, nearest_candidate, planner_frames, voted_candidate
+from ucap.act.methods import InferenceConfig, PlanningController, planner_frames
+from ucap.act.steer import nearest_candidate, voted_candidate
 from ucap.core.embodiments import get_embodiment
 from ucap.core.errors import UcapError
 from ucap.core.grid import EMPTY

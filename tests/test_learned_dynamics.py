@@ -23,7 +23,8 @@ from ucap.world.envs import make_env
 from ucap.world.seeds import split_seeds
 
 LEVEL = "goto-distractor"
-REVERSER = ("reverser", ["right", "backward", "turn_around", "pickup", "drop", "toggle", "done"])
+#: Reverser's moves under a name of its own: the zero-shot pipeline registers "reverser" with its action set's id.
+REVERSER = ("reverser_like", ["right", "backward", "turn_around", "pickup", "drop", "toggle", "done"])
 
 
 @pytest.fixture(scope="module")

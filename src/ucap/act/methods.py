@@ -48,8 +48,7 @@ from ucap.models.planner.model import HORIZON
 from ucap.world import frames
 from ucap.world.expert import expert_plan
 
-#: How one of several candidate plans is chosen (:func:`voted_candidate`, :func:`nearest_candidate`,
-#: :func:`ucap.act.steer.grounded_candidate`).
+#: How one of several candidate plans is chosen (:mod:`ucap.act.steer`).
 CHOICES = ("vote", "route", "grounded")
 
 
@@ -219,28 +218,6 @@ class PlanSource:
     planner: object = None  # the diffusion planner behind ``frames`` (None: the oracle's)
 
 
-def voted_candidate(candidates: np.ndarray, executed: int) -> np.ndarray:
-    """Of each env's candidate plans ``(B, K, H, X, Y, 3)``, one whose first ``executed`` frames (what will run)
-    the most candidates share (ties go to the group that appears first) -> ``(B, H, X, Y, 3)``."""
-    best = []
-    for plans_k in candidates:
-        keys = [plan[:executed].tobytes() for plan in plans_k]
-        best.append(max(range(len(keys)), key=lambda j: (keys.count(keys[j]), -keys.index(keys[j]))))
-    return candidates[np.arange(len(candidates)), best]
-
-
-def nearest_candidate(candidates: np.ndarray, distances: np.ndarray) -> np.ndarray:
-    """Of each env's candidate plans ``(B, K, H, X, Y, 3)``, the one whose frames put the agent nearest the
-    object by a route map ``(B, X, Y)`` (mean over its frames; a frame without exactly one agent counts as
-    infinitely far; ties go to the earlier candidate) -> ``(B, H, X, Y, 3)``."""
-    def score(plan, distance):
-        cells = [frames.agent_cells(frame) for frame in plan]
-        return np.mean([distance[tuple(c[0])] if len(c) == 1 else np.inf for c in cells])
-
-    best = [int(np.argmin([score(plan, d) for plan in plans_k])) for plans_k, d in zip(candidates, distances)]
-    return candidates[np.arange(len(candidates)), best]
-
-
 class PlanningController:
     """Plan frames, label them with the agent's IVD, execute open loop, replan.
 
@@ -405,10 +382,11 @@ def planner_frames(planner, inference: InferenceConfig = InferenceConfig(), seed
     executed = planner.config.horizon if inference.execute is None else inference.execute
 
     def choose(candidates, current=None, controller=None):
+        from ucap.act.steer import grounded_candidate, nearest_candidate, voted_candidate
+
         if inference.choose == "vote":
             return voted_candidate(candidates, executed)
         if inference.choose == "grounded":  # the grounding of the plan just sampled: one per env
-            from ucap.act.steer import grounded_candidate
             from ucap.act.trace import last_grounding
             return grounded_candidate(candidates, current, last_grounding(planner, k), controller.embodiment,
                                       controller.dynamics, controller.ivd if controller.snap == "none" else None)

@@ -1,4 +1,6 @@
-"""``--choose grounded``: of several candidate plans, the one whose chain ends nearest the planner's own grounded
+"""How one of several candidate plans is chosen (``--choose``): ``vote``, ``route`` and ``grounded``.
+
+``--choose grounded``: of several candidate plans, the one whose chain ends nearest the planner's own grounded
 goal, by the learned dynamics.
 
 Why: every episode UCAP lost on validation layouts was first wasted by a plan that did not end on a shortest
@@ -89,4 +91,26 @@ def grounded_candidate(candidates: np.ndarray, current: np.ndarray, goals: np.nd
         dist = goal_distances(now, embodiment, goal, dynamics)
         scores = [plan_score(plan, now, dist) for plan in plans_k]
         best.append(min(range(len(scores)), key=lambda j: scores[j]))
+    return candidates[np.arange(len(candidates)), best]
+
+
+def voted_candidate(candidates: np.ndarray, executed: int) -> np.ndarray:
+    """Of each env's candidate plans ``(B, K, H, X, Y, 3)``, one whose first ``executed`` frames (what will run)
+    the most candidates share (ties go to the group that appears first) -> ``(B, H, X, Y, 3)``."""
+    best = []
+    for plans_k in candidates:
+        keys = [plan[:executed].tobytes() for plan in plans_k]
+        best.append(max(range(len(keys)), key=lambda j: (keys.count(keys[j]), -keys.index(keys[j]))))
+    return candidates[np.arange(len(candidates)), best]
+
+
+def nearest_candidate(candidates: np.ndarray, distances: np.ndarray) -> np.ndarray:
+    """Of each env's candidate plans ``(B, K, H, X, Y, 3)``, the one whose frames put the agent nearest the
+    object by a route map ``(B, X, Y)`` (mean over its frames; a frame without exactly one agent counts as
+    infinitely far; ties go to the earlier candidate) -> ``(B, H, X, Y, 3)``."""
+    def score(plan, distance):
+        cells = [agent_cells(frame) for frame in plan]
+        return np.mean([distance[tuple(c[0])] if len(c) == 1 else np.inf for c in cells])
+
+    best = [int(np.argmin([score(plan, d) for plan in plans_k])) for plans_k, d in zip(candidates, distances)]
     return candidates[np.arange(len(candidates)), best]
