@@ -118,7 +118,7 @@ def test_build_trains_the_stages_of_the_quick_table1_pipeline():
 
 # --- the shipped set ---------------------------------------------------------------------------
 
-@pytest.mark.parametrize("name", ["goto-distractor"])  # the maze set joins here once it ships
+@pytest.mark.parametrize("name", ["goto-distractor", "goto-distractor-large"])
 def test_the_shipped_set_is_complete_small_and_intact(name):
     """Each level's set: every file of today's quick pipeline, the planner distilled into one network
     evaluation, and `ucap info` saying so, with the commit and the stage of each file."""
