@@ -112,3 +112,11 @@ def test_a_batch_without_a_mission_per_env_is_refused_in_one_line(shipped):
     with pytest.raises(UcapError, match=r"^a batch of observations has image, direction and mission for each of "
                                         r"its 2 envs$"):
         shipped["ucap"].act(batch)
+
+
+def test_the_maze_set_takes_minigrids_own_19x19_maze():
+    """``pretrained:goto-distractor-large`` on minigrid's own 3x3-room maze (``GoToObjMazeS7``: one object, doors
+    to open), through ``FullyObsWrapper``: its grid is the maze set's, so it is taken and solved."""
+    agent = ucap.load_agent("pretrained:goto-distractor-large", embodiment="standard", threads=1)
+    wins, actions = _loop("BabyAI-GoToObjMazeS7-v0", agent, episodes=3, steps=120)
+    assert actions <= STANDARD and wins >= 2, f"solved {wins} of 3"
