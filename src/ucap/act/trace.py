@@ -47,10 +47,11 @@ from collections import Counter, deque
 import numpy as np
 
 from ucap.act.snap import SNAPS, _cell_gap, _pose_gap, _shortest_to_nearest, project
+from ucap.act.steer import goal_distances
 from ucap.core.embodiments import DIR_VECTORS, Embodiment
 from ucap.core.grid import BALL, BOX, KEY, WALL
 from ucap.models.dynamics import TRUE_DYNAMICS
-from ucap.world.frames import agent_cells, is_valid, pose_of, pose_steps, same_ignoring_hidden
+from ucap.world.frames import is_valid, pose_of, pose_steps, same_ignoring_hidden
 
 #: What the plan's last pose faces, other than the goal: another object, a wall, or floor.
 _FACED = {BALL: "another object", BOX: "another object", KEY: "another object", WALL: "a wall"}
@@ -59,32 +60,10 @@ STAGES = ("plan", "snap", "dynamics", "ivd", "budget", "unexplained")
 INF = math.inf
 
 
-def _free_poses(frame: np.ndarray) -> list[tuple[int, int, int]]:
-    free = TRUE_DYNAMICS.enterable(frame)
-    (x, y), = agent_cells(frame)
-    free[x, y] = True
-    return [(int(i), int(j), d) for i, j in np.argwhere(free) for d in range(4)]
-
-
 def distances(frame: np.ndarray, embodiment: Embodiment, goal) -> dict:
     """True distance ``D``: per pose of the agent over ``frame``'s layout, the fewest of its actions to face
     ``goal`` (poses that cannot reach it, and cells the agent cannot stand on, are absent)."""
-    step = pose_steps(frame, embodiment)
-    poses = _free_poses(frame)
-    back: dict = {}
-    for pose in poses:
-        for _, nxt in step(pose):
-            back.setdefault(nxt, []).append(pose)
-    gx, gy = int(goal[0]), int(goal[1])
-    dist = {p: 0 for p in poses if (p[0] + DIR_VECTORS[p[2]][0], p[1] + DIR_VECTORS[p[2]][1]) == (gx, gy)}
-    frontier = deque(dist)
-    while frontier:
-        here = frontier.popleft()
-        for prev in back.get(here, ()):
-            if prev not in dist:
-                dist[prev] = dist[here] + 1
-                frontier.append(prev)
-    return dist
+    return goal_distances(frame, embodiment, goal, TRUE_DYNAMICS)
 
 
 def reachable(frame: np.ndarray, embodiment: Embodiment) -> dict:
