@@ -415,7 +415,7 @@ def test_size_options_are_bounded_before_any_work(w, tmp_path, name, args, needl
 def test_a_model_too_big_for_the_memory_is_refused_before_it_is_built(w, tmp_path, monkeypatch):
     monkeypatch.setattr("ucap.core.resources.available_memory", lambda: 1000)
     one_line(run_main(["train", "ivd", "--data", w["goto"], "--agent", "standard", "--out", tmp_path / "ivd",
-                       "--steps", "1", "--quiet"]), "more than the 1 KB available; lower --channels or --blocks")
+                       "--steps", "1", "--quiet"]), "more than 80% of the 1 KB available; lower --channels or --blocks")
     one_line(run_main([*IL, "--data", w["goto"], "--out", tmp_path / "il"]), "lower --channels")
     assert list(tmp_path.iterdir()) == []
 

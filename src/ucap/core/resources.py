@@ -27,6 +27,9 @@ def size(n: float) -> str:
 
 #: Bytes of training state per parameter: fp32 weights, gradients, AdamW's two moments and the EMA copy.
 TRAINING_BYTES_PER_PARAMETER = 20
+#: The share of the available memory a model's training state may take: the rest is for activations, the
+#: data and the process itself (a state just under the available memory passed the check, then swapped).
+MODEL_MEMORY_SHARE = 0.8
 
 
 def check_model_memory(make, hint: str) -> None:
@@ -40,6 +43,6 @@ def check_model_memory(make, hint: str) -> None:
     with torch.device("meta"):
         parameters = sum(p.numel() for p in make().parameters())
     need, free = TRAINING_BYTES_PER_PARAMETER * parameters, available_memory()
-    if free is not None and need > free:
+    if free is not None and need > MODEL_MEMORY_SHARE * free:
         raise UcapError(f"the model has {parameters:,} parameters: training it needs about {size(need)} of memory, "
-                        f"more than the {size(free)} available; {hint}")
+                        f"more than {MODEL_MEMORY_SHARE:.0%} of the {size(free)} available; {hint}")
