@@ -60,7 +60,7 @@ def learned_path(frame: np.ndarray, goal, embodiment: Embodiment, dynamics) -> l
             if faces(nxt, goal):
                 chain = []
                 while parent[nkey] is not None:
-                    nkey, action, nframe = parent[nkey][0], parent[nkey][1], parent[nkey][2]
+                    nkey, action, nframe = parent[nkey]
                     chain.append((action, nframe))
                 return chain[::-1]
             frontier.append(nxt)
