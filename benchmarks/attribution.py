@@ -37,7 +37,8 @@ import numpy as np
 
 from ucap.act.ceiling import LearnedPathController
 from ucap.act.methods import GroundedPathController, build_method, get_inference
-from ucap.act.trace import STAGES, Tracer, classify, makes
+from ucap.act.label import DynamicsLabeller
+from ucap.act.trace import STAGES, Tracer, classify
 from ucap.core.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, get_embodiment
 from ucap.core.grid import DONE
 from ucap.world.envs import get_level, make_env
@@ -62,17 +63,6 @@ def agent_groups(level: str, spec: str) -> list[tuple[str, str]]:
     for item in filter(None, spec.split(",")):
         out += [(item, name) for name in groups[item]()] if item in groups else [("named", get_embodiment(item).name)]
     return out
-
-
-class DynamicsLabeller:
-    """The action the learned dynamics says makes each transition (its first; none: ``done``, a no-op here): a
-    stand-in for an IVD where an agent has none, so the other stages can still be read."""
-
-    def __init__(self, embodiment, dynamics):
-        self.embodiment, self.dynamics = embodiment, dynamics
-
-    def predict(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
-        return np.array([(makes(b, a, self.embodiment, self.dynamics) or [DONE])[0] for b, a in zip(before, after)])
 
 
 def run(level, agent, controller, seeds, budget: int, tracer: Tracer | None = None) -> np.ndarray:

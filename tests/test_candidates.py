@@ -44,7 +44,7 @@ class _Proposer:
     action k % 3 (left, right, forward), and whose route map rates only the cell ahead of the agent near."""
 
     class config:
-        horizon, route = 1, "input"
+        horizon, route, goal_head = 1, "input", False
 
     def __init__(self):
         self.frames = None
@@ -92,10 +92,10 @@ def test_the_controller_runs_the_chosen_candidate():
 def test_candidates_need_a_planner_with_a_route_map():
     class Plain(_Proposer):
         class config:
-            horizon, route = 1, "none"
+            horizon, route, goal_head = 1, "none", False
 
-    planner_frames(Plain(), InferenceConfig(choose="route"))  # one plan needs no route map
-    planner_frames(Plain(), InferenceConfig(candidates=2))  # nor does a vote
+    planner_frames(Plain(), InferenceConfig(candidates=1, choose="route"))  # one plan needs no route map
+    planner_frames(Plain(), InferenceConfig(candidates=2, choose="vote"))  # nor does a vote
     with pytest.raises(UcapError, match="route input"):
         planner_frames(Plain(), InferenceConfig(candidates=2, choose="route"))
     with pytest.raises(UcapError, match="choose"):
@@ -116,7 +116,7 @@ def test_the_vote_runs_what_most_candidates_would_execute():
 def test_the_controller_votes_over_its_candidates():
     env = make_env("goto-distractor", "standard")
     obs = [env.reset(seed=0)[0]]
-    inference = InferenceConfig(candidates=3, snap="none", execute=1)
+    inference = InferenceConfig(candidates=3, choose="vote", snap="none", execute=1)
 
     class TwoRights(_Proposer):  # candidates: left, right, right
         def plan(self, frames, missions, agents, sampler, nfe, seed):
@@ -126,3 +126,15 @@ def test_the_controller_votes_over_its_candidates():
                                     {0: _TrueLabels(get_embodiment("standard"))}, inference)
     controller.begin([env], obs)
     assert controller.act([env], obs, np.ones(1, dtype=bool)).tolist() == [1]
+
+
+def test_the_default_grounded_choice_plans_one_candidate_without_a_grounding_stage(capsys):
+    """The default (8 candidates chosen by the planner's grounding) still acts with a planner trained without
+    a grounding stage: one plan a replanning, and one note saying so."""
+    class Plain(_Proposer):
+        class config:
+            horizon, route, goal_head = 1, "none", False
+
+    source = planner_frames(Plain(), InferenceConfig())
+    assert InferenceConfig().candidates == 8 and source.candidates == 1
+    assert "has none" in capsys.readouterr().err

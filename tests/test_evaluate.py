@@ -215,7 +215,7 @@ class _FakePlanner:
     """A planner of horizon 2 that imagines the current grid standing still."""
 
     class config:
-        horizon = 2
+        horizon, goal_head = 2, False
 
     def plan(self, frames, missions, agents, sampler, nfe, seed):
         return np.repeat(np.asarray(frames)[:, None], self.config.horizon, axis=1)

@@ -194,7 +194,7 @@ def test_the_default_method_runs_with_the_hand_coded_transition_functions_disabl
     for name in ("enterable", "pose_steps", "successor"):
         monkeypatch.setattr(dynamics.TrueDynamics, name, _raise)
     method = build_method(LEVEL, planner="pretrained:goto-distractor", ivd="pretrained:goto-distractor")
-    assert method.config["dynamics"] == "learned" and method.config["inference"]["snap"] == "reach"
+    assert method.config["dynamics"] == "learned" and method.config["inference"]["snap"] == "reach_cell"
     report = evaluate(LEVEL, ["standard", "left_right"], method.make, method.name, episodes=4, split="val")
     for result in report["results"].values():
         assert result["success_rate"] > 0 and result["plan_diagnostics"]["feasible_rate"] is not None
@@ -207,8 +207,8 @@ def test_the_default_method_runs_with_the_hand_coded_transition_functions_disabl
 def test_snapping_without_a_dynamics_model_says_how_to_get_one():
     with pytest.raises(UcapError, match="learned dynamics model: give --dynamics-model"):
         method_dynamics(InferenceConfig())
-    assert method_dynamics(InferenceConfig(snap="none")) is None  # plans as sampled need none
-    with pytest.raises(UcapError, match="needs a dynamics model"):
+    assert method_dynamics(InferenceConfig(snap="none", candidates=1)) is None  # plans as sampled need none
+    with pytest.raises(UcapError, match="need a dynamics model"):
         PlanningController("ucap", oracle_frames(), {}, InferenceConfig())
 
 

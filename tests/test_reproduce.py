@@ -87,8 +87,8 @@ def test_table1_has_every_row_and_column(table1):
     # every action; the one-step snapping row; its learned parts alone as the paper does (no snapping, 3 actions).
     planned = [r["config"]["inference"] for r in reports if "inference" in r["config"]]
     assert planned and {(i["sampler"], i["nfe"], i["snap"], i["execute"], i["dynamics"]) for i in planned} == {
-        ("dpmpp_2m", 3, "reach", 1, "learned"), ("dpmpp_2m", 3, "feasible", 1, "learned"),
-        ("dpmpp_2m", 3, "none", 3, "learned"), ("dpmpp_2m", 3, "reach", 1, "true")}
+        ("dpmpp_2m", 3, "reach_cell", 1, "learned"), ("dpmpp_2m", 3, "feasible", 1, "learned"),
+        ("dpmpp_2m", 3, "none", 3, "learned"), ("dpmpp_2m", 3, "reach_cell", 1, "true")}
     # Every snapped row learned its dynamics from its planner's training data: the pooled agents' for the pooled
     # planner and its finetuned ones, procedural-train for the procedural planner.
     snapped = [r for r in reports if r["config"].get("dynamics") == "learned"]
@@ -129,7 +129,7 @@ def test_table1_with_a_new_agent_and_its_own_split(table1, fresh_registry):
 
 
 def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_ivd(table1, fresh_registry):
-    from ucap.experiments.zeroshot import DESIGNS, NEW_AGENTS
+    from ucap.experiments.zeroshot import CHOICE_ROW, DESIGNS, LABELLED, NEW_AGENTS
 
     out = table1[0]
     before, lines = _stage_times(out), []
@@ -149,10 +149,18 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     for method in DESIGNS:
         assert [r["agent"] for r in rows if (r["method"], r["ivd"]) == (method, "own")] == heldout
         assert [r["agent"] for r in rows if (r["method"], r["ivd"]) == (method, "universal")] == [*heldout, *NEW_AGENTS]
+        labelled = [r["agent"] for r in rows if (r["method"], r["ivd"]) == (method, "dynamics")]
+        assert labelled == ([*heldout, *NEW_AGENTS] if method in LABELLED else [])
+    chosen_on = {ivd: [r["agent"] for r in rows if (r["method"], r["ivd"]) == (CHOICE_ROW, ivd)]
+                 for ivd in ("universal", "dynamics")}  # validation embodiments: no test agent is read for a choice
+    assert chosen_on["universal"] == chosen_on["dynamics"] and len(chosen_on["dynamics"]) == 4
+    assert not set(chosen_on["dynamics"]) & {*heldout, *NEW_AGENTS, "standard", CRAB}
     assert all(0 <= float(r["success"]) <= 1 for r in rows)
     universal = [json.loads(p.read_text()) for p in (out / "stages").glob("evaluate-*/report.json")
                  if "reverser" in json.loads(p.read_text())["results"] and "ivd" in json.loads(p.read_text())["config"]]
-    assert len(universal) == len(DESIGNS) and all(len(r["config"]["ivd"]) == 1 for r in universal)  # one IVD
+    assert len(universal) == len(DESIGNS) + len(LABELLED) and all(len(r["config"]["ivd"]) == 1 for r in universal)
+    assert sorted(r["config"]["inference"]["label"] for r in universal) == sorted(
+        ["ivd"] * len(DESIGNS) + ["dynamics"] * len(LABELLED))  # one IVD, or the dynamics over it
     own_row = next(line for line in (out / "zeroshot.md").read_text().splitlines() if "| own |" in line)
     assert own_row.endswith("| - | - | - |")  # a new agent has no data, so no IVD of its own
     from ucap.core.embodiments import register_embodiment

@@ -99,13 +99,13 @@ def test_the_controller_runs_the_candidate_its_grounding_prefers(goal, action):
 
 
 def test_grounded_choice_needs_a_grounding_stage():
+    """Without one, the planner plans one candidate a replanning (it still acts; a note says so)."""
     class Plain:
         class config:
             horizon, route, goal_head = 1, None, False
 
-    planner_frames(Plain(), InferenceConfig(choose="grounded"))  # one plan chooses nothing
-    with pytest.raises(UcapError, match="grounding"):
-        planner_frames(Plain(), InferenceConfig(candidates=2, choose="grounded"))
+    assert planner_frames(Plain(), InferenceConfig(candidates=1, choose="grounded")).candidates == 1
+    assert planner_frames(Plain(), InferenceConfig(candidates=2, choose="grounded")).candidates == 1  # a note
 
 
 class _FirstOrLeft:  # an "IVD" that labels a transition with an action that makes it, else turns left

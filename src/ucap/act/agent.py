@@ -271,6 +271,7 @@ def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool 
     checked = level if level is not None else _level_of(policy, "policy") if policy is not None else None
     agent = Agent(method, emb, needs_env=expert or oracle_planner, level=checked, diagnose=diagnose,
                   threads=threads)
-    if isinstance(agent.controller, PlanningController) and emb.id not in agent.controller.ivds:
+    if (isinstance(agent.controller, PlanningController) and emb.id not in agent.controller.ivds
+            and inference.label != "dynamics"):
         raise UcapError(f"no IVD for agent {emb.name!r} in {ivd}")
     return agent

@@ -36,6 +36,7 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from ucap.act import snap
+from ucap.act.label import LABELLERS, DynamicsLabeller
 from ucap.act.snap import SNAPS, needs_dynamics, snap_help, snap_plans
 from ucap.core.errors import UcapError
 from ucap.core.grid import DONE
@@ -65,7 +66,7 @@ class InferenceConfig:
     sampler: str = option("dpmpp_2m", "diffusion sampler of each plan", choices=SAMPLERS)
     nfe: int | None = option(10, "network evaluations per plan (none: the sampler's default steps, heun 64 = "
                                 "127 NFE)", minimum=1, maximum=MAX_NFE)
-    snap: str = option("reach", snap_help() + " (all but none ask --dynamics what the agent's actions do)",
+    snap: str = option("reach_cell", snap_help() + " (all but none ask --dynamics what the agent's actions do)",
                        choices=SNAPS)
     dynamics: str = option("learned", "what project, feasible and reach know of the agent's actions: learned = "
                                       "a dynamics model learned from the training agents' transitions "
@@ -74,14 +75,18 @@ class InferenceConfig:
                            choices=DYNAMICS)
     execute: int | None = option(1, "planned actions run open loop before replanning (none: the whole plan, "
                                     "the reference)", minimum=1, maximum=HORIZON)
-    candidates: int = option(1, "plans sampled at each replanning, each from its own noise; --choose says "
+    candidates: int = option(8, "plans sampled at each replanning, each from its own noise; --choose says "
                                 "which one runs", minimum=1, maximum=MAX_CANDIDATES)
-    choose: str = option("vote", "which of several candidate plans runs: vote = the executed frames most of them "
+    choose: str = option("grounded", "which of several candidate plans runs: vote = the executed frames most of them "
                                  "agree on (the planner's own mode); route = the one whose frames bring the agent "
                                  "nearest the instruction's object by the planner's learned route map (planners "
                                  "trained with --route input); grounded = the one whose chain ends fewest actions "
                                  "from facing the cell the planner's grounding picks, by --dynamics",
                    choices=CHOICES)
+    label: str = option("ivd", "what labels the transitions the agent runs with actions: ivd = the agent's IVD "
+                               "(its own, else the universal one); dynamics = the learned dynamics (--dynamics), "
+                               "inverted: the action it says makes the transition, the IVD where it knows none "
+                               "(an IVD for agents whose primitives no IVD's data had)", choices=LABELLERS)
     precision: str = option("auto", f"of the planner's network evaluations: {PRECISION_HELP}", choices=PRECISIONS)
     examples: str | None = option(None, "example trajectories for an example-conditioned planner "
                                         "(`ucap data examples`)", metavar="PATH")
@@ -93,16 +98,24 @@ class InferenceConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def asks_dynamics(self) -> bool:
+        """Whether acting asks a dynamics model what the agent's actions do (snapping, the grounded choice, or
+        labelling by the dynamics)."""
+        return (needs_dynamics(self.snap) or (self.candidates > 1 and self.choose == "grounded")
+                or self.label == "dynamics")
+
     def with_overrides(self, **overrides) -> "InferenceConfig":
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-#: ``efficient``: the measured best on validation layouts (10-NFE DPM-Solver++, plans replaced by the agent's own
-#: shortest legal chain to where they end, replanning after every action);
-#: ``reference``: the paper's protocol (64 Heun steps = 127 NFE, rounded codes, the whole 3-action plan run).
+#: ``efficient``: the measured best on validation layouts (10-NFE DPM-Solver++; 8 candidate plans, of which the
+#: one whose chain ends nearest the planner's own grounded goal runs; plans replaced by the agent's own shortest
+#: legal chain to the cell where they end; replanning after every action: docs/experiments/winback.md);
+#: ``reference``: the paper's protocol (64 Heun steps = 127 NFE, one plan, rounded codes, the whole 3-action plan
+#: run).
 INFERENCE_PRESETS = {
     "efficient": InferenceConfig(),
-    "reference": InferenceConfig(sampler="heun", nfe=None, snap="none", execute=None),
+    "reference": InferenceConfig(sampler="heun", nfe=None, snap="none", execute=None, candidates=1),
 }
 
 
@@ -230,9 +243,9 @@ class PlanningController:
 
     def __init__(self, name: str, source: PlanSource, ivds: dict, inference: InferenceConfig = InferenceConfig(),
                  dynamics: Dynamics | None = None):
-        self.name, self.source, self.ivds, self.snap = name, source, ivds, inference.snap
-        if dynamics is None and needs_dynamics(self.snap):
-            raise UcapError(f"--snap {self.snap} needs a dynamics model (see --dynamics)")
+        self.name, self.source, self.ivds, self.snap, self.label = name, source, ivds, inference.snap, inference.label
+        if dynamics is None and (needs_dynamics(self.snap) or self.label == "dynamics"):
+            raise UcapError(f"--snap {self.snap} and --label {self.label} need a dynamics model (see --dynamics)")
         self.dynamics = dynamics
         self.trace = None  # or ``trace(envs, need, current, sampled, snapped, planned, labels)`` (ucap.act.trace)
         self.diagnose = True
@@ -261,9 +274,11 @@ class PlanningController:
         if agent.observation != "full":
             raise UcapError(f"the planner plans whole grids; agent {agent.name!r} sees {agent.observation} (planning "
                             "in partial views: docs/observations.md); evaluate it with --policy")
-        if agent.id not in self.ivds:
+        if agent.id not in self.ivds and self.label != "dynamics":
             raise UcapError(f"no IVD for agent {agent.name!r} (train one with `ucap train ivd --agent {agent.name}`)")
-        self.ivd, self.embodiment = self.ivds[agent.id], agent
+        self.ivd, self.embodiment = self.ivds[agent.id] if agent.id in self.ivds else None, agent
+        if self.label == "dynamics":
+            self.ivd = DynamicsLabeller(agent, self.dynamics, self.ivd)
         self.plans_log = [[] for _ in envs]
 
     def act(self, envs, obs, active) -> np.ndarray:
@@ -377,8 +392,10 @@ def planner_frames(planner, inference: InferenceConfig = InferenceConfig(), seed
         raise UcapError("--choose route reads the planner's learned route map: this planner has none (train one "
                         "with --route input); use --choose vote")
     if k > 1 and inference.choose == "grounded" and not planner.config.goal_head:
-        raise UcapError("--choose grounded reads the planner's grounding stage: this planner has none (train it "
-                        "with --goal-loss above 0); use --choose vote")
+        print("ucap: note: --choose grounded (the default) reads the planner's grounding stage, and this planner "
+              "has none (trained with --goal-loss 0): it plans one candidate (--choose vote chooses among several "
+              "without one)", file=sys.stderr)
+        k = 1
     executed = planner.config.horizon if inference.execute is None else inference.execute
 
     def choose(candidates, current=None, controller=None):
@@ -465,7 +482,7 @@ def method_dynamics(inference: InferenceConfig, model=None, planner=None, ivd=No
     learned now from the planner's training data (the training agents' transitions; seconds), or, without a
     planner run (the oracle planner), from the IVDs'. None where the method needs none and has none (``--snap
     none``: the feasibility diagnostic is then not measured)."""
-    needs = needs_dynamics(inference.snap) or (inference.candidates > 1 and inference.choose == "grounded")
+    needs = inference.asks_dynamics()
     if inference.dynamics == "learned" and model is None:
         from ucap.models.dynamics import LearnedDynamics
 

@@ -46,6 +46,7 @@ from collections import Counter, deque
 
 import numpy as np
 
+from ucap.act.label import makes
 from ucap.act.snap import SNAPS, _cell_gap, _pose_gap, _shortest_to_nearest, project
 from ucap.act.steer import goal_distances
 from ucap.core.embodiments import DIR_VECTORS, Embodiment
@@ -82,16 +83,6 @@ def reachable(frame: np.ndarray, embodiment: Embodiment) -> dict:
 
 def _pose(frame: np.ndarray):
     return pose_of(frame) if is_valid(frame) else None
-
-
-def makes(before: np.ndarray, after: np.ndarray, embodiment: Embodiment, dynamics) -> list[int]:
-    """The agent's actions that turn ``before`` into ``after`` under ``dynamics``."""
-    out = []
-    for action in embodiment.actions:
-        nxt = dynamics.successor(before, action) if is_valid(before) else None
-        if nxt is not None and is_valid(after) and same_ignoring_hidden(nxt, after):
-            out.append(int(action))
-    return out
 
 
 def step_record(current, plan, snapped, true_snapped, action: int, embodiment: Embodiment, goal, dynamics,

@@ -11,6 +11,7 @@ import copy
 from dataclasses import replace
 from functools import cached_property
 
+from ucap.act.methods import InferenceConfig
 from ucap.core.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, get_embodiment, parse_agents
 from ucap.core.errors import UcapError
 from ucap.experiments.presets import ReproducePreset
@@ -203,14 +204,17 @@ class Builder:
                  episodes: int | None = None, ivd: str = "own", **inference) -> Stage:
         """Evaluate ``model`` (its ``best.pt``, or the run's file ``checkpoint``: a snapshot) on ``agents``
         on ``split`` layouts; a planner plans with the preset's inference, ``sampler`` and ``nfe`` or
-        other InferenceConfig fields (``inference``) replaced, and labels with each agent's ``own`` IVD or
-        the ``universal`` one. Where the preset distils (``distill``), a trained planner evaluated with the
+        other InferenceConfig fields (``inference``) replaced, and labels with each agent's ``own`` IVD,
+        the ``universal`` one, or the learned ``dynamics`` (:mod:`ucap.act.label`, the universal IVD where it
+        knows no action). Where the preset distils (``distill``), a trained planner evaluated with the
         preset's inference is its :meth:`distilled` one, planning in one network evaluation."""
         asked_nfe = sampler or nfe is not None or {"sampler", "nfe"} & set(inference)  # the NFE study
         trained = model.kind == "planner" or model.config.get("model") == "planner"  # or finetuned
         if trained and self.preset.distill and checkpoint is None and not asked_nfe:
             model, nfe, sampler = self.distilled(model), 1, self.preset.inference.sampler
         ucap = model.kind in ("planner", "distill") or model.config.get("model") == "planner"
+        if ivd == "dynamics":  # the learned dynamics label the transitions, the universal IVD what it does not know
+            inference = {**inference, "label": "dynamics"}
         config = {"level": self.level, "agents": agents, "episodes": episodes or self.preset.episodes,
                   "method": "ucap" if ucap else "il", "device": self.device, "split": split,
                   "checkpoint": checkpoint}
@@ -220,16 +224,17 @@ class Builder:
             settings = replace(self.preset.inference, **changes).to_dict()
             del settings["device"]  # the stage's own device says where it runs
             config.update(inference=settings, examples=examples)
-            ivds = {"ivd:universal": self.universal_ivd()} if ivd == "universal" else {
+            ivds = {"ivd:universal": self.universal_ivd()} if ivd in ("universal", "dynamics") else {
                 f"ivd:{a}": self.ivd(a) for a in agents}
             inputs.update(ivds, data=self.data)
-            if settings["dynamics"] == "learned" and settings["snap"] != "none":
+            if settings["dynamics"] == "learned" and InferenceConfig(**settings).asks_dynamics():
                 # learned from the planner's own training data (a finetuned planner's: the pool it started from)
                 trained_on = model.inputs["model"] if model.kind == "distill" else model
                 data = trained_on.inputs["data"] if trained_on.kind == "planner" else None
                 inputs["dynamics"] = self.dynamics(agents, model.config.get("dataset", "pooled-train"), data)
         at = f" at {checkpoint}" if checkpoint else ""
-        at += " with the universal IVD" if ucap and ivd == "universal" else ""
+        at += {"universal": " with the universal IVD", "dynamics": " labelled by the learned dynamics"}.get(
+            ivd, "") if ucap else ""
         at += " with true dynamics" if ucap and config["inference"]["dynamics"] == "true" else ""
         return Stage("evaluate", config, inputs, label=f"evaluate {model.label}{at} on {', '.join(agents)} ({split})")
 

@@ -59,6 +59,12 @@ DESIGNS = {
     "UCAP, procedural embodiments, plans executed as sampled": ("procedural-train", {"snap": "none", "execute": 3}),
 }
 
+#: Rows also labelled by the learned dynamics (:mod:`ucap.act.label`), beside the universal IVD.
+LABELLED = ("UCAP, plans executed as sampled, no search", "UCAP (action-space)", "UCAP, procedural embodiments")
+#: The row whose labeller is chosen on the validation embodiments and layouts (no choice reads a test agent).
+CHOICE_ROW = "UCAP (action-space), validation embodiments on validation layouts (where the labeller is chosen)"
+
+
 def knowledge(row: str) -> str:
     """What a row knows (Table 1's ``knowledge`` column)."""
     return "oracle" if row == ORACLE else "learned + true dynamics" if "true dynamics" in row else "learned"
@@ -85,8 +91,18 @@ def zeroshot_stages(builder: Builder, seeds: int, extra_agents: list[str]) -> di
         for seed in range(seeds):
             model = builder.planner(seed, dataset=dataset)
             plan.setdefault((row, "own"), []).append(builder.evaluate(model, builder.heldout_agents, **inference))
-            plan.setdefault((row, "universal"), []).append(builder.evaluate(
-                model, [*builder.heldout_agents, *extra_agents], ivd="universal", **inference))
+            for ivd in ("universal", "dynamics") if row in LABELLED else ("universal",):
+                plan.setdefault((row, ivd), []).append(builder.evaluate(
+                    model, [*builder.heldout_agents, *extra_agents], ivd=ivd, **inference))
+    from ucap.experiments.validation import validation_embodiments
+
+    chosen_on = [e.name for e in validation_embodiments(builder.level, preset=builder.preset.data,
+                                                        train_agents=builder.train_agents,
+                                                        heldout_agents=builder.heldout_agents)]
+    for seed in range(seeds):
+        for ivd in ("universal", "dynamics"):
+            plan.setdefault((CHOICE_ROW, ivd), []).append(builder.evaluate(builder.planner(seed), chosen_on,
+                                                                            split="val", ivd=ivd))
     for seed in range(seeds):
         agents = [*builder.heldout_agents, *extra_agents]
         plan.setdefault((CEILING, "none"), []).append(builder.learned_path(builder.planner(seed), agents))
