@@ -36,7 +36,8 @@ from dataclasses import replace
 import numpy as np
 
 from ucap.act.ceiling import LearnedPathController
-from ucap.act.methods import GroundedPathController, build_method, get_inference
+from ucap.act.ceiling import GroundedPathController
+from ucap.act.methods import build_method, get_inference
 from ucap.act.label import DynamicsLabeller
 from ucap.act.trace import STAGES, Tracer, classify
 from ucap.core.embodiments import IN_DISTRIBUTION, OUT_OF_DISTRIBUTION, get_embodiment

@@ -134,7 +134,7 @@ def test_without_an_ivd_the_dynamics_labeller_reads_the_other_stages(methods):
 
 
 def test_the_grounding_read_from_a_plan_is_the_grounding_stages_own(methods):
-    from ucap.act.methods import grounded_cells
+    from ucap.act.ceiling import grounded_cells
     from ucap.act.trace import last_grounding
     from ucap.world.envs import make_env
     from ucap.world.seeds import split_seeds

@@ -127,3 +127,40 @@ def test_the_planners_goal_map_peaks_at_the_same_value_on_every_grid(grid):
     sure[0, 2, 3] = 0.0
     assert heat_plane(sure, PLANNER_HEAT_PEAK)[0, 0, 2, 3].item() == pytest.approx(16.0)
     assert heat_plane(sure)[0, 0, 2, 3].item() == pytest.approx(grid[0] * grid[1] / 4)  # the IL policies' scale
+
+
+
+def _decoded_one_frame_at_a_time(codec, x, current):
+    """The field codec's decoding as it was written first, one frame at a time (the batched one must agree)."""
+    from ucap.models.planner.codec import FIELD_SCALE, _frame_with, _layout_of
+
+    x = x.float().numpy()
+    width, height = x.shape[-2:]
+    xs, ys = (c.numpy() for c in codec._coords((width, height)))
+    out = np.empty((x.shape[0], x.shape[2], *current.shape[1:]), dtype=np.uint8)
+    for i in range(x.shape[0]):
+        base, doors, start = _layout_of(current[i])
+        for k in range(x.shape[2]):
+            f = x[i, :, k]
+            ax, ay = (xs + f[0] * FIELD_SCALE).mean(), (ys + f[1] * FIELD_SCALE).mean()
+            d = int(np.round(np.arctan2(f[3].mean(), f[2].mean()) / (np.pi / 2))) % 4
+
+            def nearest(standable, ax=ax, ay=ay, d=d):
+                dist = np.where(standable, (xs - ax) ** 2 + (ys - ay) ** 2, np.inf)
+                px, py = np.unravel_index(np.argmin(dist), dist.shape)
+                return px, py, d
+            out[i, k] = _frame_with(base, doors, f[4] > 0, start, nearest)
+    return out
+
+
+@pytest.mark.parametrize("level", ["goto-distractor", "goto-distractor-large"])
+def test_the_field_codec_decodes_a_batch_as_it_decodes_each_frame(level):
+    from ucap.models.planner.codec import FieldCodec
+    from ucap.world.envs import make_env
+
+    codec, env = FieldCodec(), make_env(level, "standard")
+    current = np.stack([env.reset(seed=s)[0]["image"] for s in range(24)])
+    for scale in (0.1, 1.0, 3.0):  # from nearly the truth to mostly noise
+        noise = torch.randn(24, 5, 3, *current.shape[1:3], generator=torch.Generator().manual_seed(int(scale * 10)))
+        x = codec.encode_target(np.repeat(current[:, None], 3, 1)) + scale * noise
+        assert np.array_equal(codec.decode(x, current), _decoded_one_frame_at_a_time(codec, x, current))

@@ -123,3 +123,56 @@ def test_plans_run_as_sampled_are_scored_by_where_their_actions_lead():
     by_frames = grounded_candidate(candidates, current[None], goal, STANDARD, TRUE_DYNAMICS)
     by_outcome = grounded_candidate(candidates, current[None], goal, STANDARD, TRUE_DYNAMICS, ivd=_FirstOrLeft())
     assert np.array_equal(by_frames[0], teleport) and np.array_equal(by_outcome[0], walk)
+
+
+def _episode_frames(agent: str = "standard", seed: int = 5, steps: int = 12) -> list[np.ndarray]:
+    """The frames of a random walk in one goto-distractor episode (one layout, the agent moving)."""
+    env = make_env("goto-distractor", agent)
+    obs, _ = env.reset(seed=seed)
+    rng, out = np.random.default_rng(seed), [obs["image"]]
+    actions = get_embodiment(agent).actions[:3]
+    for _ in range(steps):
+        obs, *_ = env.step(int(rng.choice(actions)))
+        out.append(obs["image"])
+    return out
+
+
+def test_the_batched_frame_checks_agree_with_one_frame_at_a_time():
+    rng = np.random.default_rng(0)
+    grids = np.stack(_episode_frames())
+    broken = np.repeat(grids, 8, 0)
+    for frame in broken[1:]:  # codes out of range, extra or missing agents, bad states
+        cells = rng.integers(0, 8, size=(int(rng.integers(1, 3)), 2))
+        for x, y in cells:
+            frame[x, y] = rng.integers(0, 12, size=3)
+    stacked = broken.reshape(-1, 4, *broken.shape[1:])
+    valid, poses = frames.valid_frames(stacked), frames.poses_of(stacked)
+    assert valid.shape == stacked.shape[:2] and 0 < valid.mean() < 1  # both kinds present
+    for k, frame in enumerate(broken):
+        assert valid[k // 4, k % 4] == frames.is_valid(frame)
+        if frames.is_valid(frame):
+            assert tuple(poses[k // 4, k % 4]) == frames.pose_of(frame)
+
+
+def test_remembered_goal_distances_and_snapped_chains_are_those_searched_afresh():
+    """An episode's layout stays, so the grounded choice searches its distances once an episode, and snapping
+    one grid's candidates searches each place they end once: the choices are exactly those of fresh searches."""
+    from ucap.act.steer import GoalDistances
+    from ucap.models.dynamics import LearnedDynamics
+
+    rng = np.random.default_rng(1)
+    for dynamics in (TRUE_DYNAMICS, LearnedDynamics.load("pretrained:goto-distractor")):
+        remembered = GoalDistances(dynamics)
+        walk = _episode_frames("no_right")
+        for now in walk:
+            goal = (int(rng.integers(1, 7)), int(rng.integers(1, 7)))
+            assert remembered(now, get_embodiment("no_right"), goal) == goal_distances(
+                now, get_embodiment("no_right"), goal, dynamics)
+        assert len(remembered.memo) <= len(walk)
+        plans = np.stack([np.stack([walk[j], walk[j + 1], walk[j + 2]]) for j in rng.integers(0, 10, size=8)])
+        current = np.repeat(walk[0][None], len(plans), 0)
+        for snap in ("reach", "reach_cell"):
+            memo: dict = {}
+            shared = [SNAPS[snap].apply(p, c, STANDARD, dynamics, memo=memo) for p, c in zip(plans, current)]
+            fresh = [SNAPS[snap].apply(p, c, STANDARD, dynamics) for p, c in zip(plans, current)]
+            assert all(np.array_equal(a, b) for a, b in zip(shared, fresh)) and len(memo) <= len(plans)

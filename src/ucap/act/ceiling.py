@@ -1,6 +1,6 @@
 """The fully learned ceiling: the planner's learned grounding, then the shortest path on the *learned* dynamics.
 
-:class:`ucap.act.methods.GroundedPathController` is the oracle ceiling (the
+:class:`GroundedPathController` is the oracle ceiling (the
 shortest path on the true dynamics to the cell the grounding picks); this is
 the same with nothing but learned knowledge: the search asks the learned
 dynamics model (``--dynamics-model``) what each of the agent's actions does,
@@ -23,6 +23,49 @@ from ucap.core.embodiments import DIR_VECTORS, Embodiment
 from ucap.core.errors import UcapError
 from ucap.core.grid import DONE
 from ucap.world.frames import pose_of, static_layout_kept
+
+def grounded_cells(planner, frames: np.ndarray, missions: list[str], agents) -> np.ndarray:
+    """``(B, 2)``: the cell of each grid that the planner's grounding stage scores highest for its instruction
+    (the grounding stage reads only the current grid and the instruction: the network's conditioning alone,
+    ``prepare``, computes it, without a U-Net evaluation)."""
+    import torch
+
+    if not planner.config.goal_head:
+        raise UcapError("this planner has no grounding stage (train it with --goal-loss above 0)")
+    cond = planner.conditioner.inputs(frames, list(missions), list(agents), None, planner.device)
+    with torch.no_grad(), torch.autocast(planner.device.type, dtype=planner.amp, enabled=planner.amp is not None):
+        planner.denoiser.net.prepare(**cond)
+    logits = planner.denoiser.net.goal_logits.float().flatten(1).cpu().numpy()
+    return np.stack(np.unravel_index(logits.argmax(1), tuple(planner.config.grid)), axis=1)
+
+
+class GroundedPathController:
+    """An oracle ceiling, not a method: the shortest path on the true dynamics (the expert's search) to face
+    the cell the planner's learned grounding stage picks for the instruction. What the diffusion planner adds
+    over knowing where to go is the gap between this and UCAP."""
+
+    name = "grounded-path"
+    diagnostics = None
+
+    def __init__(self, planner):
+        self.planner = planner
+
+    def begin(self, envs, obs) -> None:
+        from ucap.world.expert import shortest_plan
+
+        images = np.stack([o["image"] for o in obs])
+        goals = grounded_cells(self.planner, images, [o["mission"] for o in obs],
+                               [e.unwrapped.embodiment for e in envs])
+        self.queues = []
+        for env, goal in zip(envs, goals):
+            base = env.unwrapped
+            path = shortest_plan(base.full_grid(), base.agent_pos, base.agent_dir, [tuple(goal)],
+                                 base.embodiment)
+            self.queues.append(deque(path or [DONE]))
+
+    def act(self, envs, obs, active) -> np.ndarray:
+        return np.array([q.popleft() if (a and q) else DONE for q, a in zip(self.queues, active)])
+
 
 #: At most this many frames expanded per search (an 8x8 room has 256 poses; a maze with doors more).
 MAX_EXPANDED = 200_000
@@ -78,7 +121,6 @@ class LearnedPathController:
         self.planner, self.dynamics = planner, dynamics
 
     def begin(self, envs, obs, indices=None) -> None:
-        from ucap.act.methods import grounded_cells
 
         indices = range(len(envs)) if indices is None else indices
         seen = envs[0].unwrapped.embodiment.observation

@@ -38,6 +38,7 @@ import numpy as np
 from ucap.act import snap
 from ucap.act.label import LABELLERS, DynamicsLabeller
 from ucap.act.snap import SNAPS, needs_dynamics, snap_help, snap_plans
+from ucap.act.steer import GoalDistances
 from ucap.core.errors import UcapError
 from ucap.core.grid import DONE
 from ucap.core.options import option, validate
@@ -247,6 +248,7 @@ class PlanningController:
         if dynamics is None and (needs_dynamics(self.snap) or self.label == "dynamics"):
             raise UcapError(f"--snap {self.snap} and --label {self.label} need a dynamics model (see --dynamics)")
         self.dynamics = dynamics
+        self.goal_distances = None if dynamics is None else GoalDistances(dynamics)  # the grounded choice's
         self.trace = None  # or ``trace(envs, need, current, sampled, snapped, planned, labels)`` (ucap.act.trace)
         self.diagnose = True
         self.diagnostics = Diagnostics(feasible=None if dynamics is None else 0)
@@ -325,49 +327,6 @@ class PlanningController:
             self.plans_log[i].append(planned[j])
 
 
-def grounded_cells(planner, frames: np.ndarray, missions: list[str], agents) -> np.ndarray:
-    """``(B, 2)``: the cell of each grid that the planner's grounding stage scores highest for its instruction
-    (the grounding stage reads only the current grid and the instruction: the network's conditioning alone,
-    ``prepare``, computes it, without a U-Net evaluation)."""
-    import torch
-
-    if not planner.config.goal_head:
-        raise UcapError("this planner has no grounding stage (train it with --goal-loss above 0)")
-    cond = planner.conditioner.inputs(frames, list(missions), list(agents), None, planner.device)
-    with torch.no_grad(), torch.autocast(planner.device.type, dtype=planner.amp, enabled=planner.amp is not None):
-        planner.denoiser.net.prepare(**cond)
-    logits = planner.denoiser.net.goal_logits.float().flatten(1).cpu().numpy()
-    return np.stack(np.unravel_index(logits.argmax(1), tuple(planner.config.grid)), axis=1)
-
-
-class GroundedPathController:
-    """An oracle ceiling, not a method: the shortest path on the true dynamics (the expert's search) to face
-    the cell the planner's learned grounding stage picks for the instruction. What the diffusion planner adds
-    over knowing where to go is the gap between this and UCAP."""
-
-    name = "grounded-path"
-    diagnostics = None
-
-    def __init__(self, planner):
-        self.planner = planner
-
-    def begin(self, envs, obs) -> None:
-        from ucap.world.expert import shortest_plan
-
-        images = np.stack([o["image"] for o in obs])
-        goals = grounded_cells(self.planner, images, [o["mission"] for o in obs],
-                               [e.unwrapped.embodiment for e in envs])
-        self.queues = []
-        for env, goal in zip(envs, goals):
-            base = env.unwrapped
-            path = shortest_plan(base.full_grid(), base.agent_pos, base.agent_dir, [tuple(goal)],
-                                 base.embodiment)
-            self.queues.append(deque(path or [DONE]))
-
-    def act(self, envs, obs, active) -> np.ndarray:
-        return np.array([q.popleft() if (a and q) else DONE for q, a in zip(self.queues, active)])
-
-
 def oracle_frames(horizon: int = HORIZON) -> PlanSource:
     """The expert's true next ``horizon`` frames from each env's current state (padded with the last)."""
 
@@ -406,7 +365,8 @@ def planner_frames(planner, inference: InferenceConfig = InferenceConfig(), seed
         if inference.choose == "grounded":  # the grounding of the plan just sampled: one per env
             from ucap.act.trace import last_grounding
             return grounded_candidate(candidates, current, last_grounding(planner, k), controller.embodiment,
-                                      controller.dynamics, controller.ivd if controller.snap == "none" else None)
+                                      controller.dynamics, controller.ivd if controller.snap == "none" else None,
+                                      controller.goal_distances)
         return nearest_candidate(candidates, planner.distances()[::k])  # one map per env: grid and instruction
 
     def frames(envs, obs, indices):
@@ -531,7 +491,7 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
                  grounded_path: bool = False, learned_path: bool = False, dynamics_model=None,
                  inference: InferenceConfig = InferenceConfig(), seed: int = 0) -> Method:
     """Exactly one method: ``planner`` + ``ivd`` (UCAP), ``oracle_planner`` + ``ivd``, ``grounded_path`` +
-    ``planner`` (an oracle ceiling: :class:`GroundedPathController`), ``learned_path`` + ``planner`` (the learned
+    ``planner`` (an oracle ceiling: :class:`ucap.act.ceiling.GroundedPathController`), ``learned_path`` + ``planner`` (the learned
     ceiling: :mod:`ucap.act.ceiling`), ``policy`` (IL) or ``expert``, for
     ``level`` (every model must have been trained on it; ``None`` skips that check). ``ivd`` is one IVD
     directory or a list of them; ``dynamics_model`` the learned dynamics of ``inference.dynamics ==
@@ -554,6 +514,7 @@ def build_method(level, *, planner=None, ivd=None, policy=None, expert: bool = F
             raise UcapError("--grounded-path reads a planner's grounding stage: give --planner DIR")
         loaded = load_planner(planner, inference)
         _check_level("the planner", planner, loaded.level, level)
+        from ucap.act.ceiling import GroundedPathController
         return Method("grounded-path", lambda: GroundedPathController(loaded),
                       {"planner": str(planner), "knowledge": "oracle", "device": str(loaded.device)})
     if learned_path:

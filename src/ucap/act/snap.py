@@ -143,7 +143,7 @@ def _shortest_to_nearest(step, start, goal, depth: int, gap=_pose_gap) -> list[i
 
 
 def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dynamics: "Dynamics",
-               depth: int = 8, cell: bool = False) -> np.ndarray:
+               depth: int = 8, cell: bool = False, memo: dict | None = None) -> np.ndarray:
     """A plan ``(H, X, Y, 3)`` replaced by the agent's shortest chain of legal actions (under ``dynamics``)
     to the reachable pose nearest the plan's last frame (ties: the fewer actions, then the earlier found).
 
@@ -151,26 +151,32 @@ def reach_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dy
     goes: an agent whose motion the planner imagines badly (a new action space) still gets there by its
     own moves. The search is breadth-first over the agent's poses, at most ``depth`` actions; the chain is
     cut or padded (with its last frame) to ``H`` frames. A plan that stays where the agent is falls back to
-    :func:`project_feasible` (standing still never helps in GoTo). ``cell``: :func:`reach_cell_plan`."""
+    :func:`project_feasible` (standing still never helps in GoTo). ``cell``: :func:`reach_cell_plan`.
+    ``memo``: chains already found from one grid, by where they go (several candidate plans of one agent
+    often end alike: :func:`snap_plans` passes one per call)."""
     goal, start = pose_of(plan[-1] if is_valid(plan[-1]) else project(plan[-1], current, dynamics)), pose_of(current)
     gap = _cell_gap if cell and goal[:2] != start[:2] else _pose_gap
-    best_actions = _shortest_to_nearest(dynamics.pose_steps(current, embodiment), start, goal, depth, gap)
-    if not best_actions:
-        return project_feasible(plan, current, embodiment, dynamics)
-    chain, frame = [], current
-    for action in best_actions[:len(plan)]:
-        frame = dynamics.successor(frame, action)
-        chain.append(frame)
-    return np.stack(chain + [chain[-1]] * (len(plan) - len(chain)))
+    key = (current.tobytes(), goal, gap is _cell_gap, depth, len(plan), embodiment.id)
+    if memo is None or key not in memo:
+        best_actions = _shortest_to_nearest(dynamics.pose_steps(current, embodiment), start, goal, depth, gap)
+        chain, frame = [], current
+        for action in best_actions[:len(plan)]:
+            frame = dynamics.successor(frame, action)
+            chain.append(frame)
+        found = np.stack(chain + [chain[-1]] * (len(plan) - len(chain))) if chain else None
+        if memo is None:
+            return project_feasible(plan, current, embodiment, dynamics) if found is None else found
+        memo[key] = found
+    return project_feasible(plan, current, embodiment, dynamics) if memo[key] is None else memo[key].copy()
 
 
 def reach_cell_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dynamics: "Dynamics",
-                    depth: int = 8) -> np.ndarray:
+                    depth: int = 8, memo: dict | None = None) -> np.ndarray:
     """:func:`reach_plan` to the plan's last *cell*, in whatever heading the agent's shortest chain arrives:
     with ``reach``, successive plans that end on one cell with other headings each cost the agent a turn
     (docs/experiments/attribution.md: 44 of 49 lost episodes turned in place). The heading counts only when
     the plan ends on the agent's own cell: then a turn is all it asks (to face the goal, at the end)."""
-    return reach_plan(plan, current, embodiment, dynamics, depth, cell=True)
+    return reach_plan(plan, current, embodiment, dynamics, depth, cell=True, memo=memo)
 
 
 def _project_plan(plan: np.ndarray, current: np.ndarray, embodiment: Embodiment, dynamics: "Dynamics") -> np.ndarray:
@@ -184,6 +190,7 @@ class Snap:
 
     help: str
     apply: Callable[..., np.ndarray] | None
+    memo: bool = False  # ``apply`` takes ``memo=``: a dict shared by the plans of one call of :func:`snap_plans`
 
 
 #: ``--snap`` name -> :class:`Snap`. A new way of snapping plans is one entry here.
@@ -193,9 +200,9 @@ SNAPS: dict[str, Snap] = {
     "feasible": Snap("snap the plan to the nearest chain of states the agent reaches one legal action at a time",
                      project_feasible),
     "reach": Snap("replace it by the agent's shortest chain of legal actions to the pose nearest the plan's last "
-                  "frame", reach_plan),
+                  "frame", reach_plan, memo=True),
     "reach_cell": Snap("as reach, to the plan's last cell in any heading (the heading counts only where the plan "
-                       "ends on the agent's own cell: a turn)", reach_cell_plan),
+                       "ends on the agent's own cell: a turn)", reach_cell_plan, memo=True),
 }
 
 
@@ -215,4 +222,5 @@ def snap_plans(planned: np.ndarray, current: np.ndarray, snap: str, embodiment, 
     apply = SNAPS[snap].apply
     if apply is None:
         return planned
-    return np.stack([apply(plan, c, embodiment, dynamics) for plan, c in zip(planned, current)])
+    shared = {"memo": {}} if SNAPS[snap].memo else {}
+    return np.stack([apply(plan, c, embodiment, dynamics, **shared) for plan, c in zip(planned, current)])

@@ -19,7 +19,7 @@ from collections import deque
 import numpy as np
 
 from ucap.core.embodiments import DIR_VECTORS, Embodiment
-from ucap.world.frames import agent_cells, is_valid, pose_of
+from ucap.world.frames import agent_cells, pose_of, poses_of, under_agent, valid_frames
 
 INF = math.inf
 
@@ -49,16 +49,44 @@ def goal_distances(frame: np.ndarray, embodiment: Embodiment, goal, dynamics) ->
     return dist
 
 
-def plan_score(plan: np.ndarray, current: np.ndarray, dist: dict) -> tuple[float, int]:
-    """``(distance of the plan's last pose to the goal, actions until it is first there)``; an invalid last
-    frame is infinitely far, and a plan that never leaves the agent's pose scores as far as the agent is."""
-    if not is_valid(plan[-1]):
-        return INF, len(plan)
-    end = pose_of(plan[-1])
-    steps = next(k + 1 for k, frame in enumerate(plan) if is_valid(frame) and pose_of(frame) == end)
-    if end == pose_of(current):
-        steps = 0
-    return dist.get(end, INF), steps
+class GoalDistances:
+    """:func:`goal_distances` remembered per layout, goal and agent: an episode's layout stays (only the agent
+    moves), so the search runs once an episode, not at every replanning. The distances never depend on where
+    the agent stands, as long as the cell under it is one the dynamics say it can enter (always, in practice);
+    where it is not, they are searched again."""
+
+    def __init__(self, dynamics, size: int = 512):
+        self.dynamics, self.size, self.memo = dynamics, size, {}
+
+    def __call__(self, frame: np.ndarray, embodiment: Embodiment, goal) -> dict:
+        (x, y), = agent_cells(frame)
+        layout = frame.copy()
+        layout[x, y] = under_agent(frame, x, y)
+        key = (layout.tobytes(), int(goal[0]), int(goal[1]), embodiment.id)
+        if key not in self.memo:
+            if not self.dynamics.enterable(layout)[x, y]:
+                return goal_distances(frame, embodiment, goal, self.dynamics)
+            if len(self.memo) >= self.size:
+                self.memo.pop(next(iter(self.memo)))  # the oldest
+            self.memo[key] = goal_distances(frame, embodiment, goal, self.dynamics)
+        return self.memo[key]
+
+
+def plan_scores(plans: np.ndarray, current: np.ndarray, dist: dict) -> list[tuple[float, int]]:
+    """Per plan of ``plans (K, H, X, Y, 3)``: ``(distance of its last pose to the goal, actions until it is
+    first there)``; an invalid last frame is infinitely far, and a plan that never leaves the agent's pose
+    scores as far as the agent is."""
+    valid, poses = valid_frames(plans), poses_of(plans)
+    now = pose_of(current)
+    scores = []
+    for ok, pose in zip(valid, poses):
+        if not ok[-1]:
+            scores.append((INF, len(ok)))
+            continue
+        end = tuple(int(v) for v in pose[-1])
+        steps = 0 if end == now else int(np.argmax(ok & (pose == pose[-1]).all(-1))) + 1
+        scores.append((dist.get(end, INF), steps))
+    return scores
 
 
 def predicted_outcome(plans: np.ndarray, current: np.ndarray, ivd, dynamics) -> np.ndarray:
@@ -76,20 +104,21 @@ def predicted_outcome(plans: np.ndarray, current: np.ndarray, ivd, dynamics) -> 
 
 
 def grounded_candidate(candidates: np.ndarray, current: np.ndarray, goals: np.ndarray, embodiment: Embodiment,
-                       dynamics, ivd=None) -> np.ndarray:
+                       dynamics, ivd=None, distances: GoalDistances | None = None) -> np.ndarray:
     """Of each env's candidate plans ``(B, K, H, X, Y, 3)`` (snapped, or as sampled), the one whose last pose is
     fewest actions from facing the env's grounded goal ``goals (B, 2)`` under ``dynamics``, ties to the one
     that gets there in fewer actions, then to the earlier candidate -> ``(B, H, X, Y, 3)``. With ``ivd``
     (plans run as sampled, ``--snap none``: their frames may be ones no action reaches) each plan is scored
-    by where its IVD's actions take the agent (:func:`predicted_outcome`), not by the frames it imagines."""
+    by where its IVD's actions take the agent (:func:`predicted_outcome`), not by the frames it imagines.
+    ``distances``: a :class:`GoalDistances` kept across replannings (default: searched afresh)."""
     b, k = candidates.shape[:2]
     scored = candidates if ivd is None else predicted_outcome(
         candidates.reshape(b * k, *candidates.shape[2:]), np.repeat(current, k, 0), ivd, dynamics
     ).reshape(candidates.shape)
+    distances = distances or GoalDistances(dynamics)
     best = []
     for plans_k, now, goal in zip(scored, current, goals):
-        dist = goal_distances(now, embodiment, goal, dynamics)
-        scores = [plan_score(plan, now, dist) for plan in plans_k]
+        scores = plan_scores(plans_k, now, distances(now, embodiment, goal))
         best.append(min(range(len(scores)), key=lambda j: scores[j]))
     return candidates[np.arange(len(candidates)), best]
 

@@ -167,7 +167,7 @@ def classify(records: list[dict], success: bool) -> dict:
 def last_grounding(planner, candidates: int = 1) -> np.ndarray:
     """``(B, 2)``: the cell the grounding stage scored highest in ``planner``'s last plan (one per env of its
     ``candidates``), read from that plan's own network evaluation: the stage reads only the grid and the
-    instruction, so it is what :func:`ucap.act.methods.grounded_cells` gives, without another evaluation."""
+    instruction, so it is what :func:`ucap.act.ceiling.grounded_cells` gives, without another evaluation."""
     logits = planner.denoiser.net.goal_logits.float().flatten(1).cpu().numpy()[::candidates]
     return np.stack(np.unravel_index(logits.argmax(1), tuple(planner.config.grid)), axis=1)
 
@@ -183,7 +183,7 @@ class Tracer:
         controller.trace = self
 
     def begin(self, envs, obs) -> None:
-        from ucap.act.methods import grounded_cells
+        from ucap.act.ceiling import grounded_cells
 
         goals = grounded_cells(self.planner, np.stack([o["image"] for o in obs]), [o["mission"] for o in obs],
                                [env.unwrapped.embodiment for env in envs])

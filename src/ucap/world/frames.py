@@ -56,6 +56,29 @@ def is_valid(frame: np.ndarray) -> bool:
     return bool((state[plain] == 0).all() and (color[empty] == 0).all() and (state[rest] <= MAX_STATE).all())
 
 
+def valid_frames(frames: np.ndarray) -> np.ndarray:
+    """:func:`is_valid` of every frame of ``frames (..., X, Y, 3)`` at once -> a bool array ``(...)``."""
+    obj, color, state = frames[..., 0], frames[..., 1], frames[..., 2]
+    agent = obj == AGENT
+    one = agent.sum((-2, -1)) == 1
+    bad = agent & ((color != 0) | (state > 3))
+    rest = ~agent
+    bad |= rest & ((obj > MAX_OBJECT) | (obj == 0) | (color > MAX_COLOR) | (state > MAX_STATE))
+    bad |= rest & (obj != DOOR) & (state != 0)
+    bad |= rest & (obj == EMPTY) & (color != 0)
+    return one & ~bad.any((-2, -1))
+
+
+def poses_of(frames: np.ndarray) -> np.ndarray:
+    """``(..., 3)``: the ``(x, y, direction)`` of the (first) agent of every frame of ``frames (..., X, Y, 3)``;
+    meaningless where a frame has no agent (:func:`valid_frames` says where)."""
+    width, height = frames.shape[-3:-1]
+    flat = frames.reshape(*frames.shape[:-3], width * height, 3)
+    cell = np.argmax(flat[..., 0] == AGENT, axis=-1)
+    direction = np.take_along_axis(flat[..., 2], cell[..., None], axis=-1)[..., 0]
+    return np.stack([cell // height, cell % height, direction], axis=-1).astype(np.int64)
+
+
 def static_layout_kept(frame: np.ndarray, reference: np.ndarray) -> bool:
     """Everything but the agent (and doors' open/closed state) equals ``reference``."""
     mask = (frame[..., 0] != AGENT) & (reference[..., 0] != AGENT)

@@ -193,22 +193,30 @@ class FieldCodec:
         return torch.cat([one_hot, coords], dim=1)
 
     def decode(self, x: torch.Tensor, current: np.ndarray) -> np.ndarray:
+        """``(B, 5, T, X, Y)`` + current grids ``(B, X, Y, 3)`` -> valid grids ``(B, T, X, Y, 3)``: the pose is
+        the mean offset field's point and the mean heading, put on the nearest cell the agent can stand on
+        (every frame at once: a batch of candidate plans decodes thousands of frames)."""
         x = x.float().numpy()
-        width, height = x.shape[-2:]
+        b, _, t, width, height = x.shape
         xs, ys = (c.numpy() for c in self._coords((width, height)))
-        out = np.empty((x.shape[0], x.shape[2], *current.shape[1:]), dtype=np.uint8)
-        for i in range(x.shape[0]):
-            base, doors, start = _layout_of(current[i])
-            for k in range(x.shape[2]):
-                f = x[i, :, k]
-                ax, ay = (xs + f[0] * FIELD_SCALE).mean(), (ys + f[1] * FIELD_SCALE).mean()
-                d = int(np.round(np.arctan2(f[3].mean(), f[2].mean()) / (np.pi / 2))) % 4
-
-                def nearest(standable, ax=ax, ay=ay, d=d):
-                    dist = np.where(standable, (xs - ax) ** 2 + (ys - ay) ** 2, np.inf)
-                    px, py = np.unravel_index(np.argmin(dist), dist.shape)
-                    return px, py, d
-                out[i, k] = _frame_with(base, doors, f[4] > 0, start, nearest)
+        layouts = [_layout_of(frame) for frame in current]
+        base = np.stack([layout[0] for layout in layouts])
+        doors = np.stack([layout[1] for layout in layouts])
+        standable = np.isin(base[..., 0], ENTERABLE) | doors  # an agent in a doorway means that door is open
+        for i, (_, _, start) in enumerate(layouts):
+            standable[(i, *start)] = True  # staying put is always possible
+        cells = width * height
+        ax = (xs + x[:, 0] * FIELD_SCALE).reshape(b, t, cells).mean(-1)
+        ay = (ys + x[:, 1] * FIELD_SCALE).reshape(b, t, cells).mean(-1)
+        heading = np.arctan2(x[:, 3].reshape(b, t, cells).mean(-1), x[:, 2].reshape(b, t, cells).mean(-1))
+        d = np.round(heading / (np.pi / 2)).astype(int) % 4
+        dist = (xs - ax[..., None, None]) ** 2 + (ys - ay[..., None, None]) ** 2
+        dist = np.where(standable[:, None], dist, np.inf).reshape(b, t, cells)
+        px, py = np.divmod(dist.argmin(-1), height)
+        out = np.repeat(base[:, None], t, axis=1)
+        out[..., 2] = np.where(doors[:, None], np.where(x[:, 4] > 0, DOOR_OPEN, DOOR_CLOSED), out[..., 2])
+        bi, ti = np.meshgrid(np.arange(b), np.arange(t), indexing="ij")
+        out[bi, ti, px, py] = np.stack([np.full_like(d, AGENT), np.zeros_like(d), d], axis=-1)
         return out
 
 
