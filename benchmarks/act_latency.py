@@ -7,7 +7,8 @@ One process, every row timed side by side (the rows take turns, ``--repeats`` ti
 * per step: the median and p90 milliseconds of one ``act`` call on minigrid's own
   ``BabyAI-GoToLocalS8N3-v0`` through ``FullyObsWrapper`` (episodes run one after
   another, each seeded), acting on 1 torch thread (``load_agent``'s default) and on
-  2, for the UCAP agent (the bundle's default inference) and the IL policy; the
+  2, for the UCAP agent (the bundle's default inference: 8 candidate plans, the
+  grounded one runs), UCAP with one plan (the default before) and the IL policy; the
   ``diagnose, 2 thread`` row is what every call cost before plan diagnostics
   became optional and ``act`` chose its thread count;
 * batched: env steps per second of a gymnasium vector env (``make_vec``, sync, 1, 8
@@ -31,6 +32,7 @@ import torch
 from minigrid.wrappers import FullyObsWrapper
 
 import ucap
+from ucap.act.methods import get_inference
 
 LEVEL = "BabyAI-GoToLocalS8N3-v0"
 
@@ -43,6 +45,10 @@ def agents(model: str, before: str | None = None) -> dict:
         rows[f"ucap, {threads} thread"] = lambda t=threads: ucap.load_agent(model, embodiment="standard", threads=t)
         rows[f"il, {threads} thread"] = lambda t=threads: ucap.load_agent(policy=model, embodiment="standard",
                                                                           threads=t)
+    # the default of before 8 candidate plans: one plan a replanning, snapped to its end pose
+    one_plan = get_inference("efficient", "goto-distractor").with_overrides(snap="reach", candidates=1)
+    rows["ucap, one plan, 1 thread"] = lambda: ucap.load_agent(model, embodiment="standard", threads=1,
+                                                               inference=one_plan)
     # what one act cost before plan diagnostics became optional and act() chose its own thread count
     rows["ucap, diagnose, 2 thread"] = lambda: ucap.load_agent(model, embodiment="standard", diagnose=True,
                                                                threads=2)
@@ -123,7 +129,7 @@ def main() -> None:
     print(f"{'agent, torch threads':<26} " + " ".join(f"{f'{n} envs':>8}" for n in sizes))
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        for kind in ("ucap", "il"):
+        for kind in ("ucap", "ucap, one plan", "il"):
             agent = made[f"{kind}, 1 thread"]
             rates = [statistics.median(batched_rate(agent, n, min(args.env_steps, 64 * n), seed=r)
                                        for r in range(args.repeats)) for n in sizes]
