@@ -7,7 +7,7 @@ One process, every row timed side by side (the rows take turns, ``--repeats`` ti
 * per step: the median and p90 milliseconds of one ``act`` call on minigrid's own
   ``BabyAI-GoToLocalS8N3-v0`` through ``FullyObsWrapper`` (episodes run one after
   another, each seeded), acting on 1 torch thread (``load_agent``'s default) and on
-  2, for the UCAP agent (the bundle's default inference: 8 candidate plans, the
+  2, for the UCAP agent (the bundle's default inference: 4 candidate plans, the
   grounded one runs), UCAP with one plan (the default before) and the IL policy; the
   ``diagnose, 2 thread`` row is what every call cost before plan diagnostics
   became optional and ``act`` chose its thread count;
@@ -45,7 +45,7 @@ def agents(model: str, before: str | None = None) -> dict:
         rows[f"ucap, {threads} thread"] = lambda t=threads: ucap.load_agent(model, embodiment="standard", threads=t)
         rows[f"il, {threads} thread"] = lambda t=threads: ucap.load_agent(policy=model, embodiment="standard",
                                                                           threads=t)
-    # the default of before 8 candidate plans: one plan a replanning, snapped to its end pose
+    # the default before candidate plans: one plan a replanning, snapped to its end pose
     one_plan = get_inference("efficient", "goto-distractor").with_overrides(snap="reach", candidates=1)
     rows["ucap, one plan, 1 thread"] = lambda: ucap.load_agent(model, embodiment="standard", threads=1,
                                                                inference=one_plan)

@@ -1,12 +1,14 @@
 """Choose inference settings blind: success of each setting on validation embodiments and validation layouts.
 
-    python benchmarks/choose_inference.py --planner RUN --ivd UNIVERSAL_IVD|IVD,IVD,... [--dynamics-model DIR]
+    python benchmarks/choose_inference.py --planner RUN [--ivd UNIVERSAL_IVD|IVD,IVD,...] [--dynamics-model DIR]
         [--variants snap=reach;snap=feasible;snap=none,execute=3] [--episodes 64] [--agents validation]
         [--split val] [--out report.json]
 
 The agents are the validation embodiments (:mod:`ucap.experiments.validation`: random action spaces from a
 seed stream of their own, none of them a training, held-out or zero-shot agent) unless --agents names
-others; the IVD must label them (a universal IVD). Each variant is a ';'-separated list of InferenceConfig
+others (``train``: agents 0-5; groups and names, comma-separated); the IVD must label them (a universal IVD),
+or a variant labels them with the learned dynamics (``label=auto``: an agent's own IVD where it has one, else
+the dynamics; --ivd defaults to the planner's own set where it is ``pretrained:NAME``). Each variant is a ';'-separated list of InferenceConfig
 overrides (``field=value,...``) evaluated on the same episodes; the table gives the mean success over the
 agents and each agent's. Test agents and test layouts are for reporting, never for choosing: --split test
 is refused unless --report is given.
@@ -20,7 +22,7 @@ import time
 from dataclasses import fields
 
 from ucap.act.methods import InferenceConfig, build_method, get_inference
-from ucap.core.embodiments import parse_agents
+from ucap.core.embodiments import IN_DISTRIBUTION, get_embodiment, parse_agents
 from ucap.eval.evaluate import evaluate
 from ucap.experiments.validation import validation_embodiments
 
@@ -38,7 +40,7 @@ def _variant(spec: str) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--planner", required=True)
-    parser.add_argument("--ivd", required=True, help="a universal IVD (it labels agents without data), or a comma "
+    parser.add_argument("--ivd", help="a universal IVD (it labels agents without data), or a comma "
                                                      "list of IVDs, one for each of --agents")
     parser.add_argument("--dynamics-model", help="the learned dynamics (default: as `ucap evaluate` finds it)")
     parser.add_argument("--level", default="goto-distractor")
@@ -52,13 +54,15 @@ def main() -> None:
     args = parser.parse_args()
     if args.split == "test" and not args.report:
         parser.error("choices are made on validation layouts: --split test needs --report")
-    agents = validation_embodiments(args.level) if args.agents == "validation" else parse_agents(args.agents)
+    agents = [a for item in args.agents.split(",") for a in (
+        validation_embodiments(args.level) if item == "validation" else
+        [get_embodiment(n) for n in IN_DISTRIBUTION] if item == "train" else parse_agents(item))]
     names = [a.name for a in agents]
     base = get_inference("efficient", args.level)
     results = []
     for spec in args.variants.split(";"):
         inference = base.with_overrides(**_variant(spec))
-        method = build_method(args.level, planner=args.planner, ivd=args.ivd.split(","),
+        method = build_method(args.level, planner=args.planner, ivd=args.ivd.split(",") if args.ivd else None,
                               dynamics_model=args.dynamics_model, inference=inference)
         start = time.perf_counter()
         report = evaluate(args.level, names, method.make, method.name, episodes=args.episodes, split=args.split)

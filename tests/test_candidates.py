@@ -129,12 +129,12 @@ def test_the_controller_votes_over_its_candidates():
 
 
 def test_the_default_grounded_choice_plans_one_candidate_without_a_grounding_stage(capsys):
-    """The default (8 candidates chosen by the planner's grounding) still acts with a planner trained without
+    """The default (4 candidates chosen by the planner's grounding) still acts with a planner trained without
     a grounding stage: one plan a replanning, and one note saying so."""
     class Plain(_Proposer):
         class config:
             horizon, route, goal_head = 1, "none", False
 
     source = planner_frames(Plain(), InferenceConfig())
-    assert InferenceConfig().candidates == 8 and source.candidates == 1
+    assert InferenceConfig().candidates == 4 and source.candidates == 1
     assert "has none" in capsys.readouterr().err

@@ -43,3 +43,22 @@ def test_an_agent_without_an_ivd_acts_when_the_dynamics_label_its_steps():
                           inference=InferenceConfig(label="dynamics"))
     report = evaluate("goto-distractor", ["wsad_diagonal"], method.make, method.name, episodes=4, split="val")
     assert report["results"]["wsad_diagonal"]["success_rate"] >= 0.75
+
+
+def test_auto_labels_with_an_agents_own_ivd_and_with_the_dynamics_where_it_has_none():
+    from ucap.act.methods import PlanningController, oracle_frames
+    from ucap.models.ivd import AnyAgentIVDs
+
+    standard, wsad = get_embodiment("standard"), get_embodiment("wsad")
+    own, universal = _Always(primitive("left").id), _Always(primitive("pickup").id)
+    universal.for_agent = lambda agent_id: universal
+    envs = [make_env("goto-distractor", "standard")]
+    obs = [envs[0].reset(seed=0)[0]]
+    for ivds in ({standard.id: own}, AnyAgentIVDs(universal, {standard.id: own})):
+        controller = PlanningController("ucap", oracle_frames(), ivds, InferenceConfig(label="auto"), TRUE_DYNAMICS)
+        controller.begin(envs, obs)
+        assert controller.ivd is own  # its own IVD
+        other = [make_env("goto-distractor", "wsad")]
+        controller.begin(other, [other[0].reset(seed=0)[0]])
+        assert isinstance(controller.ivd, DynamicsLabeller) and controller.ivd.embodiment == wsad
+        assert controller.ivd.fallback is (universal if isinstance(ivds, AnyAgentIVDs) else None)

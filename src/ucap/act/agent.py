@@ -272,6 +272,6 @@ def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool 
     agent = Agent(method, emb, needs_env=expert or oracle_planner, level=checked, diagnose=diagnose,
                   threads=threads)
     if (isinstance(agent.controller, PlanningController) and emb.id not in agent.controller.ivds
-            and inference.label != "dynamics"):
+            and inference.label == "ivd"):
         raise UcapError(f"no IVD for agent {emb.name!r} in {ivd}")
     return agent

@@ -11,7 +11,8 @@ predicted successor is the transition's next frame. Where it knows none that
 does, the agent's IVD (its own or the universal one) labels the transition.
 
 ``--label dynamics`` (:class:`ucap.act.methods.InferenceConfig`) uses it for
-every agent; every step stays learned.
+every agent, ``--label auto`` for the agents without an IVD of their own;
+every step stays learned.
 """
 
 from __future__ import annotations
@@ -22,9 +23,9 @@ from ucap.core.embodiments import Embodiment
 from ucap.core.grid import DONE
 from ucap.world.frames import is_valid, same_ignoring_hidden
 
-#: Who labels the transitions the agent runs: ``ivd`` (its own IVD, or the universal one) or ``dynamics``
-#: (:class:`DynamicsLabeller`).
-LABELLERS = ("ivd", "dynamics")
+#: Who labels the transitions the agent runs: ``ivd`` (its own IVD, or the universal one), ``dynamics``
+#: (:class:`DynamicsLabeller`), or ``auto``: the agent's own IVD where it has one, else ``dynamics``.
+LABELLERS = ("ivd", "dynamics", "auto")
 
 
 def makes(before: np.ndarray, after: np.ndarray, embodiment: Embodiment, dynamics) -> list[int]:

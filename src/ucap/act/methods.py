@@ -76,7 +76,7 @@ class InferenceConfig:
                            choices=DYNAMICS)
     execute: int | None = option(1, "planned actions run open loop before replanning (none: the whole plan, "
                                     "the reference)", minimum=1, maximum=HORIZON)
-    candidates: int = option(8, "plans sampled at each replanning, each from its own noise; --choose says "
+    candidates: int = option(4, "plans sampled at each replanning, each from its own noise; --choose says "
                                 "which one runs", minimum=1, maximum=MAX_CANDIDATES)
     choose: str = option("grounded", "which of several candidate plans runs: vote = the executed frames most of them "
                                  "agree on (the planner's own mode); route = the one whose frames bring the agent "
@@ -87,7 +87,8 @@ class InferenceConfig:
     label: str = option("ivd", "what labels the transitions the agent runs with actions: ivd = the agent's IVD "
                                "(its own, else the universal one); dynamics = the learned dynamics (--dynamics), "
                                "inverted: the action it says makes the transition, the IVD where it knows none "
-                               "(an IVD for agents whose primitives no IVD's data had)", choices=LABELLERS)
+                               "(an IVD for agents whose primitives no IVD's data had); auto = the agent's own "
+                               "IVD where it has one, else dynamics", choices=LABELLERS)
     precision: str = option("auto", f"of the planner's network evaluations: {PRECISION_HELP}", choices=PRECISIONS)
     examples: str | None = option(None, "example trajectories for an example-conditioned planner "
                                         "(`ucap data examples`)", metavar="PATH")
@@ -103,13 +104,13 @@ class InferenceConfig:
         """Whether acting asks a dynamics model what the agent's actions do (snapping, the grounded choice, or
         labelling by the dynamics)."""
         return (needs_dynamics(self.snap) or (self.candidates > 1 and self.choose == "grounded")
-                or self.label == "dynamics")
+                or self.label != "ivd")
 
     def with_overrides(self, **overrides) -> "InferenceConfig":
         return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
-#: ``efficient``: the measured best on validation layouts (10-NFE DPM-Solver++; 8 candidate plans, of which the
+#: ``efficient``: the measured best on validation layouts (10-NFE DPM-Solver++; 4 candidate plans, of which the
 #: one whose chain ends nearest the planner's own grounded goal runs; plans replaced by the agent's own shortest
 #: legal chain to the cell where they end; replanning after every action: docs/experiments/winback.md);
 #: ``reference``: the paper's protocol (64 Heun steps = 127 NFE, one plan, rounded codes, the whole 3-action plan
@@ -245,7 +246,7 @@ class PlanningController:
     def __init__(self, name: str, source: PlanSource, ivds: dict, inference: InferenceConfig = InferenceConfig(),
                  dynamics: Dynamics | None = None):
         self.name, self.source, self.ivds, self.snap, self.label = name, source, ivds, inference.snap, inference.label
-        if dynamics is None and (needs_dynamics(self.snap) or self.label == "dynamics"):
+        if dynamics is None and (needs_dynamics(self.snap) or self.label != "ivd"):
             raise UcapError(f"--snap {self.snap} and --label {self.label} need a dynamics model (see --dynamics)")
         self.dynamics = dynamics
         self.goal_distances = None if dynamics is None else GoalDistances(dynamics)  # the grounded choice's
@@ -276,10 +277,13 @@ class PlanningController:
         if agent.observation != "full":
             raise UcapError(f"the planner plans whole grids; agent {agent.name!r} sees {agent.observation} (planning "
                             "in partial views: docs/observations.md); evaluate it with --policy")
-        if agent.id not in self.ivds and self.label != "dynamics":
+        label = self.label
+        if label == "auto":  # own IVDs (not the universal one's view of the agent): see AnyAgentIVDs
+            label = "ivd" if agent.id in getattr(self.ivds, "own_ids", self.ivds) else "dynamics"
+        if agent.id not in self.ivds and label != "dynamics":
             raise UcapError(f"no IVD for agent {agent.name!r} (train one with `ucap train ivd --agent {agent.name}`)")
         self.ivd, self.embodiment = self.ivds[agent.id] if agent.id in self.ivds else None, agent
-        if self.label == "dynamics":
+        if label == "dynamics":
             self.ivd = DynamicsLabeller(agent, self.dynamics, self.ivd)
         self.plans_log = [[] for _ in envs]
 

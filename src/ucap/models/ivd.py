@@ -187,6 +187,7 @@ class AnyAgentIVDs(dict):
     def __init__(self, universal: IVD, own: dict[int, IVD] | None = None):
         super().__init__(own or {})
         self.universal = universal
+        self.own_ids = frozenset(own or {})  # the agents with an IVD of their own (``--label auto``)
 
     def __contains__(self, agent_id) -> bool:
         return True
