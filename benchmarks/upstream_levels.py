@@ -7,7 +7,7 @@ For every ``BabyAI-GoTo*`` level registered by minigrid, and every shipped set
 19x19 maze), the UCAP agent and the IL policy of the standard agent (minigrid's
 own 7 actions) play ``--episodes`` seeds in a plain loop::
 
-    env = FullyObsWrapper(gymnasium.make(level))
+    env = FullyObsWrapper(gymnasium.make(level))   # or gymnasium.make(level): the raw 7x7 view (--views raw)
     obs, _ = env.reset(seed=seed); agent.reset()
     while not done: obs, reward, terminated, truncated, _ = env.step(agent.act(obs))
 
@@ -33,7 +33,9 @@ import ucap
 from ucap.core.errors import UcapError
 
 SETS = ("pretrained:goto-distractor", "pretrained:goto-distractor-large")
-FIELDS = ("level", "grid", "objects", "set", "method", "episodes", "success", "mean_steps", "taken", "reason")
+FIELDS = ("level", "grid", "objects", "set", "method", "view", "episodes", "success", "mean_steps", "taken", "reason")
+#: What the agent is given: ``full`` (``FullyObsWrapper``'s grid) or ``raw`` (minigrid's own 7x7 view, no wrapper).
+VIEWS = ("full", "raw")
 
 
 def upstream_levels() -> list[str]:
@@ -45,10 +47,14 @@ def objects(image: np.ndarray) -> int:
     return int(np.isin(image[..., 0], (5, 6, 7)).sum())
 
 
-def play(level: str, agent, episodes: int) -> dict:
+def make(level: str, view: str):
+    return FullyObsWrapper(gymnasium.make(level)) if view == "full" else gymnasium.make(level)
+
+
+def play(level: str, agent, episodes: int, view: str = "full") -> dict:
     """Success rate and mean steps of the won episodes, over seeds 0..episodes-1 (timing is
     ``benchmarks/act_latency.py``'s, on an idle machine)."""
-    env = FullyObsWrapper(gymnasium.make(level))
+    env = make(level, view)
     wins, steps = 0, []
     for seed in range(episodes):
         obs, _ = env.reset(seed=seed)
@@ -68,6 +74,7 @@ def main() -> None:
     parser.add_argument("--out", default="docs/upstream", help="writes OUT.csv and OUT.md")
     parser.add_argument("--levels", default=None, help="comma-separated upstream ids (default: every GoTo)")
     parser.add_argument("--sets", default=",".join(SETS), help="comma-separated shipped sets")
+    parser.add_argument("--views", default=",".join(VIEWS), help="full (FullyObsWrapper), raw (the 7x7 view)")
     args = parser.parse_args()
     levels = args.levels.split(",") if args.levels else upstream_levels()
     agents = {}
@@ -78,24 +85,26 @@ def main() -> None:
         except UcapError as error:
             print(f"skipping {shipped}: {error}", flush=True)
     rows = []
-    for level in levels:
-        env = FullyObsWrapper(gymnasium.make(level))
-        obs, _ = env.reset(seed=0)
-        grid = "x".join(map(str, obs["image"].shape[:2]))
+    views = args.views.split(",")
+    for level, view in ((level, view) for level in levels for view in views):
+        full, _ = make(level, "full").reset(seed=0)
+        obs, _ = make(level, view).reset(seed=0)
+        grid = "x".join(map(str, full["image"].shape[:2]))
         for (shipped, method), agent in agents.items():
-            row = {"level": level, "grid": grid, "objects": objects(obs["image"]), "set": shipped, "method": method,
-                   "episodes": args.episodes}
+            row = {"level": level, "grid": grid, "objects": objects(full["image"]), "set": shipped, "method": method,
+                   "view": view, "episodes": args.episodes}
             try:
                 agent.reset()
-                agent.act(obs)  # the check act makes: a grid or an instruction the set cannot take
+                agent.act(obs)  # the check act makes: a grid, a view or an instruction the set cannot take
             except UcapError as error:
                 rows.append({**row, "taken": False, "reason": str(error)})
                 continue
-            result = play(level, agent, args.episodes)
+            result = play(level, agent, args.episodes, view)
             rows.append({**row, **result, "taken": True, "reason": ""})
-            print(f"{level:<30} {shipped:<34} {method:<5} success {result['success']:.2f}", flush=True)
+            print(f"{level:<30} {shipped:<34} {method:<5} {view:<5} success {result['success']:.2f}", flush=True)
     out = Path(args.out)
-    kept = [row for row in _read(out.with_suffix(".csv")) if row["set"] not in {s for s, _ in agents}]
+    kept = [row for row in _read(out.with_suffix(".csv")) if (row["set"], row.get("view") or "full") not in
+            {(s, v) for s, _ in agents for v in views}]
     write(kept + rows, out, args.episodes)
 
 
@@ -107,13 +116,14 @@ def _read(path: Path) -> list[dict]:
         rows = list(csv.DictReader(f))
     for row in rows:
         row["taken"] = row["taken"] == "True"
+        row["view"] = row.get("view") or "full"  # rows from before raw views
         for key in ("success", "mean_steps"):
             row[key] = float(row[key]) if row.get(key) else None
     return rows
 
 
 def write(rows: list[dict], out: Path, episodes: int) -> None:
-    rows = sorted(rows, key=lambda r: (r["level"], r["set"], r["method"]))
+    rows = sorted(rows, key=lambda r: (r["level"], r["set"], r["view"], r["method"]))
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_suffix(".csv"), "w", newline="") as f:
         writer = csv.DictWriter(f, FIELDS)
@@ -123,28 +133,31 @@ def write(rows: list[dict], out: Path, episodes: int) -> None:
     taken = [r for r in rows if r["taken"]]
     lines = [f"# The shipped agents on minigrid's own GoTo levels ({episodes} seeds each)", "",
              "Made by `python benchmarks/upstream_levels.py` (the standard agent, minigrid's own 7 actions, "
-             "`FullyObsWrapper`, a plain gymnasium loop up to the level's own `max_steps`). Objects: balls, "
-             "boxes and keys on the grid of seed 0; the shipped sets were trained with 4 (8x8) and 7 (maze). Every "
-             "shipped agent sees the full grid: no partial-view (egocentric) agent ships yet, so minigrid's raw "
-             "7x7 observation is refused (it is not the level's grid). Steps: mean steps of the won episodes; "
-             "speed is `benchmarks/act_latency.py`'s, measured on an idle machine.", "",
-             "| level | grid | objects | set | UCAP | IL | UCAP steps | IL steps |", "|---|---|---|---|---|---|---|---|"]
+             "a plain gymnasium loop up to the level's own `max_steps`). View: `full` is `FullyObsWrapper`'s "
+             "grid; `raw` is minigrid's own 7x7 observation, no wrapper: UCAP keeps a map of what the agent has "
+             "seen and turns in place until the mission's object is in it (a scripted search: "
+             "`ucap.act.viewmap`), in the one-room 8x8 levels. Objects: balls, boxes and keys on the grid of "
+             "seed 0; the shipped sets were trained with 4 (8x8) and 7 (maze). Steps: mean steps of the won "
+             "episodes; speed is `benchmarks/act_latency.py`'s, measured on an idle machine.", "",
+             "| level | grid | objects | set | view | UCAP | IL | UCAP steps | IL steps |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for level in dict.fromkeys(r["level"] for r in taken):
-        for shipped in dict.fromkeys(r["set"] for r in taken if r["level"] == level):
-            pair = {r["method"]: r for r in taken if r["level"] == level and r["set"] == shipped}
+        for shipped, view in dict.fromkeys((r["set"], r["view"]) for r in taken if r["level"] == level):
+            pair = {r["method"]: r for r in taken if r["level"] == level and r["set"] == shipped
+                    and r["view"] == view}
             u, i = pair.get("ucap"), pair.get("il")
-            lines.append(f"| {level} | {(u or i)['grid']} | {(u or i)['objects']} | {shipped} | "
+            lines.append(f"| {level} | {(u or i)['grid']} | {(u or i)['objects']} | {shipped} | {view} | "
                          + " | ".join(f"{r['success']:.2f}" if r else "-" for r in (u, i)) + " | "
                          + " | ".join(f"{r['mean_steps']:.1f}" if r and r["mean_steps"] else "-" for r in (u, i))
                          + " |")
-    lines += ["", "Levels no shipped set takes (the reason is `act`'s own error line):", "",
-              "| level | grid | reason, per set |", "|---|---|---|"]
-    for level in dict.fromkeys(r["level"] for r in rows):
-        refused = [r for r in rows if r["level"] == level]
-        if any(r["taken"] for r in refused):
+    lines += ["", "What no shipped agent takes, per level and view (the reason is `act`'s own error line):", "",
+              "| level | grid | view | reason, per set and method |", "|---|---|---|---|"]
+    for level, view in dict.fromkeys((r["level"], r["view"]) for r in rows):
+        refused = [r for r in rows if r["level"] == level and r["view"] == view and not r["taken"]]
+        if not refused:
             continue
-        reasons = "; ".join(dict.fromkeys(f"{r['set']}: {r['reason']}" for r in refused))
-        lines.append(f"| {level} | {refused[0]['grid']} | {reasons} |")
+        reasons = "; ".join(dict.fromkeys(f"{r['set']} {r['method']}: {r['reason']}" for r in refused))
+        lines.append(f"| {level} | {refused[0]['grid']} | {view} | {reasons} |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
 
 

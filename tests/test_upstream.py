@@ -23,11 +23,12 @@ SHIPPED = "pretrained:goto-distractor"
 STANDARD = get_embodiment("standard").action_set
 
 
-def _loop(level: str, agent, episodes: int, steps: int = 40) -> tuple[int, set[int]]:
+def _loop(level: str, agent, episodes: int, steps: int = 40, raw: bool = False) -> tuple[int, set[int]]:
     """Successes over ``episodes`` seeds of a plain upstream loop, and the actions the agent took. An episode
     not solved in ``steps`` actions counts as lost (an 8x8 GoTo takes the expert at most about 15; upstream's
-    own limit, 64, would only make a lost episode slower to lose)."""
-    env = FullyObsWrapper(gymnasium.make(level))
+    own limit, 64, would only make a lost episode slower to lose). ``raw``: minigrid's own 7x7 view, no
+    wrapper."""
+    env = gymnasium.make(level) if raw else FullyObsWrapper(gymnasium.make(level))
     wins, actions = 0, set()
     for seed in range(episodes):
         obs, _ = env.reset(seed=seed)
@@ -120,3 +121,41 @@ def test_the_maze_set_takes_minigrids_own_19x19_maze():
     agent = ucap.load_agent("pretrained:goto-distractor-large", embodiment="standard", threads=1)
     wins, actions = _loop("BabyAI-GoToObjMazeS7-v0", agent, episodes=3, steps=120)
     assert actions <= STANDARD and wins >= 2, f"solved {wins} of 3"
+
+
+@pytest.mark.parametrize("level", ["BabyAI-GoToLocal-v0", "BabyAI-GoToLocalS8N3-v0"])
+@pytest.mark.parametrize("method", ["ucap", "il"])
+def test_minigrids_raw_partial_view_is_taken_through_a_map_of_what_the_agent_saw(level, method, shipped):
+    wins, actions = _loop(level, shipped[method], episodes=4, raw=True)
+    assert actions <= STANDARD and wins >= 3, f"{method} solved {wins} of 4 raw-view episodes of {level}"
+
+
+def test_the_map_of_the_views_is_the_room_the_agent_walked_in():
+    """Dead reckoning over the learned dynamics and the seen walls place every seen cell where it is: at every
+    step, each cell of the map the agent has seen is the env's own cell, and the agent is where it stands."""
+    from ucap.act.viewmap import ViewMap
+    from ucap.models.dynamics import LearnedDynamics
+
+    env = gymnasium.make("BabyAI-GoToLocal-v0")
+    rng = np.random.default_rng(0)
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        view_map = ViewMap((8, 8), get_embodiment("standard"), LearnedDynamics.load(SHIPPED))
+        for _ in range(25):
+            frame = view_map.observe(obs)
+            truth = FullyObsWrapper(env).observation(obs)["image"]
+            assert frame is not None  # an 8x8 room is placed from the first view
+            for (x, y) in view_map.cells:
+                cell = (x + view_map.offset[0], y + view_map.offset[1])
+                assert (frame[cell] == truth[cell]).all() or frame[cell][0] == 10, (seed, cell)  # 10: the agent
+            assert tuple(np.argwhere(frame[..., 0] == 10)[0]) == tuple(env.unwrapped.agent_pos)
+            action = int(rng.choice([0, 1, 2, 2, 2]))  # left, right, forward (into walls and objects too)
+            view_map.acted(action, obs["direction"])
+            obs, *_ = env.step(action)
+
+
+def test_a_raw_view_of_a_level_the_model_cannot_place_is_refused_in_one_line(shipped):
+    env = gymnasium.make("BabyAI-GoToObjMazeS7-v0")
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(UcapError, match="do not fit the 8x8 room walled around"):
+        shipped["ucap"].act(obs)

@@ -161,10 +161,14 @@ class Agent:
             self.controller.without_diagnostics()
         self._started = False
         self._fresh = None  # per env of a vector env: begins a new episode at the next act
+        self._map = None  # a full-view model acting on raw 7x7 views: what the agent has seen (ucap.act.viewmap)
+        self.view_dynamics = None  # the dynamics model that map reckons with when the method has none (IL)
 
     def reset(self) -> None:
         """The next ``act`` starts a new episode (plans and queued actions are dropped), in every env."""
         self._started, self._fresh = False, None
+        if self._map is not None:
+            self._map.reset()
 
     def act(self, obs: dict, env=None, done=None):
         """The action for ``obs`` (the env's observation dict); ``env`` is needed by the expert and oracle.
@@ -179,6 +183,8 @@ class Agent:
         if env is not None and env.unwrapped.embodiment.id != self.embodiment.id:
             raise UcapError(f"this agent acts for {self.embodiment.name!r}, the env's agent is "
                             f"{env.unwrapped.embodiment.name!r}")
+        if self._is_raw_view(obs):
+            return self._act_on_view(obs, env)
         check_observation(obs, self.level, env, self.embodiment.observation)
         view = [env if env is not None else _Body(self.embodiment)]
         with _torch_threads(self.threads or 1):
@@ -186,6 +192,51 @@ class Agent:
                 self.controller.begin(view, [obs])
                 self._started = True
             return int(self.controller.act(view, [obs], np.ones(1, dtype=bool))[0])
+
+    def _is_raw_view(self, obs) -> bool:
+        """A full-view model given minigrid's raw 7x7 view (``gymnasium.make("BabyAI-...")`` without
+        ``FullyObsWrapper``) of a level whose grid is not 7x7."""
+        image = obs.get("image") if isinstance(obs, dict) else None
+        return (self.embodiment.observation == "full" and isinstance(image, np.ndarray)
+                and image.shape == frame_shape("egocentric", (0, 0)) and self.level is not None
+                and level_grid(self.level) != image.shape[:2])
+
+    def _act_on_view(self, obs: dict, env) -> int:
+        """Act on a raw view through the map of what the agent has seen (:class:`ucap.act.viewmap.ViewMap`)."""
+        from ucap.act.viewmap import ViewMap
+
+        _check_view(obs["image"], obs["direction"], obs["mission"], frame_shape("egocentric", (0, 0)), "raw")
+        if self._map is None:
+            from ucap.world.envs.levels import get_level
+
+            if get_level(self.level).name not in ("goto", "goto-distractor"):
+                raise UcapError(f"a raw 7x7 view is placed in the room by the walls it shows, which works in the "
+                                f"one-room levels (goto, goto-distractor), not {self.level}: give the full grid "
+                                "(minigrid's FullyObsWrapper)")
+            dynamics = self.method.dynamics
+            if dynamics is None and self.view_dynamics is not None:  # an IL policy: its set's learned dynamics
+                from ucap.models.dynamics import get_dynamics
+                dynamics = get_dynamics("learned", self.view_dynamics)
+            self._map = ViewMap(level_grid(self.level), self.embodiment, dynamics)
+        frame = self._map.observe(obs)
+        words = MISSION.fullmatch(obs["mission"])
+        seen = frame is not None and bool(((frame[..., 0] == OBJECT_TO_IDX[words[2]])
+                                           & (frame[..., 1] == COLOR_TO_IDX[words[1]])).any())
+        if frame is None or not seen:  # the scripted search: turn in place until the room and the object are seen
+            if self._map.turn is None:
+                raise UcapError(f"agent {self.embodiment.name!r} cannot turn, so it cannot look for the mission's "
+                                "object in a raw 7x7 view: give the full grid (minigrid's FullyObsWrapper)")
+            action = self._map.turn
+        else:
+            mapped = {"image": frame, "direction": int(obs["direction"]), "mission": obs["mission"]}
+            check_observation(mapped, self.level)
+            with _torch_threads(self.threads or 1):
+                if not self._started:
+                    self.controller.begin([_Body(self.embodiment)], [mapped])
+                    self._started = True
+                action = int(self.controller.act([_Body(self.embodiment)], [mapped], np.ones(1, dtype=bool))[0])
+        self._map.acted(action, obs["direction"])
+        return action
 
     def _act_batch(self, obs: dict, env, done) -> np.ndarray:
         if self.needs_env or env is not None:
@@ -271,6 +322,7 @@ def load_agent(planner=None, *, embodiment, ivd=None, policy=None, expert: bool 
     checked = level if level is not None else _level_of(policy, "policy") if policy is not None else None
     agent = Agent(method, emb, needs_env=expert or oracle_planner, level=checked, diagnose=diagnose,
                   threads=threads)
+    agent.view_dynamics = dynamics_model or (policy if policy is not None and is_pretrained(policy) else None)
     if (isinstance(agent.controller, PlanningController) and emb.id not in agent.controller.ivds
             and inference.label == "ivd"):
         raise UcapError(f"no IVD for agent {emb.name!r} in {ivd}")
