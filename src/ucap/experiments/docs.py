@@ -110,14 +110,27 @@ def table1(meta: dict, rows: list[dict]) -> str:
 
 
 def zeroshot(meta: dict, rows: list[dict]) -> str:
-    """Method (and IVD, and knowledge where the CSV has it) by agent."""
+    """Method (and IVD, and knowledge where the CSV has it) by agent; the rows on validation embodiments
+    (where the labeller is chosen) in a table of their own."""
+    from ucap.experiments.zeroshot import CHOICE_ROW
+
     keys = [c for c in ("method", "ivd", "knowledge") if c in rows[0]]
-    agents = list(dict.fromkeys(r["agent"] for r in rows))
-    table: dict[tuple, dict] = {}
-    for r in rows:
-        table.setdefault(tuple(r[k] for k in keys), {})[r["agent"]] = cell(r, "success")
-    body = [[*key, *(by_agent.get(a, "-") for a in agents)] for key, by_agent in table.items()]
-    return f"{provenance(meta, rows)}\n\n" + markdown_table([LABELS.get(k, k) for k in keys] + agents, body)
+
+    def by_agent(part: list[dict]) -> str:
+        agents = list(dict.fromkeys(r["agent"] for r in part))
+        table: dict[tuple, dict] = {}
+        for r in part:
+            table.setdefault(tuple(r[k] for k in keys), {})[r["agent"]] = cell(r, "success")
+        body = [[*key, *(cells.get(a, "-") for a in agents)] for key, cells in table.items()]
+        return markdown_table([LABELS.get(k, k) for k in keys] + agents, body)
+
+    test, chosen_on = [r for r in rows if r["method"] != CHOICE_ROW], [r for r in rows if r["method"] == CHOICE_ROW]
+    out = f"{provenance(meta, rows)}\n\n" + by_agent(test)
+    if chosen_on:
+        out += ("\n\nWhere the labeller of agents without an IVD of their own is chosen: the pooled planner on "
+                "the validation embodiments, validation layouts (no test agent or layout is read for it):\n\n"
+                + by_agent(chosen_on))
+    return out
 
 
 def fewshot(meta: dict, rows: list[dict], ivd_rows: list[dict]) -> str:
