@@ -99,7 +99,11 @@ def main() -> None:
             except UcapError as error:
                 rows.append({**row, "taken": False, "reason": str(error)})
                 continue
-            result = play(level, agent, args.episodes, view)
+            try:
+                result = play(level, agent, args.episodes, view)
+            except UcapError as error:  # a raw view that fits the model's room at first, and later does not
+                rows.append({**row, "taken": False, "reason": f"{error} (in an episode)"})
+                continue
             rows.append({**row, **result, "taken": True, "reason": ""})
             print(f"{level:<30} {shipped:<34} {method:<5} {view:<5} success {result['success']:.2f}", flush=True)
     out = Path(args.out)
