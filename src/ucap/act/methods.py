@@ -75,7 +75,7 @@ class InferenceConfig:
                            choices=DYNAMICS)
     execute: int | None = option(1, "planned actions run open loop before replanning (none: the whole plan, "
                                     "the reference)", minimum=1, maximum=HORIZON)
-    candidates: int = option(8, "plans sampled at each replanning, each from its own noise; --choose says "
+    candidates: int = option(4, "plans sampled at each replanning, each from its own noise; --choose says "
                                 "which one runs", minimum=1, maximum=MAX_CANDIDATES)
     choose: str = option("grounded", "which of several candidate plans runs: vote = the executed frames most of them "
                                  "agree on (the planner's own mode); route = the one whose frames bring the agent "
