@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import subprocess
 import statistics
 from pathlib import Path
 
@@ -33,7 +34,8 @@ import ucap
 from ucap.core.errors import UcapError
 
 SETS = ("pretrained:goto-distractor", "pretrained:goto-distractor-large")
-FIELDS = ("level", "grid", "objects", "set", "method", "view", "episodes", "success", "mean_steps", "taken", "reason")
+FIELDS = ("level", "grid", "objects", "set", "method", "view", "episodes", "success", "mean_steps", "taken", "reason",
+          "commit")
 #: What the agent is given: ``full`` (``FullyObsWrapper``'s grid) or ``raw`` (minigrid's own 7x7 view, no wrapper).
 VIEWS = ("full", "raw")
 
@@ -86,13 +88,15 @@ def main() -> None:
             print(f"skipping {shipped}: {error}", flush=True)
     rows = []
     views = args.views.split(",")
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).parent).stdout.strip() or "unknown"
     for level, view in ((level, view) for level in levels for view in views):
         full, _ = make(level, "full").reset(seed=0)
         obs, _ = make(level, view).reset(seed=0)
         grid = "x".join(map(str, full["image"].shape[:2]))
         for (shipped, method), agent in agents.items():
             row = {"level": level, "grid": grid, "objects": objects(full["image"]), "set": shipped, "method": method,
-                   "view": view, "episodes": args.episodes}
+                   "view": view, "episodes": args.episodes, "commit": commit}
             try:
                 agent.reset()
                 agent.act(obs)  # the check act makes: a grid, a view or an instruction the set cannot take
@@ -142,7 +146,10 @@ def write(rows: list[dict], out: Path, episodes: int) -> None:
              "seen and turns in place until the mission's object is in it (a scripted search: "
              "`ucap.act.viewmap`), in the one-room 8x8 levels. Objects: balls, boxes and keys on the grid of "
              "seed 0; the shipped sets were trained with 4 (8x8) and 7 (maze). Steps: mean steps of the won "
-             "episodes; speed is `benchmarks/act_latency.py`'s, measured on an idle machine.", "",
+             "episodes; speed is `benchmarks/act_latency.py`'s, measured on an idle machine. Each set's rows "
+             "ran at the commit named (its inference defaults then: see docs/CHANGELOG.md): "
+             + "; ".join(f"{shipped} `{c}`" for shipped, c in dict.fromkeys((r["set"], r.get("commit") or "?")
+                                                                           for r in rows)) + ".", "",
              "| level | grid | objects | set | view | UCAP | IL | UCAP steps | IL steps |",
              "|---|---|---|---|---|---|---|---|---|"]
     for level in dict.fromkeys(r["level"] for r in taken):
@@ -157,8 +164,8 @@ def write(rows: list[dict], out: Path, episodes: int) -> None:
     lines += ["", "What no shipped agent takes, per level and view (the reason is `act`'s own error line):", "",
               "| level | grid | view | reason, per set and method |", "|---|---|---|---|"]
     for level, view in dict.fromkeys((r["level"], r["view"]) for r in rows):
-        refused = [r for r in rows if r["level"] == level and r["view"] == view and not r["taken"]]
-        if not refused:
+        refused = [r for r in rows if r["level"] == level and r["view"] == view]
+        if any(r["taken"] for r in refused):
             continue
         reasons = "; ".join(dict.fromkeys(f"{r['set']} {r['method']}: {r['reason']}" for r in refused))
         lines.append(f"| {level} | {refused[0]['grid']} | {view} | {reasons} |")

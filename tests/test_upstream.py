@@ -159,3 +159,10 @@ def test_a_raw_view_of_a_level_the_model_cannot_place_is_refused_in_one_line(shi
     obs, _ = env.reset(seed=0)
     with pytest.raises(UcapError, match="do not fit the 8x8 room walled around"):
         shipped["ucap"].act(obs)
+
+
+def test_a_full_grid_of_7x7_is_a_grid_of_another_size_not_a_view(shipped):
+    env = FullyObsWrapper(gymnasium.make("BabyAI-GoToLocalS7N4-v0"))
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(UcapError, match=r"^obs\['image'\] is 7x7, but goto-distractor is 8x8$"):
+        shipped["ucap"].act(obs)

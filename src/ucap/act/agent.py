@@ -195,11 +195,12 @@ class Agent:
 
     def _is_raw_view(self, obs) -> bool:
         """A full-view model given minigrid's raw 7x7 view (``gymnasium.make("BabyAI-...")`` without
-        ``FullyObsWrapper``) of a level whose grid is not 7x7."""
+        ``FullyObsWrapper``: no agent cell) of a level whose grid is not 7x7."""
         image = obs.get("image") if isinstance(obs, dict) else None
         return (self.embodiment.observation == "full" and isinstance(image, np.ndarray)
                 and image.shape == frame_shape("egocentric", (0, 0)) and self.level is not None
-                and level_grid(self.level) != image.shape[:2])
+                and level_grid(self.level) != image.shape[:2]
+                and not (image[..., 0] == AGENT).any())  # a 7x7 level's full grid has the agent's cell
 
     def _act_on_view(self, obs: dict, env) -> int:
         """Act on a raw view through the map of what the agent has seen (:class:`ucap.act.viewmap.ViewMap`)."""
