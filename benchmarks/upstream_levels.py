@@ -149,7 +149,7 @@ def write(rows: list[dict], out: Path, episodes: int) -> None:
              "episodes; speed is `benchmarks/act_latency.py`'s, measured on an idle machine. Each set's rows "
              "ran at the commit named (its inference defaults then: see docs/CHANGELOG.md): "
              + "; ".join(f"{shipped} `{c}`" for shipped, c in dict.fromkeys((r["set"], r.get("commit") or "?")
-                                                                           for r in rows)) + ".", "",
+                                                                           for r in taken)) + ".", "",
              "| level | grid | objects | set | view | UCAP | IL | UCAP steps | IL steps |",
              "|---|---|---|---|---|---|---|---|---|"]
     for level in dict.fromkeys(r["level"] for r in taken):
