@@ -79,7 +79,7 @@ def test_figure1_of_one_agent_has_one_panel_per_n(tmp_path, drawn):
 
 def test_the_fewshot_plot_names_seeds_and_episodes_and_draws_no_bars_with_one_seed(tmp_path, drawn):
     title = fewshot_title(Builder("goto-distractor", get_preset("demo")), "demo", 1)
-    assert "preset demo, 1 seed(s), 16 test episodes per agent" in title
+    assert "preset demo, 1 seed(s), 12 test episodes per agent" in title
     rows = [{"method": "UCAP, new IVD only", "episodes": n, "seeds": 1, "success": 0.5, "success_se": None,
              "success_left_right": 0.5} for n in (10, 100)]
     ivd_rows = [{"episodes": n, "heldout_episodes": 1, "seeds": 1, "val_accuracy": 0.9, "val_accuracy_se": None,

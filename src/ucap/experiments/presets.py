@@ -101,7 +101,7 @@ PRESETS = {
     # Sized for `make demo` in about 5 minutes on 2 cores: the planners' training is the longest path through
     # the pipeline and UCAP's evaluations the largest share of the rest.
     "demo": ReproducePreset(
-        data="demo", seeds=1, episodes=16, finetune_samples=9_600,
+        data="demo", seeds=1, episodes=12, finetune_samples=9_600,
         planner={"steps": 600, "val_every": 300, "ckpt_every": 300, "snapshot_steps": (300, 600)},
         ivd={"steps": 200, "channels": 32, "val_every": 200, "ckpt_every": 200},
         il={"steps": 200, "batch_size": 128, "val_every": 100, "ckpt_every": 100, "snapshot_steps": (100, 200)},
