@@ -232,7 +232,7 @@ def test_a_distilling_preset_evaluates_its_planners_distilled_in_one_network_eva
 def test_each_level_plans_with_its_measured_best_inference():
     quick, paper = get_preset("quick"), get_preset("paper")
     assert quick.for_level("goto-distractor").inference == InferenceConfig()
-    assert quick.for_level("goto-distractor-large").inference == InferenceConfig(nfe=20)
+    assert quick.for_level("goto-distractor-large").inference == InferenceConfig(nfe=20, candidates=1, snap="reach")
     assert get_preset("demo").for_level("goto-distractor-large").inference.nfe == 20
     assert paper.for_level("goto-distractor-large").inference == INFERENCE_PRESETS["reference"]
 

@@ -13,7 +13,9 @@ from __future__ import annotations
 #: (:func:`ucap.world.envs.levels.get_level`'s ``.name``).
 LEVEL_SETTINGS: dict[str, dict[str, dict]] = {
     "goto-distractor-large": {
-        "inference": {"nfe": 20},
+        # one plan, snapped to its end pose: 4 candidates chosen by the grounding (the 8x8 default) scored 0.786
+        # against 0.797 on the maze's validation layouts, at 2.4x the time (docs/experiments/winback.md)
+        "inference": {"nfe": 20, "candidates": 1, "snap": "reach"},
         "quick": {"warm_start": "goto-distractor", "episodes": 128, "curve_episodes": 32,
                   "figure1_agents": ("standard",),
                   # 4 noise draws a window: 9,500 steps cost what 6,000 of one draw did (31 CPU-minutes), and
