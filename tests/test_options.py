@@ -92,7 +92,7 @@ def test_unset_options_keep_the_dataclass_defaults():
     assert reference == INFERENCE_PRESETS["reference"].with_overrides(nfe=9)
     maze = ("evaluate", "--level", "goto-distractor-large", "--expert")  # efficient is the level's measured best
     assert _inference(parse(*maze)) == InferenceConfig(nfe=20, candidates=1, snap="reach")
-    assert _inference(parse(*maze, "--nfe", "10")) == InferenceConfig()  # and an option given still wins
+    assert _inference(parse(*maze, "--nfe", "10")) == InferenceConfig(candidates=1, snap="reach")  # an option given wins
     assert _inference(parse(*maze, "--inference", "reference")) == INFERENCE_PRESETS["reference"]
 
 
