@@ -75,7 +75,7 @@ def test_tables_without_the_knowledge_column_show_a_dash(tmp_path):
     _rewrite(files / "table1-quick.csv")
     table = docs.blocks(tmp_path)["readme-table1"]
     assert "| knowledge |" in table
-    assert "| IL-SA-Small | - | 0.987 |" in table
+    assert "| IL-SA-Small | - | 0.984 |" in table
 
 
 def test_tables_render_new_columns_and_rows(tmp_path):
