@@ -102,9 +102,14 @@ def check_observation(obs, level: str | None, env=None, observation: str = "full
     if words is None:
         raise UcapError(f"obs['mission'] must be a GoTo instruction, 'go to the|a COLOUR ball|box|key|door', not "
                         f"{mission!r}")
-    colour, kind = COLOR_TO_IDX[words[1]], OBJECT_TO_IDX[words[2]]
-    if not ((image[..., 0] == kind) & (image[..., 1] == colour)).any():
+    if not _names_object(image, mission):
         raise UcapError(f"obs['mission'] {mission!r} names no object of the grid")
+
+
+def _names_object(image: np.ndarray, mission: str) -> bool:
+    """Whether the grid holds the object a GoTo ``mission`` (:data:`MISSION`) names."""
+    words = MISSION.fullmatch(mission)
+    return bool(((image[..., 0] == OBJECT_TO_IDX[words[2]]) & (image[..., 1] == COLOR_TO_IDX[words[1]])).any())
 
 
 def _check_view(image: np.ndarray, direction, mission, shape: tuple, observation: str) -> None:
@@ -185,6 +190,9 @@ class Agent:
                             f"{env.unwrapped.embodiment.name!r}")
         if self._is_raw_view(obs):
             return self._act_on_view(obs, env)
+        return self._act_one(obs, env)
+
+    def _act_one(self, obs: dict, env) -> int:
         check_observation(obs, self.level, env, self.embodiment.observation)
         view = [env if env is not None else _Body(self.embodiment)]
         with _torch_threads(self.threads or 1):
@@ -220,22 +228,14 @@ class Agent:
                 dynamics = get_dynamics("learned", self.view_dynamics)
             self._map = ViewMap(level_grid(self.level), self.embodiment, dynamics)
         frame = self._map.observe(obs)
-        words = MISSION.fullmatch(obs["mission"])
-        seen = frame is not None and bool(((frame[..., 0] == OBJECT_TO_IDX[words[2]])
-                                           & (frame[..., 1] == COLOR_TO_IDX[words[1]])).any())
-        if frame is None or not seen:  # the scripted search: turn in place until the room and the object are seen
+        if frame is None or not _names_object(frame, obs["mission"]):  # the scripted search: turn in place
             if self._map.turn is None:
                 raise UcapError(f"agent {self.embodiment.name!r} cannot turn, so it cannot look for the mission's "
                                 "object in a raw 7x7 view: give the full grid (minigrid's FullyObsWrapper)")
             action = self._map.turn
         else:
-            mapped = {"image": frame, "direction": int(obs["direction"]), "mission": obs["mission"]}
-            check_observation(mapped, self.level)
-            with _torch_threads(self.threads or 1):
-                if not self._started:
-                    self.controller.begin([_Body(self.embodiment)], [mapped])
-                    self._started = True
-                action = int(self.controller.act([_Body(self.embodiment)], [mapped], np.ones(1, dtype=bool))[0])
+            action = self._act_one({"image": frame, "direction": int(obs["direction"]), "mission": obs["mission"]},
+                                   env)
         self._map.acted(action, obs["direction"])
         return action
 

@@ -30,12 +30,10 @@ LABELLERS = ("ivd", "dynamics", "auto")
 
 def makes(before: np.ndarray, after: np.ndarray, embodiment: Embodiment, dynamics) -> list[int]:
     """The agent's actions that turn ``before`` into ``after`` under ``dynamics``."""
-    out = []
-    for action in embodiment.actions:
-        nxt = dynamics.successor(before, action) if is_valid(before) else None
-        if nxt is not None and is_valid(after) and same_ignoring_hidden(nxt, after):
-            out.append(int(action))
-    return out
+    if not (is_valid(before) and is_valid(after)):
+        return []
+    return [int(a) for a in embodiment.actions
+            if (nxt := dynamics.successor(before, a)) is not None and same_ignoring_hidden(nxt, after)]
 
 
 class DynamicsLabeller:
