@@ -194,12 +194,15 @@ class LocalExecutor:
             self.pool.shutdown(wait=True)
             return
         processes = list((self.pool._processes or {}).values())
+        manager = self.pool._executor_manager_thread
         self.pool.shutdown(wait=False, cancel_futures=True)
         for process in processes:
             if process.is_alive():
                 process.terminate()
         for process in processes:
             process.join(timeout=10)
+        if manager is not None:  # it closes its wake-up pipe as it ends: Python 3.11's exit hook, writing to that
+            manager.join(timeout=10)  # pipe while it closes, printed "Bad file descriptor" after the pipeline
 
 
 @contextlib.contextmanager
