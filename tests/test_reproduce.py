@@ -168,9 +168,9 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     assert crab.id not in {get_embodiment(a).id for a in NEW_AGENTS}
 
 
-def test_agents_reads_table1s_ucap_evaluations_one_column_per_agent(table1):
-    """UCAP on every agent is Table 1's pooled planner and its two UCAP rows' evaluations: nothing new runs, and
-    each agent's column is its evaluation's success."""
+def test_agents_reads_table1s_evaluations_one_column_per_agent(table1):
+    """Every method on every agent is Table 1's own evaluations (UCAP's two rows, the learned ceiling, the IL
+    baselines): nothing new runs, and each agent's column is its evaluation's success."""
     out = table1[0]
     before = _stage_times(out)
     paths = reproduce("agents", "goto-distractor", "demo", out, workers=1, overrides=TINY, report=lambda *_: None,
@@ -179,7 +179,9 @@ def test_agents_reads_table1s_ucap_evaluations_one_column_per_agent(table1):
     rows = {r["method"]: r for r in csv.DictReader(open(out / "agents.csv"))}
     table = {r["method"]: r for r in csv.DictReader(open(out / "table1.csv"))}
     for method, same in (("UCAP (action-space)", "UCAP (action-space)"),
-                         ("UCAP (action-space), true dynamics", "UCAP (action-space), true dynamics (ours)")):
+                         ("UCAP (action-space), true dynamics", "UCAP (action-space), true dynamics (ours)"),
+                         (CEILING, CEILING), ("IL-SA-Small", "IL-SA-Small"), ("IL-CA-Union", "IL-CA-Union"),
+                         ("IL-CA-AH", "IL-CA-AH")):
         r = rows[method]
         assert r["knowledge"] == table[same]["knowledge"]
         assert float(r["id"]) == pytest.approx(float(table[same]["id"]), abs=1e-4)

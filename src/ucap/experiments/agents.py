@@ -1,10 +1,12 @@
-"""UCAP on every agent: the pooled action-space planner on each training and held-out agent.
+"""Every method on every agent, one column each: where Table 1 is more than a run scale affords (the maze).
 
-Two rows, the pooled planner of Table 1 (the training agents' data, action-space conditioning) with one IVD per
-agent: fully learned (plans snapped with the learned dynamics model) and with the true dynamics (the hand-coded
-primitive table) as a reference. Each agent is its own column, then the means over the training agents and
-over the held-out ones, each the mean (standard error) over seeds. Where Table 1 is more than a run scale
-affords (the 19x19 maze), this is the paper's claim that one planner serves every action space, agent by agent.
+UCAP's rows are the pooled planner of Table 1 (the training agents' data, action-space conditioning) with one
+IVD per agent: fully learned (plans snapped with the learned dynamics model), with the true dynamics (the
+hand-coded primitive table) as a reference, and the learned ceiling (its grounding, then shortest paths on the
+learned dynamics). Beside them, Table 1's imitation baselines trained with the same care: IL-SA-Small (one
+policy per agent on its own data), IL-CA-Union and IL-CA-AH (pooled over the training agents). Each agent is
+its own column, then the means over the training agents and over the held-out ones, each the mean (standard
+error) over seeds. Every stage is Table 1's own, so after ``table1`` in the same ``--out`` nothing new runs.
 """
 
 from __future__ import annotations
@@ -16,21 +18,30 @@ import numpy as np
 
 from ucap.experiments.figure1 import mean_se
 from ucap.experiments.graph import Builder
-from ucap.experiments.table1 import BUDGET, KNOWLEDGE_NOTE, row_budget
+from ucap.experiments.table1 import BUDGET, CEILING, KNOWLEDGE_NOTE, row_budget
 
-#: The rows and the inference each changes.
-ROWS = {"UCAP (action-space)": {}, "UCAP (action-space), true dynamics": {"dynamics": "true"}}
-KNOWLEDGE = {"UCAP (action-space)": "learned", "UCAP (action-space), true dynamics": "learned + true dynamics"}
+#: UCAP's rows and the inference each changes.
+UCAP_ROWS = {"UCAP (action-space)": {}, "UCAP (action-space), true dynamics": {"dynamics": "true"}}
+#: The pooled imitation baselines and their variant.
+POOLED_IL = {"IL-CA-Union": "union", "IL-CA-AH": "heads"}
+ROWS = [*UCAP_ROWS, CEILING, "IL-SA-Small", *POOLED_IL]
+KNOWLEDGE = dict.fromkeys(ROWS, "learned") | {"UCAP (action-space), true dynamics": "learned + true dynamics"}
 
 
 def agents_stages(builder: Builder, seeds: int) -> dict:
-    """``{row: [per seed: {"id": [evaluation], "ood": [evaluation]}]}``, Table 1's evaluations of these rows."""
+    """``{row: [per seed: {"id": [evaluations], "ood": [evaluations]}]}``, Table 1's evaluations of these rows."""
     plan = {row: [] for row in ROWS}
+    columns = (("id", builder.train_agents), ("ood", builder.heldout_agents))
     for seed in range(seeds):
         model = builder.planner(seed)
-        for row, inference in ROWS.items():
-            plan[row].append({column: [builder.evaluate(model, agents, **inference)] for column, agents in
-                              (("id", builder.train_agents), ("ood", builder.heldout_agents))})
+        for row, inference in UCAP_ROWS.items():
+            plan[row].append({column: [builder.evaluate(model, agents, **inference)] for column, agents in columns})
+        plan[CEILING].append({column: [builder.learned_path(model, agents)] for column, agents in columns})
+        plan["IL-SA-Small"].append({column: [builder.evaluate(builder.il(seed, "sa", f"{a}-train", f"{a}-val", agent=a),
+                                                              [a]) for a in agents] for column, agents in columns})
+        for row, variant in POOLED_IL.items():
+            pooled = builder.il(seed, variant)
+            plan[row].append({column: [builder.evaluate(pooled, agents)] for column, agents in columns})
     return plan
 
 
@@ -48,7 +59,7 @@ def summarize(plan: dict, root: Path) -> list[dict]:
         for agent in per_seed[0]:
             out[agent], out[f"{agent}_se"] = mean_se([r[agent] for r in per_seed])
         for column in ("id", "ood"):
-            agents = list(runs[0][column][0].result(root))
+            agents = [a for s in runs[0][column] for a in s.result(root)]
             out[column], out[f"{column}_se"] = mean_se([float(np.mean([r[a] for a in agents])) for r in per_seed])
         out["agents"] = list(per_seed[0])
         rows.append(out)
@@ -72,9 +83,9 @@ def write_agents(rows: list[dict], out: Path, title: str, train_agents: list[str
         md.append(f"| {r['method']} | {r['knowledge']} | " + " | ".join(_fmt(r[a], r[f'{a}_se']) for a in agents)
                   + f" | {_fmt(r['id'], r['id_se'])} | {_fmt(r['ood'], r['ood_se'])} | {r['cpu_minutes']:.1f} | "
                   f"{r['steps']:,.0f} | {r['best_step']:,.0f} |")
-    md += ["", "Success on the test layouts, mean (standard error over seeds; none with one seed). Budget: the "
-           "planner's training CPU-minutes (every thread), steps and the step of the checkpoint kept by validation "
-           "loss; each agent's IVD is apart." + (f" IVDs: {rows[0]['ivd_cpu_minutes']:.1f} CPU-min each."
+    md += ["", "Success on the test layouts, mean (standard error over seeds; none with one seed). Budget per model: "
+           "training CPU-minutes (every thread), steps and the step of the checkpoint kept by validation loss (the "
+           "learned ceiling's are its planner's: it uses the planner's grounding); UCAP's IVDs are apart." + (f" IVDs: {rows[0]['ivd_cpu_minutes']:.1f} CPU-min each."
                                                   if rows[0].get("ivd_cpu_minutes") else ""), KNOWLEDGE_NOTE]
     (out / "agents.md").write_text("\n".join(md) + "\n")
     fields = ["method", "knowledge", "seeds", *[f for a in agents for f in (a, f"{a}_se")], "id", "id_se", "ood",
