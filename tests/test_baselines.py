@@ -35,15 +35,20 @@ def _config(datasets, out, **kw):
     return ILTrainConfig(**base)
 
 
+#: Enough for the grounding stage (0.96 of final frames' cells found) and one agent's policy (0.77 above random);
+#: the pooled policies of three agents need the 300 steps.
+SHORT = dict(steps=100, val_every=100, ckpt_every=100)
+
+
 @pytest.fixture(scope="module")
 def trained(data, tmp_path_factory):
     root = tmp_path_factory.mktemp("il-runs")
     return {v: train_il(_config(data, root / v, variant=v, goal_loss=0.0), progress=False)
             for v in ("union", "heads")} | {
-        "grounded": train_il(_config(data, root / "grounded", variant="union", goal_loss=0.5,
-                                     augment="colors+types"), progress=False)} | {
-        "sa": train_il(_config(data, root / "sa", variant="sa", data=str(data["paths"]["wsad"]), goal_loss=0.0),
-                       progress=False)}
+        "grounded": train_il(_config(data, root / "grounded", variant="union", goal_loss=0.5, augment="colors+types",
+                                     **SHORT), progress=False)} | {
+        "sa": train_il(_config(data, root / "sa", variant="sa", data=str(data["paths"]["wsad"]), goal_loss=0.0,
+                               **SHORT), progress=False)}
 
 
 class _Random:

@@ -264,8 +264,8 @@ def ivd_data(tmp_path_factory):
     paths = [generate(GenerationConfig("goto-distractor", get_embodiment(a).name, 160, block_size=80),
                       root / f"{a}.zarr", workers=1) for a in PAPER_AGENTS]
     pooled = write_mix(paths, root / "pooled.zarr")
-    config = IVDTrainConfig(data=str(pooled), out=str(root / "ivds"), steps=250, batch_size=64, channels=32,
-                            lr=3e-3, val_every=250, ckpt_every=250, log_every=50, precision="fp32")
+    config = IVDTrainConfig(data=str(pooled), out=str(root / "ivds"), steps=120, batch_size=64, channels=32,
+                            lr=1e-2, val_every=120, ckpt_every=120, log_every=40, precision="fp32")
     runs = train_ivds(config, progress=False)
     return {"root": root, "pooled": pooled, "runs": runs, "ivds": root / "ivds"}
 
@@ -301,8 +301,8 @@ def test_a_universal_ivd_labels_agents_it_never_saw(ivd_data, tmp_path):
     from ucap.models.ivd import AnyAgentIVDs, accuracy
 
     seen = write_mix([ivd_data["root"] / f"{a}.zarr" for a in IN_DISTRIBUTION], tmp_path / "seen.zarr")
-    config = IVDTrainConfig(data=str(seen), out=str(tmp_path / "universal"), agent="universal", steps=800,
-                            batch_size=64, channels=32, lr=3e-3, val_every=800, ckpt_every=800, precision="fp32")
+    config = IVDTrainConfig(data=str(seen), out=str(tmp_path / "universal"), agent="universal", steps=300,
+                            batch_size=64, channels=32, lr=1e-2, val_every=300, ckpt_every=300, precision="fp32")
     runs = train_ivds(config, progress=False)
     ivds = load_ivds(runs["universal"])
     assert isinstance(ivds, AnyAgentIVDs)
@@ -322,6 +322,17 @@ def test_a_universal_ivd_labels_agents_it_never_saw(ivd_data, tmp_path):
     assert method.make().ivds[0].net.config.agent == "standard"  # an agent's own IVD is used before the universal
     with pytest.raises(UcapError, match="only a universal IVD"):
         load_ivds(ivd_data["ivds"])[0].for_agent("wsad")
+
+
+def test_training_every_agents_ivd_opens_the_pooled_data_once(ivd_data, tmp_path, monkeypatch):
+    from ucap.data import store
+
+    opened = []
+    monkeypatch.setattr(store, "_open_dataset", lambda path, real=store._open_dataset: opened.append(path) or real(path))
+    config = IVDTrainConfig(data=str(ivd_data["pooled"]), out=str(tmp_path / "ivds"), steps=1, batch_size=8,
+                            channels=8, val_every=1, ckpt_every=1, warmup=0, precision="fp32")
+    assert len(train_ivds(config, progress=False)) == len(PAPER_AGENTS)
+    assert opened == [ivd_data["pooled"]] and store._OPENED is None  # 8 runs, one opening; none kept after
 
 
 def test_ivd_resume_and_errors(ivd_data, tmp_path):

@@ -28,8 +28,9 @@ TINY = {
     "il": {"steps": 4, "channels": 8, "batch_size": 16, "encoder": "hash", "val_every": 4, "ckpt_every": 4,
            "warmup": 0, "val_batches": 1, "snapshot_steps": (2, 4)},
     "nfe_grid": (3,),
-    # The presets' inference at the fewest network evaluations (sampling is most of a tiny evaluation's time).
-    "inference": InferenceConfig(nfe=3),
+    # The presets' inference at the fewest network evaluations and 2 candidates, not 4 (sampling is most of a tiny
+    # evaluation's time; tests/test_candidates.py and test_steer.py hold the choice among candidates).
+    "inference": InferenceConfig(nfe=3, candidates=2),
 }
 
 
