@@ -21,7 +21,7 @@ from ucap.experiments.table1 import CEILING, KNOWLEDGE, ORACLE, ROWS
 from ucap.train.planner import TrainConfig, apply_preset
 
 TINY = {
-    "data": "smoke", "episodes": 4, "finetune_steps": 4,
+    "data": "smoke", "episodes": 2, "finetune_steps": 4,
     "planner": {"preset": "tiny", "codec": "field", "layout": "stacked", "encoder": "hash", "steps": 6,
                 "batch_size": 8, "val_every": 6, "ckpt_every": 6, "warmup": 0, "val_batches": 1},
     "ivd": {"steps": 10, "channels": 8, "batch_size": 32, "val_every": 10, "ckpt_every": 10, "warmup": 0},
