@@ -6,6 +6,7 @@ import subprocess
 import sys
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -130,7 +131,7 @@ def test_table1_with_a_new_agent_and_its_own_split(table1, fresh_registry):
 
 
 def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_ivd(table1, fresh_registry):
-    from ucap.experiments.zeroshot import CHOICE_ROW, DESIGNS, LABELLED, NEW_AGENTS
+    from ucap.experiments.zeroshot import CHOICE_ROWS, CHOSEN_TEST_ROW, DESIGNS, LABELLED, NEW_AGENTS, chosen_design
 
     out = table1[0]
     before, lines = _stage_times(out), []
@@ -152,10 +153,17 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
         assert [r["agent"] for r in rows if (r["method"], r["ivd"]) == (method, "universal")] == [*heldout, *NEW_AGENTS]
         labelled = [r["agent"] for r in rows if (r["method"], r["ivd"]) == (method, "dynamics")]
         assert labelled == ([*heldout, *NEW_AGENTS] if method in LABELLED else [])
-    chosen_on = {ivd: [r["agent"] for r in rows if (r["method"], r["ivd"]) == (CHOICE_ROW, ivd)]
-                 for ivd in ("universal", "dynamics")}  # validation embodiments: no test agent is read for a choice
-    assert chosen_on["universal"] == chosen_on["dynamics"] and len(chosen_on["dynamics"]) == 4
-    assert not set(chosen_on["dynamics"]) & {*heldout, *NEW_AGENTS, "standard", CRAB}
+    chosen_on = {(row, ivd): [r["agent"] for r in rows if (r["method"], r["ivd"]) == (row, ivd)]
+                 for row in CHOICE_ROWS for ivd in ("universal", "dynamics")}  # no test agent is read for a choice
+    assert len({tuple(agents) for agents in chosen_on.values()}) == 1  # both designs, both labellers: the same 4
+    validation = next(iter(chosen_on.values()))
+    assert len(validation) == 4 and not set(validation) & {*heldout, *NEW_AGENTS, "standard", CRAB}
+    design, labeller, score = chosen_design([{**r, "success": float(r["success"])} for r in rows])
+    means = {key: float(np.mean([float(r["success"]) for r in rows if (r["method"], r["ivd"]) == key]))
+             for key in chosen_on}
+    best = [(CHOSEN_TEST_ROW[row], ivd) for (row, ivd), m in means.items() if m == max(means.values())]
+    assert (design, labeller) in best and score == pytest.approx(max(means.values()))
+    assert f"Chosen on the validation embodiments and layouts: **{design}" in (out / "zeroshot.md").read_text()
     assert all(0 <= float(r["success"]) <= 1 for r in rows)
     universal = [json.loads(p.read_text()) for p in (out / "stages").glob("evaluate-*/report.json")
                  if "reverser" in json.loads(p.read_text())["results"] and "ivd" in json.loads(p.read_text())["config"]]

@@ -111,8 +111,8 @@ def table1(meta: dict, rows: list[dict]) -> str:
 
 def zeroshot(meta: dict, rows: list[dict]) -> str:
     """Method (and IVD, and knowledge where the CSV has it) by agent; the rows on validation embodiments
-    (where the labeller is chosen) in a table of their own."""
-    from ucap.experiments.zeroshot import CHOICE_ROW
+    (where the planner design and the labeller are chosen) in a table of their own."""
+    from ucap.experiments.zeroshot import CHOICE_ROWS
 
     keys = [c for c in ("method", "ivd", "knowledge") if c in rows[0]]
 
@@ -124,10 +124,11 @@ def zeroshot(meta: dict, rows: list[dict]) -> str:
         body = [[*key, *(cells.get(a, "-") for a in agents)] for key, cells in table.items()]
         return markdown_table([LABELS.get(k, k) for k in keys] + agents, body)
 
-    test, chosen_on = [r for r in rows if r["method"] != CHOICE_ROW], [r for r in rows if r["method"] == CHOICE_ROW]
+    test = [r for r in rows if r["method"] not in CHOICE_ROWS]
+    chosen_on = [r for r in rows if r["method"] in CHOICE_ROWS]
     out = f"{provenance(meta, rows)}\n\n" + by_agent(test)
     if chosen_on:
-        out += ("\n\nWhere the labeller of agents without an IVD of their own is chosen: the pooled planner on "
+        out += ("\n\nWhere the planner design and the labeller of agents without an IVD of their own are chosen: "
                 "the validation embodiments, validation layouts (no test agent or layout is read for it):\n\n"
                 + by_agent(chosen_on))
     return out

@@ -61,8 +61,16 @@ DESIGNS = {
 
 #: Rows also labelled by the learned dynamics (:mod:`ucap.act.label`), beside the universal IVD.
 LABELLED = ("UCAP, plans executed as sampled, no search", "UCAP (action-space)", "UCAP, procedural embodiments")
-#: The row whose labeller is chosen on the validation embodiments and layouts (no choice reads a test agent).
-CHOICE_ROW = "UCAP (action-space), validation embodiments on validation layouts (where the labeller is chosen)"
+#: The rows on the validation embodiments and layouts, one per planner design (its training set), where the design
+#: and the labeller are chosen (no choice reads a test agent); :func:`chosen_design` picks among them.
+CHOICE_ROWS = {
+    "UCAP (action-space), validation embodiments on validation layouts (where the labeller is chosen)": "pooled-train",
+    "UCAP, procedural embodiments, validation embodiments on validation layouts (where the design is chosen)":
+        "procedural-train",
+}
+CHOICE_ROW = next(iter(CHOICE_ROWS))
+#: The test row of each choice row's design.
+CHOSEN_TEST_ROW = dict(zip(CHOICE_ROWS, ("UCAP (action-space)", "UCAP, procedural embodiments")))
 
 
 def knowledge(row: str) -> str:
@@ -99,15 +107,28 @@ def zeroshot_stages(builder: Builder, seeds: int, extra_agents: list[str]) -> di
     chosen_on = [e.name for e in validation_embodiments(builder.level, preset=builder.preset.data,
                                                         train_agents=builder.train_agents,
                                                         heldout_agents=builder.heldout_agents)]
-    for seed in range(seeds):
-        for ivd in ("universal", "dynamics"):
-            plan.setdefault((CHOICE_ROW, ivd), []).append(builder.evaluate(builder.planner(seed), chosen_on,
-                                                                            split="val", ivd=ivd))
+    for row, dataset in CHOICE_ROWS.items():
+        for seed in range(seeds):
+            for ivd in ("universal", "dynamics"):
+                plan.setdefault((row, ivd), []).append(builder.evaluate(builder.planner(seed, dataset=dataset),
+                                                                        chosen_on, split="val", ivd=ivd))
     for seed in range(seeds):
         agents = [*builder.heldout_agents, *extra_agents]
         plan.setdefault((CEILING, "none"), []).append(builder.learned_path(builder.planner(seed), agents))
         plan.setdefault((ORACLE, "none"), []).append(builder.grounded_path(builder.planner(seed), agents))
     return plan
+
+
+def chosen_design(records: list[dict]) -> tuple[str, str, float] | None:
+    """(test row, labeller, mean validation success) of the best choice row and labeller; None without them."""
+    scores = {}
+    for r in records:
+        if r["method"] in CHOICE_ROWS:
+            scores.setdefault((r["method"], r["ivd"]), []).append(r["success"])
+    if not scores:
+        return None
+    (row, ivd), values = max(scores.items(), key=lambda item: float(np.mean(item[1])))
+    return CHOSEN_TEST_ROW[row], ivd, float(np.mean(values))
 
 
 def summarize(plan: dict, root: Path) -> list[dict]:
@@ -144,5 +165,10 @@ def write_zeroshot(records: list[dict], out: Path, title: str) -> tuple[Path, Pa
                "Each planner's learned dynamics learned from its own training data, plus the first "
                f"{NEW_PRIMITIVE_EPISODES} episodes of an agent with a primitive none of them has (reverser).",
            KNOWLEDGE_NOTE]
+    if chosen := chosen_design(records):
+        md += ["", f"Chosen on the validation embodiments and layouts: **{chosen[0]}, labelled by "
+                   f"{'the learned dynamics' if chosen[1] == 'dynamics' else 'the universal IVD'}** (mean "
+                   f"validation success {chosen[2]:.3f}); its test cells are the rows '{chosen[0]}', IVD "
+                   f"'{chosen[1]}'."]
     (out / "zeroshot.md").write_text("\n".join(md) + "\n")
     return out / "zeroshot.md", out / "zeroshot.csv"
