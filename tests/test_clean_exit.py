@@ -71,3 +71,25 @@ def test_a_pipeline_stopped_by_sigterm_leaves_no_lock_no_worker_and_no_warning(t
                                   text=True).stdout.strip()) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert left == ""
+
+
+def test_a_stage_cut_short_inside_a_coroutine_leaves_quietly(tmp_path):
+    """SIGTERM while a stage is inside a coroutine's first steps (zarr opening a group): the worker exits 143
+    and prints nothing, not "coroutine ... was never awaited" (it did after `ucap: terminated`)."""
+    (tmp_path / "main.py").write_text(textwrap.dedent("""
+        from ucap.experiments import executor
+
+        async def open_group():
+            return None
+
+        def stage(*args):
+            pending = open_group()  # created, never awaited: the signal arrives first
+            raise executor._WorkerTerminated
+
+        executor.run_stage = stage
+        executor._run_stage_in_worker()
+    """))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    done = subprocess.run([sys.executable, str(tmp_path / "main.py")], capture_output=True, text=True, env=env,
+                          timeout=120)
+    assert done.returncode == 143 and done.stderr == "", done.stderr

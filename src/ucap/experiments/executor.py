@@ -125,13 +125,17 @@ def _unnamed_locks() -> None:
 def _run_stage_in_worker(*args) -> dict:
     """:func:`run_stage` in a worker: stopped by SIGTERM, the stage unwinds, then the worker leaves at once
     (no result to send: the pipeline is ending)."""
-    try:
-        return run_stage(*args)
-    except _WorkerTerminated:
-        pass
     import gc
+    import warnings
 
-    gc.collect()  # the stage's frames, gone with the exception: their semaphores are released, not leaked
+    with warnings.catch_warnings():  # the filters as they were, after every stage
+        try:
+            return run_stage(*args)
+        except _WorkerTerminated:
+            # A coroutine the signal cut short (zarr opening a group) warns "never awaited" as the stage's
+            # frames go: the pipeline is ending, and nothing but "ucap: terminated" is printed
+            warnings.simplefilter("ignore", RuntimeWarning)
+        gc.collect()  # the stage's frames, gone with the exception: their semaphores are released, not leaked
     sys.stderr.flush()
     os._exit(143)
 
