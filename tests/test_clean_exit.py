@@ -75,15 +75,20 @@ def test_a_pipeline_stopped_by_sigterm_leaves_no_lock_no_worker_and_no_warning(t
 
 def test_a_stage_cut_short_inside_a_coroutine_leaves_quietly(tmp_path):
     """SIGTERM while a stage is inside a coroutine's first steps (zarr opening a group): the worker exits 143
-    and prints nothing, not "coroutine ... was never awaited" (it did after `ucap: terminated`)."""
+    and prints nothing, not "coroutine ... was never awaited" or a failed event loop's ``__del__`` (both were
+    printed after `ucap: terminated`)."""
     (tmp_path / "main.py").write_text(textwrap.dedent("""
         from ucap.experiments import executor
 
         async def open_group():
             return None
 
+        class HalfBuiltLoop:  # asyncio's event loop when the signal came inside its constructor
+            def __del__(self):
+                raise AttributeError("'_UnixSelectorEventLoop' object has no attribute '_ssock'")
+
         def stage(*args):
-            pending = open_group()  # created, never awaited: the signal arrives first
+            pending, loop = open_group(), HalfBuiltLoop()  # the signal arrives before either is done
             raise executor._WorkerTerminated
 
         executor.run_stage = stage

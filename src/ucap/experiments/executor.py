@@ -132,9 +132,11 @@ def _run_stage_in_worker(*args) -> dict:
         try:
             return run_stage(*args)
         except _WorkerTerminated:
-            # A coroutine the signal cut short (zarr opening a group) warns "never awaited" as the stage's
-            # frames go: the pipeline is ending, and nothing but "ucap: terminated" is printed
+            # What the signal cut short half-way (zarr opening a group: a coroutine never awaited, an event
+            # loop half built whose __del__ fails) complains as the stage's frames go. The pipeline is ending,
+            # this worker exits next, and nothing but "ucap: terminated" is printed
             warnings.simplefilter("ignore", RuntimeWarning)
+            sys.unraisablehook = lambda unraisable: None
         gc.collect()  # the stage's frames, gone with the exception: their semaphores are released, not leaked
     sys.stderr.flush()
     os._exit(143)
