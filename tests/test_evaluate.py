@@ -326,13 +326,14 @@ def test_a_universal_ivd_labels_agents_it_never_saw(ivd_data, tmp_path):
 
 def test_training_every_agents_ivd_opens_the_pooled_data_once(ivd_data, tmp_path, monkeypatch):
     from ucap.data import store
+    from ucap.train import loop
 
     opened = []
-    monkeypatch.setattr(store, "_open_dataset", lambda path, real=store._open_dataset: opened.append(path) or real(path))
+    monkeypatch.setattr(store, "open_dataset", lambda path, real=store.open_dataset: opened.append(path) or real(path))
     config = IVDTrainConfig(data=str(ivd_data["pooled"]), out=str(tmp_path / "ivds"), steps=1, batch_size=8,
                             channels=8, val_every=1, ckpt_every=1, warmup=0, precision="fp32")
     assert len(train_ivds(config, progress=False)) == len(PAPER_AGENTS)
-    assert opened == [ivd_data["pooled"]] and store._OPENED is None  # 8 runs, one opening; none kept after
+    assert opened == [str(ivd_data["pooled"])] and loop._OPENED is None  # 8 runs, one opening; none kept after
 
 
 def test_ivd_resume_and_errors(ivd_data, tmp_path):

@@ -37,7 +37,6 @@ episode; frames are not copied.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
@@ -492,36 +491,9 @@ def shared_layouts(train: list[Dataset], val: Dataset) -> int:
     return int(np.isin(np.unique(val.start_hashes), seen).sum())
 
 
-#: Datasets opened inside :func:`opened_once`, by resolved path (None: outside it, every call opens).
-_OPENED: dict[Path, "Dataset"] | None = None
-
-
-@contextlib.contextmanager
-def opened_once():
-    """Inside the block, :func:`open_dataset` opens each path once and hands the same read-only dataset to
-    every caller: ``ucap train ivd --agent all`` opened (and checked) the pooled data and each of its sources
-    once per agent."""
-    global _OPENED
-    outer = _OPENED
-    _OPENED = {} if outer is None else outer
-    try:
-        yield
-    finally:
-        _OPENED = outer
-
-
 def open_dataset(path: str | Path) -> Dataset:
     """Open a complete dataset or mix; raises :class:`UcapError` on anything wrong with it."""
     path = Path(path)
-    if _OPENED is None:
-        return _open_dataset(path)
-    key = path.resolve()
-    if key not in _OPENED:
-        _OPENED[key] = _open_dataset(path)
-    return _OPENED[key]
-
-
-def _open_dataset(path: Path) -> Dataset:
     group, attrs = _open_group(path)
     if attrs.get("kind") == "mix":
         sources = []

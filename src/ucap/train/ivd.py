@@ -20,9 +20,9 @@ from ucap.core.errors import UcapError
 from ucap.core.locks import check_output
 from ucap.core.options import option
 from ucap.core.resources import check_model_memory
-from ucap.data.store import open_dataset, opened_once
 from ucap.models.ivd import CHECKPOINT_FORMAT, UNIVERSAL, IVDConfig, IVDNet, accuracy, action_logits
-from ucap.train.loop import RUN_DIR_HELP, LoopConfig, Run, fit, open_run, resumable_batches
+from ucap.train.loop import (RUN_DIR_HELP, LoopConfig, Run, datasets_opened_once, fit, open_run, open_training_dataset,
+                             resumable_batches)
 
 # --- training --------------------------------------------------------------------------------
 
@@ -92,12 +92,12 @@ def ivd_run(config: IVDTrainConfig, agent, resume: bool = False) -> tuple[Run, d
 
 def train_ivds(config: IVDTrainConfig, resume: bool = False, progress: bool = True) -> dict[str, Path]:
     """``--agent all``: one IVD per agent present in the data, in ``OUT/<agent>/``; else one IVD in ``OUT``."""
-    with opened_once():  # every agent's run reads the same datasets: opened and checked once
+    with datasets_opened_once():  # every agent's run reads the same datasets: opened and checked once
         return _train_ivds(config, resume, progress)
 
 
 def _train_ivds(config: IVDTrainConfig, resume: bool, progress: bool) -> dict[str, Path]:
-    data = open_dataset(config.data)  # first: it registers the agents it holds, which --agent may name
+    data = open_training_dataset(config.data)  # first: it registers the agents it holds, which --agent may name
     if config.agent == UNIVERSAL:
         return {UNIVERSAL: train_ivd(config, UNIVERSAL, resume, progress)}
     if config.agent != "all":

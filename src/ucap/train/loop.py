@@ -10,6 +10,7 @@ resumed run must keep every setting that decides its result
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -507,6 +508,36 @@ class TrainingData:
         return sorted(set(self.data.missions) | set(self.val.missions))
 
 
+#: Datasets opened inside :func:`datasets_opened_once`, by resolved path (None: outside it, every call opens).
+_OPENED: dict | None = None
+
+
+@contextlib.contextmanager
+def datasets_opened_once():
+    """Inside the block, :func:`open_training_dataset` opens each path once and hands the same read-only dataset
+    to every run: ``ucap train ivd --agent all`` opened (and checked) the pooled data and each of its sources
+    once per agent."""
+    global _OPENED
+    outer = _OPENED
+    _OPENED = {} if outer is None else outer
+    try:
+        yield
+    finally:
+        _OPENED = outer
+
+
+def open_training_dataset(path) -> "Dataset":
+    """:func:`ucap.data.store.open_dataset`, once per path inside :func:`datasets_opened_once`."""
+    from ucap.data.store import open_dataset
+
+    if _OPENED is None:
+        return open_dataset(path)
+    key = Path(path).resolve()
+    if key not in _OPENED:
+        _OPENED[key] = open_dataset(path)
+    return _OPENED[key]
+
+
 def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | None = None,
              defaults: dict | None = None) -> TrainingData:
     """Open a run of checkpoint ``kind`` for ``config`` (its ``data``, ``val_data`` and ``out``).
@@ -532,7 +563,7 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
     runs saved before an option existed.
     """
     from ucap.core.embodiments import get_embodiment
-    from ucap.data.store import check_training_split, open_dataset, shared_layouts  # here: the CLI imports this
+    from ucap.data.store import check_training_split, shared_layouts  # here: the CLI imports this
     # module at start-up
 
     validate(config)
@@ -543,8 +574,8 @@ def open_run(config, kind: str, agents=None, resume: bool = False, same: dict | 
     if rank == 0:  # the process that writes the run and holds its lock (the others may already see it)
         refuse_if_locked(out)
         check_run_dir(out, kind, resume)
-    data = open_dataset(config.data)
-    val = open_dataset(config.val_data) if config.val_data else None
+    data = open_training_dataset(config.data)
+    val = open_training_dataset(config.val_data) if config.val_data else None
     if val is not None and val.level != data.level:
         raise UcapError(f"validation data is from {val.level}, training data from {data.level}")
     if val is not None and tuple(val.grid) != tuple(data.grid):

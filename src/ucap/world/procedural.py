@@ -65,7 +65,6 @@ def draw_embodiments(level: str, count: int, seed: int = 0, exclude: Iterable = 
     banned = {get_embodiment(a).action_set for a in exclude}
     rng = np.random.default_rng([seed, 0x9C0C])
     drawn: dict[frozenset, Embodiment] = {}
-    unsolved: set[frozenset] = set()  # a set drawn again is not tried again: the same layouts, the same answer
     ids: set[int] = set()
     for _ in range(200 * count + 1000):
         if len(drawn) == count:
@@ -74,12 +73,10 @@ def draw_embodiments(level: str, count: int, seed: int = 0, exclude: Iterable = 
         moves = sorted(int(a) for a in rng.choice(NAVIGATION, size=size, replace=False))
         actions = (*moves, *INTERACTIONS)
         key = frozenset(actions)
-        if key in drawn or key in banned or key in unsolved or set_id(actions) in ids:
+        if key in drawn or key in banned or set_id(actions) in ids:
             continue
         emb = Embodiment(id=set_id(actions), name=set_name(actions), actions=actions)
         if solves(level, emb):
             drawn[key] = emb
             ids.add(emb.id)
-        else:
-            unsolved.add(key)
     raise UcapError(f"drew only {len(drawn)} of {count} embodiments that solve {level}")
