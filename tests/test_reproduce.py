@@ -131,7 +131,7 @@ def test_table1_with_a_new_agent_and_its_own_split(table1, fresh_registry):
 
 
 def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_ivd(table1, fresh_registry):
-    from ucap.experiments.zeroshot import CHOICE_ROWS, CHOSEN_TEST_ROW, DESIGNS, LABELLED, NEW_AGENTS, chosen_design
+    from ucap.experiments.zeroshot import CHOICE_ROWS, DESIGNS, LABELLED, NEW_AGENTS, chosen_design
 
     out = table1[0]
     before, lines = _stage_times(out), []
@@ -161,7 +161,7 @@ def test_zeroshot_shares_table1_stages_and_labels_new_agents_with_the_universal_
     design, labeller, score = chosen_design([{**r, "success": float(r["success"])} for r in rows])
     means = {key: float(np.mean([float(r["success"]) for r in rows if (r["method"], r["ivd"]) == key]))
              for key in chosen_on}
-    best = [(CHOSEN_TEST_ROW[row], ivd) for (row, ivd), m in means.items() if m == max(means.values())]
+    best = [(CHOICE_ROWS[row], ivd) for (row, ivd), m in means.items() if m == max(means.values())]
     assert (design, labeller) in best and score == pytest.approx(max(means.values()))
     assert f"Chosen on the validation embodiments and layouts: **{design}" in (out / "zeroshot.md").read_text()
     assert all(0 <= float(r["success"]) <= 1 for r in rows)

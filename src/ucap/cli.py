@@ -701,10 +701,10 @@ def _add_reproduce_command(sub) -> None:
                         "new ones), with their own IVDs and with the universal IVD; transfer (beyond the paper): "
                         "does pooling help when each agent has little data? Every method trained on each training "
                         "agent's first N episodes alone (the preset's grid: quick 30 to 5,000), IL-SA and "
-                        "single-agent planners on their own N, IL-CA and UCAP on the pooled 6N; agents: every method on "
-                        "every agent, one column each (UCAP fully learned and with the true dynamics, the learned "
-                        "ceiling, IL-SA-Small, IL-CA-Union, IL-CA-AH: Table 1's stages, where Table 1 is more than "
-                        "a scale affords: the maze)")
+                        "single-agent planners on their own N, IL-CA and UCAP on the pooled 6N; agents: every "
+                        "method on every agent, one column each (UCAP fully learned and with the true dynamics, the "
+                        "learned ceiling, IL-SA-Small, IL-CA-Union, IL-CA-AH: Table 1's stages, where Table 1 is "
+                        "more than a scale affords: the maze)")
     p.add_argument("--level", default="goto-distractor",
                    help="goto-distractor (the default), goto-distractor-large (the maze) or goto")
     _add_scale(p, "run scale (demo, as in every command, is a smoke test; quick gives meaningful numbers)",

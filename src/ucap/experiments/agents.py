@@ -83,10 +83,11 @@ def write_agents(rows: list[dict], out: Path, title: str, train_agents: list[str
         md.append(f"| {r['method']} | {r['knowledge']} | " + " | ".join(_fmt(r[a], r[f'{a}_se']) for a in agents)
                   + f" | {_fmt(r['id'], r['id_se'])} | {_fmt(r['ood'], r['ood_se'])} | {r['cpu_minutes']:.1f} | "
                   f"{r['steps']:,.0f} | {r['best_step']:,.0f} |")
+    ivds = f" IVDs: {rows[0]['ivd_cpu_minutes']:.1f} CPU-min each." if rows[0].get("ivd_cpu_minutes") else ""
     md += ["", "Success on the test layouts, mean (standard error over seeds; none with one seed). Budget per model: "
            "training CPU-minutes (every thread), steps and the step of the checkpoint kept by validation loss (the "
-           "learned ceiling's are its planner's: it uses the planner's grounding); UCAP's IVDs are apart." + (f" IVDs: {rows[0]['ivd_cpu_minutes']:.1f} CPU-min each."
-                                                  if rows[0].get("ivd_cpu_minutes") else ""), KNOWLEDGE_NOTE]
+           "learned ceiling's are its planner's: it uses the planner's grounding); UCAP's IVDs are apart." + ivds,
+           KNOWLEDGE_NOTE]
     (out / "agents.md").write_text("\n".join(md) + "\n")
     fields = ["method", "knowledge", "seeds", *[f for a in agents for f in (a, f"{a}_se")], "id", "id_se", "ood",
               "ood_se", *BUDGET, "ivd_cpu_minutes"]

@@ -260,7 +260,8 @@ def _write(what: str, plan, builder: Builder, out: Path, preset: str, seeds: int
     if what == "agents":
         from ucap.experiments.agents import summarize as summarize_agents
         from ucap.experiments.agents import write_agents
-        return write_agents(summarize_agents(plan, out), out, f"Every method on every agent ({scale})", builder.train_agents)
+        return write_agents(summarize_agents(plan, out), out, f"Every method on every agent ({scale})",
+                            builder.train_agents)
     if what == "figure1":
         finished = {n: bars for n, bars in plan.items() if all(s.done(out) for s in figure1_targets({n: bars}))}
         if not finished:  # none of its panels done (or its only N is the one the transfer study has not chosen yet)

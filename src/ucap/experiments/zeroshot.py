@@ -61,16 +61,15 @@ DESIGNS = {
 
 #: Rows also labelled by the learned dynamics (:mod:`ucap.act.label`), beside the universal IVD.
 LABELLED = ("UCAP, plans executed as sampled, no search", "UCAP (action-space)", "UCAP, procedural embodiments")
-#: The rows on the validation embodiments and layouts, one per planner design (its training set), where the design
-#: and the labeller are chosen (no choice reads a test agent); :func:`chosen_design` picks among them.
+#: The rows on the validation embodiments and layouts, where the planner design and the labeller are chosen (no
+#: choice reads a test agent), each with the test row of its design (its planner: :data:`DESIGNS`);
+#: :func:`chosen_design` picks among them.
 CHOICE_ROWS = {
-    "UCAP (action-space), validation embodiments on validation layouts (where the labeller is chosen)": "pooled-train",
+    "UCAP (action-space), validation embodiments on validation layouts (where the labeller is chosen)":
+        "UCAP (action-space)",
     "UCAP, procedural embodiments, validation embodiments on validation layouts (where the design is chosen)":
-        "procedural-train",
+        "UCAP, procedural embodiments",
 }
-CHOICE_ROW = next(iter(CHOICE_ROWS))
-#: The test row of each choice row's design.
-CHOSEN_TEST_ROW = dict(zip(CHOICE_ROWS, ("UCAP (action-space)", "UCAP, procedural embodiments")))
 
 
 def knowledge(row: str) -> str:
@@ -107,11 +106,11 @@ def zeroshot_stages(builder: Builder, seeds: int, extra_agents: list[str]) -> di
     chosen_on = [e.name for e in validation_embodiments(builder.level, preset=builder.preset.data,
                                                         train_agents=builder.train_agents,
                                                         heldout_agents=builder.heldout_agents)]
-    for row, dataset in CHOICE_ROWS.items():
+    for row, design in CHOICE_ROWS.items():
         for seed in range(seeds):
+            model = builder.planner(seed, dataset=DESIGNS[design][0])
             for ivd in ("universal", "dynamics"):
-                plan.setdefault((row, ivd), []).append(builder.evaluate(builder.planner(seed, dataset=dataset),
-                                                                        chosen_on, split="val", ivd=ivd))
+                plan.setdefault((row, ivd), []).append(builder.evaluate(model, chosen_on, split="val", ivd=ivd))
     for seed in range(seeds):
         agents = [*builder.heldout_agents, *extra_agents]
         plan.setdefault((CEILING, "none"), []).append(builder.learned_path(builder.planner(seed), agents))
@@ -128,7 +127,7 @@ def chosen_design(records: list[dict]) -> tuple[str, str, float] | None:
     if not scores:
         return None
     (row, ivd), values = max(scores.items(), key=lambda item: float(np.mean(item[1])))
-    return CHOSEN_TEST_ROW[row], ivd, float(np.mean(values))
+    return CHOICE_ROWS[row], ivd, float(np.mean(values))
 
 
 def summarize(plan: dict, root: Path) -> list[dict]:
